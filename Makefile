@@ -1,0 +1,27 @@
+# Set-up is automatic: every target creates .venv and installs the project (with its test and
+# bench extras) when that has not been done yet, so a fresh machine with Python 3.11 needs only
+# `make demo` or `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/chronofleet demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m bench.planning
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

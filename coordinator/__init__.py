@@ -1,0 +1,1 @@
+"""Coordinator: the asyncio shell around the planning core, and the command line."""

@@ -1,0 +1,191 @@
+"""The ``chronofleet`` command line: plan, audit, demo.
+
+Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
+what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file) end with
+exit code 2 and one clear line; an audit that finds conflicts ends with exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from coordinator.mapfiles import load_map, load_scen, load_tasks
+from coordinator.planfiles import read_plan_document, write_plan
+from shared.audit import audit_plan, format_report
+from shared.costs import CostModel, TurnPenalty
+from shared.graph import Graph
+from shared.instances import random_agents
+from shared.mapformats import MapFormatError, check_scen_on_graph
+from shared.plan import Plan
+from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
+
+REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
+DEFAULT_PLANNER = "reservation-dijkstra"
+
+
+class UsageError(Exception):
+    """Something the user can fix: reported in one line, exit code 2."""
+
+
+# -- shared option groups -------------------------------------------------------------------
+
+def add_map_options(parser: argparse.ArgumentParser, required: bool = True) -> None:
+    parser.add_argument("--map", required=required, help="map file: .map (MovingAI), .yaml (native or Open-RMF)")
+    parser.add_argument("--eight-connected", action="store_true",
+                        help="grid maps: add diagonal moves (octile weights, no corner cutting)")
+    parser.add_argument("--level", help="Open-RMF nav graphs: the level to load (default: the only one)")
+
+
+def add_cost_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("cost model (docs/planning.md)")
+    group.add_argument("--wd", type=float, default=0.2, help="weight of distance (default 0.2)")
+    group.add_argument("--wp", type=float, default=0.8, help="weight of the turn penalty (default 0.8)")
+    group.add_argument("--wait", type=float, default=None, help="cost of one step of waiting (default: wd)")
+    group.add_argument("--rotation-steps", type=int, default=0,
+                       help="steps a robot stands still per 90 degrees of turning (default 0)")
+    group.add_argument("--penalty", type=float, nargs=3, metavar=("STRAIGHT", "QUARTER", "UTURN"),
+                       default=(0.0, 1.0, 2.0), help="turn penalty P for 0, 90 and 180 degrees (default 0 1 2)")
+
+
+def cost_model_from(args: argparse.Namespace) -> CostModel:
+    try:
+        return CostModel(wd=args.wd, wp=args.wp, w_wait=args.wait, rotation_steps=args.rotation_steps,
+                         penalty=TurnPenalty(*args.penalty))
+    except ValueError as exc:
+        raise UsageError(f"cost model: {exc}") from None
+
+
+def load_map_from(args: argparse.Namespace) -> Graph:
+    return load_map(args.map, eight_connected=args.eight_connected, level=args.level)
+
+
+# -- plan -----------------------------------------------------------------------------------
+
+def agents_from(args: argparse.Namespace, graph: Graph) -> list[Agent]:
+    if args.scen:
+        if args.agents is None:
+            raise UsageError("--scen needs --agents K (the first K rows are the robots)")
+        rows = load_scen(args.scen, args.agents)
+        check_scen_on_graph(rows, graph, Path(args.scen).name)
+        return [Agent(str(i), r.start, r.goal) for i, r in enumerate(rows)]
+    if args.tasks:
+        return [Agent(t.id, t.start, t.goal) for t in load_tasks(args.tasks)]
+    if args.random is not None:
+        try:
+            return random_agents(graph, args.random, seed=args.seed, min_distance=args.min_distance)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    raise UsageError("say which robots to plan: --scen FILE --agents K, --tasks FILE or --random K")
+
+
+def summary_line(plan: Plan) -> str:
+    stats = plan.stats
+    return (f"planner {plan.planner} on {plan.map}: solved {len(plan.robots)}/{len(plan.robots) + len(plan.unplanned)} robots, "
+            f"sum of costs {plan.sum_of_costs:.2f}, makespan {plan.makespan} steps, "
+            f"planning time {stats.get('planning_time_s', 0.0):.3f} s")
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    graph = load_map_from(args)
+    agents = agents_from(args, graph)
+    problem = Problem(graph, agents, cost_model_from(args))
+    planner = get_planner(args.planner)
+    plan = planner(problem)
+    print(summary_line(plan))
+    for u in plan.unplanned:
+        print(f"  unplanned robot {u.id} ({u.start} -> {u.goal}): {u.reason}")
+    if args.out:
+        print(f"plan written to {write_plan(plan, args.out)}")
+    return 0 if not plan.unplanned else 3
+
+
+# -- audit ----------------------------------------------------------------------------------
+
+def cmd_audit(args: argparse.Namespace) -> int:
+    graph = load_map_from(args)
+    try:
+        doc = read_plan_document(args.plan)
+    except FileNotFoundError:
+        raise UsageError(f"no plan file {args.plan}") from None
+    report = audit_plan(graph, doc)
+    print(format_report(report))
+    return 0 if report.ok else 1
+
+
+# -- demo -----------------------------------------------------------------------------------
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    graph = load_map(args.map)
+    agents = random_agents(graph, args.robots, seed=args.seed, min_distance=15)
+    problem = Problem(graph, agents, CostModel())
+    began = time.perf_counter()
+    plan = get_planner(DEFAULT_PLANNER)(problem)
+    elapsed = time.perf_counter() - began
+    print(f"chronofleet demo: {args.robots} robots on {graph.name} ({len(graph)} nodes, {graph.edge_count()} edges)")
+    print(summary_line(plan))
+    print(f"  per robot: {1000 * elapsed / max(1, args.robots):.2f} ms")
+    for r in plan.robots:
+        waits = sum(1 for a, b in zip(r.path, r.path[1:]) if a == b)
+        print(f"  robot {r.id:>3}: {r.start:>6} -> {r.goal:<6} arrives step {r.arrival_step:>3}, "
+              f"waits {waits:>2}, cost {r.cost:.2f}")
+    for u in plan.unplanned:
+        print(f"  unplanned robot {u.id}: {u.reason}")
+    report = audit_plan(graph, plan.to_dict())
+    print(format_report(report))
+    if args.out:
+        print(f"plan written to {write_plan(plan, args.out)}")
+    return 0 if report.ok and not plan.unplanned else 1
+
+
+# -- parser ---------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="chronofleet", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("plan", help="plan collision-free timed paths for a set of robots",
+                       description="Plan timed paths for robots given by a scen file, a tasks file or at random.")
+    add_map_options(p)
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--scen", help="MovingAI .scen file (use with --agents)")
+    who.add_argument("--tasks", help="tasks file (YAML or JSON list of {id, start, goal})")
+    who.add_argument("--random", type=int, metavar="K", help="K robots at random (see --seed, --min-distance)")
+    p.add_argument("--agents", type=int, metavar="K", help="with --scen: plan the first K rows")
+    p.add_argument("--seed", type=int, default=0, help="random seed for --random (default 0)")
+    p.add_argument("--min-distance", type=int, default=15, help="--random: minimum start-goal hops (default 15)")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, choices=sorted(PLANNERS), help="planner (default %(default)s)")
+    add_cost_options(p)
+    p.add_argument("--out", help="write the plan here (.json, or .msgpack)")
+    p.set_defaults(func=cmd_plan)
+
+    a = sub.add_parser("audit", help="check a plan for conflicts, independently of the planners",
+                       description="Re-derive every robot's occupancy from the map and the plan and report "
+                                   "vertex, edge and swap conflicts and invalid moves. Exit 1 on any finding.")
+    a.add_argument("plan", help="plan file (.json or .msgpack)")
+    add_map_options(a)
+    a.set_defaults(func=cmd_audit)
+
+    d = sub.add_parser("demo", help="plan and audit a few robots on a paper map",
+                       description="Plan random robots on one of the paper's maps and audit the result.")
+    d.add_argument("--map", default=str(REPO_MAPS / "warehouse-small.yaml"), help="map file (default: warehouse-small)")
+    d.add_argument("--robots", type=int, default=10, help="number of robots (default 10)")
+    d.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    d.add_argument("--out", help="also write the plan here")
+    d.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (UsageError, MapFormatError, ProblemError, FileNotFoundError, ValueError) as exc:
+        print(f"chronofleet {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""``reservation-dijkstra``: the paper's method, a central coordinator over one reservation table.
+
+Algorithm 3 of the paper plans the robots one after another; each robot takes the least-cost
+timed path that is free in the table (:func:`~shared.planners.space_time_search.plan_robot`) and
+reserves it.  The paper leaves open what happens when a robot finds no free path; its
+"least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
+
+1. **Retries that change the order.**  If some robots failed, start again with the failed
+   robots first (they are usually boxed in by someone who passed their start), up to
+   ``max_retries`` times, keeping the best attempt.
+2. **Robots that are left stay put, and the rest plan around them.**  The robots that still fail
+   are parked on their starts from step 0, and every other robot is planned again around them.
+   Anyone who now fails joins them, until nobody new fails.  The result is conflict-free by
+   construction: unplanned robots stand still on reserved nodes.
+
+Each unplanned robot is reported with the reason its last search gave, and, as the paper's
+fallback would have done, how many reservations its free-map optimal path would violate: a
+diagnostic for people, never a path to drive.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from shared.plan import Plan
+from shared.planners.problem import Agent, Problem
+from shared.planners.results import build_plan
+from shared.planners.safe_interval_search import plan_robot
+from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
+from shared.reservations import ReservationTable, TimedPath
+from shared.search_space import SearchSpace
+
+NAME = "reservation-dijkstra"
+
+
+def plan(
+    problem: Problem,
+    *,
+    max_retries: int = 3,
+    expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
+    time_limit: float | None = None,
+) -> Plan:
+    """Plan every robot of ``problem``; see the module docstring for the recovery rules."""
+    began = time.perf_counter()
+    space = problem.space
+    order = list(range(len(problem.agents)))
+    best: _Attempt | None = None
+    attempts = 0
+    expansions = 0
+    while True:
+        attempts += 1
+        attempt = _plan_in_order(problem, space, order, stuck=set(), budget=expansion_budget)
+        expansions += attempt.expansions
+        if best is None or attempt.better_than(best):
+            best = attempt
+        if not attempt.failed or attempts > max_retries:
+            break
+        if time_limit is not None and time.perf_counter() - began > time_limit:
+            break
+        failed_first = [i for i in order if i in attempt.failed]
+        order = failed_first + [i for i in order if i not in attempt.failed]
+    final = best
+    if final.failed:
+        # keep the robots that cannot be planned on their starts and plan the rest around them
+        stuck = set(final.failed)
+        while True:
+            attempt = _plan_in_order(problem, space, final.order, stuck=stuck, budget=expansion_budget)
+            expansions += attempt.expansions
+            attempts += 1
+            newly = set(attempt.failed) - stuck
+            attempt.failed = {**{i: final.failed.get(i, "") for i in stuck}, **attempt.failed}
+            if not newly:
+                final = attempt
+                break
+            stuck |= newly
+            final = attempt
+        for i in final.failed:
+            final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
+    stats: dict[str, Any] = {
+        "planning_time_s": round(time.perf_counter() - began, 6),
+        "attempts": attempts,
+        "expansions": expansions,
+    }
+    found = {problem.agents[i].id: pc for i, pc in final.found.items()}
+    failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
+    return build_plan(problem, NAME, found, failed, stats)
+
+
+class _Attempt:
+    """One pass over the robots in a given order, with what it found."""
+
+    def __init__(self, order: list[int], table: ReservationTable):
+        self.order = order
+        self.table = table
+        self.found: dict[int, tuple[TimedPath, float]] = {}
+        self.failed: dict[int, str] = {}
+        self.expansions = 0
+
+    def better_than(self, other: "_Attempt") -> bool:
+        mine = (len(self.found), -sum(c for _, c in self.found.values()))
+        theirs = (len(other.found), -sum(c for _, c in other.found.values()))
+        return mine > theirs
+
+
+def _plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int],
+                   budget: int) -> _Attempt:
+    table = ReservationTable(space.graph)
+    attempt = _Attempt(order, table)
+    for i in order:
+        if i in stuck:
+            table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
+    for i in order:
+        if i in stuck:
+            continue
+        agent = problem.agents[i]
+        result = plan_robot(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
+                            start_heading=agent.heading, expansion_budget=budget)
+        attempt.expansions += result.expansions
+        if result.ok:
+            table.reserve(agent.id, result.path)
+            attempt.found[i] = (result.path, result.cost)
+        else:
+            attempt.failed[i] = result.reason
+    return attempt
+
+
+def _fallback_diagnostic(problem: Problem, space: SearchSpace, table: ReservationTable, agent: Agent) -> str:
+    """How many reservations the robot's free-map optimal path would break (the paper's fallback)."""
+    start, goal = problem.start_index(agent), problem.goal_index(agent)
+    h = space.cost_to_go(goal)
+    state = space.heading_state(start, agent.heading)
+    if h[state] == float("inf"):
+        return ""
+    node, t, clashes, first = start, 0, 0, None
+    for _ in range(space.state_count):
+        if node == goal:
+            break
+        move = min(space.moves[state], key=lambda m: m.cost + h[m.next_state])
+        t += move.rotation + move.tau
+        node, state = move.target, move.next_state
+        holder = table.node_holder_at(node, t)
+        if holder is not None and holder != agent.id:
+            clashes += 1
+            first = first or (holder, space.graph.node_ids[node], t)
+    if not clashes:
+        return ""
+    return (f"; its free-map optimal path would break {clashes} reservation(s), first with robot "
+            f"{first[0]} at {first[1]} step {first[2]} (diagnostic only, not executed)")

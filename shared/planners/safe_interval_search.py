@@ -1,0 +1,208 @@
+"""The fast single-robot search: the same optimum as the time-expanded search, over safe intervals.
+
+:mod:`shared.planners.space_time_search` is the readable model: one state per (node, heading,
+step).  When other robots force a detour, it expands the same state at step after step, once for
+every way of waiting somewhere on the way.  This module finds the same least-cost path (tests
+check it against the model) while collapsing those steps, after Phillips & Likhachev's SIPP
+("Safe Interval Path Planning", ICRA 2011):
+
+* A node's **safe intervals** are the maximal runs of steps at which no other robot holds it (a
+  parked robot blocks it from its arrival on).  While inside one, a robot can wait as long as it
+  likes, so a search state is (node, heading, safe interval), reached at some step ``t``.
+* A **move** along edge e from state (u, h, [a, b]) reached at ``t`` tries every safe interval of
+  the target: it departs at the earliest step ``d >= t + rotation`` (``d <= b``) such that e's lane
+  is free for the ``tau`` steps ``d .. d+tau-1`` and the arrival ``d + tau`` falls in that interval.
+  Departing later than the earliest such step only adds waiting cost, so one successor per target
+  interval suffices.
+* **Dominance.**  The cost of a path is its moves plus ``w_wait`` per step of waiting.  Arrival
+  (t0, g0) at a (state, interval) makes a later arrival (t, g) useless when
+  ``g0 + w_wait * (t - t0) <= g``: wait from t0 to t and do the same.  Arrivals that are not
+  dominated are all kept (an earlier, pricier arrival may catch a gap a later one misses).
+* The **goal** test is "on the goal node, in its last safe interval" (no end: the robot can
+  park), which is exactly the time-expanded rule "nobody holds the goal after this step".
+
+Ordering, heuristic, horizon and budget are those of the time-expanded search.
+"""
+
+from __future__ import annotations
+
+import heapq
+from bisect import bisect_left
+
+from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, default_horizon
+from shared.reservations import ReservationTable, TimedPath
+from shared.search_space import INF, SearchSpace
+
+FOREVER = 1 << 60
+"""End step of a safe interval that never closes."""
+
+
+class SafeIntervals:
+    """Safe intervals of every node for one robot, computed when first asked for."""
+
+    def __init__(self, table: ReservationTable, robot: str):
+        self.table = table
+        self.robot = robot
+        self._cache: dict[int, tuple[list[int], list[int]]] = {}
+
+    def of(self, node: int) -> tuple[list[int], list[int]]:
+        """``(starts, ends)`` of the node's safe intervals, sorted; ends are inclusive."""
+        found = self._cache.get(node)
+        if found is not None:
+            return found
+        robot = self.robot
+        steps = self.table.node_steps.get(node)
+        blocked = sorted(t for t, r in steps.items() if r != robot) if steps else []
+        park = self.table.parked.get(node)
+        park_from = park[0] if park is not None and park[1] != robot else FOREVER
+        starts, ends = [], []
+        lo = 0
+        for t in blocked:
+            if t >= park_from:
+                break
+            if t > lo:
+                starts.append(lo)
+                ends.append(t - 1)
+            lo = t + 1
+        if park_from > lo:
+            starts.append(lo)
+            ends.append(park_from - 1 if park_from < FOREVER else FOREVER)
+        found = self._cache[node] = (starts, ends)
+        return found
+
+    def index_at(self, node: int, step: int) -> int | None:
+        """Which safe interval of ``node`` contains ``step`` (None if the node is held then)."""
+        starts, ends = self.of(node)
+        i = bisect_left(ends, step)
+        if i < len(starts) and starts[i] <= step:
+            return i
+        return None
+
+
+def plan_robot(
+    space: SearchSpace,
+    table: ReservationTable,
+    robot: str,
+    start: int,
+    goal: int,
+    *,
+    start_step: int = 0,
+    start_heading: float | None = None,
+    horizon: int | None = None,
+    expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
+    park_at_goal: bool = True,
+) -> SearchResult:
+    """Least-cost timed path for ``robot``; same contract as ``space_time_search.plan_robot``."""
+    graph = space.graph
+    node_ids = graph.node_ids
+    start_state = space.heading_state(start, start_heading)
+    h_goal = space.cost_to_go(goal)
+    if h_goal[start_state] == INF:
+        return SearchResult(None, INF, f"goal {node_ids[goal]} cannot be reached from {node_ids[start]} on this map", 0)
+    intervals = SafeIntervals(table, robot)
+    if park_at_goal:
+        park = table.parked_by_other(goal, robot)
+        if park is not None:
+            return SearchResult(None, INF, f"goal {node_ids[goal]} is occupied: robot {park[1]} is parked there", 0)
+        goal_from = max(table.last_step_held_by_others(goal, robot) + 1, start_step)
+    else:
+        goal_from = start_step
+    start_iv = intervals.index_at(start, start_step)
+    if start_iv is None:
+        return SearchResult(None, INF, f"start {node_ids[start]} is held by robot "
+                            f"{table.node_holder_at(start, start_step)} at step {start_step}", 0)
+    if horizon is None:
+        horizon = default_horizon(space, table, start_state, goal, start_step)
+
+    lane_holder, L = table.lane_holder, table.lane_count
+    state_node, moves = space.state_node, space.moves
+    wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
+
+    def bound(state: int, t: int) -> float:
+        h = h_goal[state]
+        wait_left = goal_from - t
+        return max(h, wait_left * step_cost) if wait_left > 0 else h
+
+    def first_free_departure(lane: int, depart: int, latest: int, tau: int) -> int | None:
+        """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1."""
+        d = depart
+        while d <= latest:
+            for x in range(d + tau - 1, d - 1, -1):
+                holder = lane_holder.get(x * L + lane)
+                if holder is not None and holder != robot:
+                    d = x + 1
+                    break
+            else:
+                return d
+        return None
+
+    # search entries: id -> (state, step, parent id, move, departure step)
+    entries: list[tuple[int, int, int, object, int]] = [(start_state, start_step, -1, None, start_step)]
+    heap = [(bound(start_state, start_step), 0.0, 0, 0.0)]
+    iv_of = [start_iv]
+    closed: dict[tuple[int, int], list[tuple[int, float]]] = {}
+    expansions = 0
+    while heap:
+        _, _, eid, g = heapq.heappop(heap)
+        s, t, _, _, _ = entries[eid]
+        iv = iv_of[eid]
+        seen = closed.setdefault((s, iv), [])
+        if any(t0 <= t and g0 + wait_cost * (t - t0) <= g + 1e-12 for t0, g0 in seen):
+            continue
+        seen.append((t, g))
+        u = state_node[s]
+        u_ends = intervals.of(u)[1]
+        u_end = u_ends[iv]
+        if u == goal and (u_end == FOREVER or not park_at_goal):
+            return SearchResult(_rebuild(entries, eid, space), g, "", expansions)
+        expansions += 1
+        if expansions > expansion_budget:
+            return SearchResult(None, INF, f"search budget of {expansion_budget} expansions exhausted "
+                                f"before reaching {node_ids[goal]} (horizon step {horizon})", expansions)
+        for m in moves[s]:
+            ns = m.next_state
+            if h_goal[ns] == INF:
+                continue
+            earliest = t + m.rotation
+            latest_depart = min(u_end, horizon - m.tau)
+            if earliest > latest_depart:
+                continue
+            tau = m.tau
+            v_starts, v_ends = intervals.of(m.target)
+            j = bisect_left(v_ends, earliest + tau)
+            while j < len(v_starts) and v_starts[j] <= latest_depart + tau:
+                lo = max(earliest, v_starts[j] - tau)
+                hi = min(latest_depart, v_ends[j] - tau)
+                d = first_free_departure(m.lane, lo, hi, tau) if lo <= hi else None
+                if d is not None:
+                    arrive = d + tau
+                    ng = g + m.cost + wait_cost * (d - earliest)
+                    done = closed.get((ns, j))
+                    if not done or not any(t0 <= arrive and g0 + wait_cost * (arrive - t0) <= ng + 1e-12
+                                           for t0, g0 in done):
+                        entries.append((ns, arrive, eid, m, d))
+                        iv_of.append(j)
+                        heapq.heappush(heap, (ng + bound(ns, arrive), -ng, len(entries) - 1, ng))
+                j += 1
+    return SearchResult(None, INF, f"no conflict-free path to {node_ids[goal]} within the horizon "
+                        f"(step {horizon}); every way is held by other robots", expansions)
+
+
+def _rebuild(entries: list, eid: int, space: SearchSpace) -> TimedPath:
+    """Positions per step from the chain of search entries ending at ``eid``."""
+    V = space.graph.node_count
+    chain = []
+    while eid != -1:
+        chain.append(entries[eid])
+        eid = entries[eid][2]
+    chain.reverse()
+    first_state, first_step = chain[0][0], chain[0][1]
+    positions = [space.state_node[first_state]]
+    t = first_step
+    for _, arrive, _, move, depart in chain[1:]:
+        here = positions[-1]
+        positions.extend([here] * (depart - t))
+        positions.extend([V + move.edge] * (move.tau - 1))
+        positions.append(move.target)
+        t = arrive
+    return TimedPath(first_step, positions)

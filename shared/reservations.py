@@ -1,0 +1,215 @@
+"""The spatio-temporal reservation table: who holds which node and which lane at which step.
+
+Rules (the paper's reservation semantics, made exact):
+
+* A robot on node ``v`` at step ``t`` holds ``(v, t)``.
+* A robot that leaves ``u`` at step ``t`` along edge ``e`` holds the edge's *lane* for every step
+  of the traversal, ``t .. t + tau(e) - 1``, and holds the target node at ``t + tau(e)``.  A lane is
+  the pair of opposite edges ``u->v`` / ``v->u``: one robot at a time, so two robots on one edge at
+  once and swaps (also on long edges) are both impossible.
+* A robot that has arrived *parks*: it holds its node from its arrival step on, with no end, until
+  it gets its next task (:meth:`ReservationTable.unpark`).
+
+Robots are named by string ids; nodes and lanes by the integer indices of a
+:class:`~shared.compiled.CompiledGraph`.  A timed path is stored as a list of *positions*, one per
+step from its first step: a node index ``n`` (``0 <= n < V``) or ``V + e`` for "on edge ``e``".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from shared.compiled import CompiledGraph
+
+
+class ReservationConflict(RuntimeError):
+    """A reservation was asked for something another robot already holds."""
+
+
+@dataclass
+class TimedPath:
+    """A robot's positions from ``first_step`` on (see the module docstring for the encoding)."""
+
+    first_step: int
+    positions: list[int]
+
+    @property
+    def last_step(self) -> int:
+        return self.first_step + len(self.positions) - 1
+
+
+class ReservationTable:
+    """Node-steps, lane-steps and parked nodes, each with the robot that holds it."""
+
+    def __init__(self, graph: CompiledGraph):
+        self.graph = graph
+        self._nodes_n = graph.node_count
+        self.lane_count = max(graph.lane_count, 1)
+        # key t * V + node  -> robot;  key t * L + lane -> robot
+        self.node_holder: dict[int, str] = {}
+        self.lane_holder: dict[int, str] = {}
+        # node -> (from_step, robot): held from that step on, for ever
+        self.parked: dict[int, tuple[int, str]] = {}
+        self._paths: dict[str, TimedPath] = {}
+        self.node_steps: dict[int, dict[int, str]] = {}
+
+    # -- queries --------------------------------------------------------------------------
+    def node_free(self, node: int, step: int, robot: str) -> bool:
+        """True if ``robot`` may be on ``node`` at ``step``."""
+        holder = self.node_holder.get(step * self._nodes_n + node)
+        if holder is not None and holder != robot:
+            return False
+        park = self.parked.get(node)
+        return park is None or park[1] == robot or step < park[0]
+
+    def lane_free(self, lane: int, step: int, robot: str) -> bool:
+        holder = self.lane_holder.get(step * self.lane_count + lane)
+        return holder is None or holder == robot
+
+    def node_holder_at(self, node: int, step: int) -> str | None:
+        """Who holds ``node`` at ``step`` (a moving robot or one parked there), if anyone."""
+        holder = self.node_holder.get(step * self._nodes_n + node)
+        if holder is not None:
+            return holder
+        park = self.parked.get(node)
+        if park is not None and step >= park[0]:
+            return park[1]
+        return None
+
+    def lane_holder_at(self, lane: int, step: int) -> str | None:
+        return self.lane_holder.get(step * self.lane_count + lane)
+
+    def last_step_held_by_others(self, node: int, robot: str) -> int:
+        """The last step another robot holds ``node`` while moving (-1 if none).
+
+        A robot may only park on a node after this step.
+        """
+        steps = self.node_steps.get(node)
+        if not steps:
+            return -1
+        return max((t for t, r in steps.items() if r != robot), default=-1)
+
+    def parked_by_other(self, node: int, robot: str) -> tuple[int, str] | None:
+        park = self.parked.get(node)
+        if park is None or park[1] == robot:
+            return None
+        return park
+
+    @property
+    def robots(self) -> list[str]:
+        return list(self._paths)
+
+    def path_of(self, robot: str) -> TimedPath | None:
+        return self._paths.get(robot)
+
+    @property
+    def last_step(self) -> int:
+        """The last step any moving reservation covers (-1 for an empty table)."""
+        return max((p.last_step for p in self._paths.values()), default=-1)
+
+    # -- changes --------------------------------------------------------------------------
+    def occupancy(self, path: TimedPath):
+        """Yield ``("node", node, step)`` and ``("lane", lane, step)`` for everything a path holds."""
+        V = self._nodes_n
+        g = self.graph
+        pos = path.positions
+        for i, p in enumerate(pos):
+            t = path.first_step + i
+            if p < V:
+                yield ("node", p, t)
+                if i + 1 < len(pos):
+                    nxt = pos[i + 1]
+                    if nxt >= V:
+                        yield ("lane", int(g.edge_lane[nxt - V]), t)
+                    elif nxt != p:
+                        yield ("lane", int(g.edge_lane[g.edge_index[(p, nxt)]]), t)
+            else:
+                yield ("lane", int(g.edge_lane[p - V]), t)
+
+    def reserve(self, robot: str, path: TimedPath, park: bool = True) -> None:
+        """Reserve every node-step and lane-step of ``path`` for ``robot``, then park it.
+
+        Raises :class:`ReservationConflict` (and changes nothing) if anything is held by
+        another robot: a planner bug must never turn into a collision.
+        """
+        if robot in self._paths:
+            raise ReservationConflict(f"robot {robot!r} already has reservations; release them first")
+        items = list(self.occupancy(path))
+        for kind, idx, t in items:
+            free = self.node_free(idx, t, robot) if kind == "node" else self.lane_free(idx, t, robot)
+            if not free:
+                other = self.node_holder_at(idx, t) if kind == "node" else self.lane_holder_at(idx, t)
+                name = self.graph.node_ids[idx] if kind == "node" else f"lane {idx}"
+                raise ReservationConflict(
+                    f"robot {robot!r} cannot hold {kind} {name} at step {t}: robot {other!r} holds it")
+        final = path.positions[-1]
+        if park:
+            if final >= self._nodes_n:
+                raise ReservationConflict(f"robot {robot!r} would park on an edge")
+            after = self.last_step_held_by_others(final, robot)
+            if after > path.last_step:
+                raise ReservationConflict(
+                    f"robot {robot!r} cannot park on {self.graph.node_ids[final]} from step "
+                    f"{path.last_step}: robot {self.node_holder_at(final, after)!r} passes at step {after}")
+            other_park = self.parked_by_other(final, robot)
+            if other_park is not None:
+                raise ReservationConflict(
+                    f"robot {robot!r} cannot park on {self.graph.node_ids[final]}: robot {other_park[1]!r} is parked there")
+        V, L = self._nodes_n, self.lane_count
+        for kind, idx, t in items:
+            if kind == "node":
+                self.node_holder[t * V + idx] = robot
+                self.node_steps.setdefault(idx, {})[t] = robot
+            else:
+                self.lane_holder[t * L + idx] = robot
+        self._paths[robot] = path
+        if park:
+            self.parked[final] = (path.last_step, robot)
+
+    def release(self, robot: str) -> None:
+        """Drop every reservation of ``robot``, its parking spot included."""
+        path = self._paths.pop(robot, None)
+        if path is not None:
+            V, L = self._nodes_n, self.lane_count
+            for kind, idx, t in self.occupancy(path):
+                if kind == "node":
+                    if self.node_holder.get(t * V + idx) == robot:
+                        del self.node_holder[t * V + idx]
+                        steps = self.node_steps.get(idx)
+                        if steps is not None:
+                            steps.pop(t, None)
+                elif self.lane_holder.get(t * L + idx) == robot:
+                    del self.lane_holder[t * L + idx]
+        self.unpark(robot)
+
+    def unpark(self, robot: str) -> None:
+        for node, (_, who) in list(self.parked.items()):
+            if who == robot:
+                del self.parked[node]
+
+    def park(self, robot: str, node: int, from_step: int) -> None:
+        """Hold ``node`` for ``robot`` from ``from_step`` on (a robot standing still, unplanned)."""
+        other = self.parked_by_other(node, robot)
+        if other is not None:
+            raise ReservationConflict(
+                f"robot {robot!r} cannot park on {self.graph.node_ids[node]}: robot {other[1]!r} is parked there")
+        after = self.last_step_held_by_others(node, robot)
+        if after >= from_step:
+            raise ReservationConflict(
+                f"robot {robot!r} cannot park on {self.graph.node_ids[node]} from step {from_step}: "
+                f"robot {self.node_holder_at(node, after)!r} passes at step {after}")
+        self.unpark(robot)
+        self.parked[node] = (from_step, robot)
+
+    # -- export ---------------------------------------------------------------------------
+    def position_name(self, position: int) -> str:
+        """A stored position as it is written in plan files: node id, or ``"u->v"``."""
+        V = self._nodes_n
+        if position < V:
+            return self.graph.node_ids[position]
+        return self.graph.edge_names[position - V]
+
+    def timeline(self) -> dict[str, tuple[int, list[str]]]:
+        """Every robot's reserved positions, as ``robot -> (first_step, [position names])``."""
+        return {r: (p.first_step, [self.position_name(x) for x in p.positions])
+                for r, p in self._paths.items()}

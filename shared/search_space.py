@@ -1,0 +1,194 @@
+"""The environment every planner searches: states (node, heading), priced moves, and a heuristic.
+
+Planners are written once against this interface (in the spirit of libMultiRobotPlanning's
+environment classes), so every planner runs on every map type: grids, native graphs and Open-RMF
+nav graphs all compile to the same states.
+
+A *state* is a node together with the heading the robot has there: the exit angle of the edge it
+arrived by, or "free" before its first move.  Only headings that can actually occur at a node are
+states, so a grid node has at most five (four directions and free).  A *move* from state ``s``
+follows one out-edge of its node and lands in the state (target, exit heading of the edge).  Its
+price is ``wd * d + wp * P(turn) + w_wait * rotation_steps`` (see :mod:`shared.costs`).
+
+The heuristic is the exact cost-to-go of a single robot on the empty map, from every state to a
+goal node, found by one backward Dijkstra over the state graph.  It is admissible and consistent,
+so a best-first search that adds it (A*) returns exactly the Dijkstra optimum while looking at far
+fewer states.  The hot path uses SciPy's compiled Dijkstra; :meth:`SearchSpace.cost_to_go_reference`
+is the same computation in plain Python, kept as the readable model and checked against it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from shared.compiled import CompiledGraph
+from shared.costs import CostModel
+
+INF = math.inf
+_ZERO_WEIGHT = 1e-12  # SciPy treats stored zeros as missing edges; real zero costs become this
+
+
+@dataclass(frozen=True)
+class Move:
+    """One priced move out of a state (everything the time-expanded searches need, as ints)."""
+
+    next_state: int
+    target: int
+    edge: int
+    lane: int
+    tau: int
+    rotation: int
+    cost: float
+
+
+class SearchSpace:
+    """States, moves and heuristics of one compiled graph under one cost model."""
+
+    def __init__(self, graph: CompiledGraph, cost_model: CostModel, heuristic_cache: int = 512):
+        self.graph = graph
+        self.cost_model = cost_model
+        free = graph.free_heading
+        headings_at: list[set[int]] = [{free} for _ in range(graph.node_count)]
+        for e in range(graph.edge_count):
+            headings_at[int(graph.edge_target[e])].add(int(graph.edge_exit[e]))
+        self.state_node: list[int] = []
+        self.state_heading: list[int] = []
+        self._state_of: dict[tuple[int, int], int] = {}
+        self.states_at: list[list[int]] = []
+        for node, hs in enumerate(headings_at):
+            ids = []
+            for h in sorted(hs):
+                self._state_of[(node, h)] = len(self.state_node)
+                ids.append(len(self.state_node))
+                self.state_node.append(node)
+                self.state_heading.append(h)
+            self.states_at.append(ids)
+        self.moves: list[tuple[Move, ...]] = [self._build_moves(s) for s in range(len(self.state_node))]
+        self.min_step_cost = self._min_step_cost()
+        self._reverse = self._reverse_matrix()
+        self._cost_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cache_size = heuristic_cache
+
+    # -- states ---------------------------------------------------------------------------
+    @property
+    def state_count(self) -> int:
+        return len(self.state_node)
+
+    def state(self, node: int, heading: int | None = None) -> int:
+        """The state id of ``node`` with ``heading`` (a heading index, or None for free)."""
+        h = self.graph.free_heading if heading is None else heading
+        try:
+            return self._state_of[(node, h)]
+        except KeyError:
+            raise ValueError(f"heading index {h} never occurs at node {self.graph.node_ids[node]!r}") from None
+
+    def heading_state(self, node: int, angle: float | None) -> int:
+        """State for a robot on ``node`` facing ``angle`` degrees (None: unknown).
+
+        A heading that no lane arrives with (a robot placed by hand) is treated as unknown.
+        """
+        if angle is None:
+            return self.state(node)
+        from shared.graph import normalize_angle
+
+        a = normalize_angle(angle)
+        for s in self.states_at[node]:
+            h = self.state_heading[s]
+            if h < len(self.graph.headings) and abs(self.graph.headings[h] - a) < 1e-6:
+                return s
+        return self.state(node)
+
+    def _build_moves(self, state: int) -> tuple[Move, ...]:
+        g, cm = self.graph, self.cost_model
+        node, h = self.state_node[state], self.state_heading[state]
+        heading = None if h == g.free_heading else g.headings[h]
+        moves = []
+        for e in g.out_edges[node]:
+            entry = g.headings[int(g.edge_entry[e])]
+            target = int(g.edge_target[e])
+            moves.append(Move(
+                next_state=self._state_of[(target, int(g.edge_exit[e]))],
+                target=target,
+                edge=e,
+                lane=int(g.edge_lane[e]),
+                tau=int(g.edge_tau[e]),
+                rotation=cm.rotation_time(heading, entry),
+                cost=cm.move_cost(heading, float(g.edge_distance[e]), entry),
+            ))
+        return tuple(moves)
+
+    def _min_step_cost(self) -> float:
+        """The least any single time step can cost before arrival (waiting or moving).
+
+        It turns "the goal is still reserved for d more steps" into a lower bound on the cost
+        still to pay, which keeps searches from exploring every way of waiting.
+        """
+        best = self.cost_model.wait_cost
+        g = self.graph
+        for e in range(g.edge_count):
+            best = min(best, self.cost_model.wd * float(g.edge_distance[e]) / int(g.edge_tau[e]))
+        return best
+
+    # -- heuristic ------------------------------------------------------------------------
+    def _reverse_matrix(self) -> csr_matrix:
+        rows, cols, data = [], [], []
+        best: dict[tuple[int, int], float] = {}
+        for s, moves in enumerate(self.moves):
+            for m in moves:
+                key = (m.next_state, s)
+                if m.cost < best.get(key, INF):
+                    best[key] = m.cost
+        for (r, c), w in best.items():
+            rows.append(r)
+            cols.append(c)
+            data.append(max(w, _ZERO_WEIGHT))
+        n = self.state_count
+        return csr_matrix((np.array(data), (np.array(rows), np.array(cols))), shape=(n, n))
+
+    def cost_to_go(self, goal: int) -> np.ndarray:
+        """Least cost from every state to node ``goal`` on the empty map (inf if unreachable)."""
+        cached = self._cost_to_go.get(goal)
+        if cached is not None:
+            self._cost_to_go.move_to_end(goal)
+            return cached
+        dist = dijkstra(self._reverse, directed=True, indices=self.states_at[goal], min_only=True)
+        # undo the tiny weight given to zero-cost moves, staying admissible
+        dist = np.maximum(dist - _ZERO_WEIGHT * self.state_count, 0.0)
+        dist.setflags(write=False)
+        self._cost_to_go[goal] = dist
+        if len(self._cost_to_go) > self._cache_size:
+            self._cost_to_go.popitem(last=False)
+        return dist
+
+    def cost_to_go_reference(self, goal: int) -> list[float]:
+        """The same as :meth:`cost_to_go`, as a plain backward Dijkstra (readable model)."""
+        incoming: list[list[tuple[int, float]]] = [[] for _ in range(self.state_count)]
+        for s, moves in enumerate(self.moves):
+            for m in moves:
+                incoming[m.next_state].append((s, m.cost))
+        dist = [INF] * self.state_count
+        heap = []
+        for s in self.states_at[goal]:
+            dist[s] = 0.0
+            heap.append((0.0, s))
+        heapq.heapify(heap)
+        while heap:
+            d, s = heapq.heappop(heap)
+            if d > dist[s]:
+                continue
+            for prev, w in incoming[s]:
+                if d + w < dist[prev]:
+                    dist[prev] = d + w
+                    heapq.heappush(heap, (d + w, prev))
+        return dist
+
+    def free_path_cost(self, start_state: int, goal: int) -> float:
+        """A robot's own unconstrained optimum: what it would pay alone on the map."""
+        return float(self.cost_to_go(goal)[start_state])
