@@ -12,7 +12,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from shared.graph import Graph
 from shared.mapformats import (
@@ -68,7 +68,7 @@ class TaskSpec:
     goal: str
 
 
-def _task_field(value: Any, key: str, error) -> str:
+def _task_field(value: Any, key: str, error: Callable[[str], MapFormatError]) -> str:
     """Ids may be written as strings or integers (RMF index ids, robot numbers)."""
     if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
         raise error(f"{key!r} must be a non-empty string or integer, got {value!r}")
@@ -115,7 +115,7 @@ def parse_tasks(text: str, source: str) -> list[TaskSpec]:
     for index, entry in enumerate(data):
         path = prefix + (index,)
 
-        def error(detail: str, path: tuple = path) -> MapFormatError:
+        def error(detail: str, path: tuple[str | int, ...] = path) -> MapFormatError:
             return MapFormatError(source, f"{format_path(path)}: {detail}",
                                   doc.line(path) if doc else None)
 

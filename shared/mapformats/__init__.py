@@ -114,6 +114,8 @@ def load_yaml(text: str, source: str) -> YamlDocument:
         mark = exc.problem_mark or exc.context_mark
         problem = exc.problem or exc.context or "invalid YAML"
         line = mark.line + 1 if mark is not None else None
+        if exc.context and exc.context_mark is not None and exc.context_mark.line + 1 != line:
+            problem += f" ({exc.context} that starts on line {exc.context_mark.line + 1})"
         raise MapFormatError(source, f"YAML syntax error: {problem}", line) from None
     except yaml.YAMLError as exc:
         raise MapFormatError(source, f"YAML error: {exc}") from None

@@ -90,7 +90,7 @@ def parse_movingai_passable(text: str, source: str) -> list[list[bool]]:
             else:
                 raise MapFormatError(
                     source,
-                    f"column {x + 1}: unknown cell character {cell!r} "
+                    f"column {x + 1} (cell {x},{y}): unknown cell character {cell!r} "
                     f"(passable: . G S; blocked: @ T O W)",
                     line_no,
                 )

@@ -177,13 +177,12 @@ def _parse_grid_form(doc: YamlDocument, data: dict, name: str, eight_connected: 
     width = None
     passable: list[list[bool]] = []
     for y, (row, path) in enumerate(zip(rows, row_paths)):
-        label = f"row {y}"
         if not isinstance(row, str):
-            raise doc.error(path, f"{label}: expected a string of '.', '@' or '#', got {row!r}")
+            raise doc.error(path, f"expected a string of '.', '@' or '#', got {row!r}")
         if width is None:
             width = len(row)
         elif len(row) != width:
-            raise doc.error(path, f"{label} has {len(row)} cells, expected {width} (the width of row 0)")
+            raise doc.error(path, f"row {y} has {len(row)} cells, expected {width} (the width of row 0)")
         flags = []
         for x, cell in enumerate(row):
             if cell in GRID_FREE:
@@ -192,7 +191,7 @@ def _parse_grid_form(doc: YamlDocument, data: dict, name: str, eight_connected: 
                 flags.append(False)
             else:
                 raise doc.error(
-                    path, f"{label} column {x}: unknown cell {cell!r} (use '.' free, '@' or '#' blocked)"
+                    path, f"cell {x},{y}: unknown character {cell!r} (use '.' free, '@' or '#' blocked)"
                 )
         passable.append(flags)
     if not any(any(row) for row in passable):

@@ -1,0 +1,112 @@
+"""The paper's method end to end: plans pass the independent audit, failures never collide."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from coordinator.mapfiles import load_map, load_scen
+from shared.audit import audit_plan
+from shared.costs import CostModel
+from shared.graph import Graph, grid_from_passable
+from shared.planners import Agent, Problem, ProblemError, reservation_dijkstra
+from tests.strategies import maps
+
+MAPS = Path(__file__).resolve().parent.parent / "maps"
+
+
+def random_problem(graph: Graph, seed: int, k: int, cost: CostModel) -> Problem | None:
+    nodes = list(graph.nodes)
+    if len(nodes) < 2 * k:
+        return None
+    rng = np.random.default_rng(seed)
+    picks = rng.permutation(len(nodes))[: 2 * k]
+    agents = [Agent(str(i), nodes[picks[2 * i]], nodes[picks[2 * i + 1]]) for i in range(k)]
+    return Problem(graph, agents, cost)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=maps(), seed=st.integers(0, 10_000), k=st.integers(1, 6),
+       wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]))
+def test_every_plan_passes_the_audit(graph: Graph, seed: int, k: int, wp: float, rotation: int):
+    problem = random_problem(graph, seed, k, CostModel(wd=0.2, wp=wp, rotation_steps=rotation))
+    if problem is None:
+        return
+    plan = reservation_dijkstra.plan(problem, expansion_budget=20_000)
+    report = audit_plan(graph, plan.to_dict())
+    assert report.ok, report.findings
+    assert len(plan.robots) + len(plan.unplanned) == k
+    assert [r.id for r in plan.robots] == [a.id for a in problem.agents if a.id in {r.id for r in plan.robots}]
+    for u in plan.unplanned:
+        assert u.reason
+
+
+def test_single_robot_cost_is_its_free_optimum():
+    graph = load_map(MAPS / "warehouse-small.yaml")
+    nodes = list(graph.nodes)
+    problem = Problem(graph, [Agent("solo", nodes[0], nodes[-1])])
+    plan = reservation_dijkstra.plan(problem)
+    space = problem.space
+    free = space.free_path_cost(space.state(problem.start_index(problem.agents[0])), problem.goal_index(problem.agents[0]))
+    assert plan.robots[0].cost == pytest.approx(free)
+
+
+def test_figure1_routes_are_conflict_free():
+    """The paper's Figure 1 example: four robots, B->N, L->Q, E->P, M->R."""
+    graph = load_map(MAPS / "figure1.yaml")
+    agents = [Agent("Robot1", "B", "N"), Agent("Robot2", "L", "Q"), Agent("Robot3", "E", "P"), Agent("Robot4", "M", "R")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents))
+    assert len(plan.robots) == 4 and not plan.unplanned
+    report = audit_plan(graph, plan.to_dict())
+    assert report.ok, report.findings
+
+
+def test_first_50_scen_agents_on_the_movingai_warehouse():
+    """The issue's acceptance case: 50 robots of a random scen, all planned, audit clean."""
+    graph = load_map(MAPS / "warehouse-10-20-10-2-1.map")
+    rows = load_scen(MAPS / "warehouse-10-20-10-2-1-random-1.scen", 50)
+    plan = reservation_dijkstra.plan(Problem(graph, [Agent(str(i), r.start, r.goal) for i, r in enumerate(rows)]))
+    assert len(plan.robots) == 50
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def test_reordering_rescues_a_robot_boxed_in_by_an_earlier_one():
+    """Robot 0's shortest route runs through robot 1's dead end; planning 1 first solves both.
+
+    Corridor 0,0 .. 4,0 with a dead-end pocket 2,1 below the middle cell.  Robot 1 sits in the
+    pocket and must get to 4,0; robot 0, planned first, would park on the pocket's exit at step 1
+    and shut robot 1 in for ever.
+    """
+    passable = [[True, True, True, True, True], [False, False, True, False, False]]
+    graph = grid_from_passable(passable)
+    agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
+    assert {r.id for r in plan.robots} == {"0", "1"}
+    assert plan.stats["attempts"] == 2
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def test_an_impossible_robot_is_reported_and_stays_put_without_conflicts():
+    """Two robots must swap ends of a one-cell-wide corridor: impossible; no collision emitted."""
+    graph = grid_from_passable([[True, True, True]])
+    agents = [Agent("a", "0,0", "2,0"), Agent("b", "2,0", "0,0")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents), max_retries=2, expansion_budget=2_000)
+    assert len(plan.unplanned) >= 1
+    assert all(u.reason for u in plan.unplanned)
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+@pytest.mark.parametrize("agents, message", [
+    ([Agent("a", "0,0", "1,0"), Agent("a", "2,0", "0,0")], "duplicate robot id"),
+    ([Agent("a", "0,0", "9,9")], "is not a node"),
+    ([Agent("a", "0,0", "1,0"), Agent("b", "0,0", "2,0")], "both start"),
+    ([Agent("a", "0,0", "2,0"), Agent("b", "1,0", "2,0")], "both have goal"),
+])
+def test_bad_problems_are_refused_with_a_clear_reason(agents, message):
+    graph = grid_from_passable([[True, True, True]])
+    with pytest.raises(ProblemError, match=message):
+        Problem(graph, agents)
