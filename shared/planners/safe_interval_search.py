@@ -43,11 +43,11 @@ class SafeIntervals:
     def __init__(self, table: ReservationTable, robot: str):
         self.table = table
         self.robot = robot
-        self._cache: dict[int, tuple[list[int], list[int]]] = {}
+        self.cache: dict[int, tuple[list[int], list[int]]] = {}
 
     def of(self, node: int) -> tuple[list[int], list[int]]:
         """``(starts, ends)`` of the node's safe intervals, sorted; ends are inclusive."""
-        found = self._cache.get(node)
+        found = self.cache.get(node)
         if found is not None:
             return found
         robot = self.robot
@@ -67,7 +67,7 @@ class SafeIntervals:
         if park_from > lo:
             starts.append(lo)
             ends.append(park_from - 1 if park_from < FOREVER else FOREVER)
-        found = self._cache[node] = (starts, ends)
+        found = self.cache[node] = (starts, ends)
         return found
 
     def index_at(self, node: int, step: int) -> int | None:
@@ -100,6 +100,7 @@ def plan_robot(
     if h_goal[start_state] == INF:
         return SearchResult(None, INF, f"goal {node_ids[goal]} cannot be reached from {node_ids[start]} on this map", 0)
     intervals = SafeIntervals(table, robot)
+    interval_cache = intervals.cache
     if park_at_goal:
         park = table.parked_by_other(goal, robot)
         if park is not None:
@@ -146,13 +147,15 @@ def plan_robot(
         _, _, eid, g = heapq.heappop(heap)
         s, t, _, _, _ = entries[eid]
         iv = iv_of[eid]
-        seen = closed.setdefault((s, iv), [])
-        if any(t0 <= t and g0 + wait_cost * (t - t0) <= g + 1e-12 for t0, g0 in seen):
+        seen = closed.get((s, iv))
+        if seen is None:
+            closed[(s, iv)] = [(t, g)]
+        elif _dominated(seen, t, g, wait_cost):
             continue
-        seen.append((t, g))
+        else:
+            seen.append((t, g))
         u = state_node[s]
-        u_ends = intervals.of(u)[1]
-        u_end = u_ends[iv]
+        u_end = (interval_cache.get(u) or intervals.of(u))[1][iv]
         if u == goal and (u_end == FOREVER or not park_at_goal):
             return SearchResult(_rebuild(entries, eid, space), g, "", expansions)
         expansions += 1
@@ -168,24 +171,43 @@ def plan_robot(
             if earliest > latest_depart:
                 continue
             tau = m.tau
-            v_starts, v_ends = intervals.of(m.target)
+            v_starts, v_ends = interval_cache.get(m.target) or intervals.of(m.target)
             j = bisect_left(v_ends, earliest + tau)
             while j < len(v_starts) and v_starts[j] <= latest_depart + tau:
                 lo = max(earliest, v_starts[j] - tau)
                 hi = min(latest_depart, v_ends[j] - tau)
-                d = first_free_departure(m.lane, lo, hi, tau) if lo <= hi else None
+                if lo > hi:
+                    d = None
+                elif tau == 1:  # the common case, inlined: first step in lo..hi with the lane free
+                    d = lo
+                    while d <= hi:
+                        holder = lane_holder.get(d * L + m.lane)
+                        if holder is None or holder == robot:
+                            break
+                        d += 1
+                    else:
+                        d = None
+                else:
+                    d = first_free_departure(m.lane, lo, hi, tau)
                 if d is not None:
                     arrive = d + tau
                     ng = g + m.cost + wait_cost * (d - earliest)
                     done = closed.get((ns, j))
-                    if not done or not any(t0 <= arrive and g0 + wait_cost * (arrive - t0) <= ng + 1e-12
-                                           for t0, g0 in done):
+                    if done is None or not _dominated(done, arrive, ng, wait_cost):
                         entries.append((ns, arrive, eid, m, d))
                         iv_of.append(j)
                         heapq.heappush(heap, (ng + bound(ns, arrive), -ng, len(entries) - 1, ng))
                 j += 1
     return SearchResult(None, INF, f"no conflict-free path to {node_ids[goal]} within the horizon "
                         f"(step {horizon}); every way is held by other robots", expansions)
+
+
+def _dominated(arrivals: list[tuple[int, float]], t: int, g: float, wait_cost: float) -> bool:
+    """True if some earlier-or-equal arrival, plus waiting until ``t``, costs no more than ``g``."""
+    for t0, g0 in arrivals:
+        if t0 <= t and g0 + wait_cost * (t - t0) <= g + 1e-12:
+            return True
+    return False
 
 
 def _rebuild(entries: list, eid: int, space: SearchSpace) -> TimedPath:
