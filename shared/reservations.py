@@ -51,6 +51,7 @@ class ReservationTable:
         # node -> (from_step, robot): held from that step on, for ever
         self.parked: dict[int, tuple[int, str]] = {}
         self._paths: dict[str, TimedPath] = {}
+        self._parked_node: dict[str, int] = {}
         self.node_steps: dict[int, dict[int, str]] = {}
 
     # -- queries --------------------------------------------------------------------------
@@ -164,7 +165,9 @@ class ReservationTable:
                 self.lane_holder[t * L + idx] = robot
         self._paths[robot] = path
         if park:
+            self.unpark(robot)
             self.parked[final] = (path.last_step, robot)
+            self._parked_node[robot] = final
 
     def release(self, robot: str) -> None:
         """Drop every reservation of ``robot``, its parking spot included."""
@@ -183,9 +186,39 @@ class ReservationTable:
         self.unpark(robot)
 
     def unpark(self, robot: str) -> None:
-        for node, (_, who) in list(self.parked.items()):
-            if who == robot:
-                del self.parked[node]
+        node = self._parked_node.pop(robot, None)
+        if node is not None and self.parked.get(node, (0, None))[1] == robot:
+            del self.parked[node]
+
+    def parked_node_of(self, robot: str) -> int | None:
+        return self._parked_node.get(robot)
+
+    def forget_before(self, step: int) -> int:
+        """Drop every node-step and lane-step before ``step`` (the past); return how many.
+
+        A coordinator that runs for days calls this as time passes, so the table only holds the
+        present and the future.  Parking spots are kept.
+        """
+        V, L = self._nodes_n, self.lane_count
+        dropped = 0
+        for robot, path in list(self._paths.items()):
+            if path.first_step >= step:
+                continue
+            keep_from = min(step - path.first_step, len(path.positions) - 1)
+            past = TimedPath(path.first_step, path.positions[: keep_from + 1])
+            for kind, idx, t in self.occupancy(past):
+                if t >= step:
+                    continue
+                if kind == "node":
+                    if self.node_holder.get(t * V + idx) == robot:
+                        del self.node_holder[t * V + idx]
+                        self.node_steps.get(idx, {}).pop(t, None)
+                        dropped += 1
+                elif self.lane_holder.get(t * L + idx) == robot:
+                    del self.lane_holder[t * L + idx]
+                    dropped += 1
+            self._paths[robot] = TimedPath(path.first_step + keep_from, path.positions[keep_from:])
+        return dropped
 
     def park(self, robot: str, node: int, from_step: int) -> None:
         """Hold ``node`` for ``robot`` from ``from_step`` on (a robot standing still, unplanned)."""
@@ -200,6 +233,7 @@ class ReservationTable:
                 f"robot {self.node_holder_at(node, after)!r} passes at step {after}")
         self.unpark(robot)
         self.parked[node] = (from_step, robot)
+        self._parked_node[robot] = node
 
     # -- export ---------------------------------------------------------------------------
     def position_name(self, position: int) -> str:

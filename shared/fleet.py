@@ -1,0 +1,433 @@
+"""The coordinator's brain, without any I/O: robots, tasks and the live reservation table.
+
+The daemon (``coordinator/daemon.py``) feeds a :class:`Fleet` what arrives over Zenoh, with the
+current step of its clock, and publishes the messages it returns.  Keeping this logic pure
+makes every rule here testable in microseconds, and the daemon a thin shell.
+
+Rules
+-----
+* **Announce.** A robot says where it is; it is reserved (parked) on that node from now on.  An
+  unknown node, or a node another robot holds now or later, is refused with the reason.
+* **Tasks.** A task names a goal and optionally a robot.  It is checked (duplicate id, unknown
+  goal or robot, goal unreachable) and, if good, accepted and queued by priority (higher first),
+  then arrival.  A queued task gets the robot it names when that robot is idle, otherwise the
+  idle robot with the cheapest route to the goal.
+* **Planning.** The robot is planned from its parked node, ``lead_steps`` after now (time for
+  the plan to reach it), against everything else in the table, with the single-robot search of
+  the paper's method.  Its path is reserved, and it parks on the goal.
+* **Moving aside.** If the goal is the parking spot of an idle robot, or the search fails while
+  idle robots stand on the route, those robots are first sent to the nearest free nodes.
+* **Completion.** A robot's progress at its goal finishes the task; the robot is idle again
+  and the next queued task may take it (lifelong operation).
+* **The past is forgotten**: reservations older than ``history_steps`` are dropped.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from shared.costs import CostModel
+from shared.graph import Graph
+from shared.planners.safe_interval_search import plan_robot
+from shared.protocol import AnnounceReply, Message, RobotPlan, TaskRequest, TaskStatus
+from shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from shared.search_space import INF
+
+ASIDE_PREFIX = "aside-"
+"""Order ids of the internal move-aside orders."""
+
+
+@dataclass
+class RobotRecord:
+    """What the coordinator knows of one robot."""
+
+    id: str
+    node: str
+    heading: float | None = None
+    task: str | None = None          # task (or move-aside order) it is executing
+    order_update: int = 0
+    plan_start: int = 0
+    plan: list[str] = field(default_factory=list)
+    alive: bool = True
+    last_progress_step: int = -1
+
+    @property
+    def idle(self) -> bool:
+        return self.task is None
+
+    @property
+    def arrival_step(self) -> int:
+        return self.plan_start + len(self.plan) - 1 if self.plan else -1
+
+
+@dataclass
+class TaskRecord:
+    """One task and where it is in its life: accepted -> planned -> active -> done (or failed)."""
+
+    id: str
+    goal: str
+    robot: str | None
+    priority: int
+    state: str
+    reason: str = ""
+    assigned: str | None = None
+    accepted_step: int = 0
+    planned_arrival: int | None = None
+    attempts: int = 0
+    sequence: int = 0
+
+
+@dataclass
+class FleetCounters:
+    """Counts for the status queryable."""
+
+    rejected: dict[str, int] = field(default_factory=dict)
+    tasks_done: int = 0
+    plans_sent: int = 0
+    aside_moves: int = 0
+
+    def reject(self, reason_code: str) -> None:
+        self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1
+
+
+class Fleet:
+    """Robots, tasks and the reservation table of one fleet on one map."""
+
+    def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
+                 history_steps: int = 32, max_plan_attempts: int = 20):
+        self.graph = graph
+        self.compiled = graph.compile()
+        self.space = self.compiled.search_space(cost_model or CostModel())
+        self.table = ReservationTable(self.compiled)
+        self.lead_steps = lead_steps
+        self.history_steps = history_steps
+        self.max_plan_attempts = max_plan_attempts
+        self.robots: dict[str, RobotRecord] = {}
+        self.tasks: dict[str, TaskRecord] = {}
+        self.queue: list[str] = []
+        self.counters = FleetCounters()
+        self._sequence = itertools.count()
+        self._aside_ids = itertools.count(1)
+        self.dirty_tasks: set[str] = set()
+        self.dirty_robots: set[str] = set()
+
+    # -- helpers ------------------------------------------------------------------------
+    def _index(self, node: str) -> int:
+        return self.compiled.node_index[node]
+
+    def _status(self, task: TaskRecord) -> TaskStatus:
+        self.dirty_tasks.add(task.id)
+        return TaskStatus(task_id=task.id, state=task.state, reason=task.reason, robot=task.assigned,
+                          goal=task.goal, planned_arrival_step=task.planned_arrival)
+
+    # -- robots -------------------------------------------------------------------------
+    def announce(self, robot: str, node: str, heading: float | None, step: int) -> AnnounceReply:
+        """A robot says where it is.  Reserve it there, or say why not."""
+        if node not in self.graph:
+            self.counters.reject("unknown-node")
+            return AnnounceReply(robot=robot, ok=False, reason=f"node {node!r} is not on map {self.graph.name!r}")
+        n = self._index(node)
+        holder = self.table.node_holder_at(n, step)
+        if holder is not None and holder != robot:
+            self.counters.reject("node-taken")
+            return AnnounceReply(robot=robot, ok=False, reason=f"node {node} is held by robot {holder} at step {step}")
+        later = self.table.last_step_held_by_others(n, robot)
+        if later >= step:
+            self.counters.reject("node-taken")
+            return AnnounceReply(robot=robot, ok=False, reason=(
+                f"node {node} is on robot {self.table.node_holder_at(n, later)}'s planned path at step {later}"))
+        record = self.robots.get(robot)
+        if record is None:
+            record = self.robots[robot] = RobotRecord(robot, node, heading)
+        elif record.task is not None:
+            # it comes back mid-order: drop the stale plan and plan its task again from here
+            task = self.tasks.get(record.task)
+            if task is not None and task.state in ("planned", "active"):
+                task.state, task.assigned = "accepted", None
+                self.dirty_tasks.add(task.id)
+                self.queue.append(task.id)
+            record.task = None
+        self.table.release(robot)
+        self.table.park(robot, n, step)
+        record.node, record.heading, record.alive = node, heading, True
+        record.plan, record.plan_start = [node], step
+        record.last_progress_step = step
+        self.dirty_robots.add(robot)
+        return AnnounceReply(robot=robot, ok=True)
+
+    def set_alive(self, robot: str, alive: bool) -> None:
+        record = self.robots.get(robot)
+        if record is not None and record.alive != alive:
+            record.alive = alive
+            self.dirty_robots.add(robot)
+
+    def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None) -> list[Message]:
+        """A robot reports where it is; finish its task if it stands on the goal."""
+        record = self.robots.get(robot)
+        if record is None:
+            self.counters.reject("unknown-robot")
+            return []
+        if node not in self.graph:
+            self.counters.reject("unknown-node")
+            return []
+        record.last_progress_step = step
+        record.node = node
+        if heading is not None:
+            record.heading = heading
+        out: list[Message] = []
+        task = self.tasks.get(record.task) if record.task else None
+        if task is not None and task.state == "planned" and order_id == task.id:
+            task.state = "active"
+            out.append(self._status(task))
+        if record.task is not None and order_id == record.task and record.plan and node == record.plan[-1] \
+                and step >= record.arrival_step:
+            out += self._finish(record)
+        self.dirty_robots.add(robot)
+        return out
+
+    def _finish(self, record: RobotRecord) -> list[Message]:
+        out: list[Message] = []
+        task = self.tasks.get(record.task or "")
+        if task is not None:
+            task.state = "done"
+            self.counters.tasks_done += 1
+            out.append(self._status(task))
+        record.task = None
+        return out
+
+    # -- tasks --------------------------------------------------------------------------
+    def check_task(self, task: TaskRequest) -> tuple[str, str] | None:
+        """Why ``task`` cannot be accepted, as (reason code, sentence), or None if it can."""
+        if task.id in self.tasks:
+            return "duplicate-id", f"task id {task.id!r} was already used (state {self.tasks[task.id].state})"
+        if task.id.startswith(ASIDE_PREFIX):
+            return "bad-id", f"task ids starting with {ASIDE_PREFIX!r} are reserved for the coordinator"
+        if task.goal not in self.graph:
+            return "unknown-node", f"goal {task.goal!r} is not a node of map {self.graph.name!r}"
+        if task.robot is not None and task.robot not in self.robots:
+            return "unknown-robot", f"robot {task.robot!r} has not announced itself to this coordinator"
+        h = self.space.cost_to_go(self._index(task.goal))
+        candidates = [self.robots[task.robot]] if task.robot else list(self.robots.values())
+        if candidates and all(h[self.space.state(self._index(r.plan[-1] if r.plan else r.node))] == INF
+                              for r in candidates):
+            who = f"robot {task.robot}" if task.robot else "any robot"
+            return "unreachable", f"goal {task.goal} cannot be reached from where {who} is"
+        return None
+
+    def submit(self, task: TaskRequest, step: int) -> list[Message]:
+        """Accept or reject a decoded task.  Returns its status message."""
+        problem = self.check_task(task)
+        if problem is not None:
+            code, reason = problem
+            self.counters.reject(code)
+            if code == "duplicate-id":  # do not overwrite the real task's record
+                return [TaskStatus(task_id=task.id, state="rejected", reason=reason, goal=task.goal)]
+            record = TaskRecord(task.id, task.goal, task.robot, task.priority, "rejected", reason,
+                                accepted_step=step)
+            self.tasks[task.id] = record
+            return [self._status(record)]
+        record = TaskRecord(task.id, task.goal, task.robot, task.priority, "accepted",
+                            accepted_step=step, sequence=next(self._sequence))
+        self.tasks[task.id] = record
+        self.queue.append(task.id)
+        return [self._status(record)]
+
+    def reject_undecodable(self, code: str) -> None:
+        self.counters.reject(code)
+
+    # -- the clock ----------------------------------------------------------------------
+    def tick(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Called every step: forget the past and plan what is queued."""
+        self.table.forget_before(step - self.history_steps)
+        return self.assign(step, epoch, step_seconds)
+
+    def assign(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Give queued tasks to idle robots and plan them."""
+        out: list[Message] = []
+        self.queue.sort(key=lambda t: (-self.tasks[t].priority, self.tasks[t].sequence))
+        for task_id in list(self.queue):
+            task = self.tasks[task_id]
+            robot = self._pick_robot(task)
+            if robot is None:
+                continue
+            messages = self._plan_task(task, robot, step, epoch, step_seconds)
+            if messages is None:
+                task.attempts += 1
+                if task.attempts >= self.max_plan_attempts:
+                    self.queue.remove(task_id)
+                    task.state, task.reason = "failed", (
+                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} attempts")
+                    out.append(self._status(task))
+                continue
+            self.queue.remove(task_id)
+            out += messages
+        return out
+
+    def _pick_robot(self, task: TaskRecord) -> RobotRecord | None:
+        if task.robot is not None:
+            r = self.robots.get(task.robot)
+            return r if r is not None and r.idle and r.alive else None
+        idle = [r for r in self.robots.values() if r.idle and r.alive]
+        if not idle:
+            return None
+        h = self.space.cost_to_go(self._index(task.goal))
+        return min(idle, key=lambda r: (h[self.space.heading_state(self._index(r.node), r.heading)], r.id))
+
+    def _plan_task(self, task: TaskRecord, robot: RobotRecord, step: int, epoch: float,
+                   step_seconds: float) -> list[Message] | None:
+        out: list[Message] = []
+        goal = self._index(task.goal)
+        parked = self.table.parked_by_other(goal, robot.id)
+        if parked is not None:
+            blocker = self.robots.get(parked[1])
+            if blocker is None or not blocker.idle:
+                return None
+            aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal})
+            if aside is None:
+                return None
+            out += aside
+        plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds)
+        if plan is None:
+            out += self._clear_route(robot, goal, step, epoch, step_seconds)
+            plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds)
+            if plan is None:
+                return out or None
+        task.state, task.assigned = "planned", robot.id
+        task.planned_arrival = plan.start_step + len(plan.path) - 1
+        out.append(plan)
+        out.append(self._status(task))
+        return out
+
+    def _plan_robot(self, robot: RobotRecord, order_id: str, goal: int, step: int, epoch: float,
+                    step_seconds: float) -> RobotPlan | None:
+        """Plan ``robot`` from its parked node to ``goal``; reserve and return the plan message."""
+        here = self._index(robot.node if robot.idle else robot.plan[-1])
+        depart = step + self.lead_steps
+        self.table.unpark(robot.id)
+        old = self.table.path_of(robot.id)
+        self.table.release(robot.id)
+        result = plan_robot(self.space, self.table, robot.id, here, goal, start_step=depart,
+                            start_heading=robot.heading)
+        if not result.ok:
+            self.table.park(robot.id, here, step) if old is None else self._restore(robot.id, old, here, step)
+            return None
+        path = TimedPath(step, [here] * self.lead_steps + result.path.positions)
+        try:
+            self.table.reserve(robot.id, path)
+        except ReservationConflict:  # pragma: no cover - the search and the table disagree
+            self._restore(robot.id, old, here, step)
+            raise
+        names = [self.table.position_name(p) for p in path.positions]
+        robot.task, robot.plan, robot.plan_start = order_id, names, step
+        robot.order_update += 1
+        robot.heading = self._final_heading(names, robot.heading)
+        self.counters.plans_sent += 1
+        self.dirty_robots.add(robot.id)
+        return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds)
+
+    def _restore(self, robot: str, old: TimedPath | None, here: int, step: int) -> None:
+        if old is not None:
+            try:
+                self.table.reserve(robot, old)
+                return
+            except ReservationConflict:
+                pass
+        self.table.park(robot, here, step)
+
+    def _final_heading(self, names: list[str], heading: float | None) -> float | None:
+        """The exit angle of the last lane in ``names`` (the heading the robot will park with)."""
+        for a, b in zip(reversed(names[:-1]), reversed(names[1:])):
+            if a != b:
+                return self.graph.edge(a.split("->")[0], b.split("->")[-1]).exit_angle
+        return heading
+
+    # -- moving idle robots out of the way ----------------------------------------------
+    def _free_spot(self, start: int, step: int, avoid: set[int]) -> int | None:
+        """Nearest node (in hops) where a robot could park from now on without bothering anyone."""
+        goals = {self._index(self.tasks[t].goal) for t in self.queue}
+        seen = {start}
+        frontier = deque([start])
+        while frontier:
+            n = frontier.popleft()
+            if n != start and n not in avoid and n not in goals and self.table.parked.get(n) is None \
+                    and self.table.last_step_held_by_others(n, "") < step + self.lead_steps:
+                return n
+            for e in self.compiled.out_edges[n]:
+                v = int(self.compiled.edge_target[e])
+                if v not in seen:
+                    seen.add(v)
+                    frontier.append(v)
+        return None
+
+    def _move_aside(self, robot: RobotRecord, step: int, epoch: float, step_seconds: float,
+                    avoid: set[int]) -> list[Message] | None:
+        spot = self._free_spot(self._index(robot.node), step, avoid)
+        if spot is None:
+            return None
+        plan = self._plan_robot(robot, f"{ASIDE_PREFIX}{next(self._aside_ids)}", spot, step, epoch, step_seconds)
+        if plan is None:
+            return None
+        self.counters.aside_moves += 1
+        return [plan]
+
+    def _clear_route(self, robot: RobotRecord, goal: int, step: int, epoch: float,
+                     step_seconds: float) -> list[Message]:
+        """Move aside the idle robots parked on ``robot``'s free-map route to ``goal``."""
+        route = self._free_route(robot, goal)
+        out: list[Message] = []
+        for other in list(self.robots.values()):
+            if other.id != robot.id and other.idle and self._index(other.node) in route:
+                moved = self._move_aside(other, step, epoch, step_seconds, avoid=route)
+                if moved:
+                    out += moved
+        return out
+
+    def _free_route(self, robot: RobotRecord, goal: int) -> set[int]:
+        h = self.space.cost_to_go(goal)
+        state = self.space.heading_state(self._index(robot.node), robot.heading)
+        route = {self.space.state_node[state]}
+        for _ in range(self.compiled.node_count):
+            node = self.space.state_node[state]
+            if node == goal or not self.space.moves[state]:
+                break
+            move = min(self.space.moves[state], key=lambda m: m.cost + h[m.next_state])
+            if h[move.next_state] == INF:
+                break
+            state = move.next_state
+            route.add(move.target)
+        return route
+
+    # -- views --------------------------------------------------------------------------
+    def timeline_document(self, map_name: str, since: int) -> dict[str, Any]:
+        """The live reservations from step ``since`` on, in the plan-file format (docs/formats.md).
+
+        A robot whose current plan starts later was parked on that plan's first node until then
+        (plans start where the robot is parked), so its path is padded with that node.
+        """
+        robots = []
+        timeline = self.table.timeline()
+        for rid in sorted(self.robots):
+            start, path = timeline.get(rid, (since, [self.robots[rid].node]))
+            if start <= since:
+                path = path[min(since - start, len(path) - 1):]
+            else:
+                path = [path[0]] * (start - since) + path
+            robots.append({"id": rid, "start": path[0], "goal": path[-1], "path": path, "cost": 0.0})
+        return {"format": "chronofleet-plan", "version": 1, "map": map_name, "planner": "coordinator",
+                "start_step": since, "cost_model": self.space.cost_model.to_dict(), "stats": {},
+                "robots": robots, "unplanned": []}
+
+    def task_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for t in self.tasks.values():
+            counts[t.state] = counts.get(t.state, 0) + 1
+        return counts
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything needed to rebuild this fleet after a restart (see ``restore``)."""
+        return {"robots": [asdict(r) for r in self.robots.values()],
+                "tasks": [asdict(t) for t in self.tasks.values()],
+                "queue": list(self.queue)}

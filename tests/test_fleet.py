@@ -1,0 +1,148 @@
+"""The coordinator's logic without the network: announce, tasks, plans, progress, moving aside."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from coordinator.mapfiles import load_map
+from shared.audit import audit_plan
+from shared.fleet import ASIDE_PREFIX, Fleet
+from shared.graph import grid_from_passable
+from shared.protocol import RobotPlan, TaskRequest, TaskStatus
+
+MAPS = Path(__file__).resolve().parent.parent / "maps"
+EPOCH, DT = 1000.0, 1.0
+
+
+def statuses(messages) -> list[tuple[str, str]]:
+    return [(m.task_id, m.state) for m in messages if isinstance(m, TaskStatus)]
+
+
+def plans(messages) -> list[RobotPlan]:
+    return [m for m in messages if isinstance(m, RobotPlan)]
+
+
+def drive(fleet: Fleet, plan: RobotPlan) -> list:
+    """Report progress along the plan step by step, as a punctual robot would."""
+    out = []
+    for i, position in enumerate(plan.path):
+        if "->" not in position:
+            out += fleet.progress(plan.robot, plan.start_step + i, position, None, plan.order_id)
+    return out
+
+
+def test_task_lifecycle_accepted_planned_active_done():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    out = fleet.submit(TaskRequest(id="t1", goal="5,0"), 0)
+    assert statuses(out) == [("t1", "accepted")]
+    out = fleet.tick(0, EPOCH, DT)
+    assert statuses(out) == [("t1", "planned")]
+    (plan,) = plans(out)
+    assert plan.path[0] == "0,0" and plan.path[-1] == "5,0" and plan.start_step == 0
+    assert plan.path[: fleet.lead_steps + 1] == ["0,0"] * (fleet.lead_steps + 1)
+    done = drive(fleet, plan)
+    assert statuses(done) == [("t1", "active"), ("t1", "done")]
+    assert fleet.robots["r1"].idle
+
+
+def test_rejections_have_specific_reasons():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    fleet.announce("r1", "0,0", None, 0)
+    fleet.submit(TaskRequest(id="t1", goal="5,0"), 0)
+    cases = {
+        "duplicate-id": TaskRequest(id="t1", goal="6,0"),
+        "unknown-node": TaskRequest(id="t2", goal="99,99"),
+        "unknown-robot": TaskRequest(id="t3", goal="6,0", robot="ghost"),
+    }
+    for code, task in cases.items():
+        (status,) = fleet.submit(task, 0)
+        assert status.state == "rejected" and status.reason, code
+    assert fleet.tasks["t1"].state == "accepted"  # the duplicate did not overwrite it
+    assert fleet.counters.rejected == {"duplicate-id": 1, "unknown-node": 1, "unknown-robot": 1}
+
+
+def test_unreachable_goal_is_rejected():
+    graph = grid_from_passable([[True, True, False, True]])
+    fleet = Fleet(graph)
+    fleet.announce("r1", "0,0", None, 0)
+    (status,) = fleet.submit(TaskRequest(id="t", goal="3,0"), 0)
+    assert status.state == "rejected" and "cannot be reached" in status.reason
+
+
+def test_announce_on_unknown_or_taken_node_is_refused():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert not fleet.announce("r1", "nowhere", None, 0).ok
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    reply = fleet.announce("r2", "0,0", None, 0)
+    assert not reply.ok and "held by robot r1" in reply.reason
+
+
+def test_idle_robot_on_the_goal_is_moved_aside():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    fleet.announce("worker", "0,0", None, 0)
+    fleet.announce("sleeper", "6,0", None, 0)
+    fleet.submit(TaskRequest(id="t", goal="6,0", robot="worker"), 0)
+    out = fleet.tick(0, EPOCH, DT)
+    orders = {p.robot: p.order_id for p in plans(out)}
+    assert orders["sleeper"].startswith(ASIDE_PREFIX) and orders["worker"] == "t"
+    assert statuses(out) == [("t", "planned")]
+    assert audit_plan(fleet.graph, fleet.timeline_document("warehouse-small", 0)).ok
+
+
+def test_idle_robot_in_a_dead_end_corridor_is_moved_out_of_the_way():
+    """A one-cell-wide corridor with one side pocket: the idle robot in the way steps into it."""
+    passable = [[True] * 6, [False, False, False, False, True, False]]
+    fleet = Fleet(grid_from_passable(passable))
+    fleet.announce("sleeper", "3,0", None, 0)
+    fleet.announce("worker", "1,0", None, 0)
+    fleet.submit(TaskRequest(id="t", goal="5,0", robot="worker"), 0)
+    out = []
+    for step in range(40):
+        out += fleet.tick(step, EPOCH, DT)
+        if ("t", "planned") in statuses(out):
+            break
+    assert ("t", "planned") in statuses(out)
+    assert fleet.counters.aside_moves == 1
+    assert fleet.robots["sleeper"].plan[-1] == "4,1"
+    assert audit_plan(fleet.graph, fleet.timeline_document("corridor", 0)).ok
+
+
+def test_lifelong_random_tasks_stay_conflict_free():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    nodes = list(fleet.graph.nodes)
+    rng = np.random.default_rng(3)
+    for i, n in enumerate(rng.choice(len(nodes), 8, replace=False)):
+        assert fleet.announce(f"r{i}", nodes[n], None, 0).ok
+    active: dict[str, RobotPlan] = {}
+    done = 0
+    executed: dict[str, list[str]] = {r: [fleet.robots[r].node] for r in fleet.robots}
+    for step in range(120):
+        if step % 3 == 0:
+            goal = nodes[int(rng.integers(len(nodes)))]
+            fleet.submit(TaskRequest(id=f"t{step}", goal=goal), step)
+        for m in fleet.tick(step, EPOCH, DT):
+            if isinstance(m, RobotPlan):
+                active[m.robot] = m
+        # every robot reports where its plan puts it at this step
+        for rid, plan in list(active.items()):
+            i = step - plan.start_step
+            position = plan.path[min(max(i, 0), len(plan.path) - 1)]
+            executed[rid].append(position)
+            if "->" not in position:
+                out = fleet.progress(rid, step, position, None, plan.order_id)
+                done += sum(1 for s in statuses(out) if s[1] == "done")
+        for rid in fleet.robots:
+            if rid not in active:
+                executed[rid].append(fleet.robots[rid].node)
+    assert done >= 10
+    doc = {"format": "chronofleet-plan", "version": 1, "start_step": 0, "robots": [
+        {"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in executed.items()], "unplanned": []}
+    # the first entry is the announce position before step 0; drop it to align steps
+    for r in doc["robots"]:
+        r["path"] = r["path"][1:]
+        r["start"] = r["path"][0]
+    report = audit_plan(fleet.graph, doc)
+    assert report.ok, report.findings[:5]
