@@ -431,3 +431,38 @@ class Fleet:
         return {"robots": [asdict(r) for r in self.robots.values()],
                 "tasks": [asdict(t) for t in self.tasks.values()],
                 "queue": list(self.queue)}
+
+    # -- restart ------------------------------------------------------------------------
+    def restore(self, robots: list[dict[str, Any]], tasks: list[dict[str, Any]], step: int) -> None:
+        """Rebuild robots, tasks and reservations from saved records (see ``snapshot``).
+
+        Each robot's saved plan is reserved again from ``step - history_steps`` on (robots kept
+        driving while the coordinator was down) and it parks at its end; unfinished tasks that
+        were only accepted are queued again in their original order.
+        """
+        for doc in tasks:
+            record = TaskRecord(**doc)
+            self.tasks[record.id] = record
+        for doc in robots:
+            record = RobotRecord(**doc)
+            self.robots[record.id] = record
+            path = TimedPath(record.plan_start, [self._position(p) for p in record.plan]) if record.plan else None
+            try:
+                if path is None:
+                    raise ReservationConflict("no saved plan")
+                self.table.reserve(record.id, path)
+            except ReservationConflict:
+                self.table.park(record.id, self._index(record.node), step)
+        self.table.forget_before(step - self.history_steps)
+        self.queue = [t.id for t in sorted(self.tasks.values(), key=lambda t: t.sequence) if t.state == "accepted"]
+        self._sequence = itertools.count(max((t.sequence for t in self.tasks.values()), default=0) + 1)
+        aside = [int(r.task[len(ASIDE_PREFIX):]) for r in self.robots.values()
+                 if r.task and r.task.startswith(ASIDE_PREFIX)]
+        self._aside_ids = itertools.count(max(aside, default=0) + 1)
+
+    def _position(self, name: str) -> int:
+        """A plan entry (node id or ``"u->v"``) as a table position."""
+        if "->" in name:
+            u, v = name.split("->")
+            return self.compiled.node_count + self.compiled.edge_index[(self._index(u), self._index(v))]
+        return self._index(name)

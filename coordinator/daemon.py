@@ -1,0 +1,343 @@
+"""``chronofleet coordinator``: the asyncio daemon that owns the graph and the reservation table.
+
+It is a thin shell around :class:`shared.fleet.Fleet`:
+
+1. Zenoh hands samples and queries to the event loop through :class:`LoopBridge`.
+2. Each batch is decoded (:mod:`shared.protocol`) and applied to the fleet, which returns the
+   messages to publish (task statuses, robot plans).
+3. Changed records go to the SQLite store first (with ``--data``); only then are the messages
+   published.  So ``accepted`` means "on disk".
+4. A clock task ticks every ``--step-seconds``: it plans queued tasks and publishes the clock.
+
+Bad input never ends the daemon: each rejection is counted by reason, answered with a
+``rejected`` status when the payload names a task id, and logged either way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from coordinator.logs import EventLog
+from coordinator.store import Store
+from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
+from shared import protocol
+from shared.fleet import Fleet
+from shared.graph import Graph
+from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, RobotPlan, TaskStatus,
+                             encode)
+
+
+@dataclass
+class DaemonSettings:
+    step_seconds: float = 1.0
+    data_dir: Path | None = None
+    lead_steps: int = 2
+    history_steps: int = 32
+    max_payload: int = protocol.MAX_PAYLOAD_BYTES
+
+
+@dataclass
+class LatencyLog:
+    """Task-to-plan latencies (seconds), for the status queryable's percentiles."""
+
+    received: dict[str, float] = field(default_factory=dict)
+    samples: list[float] = field(default_factory=list)
+
+    def planned(self, task_id: str) -> None:
+        began = self.received.pop(task_id, None)
+        if began is not None:
+            self.samples.append(time.perf_counter() - began)
+            if len(self.samples) > 10_000:
+                del self.samples[:5_000]
+
+    def percentiles(self) -> dict[str, float | None]:
+        if not self.samples:
+            return {"p50_ms": None, "p90_ms": None, "p99_ms": None, "count": 0}
+        p = np.percentile(np.array(self.samples) * 1000.0, [50, 90, 99])
+        return {"p50_ms": round(float(p[0]), 3), "p90_ms": round(float(p[1]), 3),
+                "p99_ms": round(float(p[2]), 3), "count": len(self.samples)}
+
+
+class Coordinator:
+    """The daemon: one Zenoh session, one fleet, one event loop."""
+
+    def __init__(self, graph: Graph, keys: Keys, config: zenoh.Config, settings: DaemonSettings, log: EventLog):
+        self.graph = graph
+        self.keys = keys
+        self.config = config
+        self.settings = settings
+        self.log = log
+        self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps)
+        self.store = Store(settings.data_dir) if settings.data_dir else None
+        self.epoch = time.time()
+        self.latency = LatencyLog()
+        self.session: zenoh.Session | None = None
+        self._map_doc = encode(protocol.graph_document(graph))
+        self._stopping = asyncio.Event()
+
+    # -- time ---------------------------------------------------------------------------
+    @property
+    def step(self) -> int:
+        return max(0, math.floor((time.time() - self.epoch) / self.settings.step_seconds))
+
+    def clock(self) -> Clock:
+        return Clock(epoch=self.epoch, step_seconds=self.settings.step_seconds, step=self.step)
+
+    # -- life cycle ---------------------------------------------------------------------
+    def _restore(self) -> None:
+        if self.store is None:
+            return
+        meta = self.store.meta()
+        if "epoch" in meta and meta.get("map") == self.graph.name and meta.get("step_seconds") == self.settings.step_seconds:
+            self.epoch = float(meta["epoch"])
+            robots, tasks = self.store.load()
+            self.fleet.restore(robots, tasks, self.step)
+            self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
+                          queued=len(self.fleet.queue))
+        else:
+            self.store.set_meta(epoch=self.epoch, map=self.graph.name, step_seconds=self.settings.step_seconds)
+
+    async def run(self) -> None:
+        """Serve until SIGTERM / SIGINT (or :meth:`stop`), then close everything in order."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self.stop)
+            except (NotImplementedError, RuntimeError):  # not the main thread
+                pass
+        self._restore()
+        bridge = LoopBridge(loop, self._on_batch)
+        k = self.keys
+        with zenoh.open(self.config) as session:
+            self.session = session
+            declared = [
+                session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
+                session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
+                session.liveliness().declare_subscriber(k.all_robots("alive"), bridge.sample_callback("alive"),
+                                                        history=True),
+                session.declare_queryable(k.all_robots("announce"), bridge.query_callback("announce")),
+                session.declare_queryable(k.timeline, bridge.query_callback("timeline")),
+                session.declare_queryable(k.status, bridge.query_callback("status")),
+                session.declare_queryable(k.map, bridge.query_callback("map")),
+                session.declare_queryable(k.clock, bridge.query_callback("clock")),
+            ]
+            self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
+                          step_seconds=self.settings.step_seconds, durable=self.store is not None, step=self.step)
+            ticker = asyncio.create_task(self._tick_forever())
+            await self._stopping.wait()
+            ticker.cancel()
+            for d in declared:
+                d.undeclare()
+            self.session = None
+        bridge.close()
+        if self.store is not None:
+            self.store.close()
+        self.log.info("stopped")
+
+    def stop(self) -> None:
+        self._stopping.set()
+
+    async def _tick_forever(self) -> None:
+        dt = self.settings.step_seconds
+        while True:
+            step = self.step
+            try:
+                self._commit_and_publish(self.fleet.tick(step, self.epoch, dt))
+                self._put(self.keys.clock, encode(self.clock()))
+            except Exception as exc:  # a bug must not stop the clock; it is logged loudly
+                self.log.error("tick-failed", error=repr(exc), step=step)
+            next_start = self.epoch + (step + 1) * dt
+            await asyncio.sleep(max(0.0, next_start - time.time()))
+
+    # -- incoming -----------------------------------------------------------------------
+    def _on_batch(self, batch: list[Incoming]) -> None:
+        outbox: list[Message] = []
+        for item in batch:
+            try:
+                outbox += self._handle(item)
+            except Exception as exc:  # never die of one message
+                self.fleet.reject_undecodable("internal-error")
+                self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc))
+                if item.query is not None:
+                    reply_error(item.query, f"internal error: {exc!r}".encode())
+        planned_any = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
+        if planned_any:
+            outbox += self.fleet.assign(self.step, self.epoch, self.settings.step_seconds)
+        self._commit_and_publish(outbox)
+
+    def _handle(self, item: Incoming) -> list[Message]:
+        handler = getattr(self, f"_on_{item.kind}")
+        return handler(item) or []
+
+    def _on_task(self, item: Incoming) -> list[Message]:
+        received = time.perf_counter()
+        try:
+            task = protocol.decode_task(item.payload, limit=self.settings.max_payload)
+        except ProtocolError as err:
+            self.fleet.reject_undecodable(err.code)
+            task_id = protocol.task_id_of(item.payload) if err.code != "too-large" else None
+            self.log.warning("task-rejected", reason=err.code, detail=err.detail, task=task_id,
+                             bytes=len(item.payload))
+            if task_id is not None and task_id not in self.fleet.tasks:
+                return [TaskStatus(task_id=task_id, state="rejected", reason=str(err))]
+            return []
+        out = self.fleet.submit(task, self.step)
+        status = out[0]
+        if status.state == "accepted":
+            self.latency.received[task.id] = received
+            self.log.info("task-accepted", task=task.id, goal=task.goal, robot=task.robot, priority=task.priority)
+        else:
+            self.log.warning("task-rejected", task=task.id, reason=status.reason)
+        return out
+
+    def _on_progress(self, item: Incoming) -> list[Message]:
+        try:
+            msg = protocol.decode(Progress, item.payload, limit=self.settings.max_payload)
+        except ProtocolError as err:
+            self.fleet.reject_undecodable(err.code)
+            self.log.warning("progress-rejected", key=item.key, reason=str(err))
+            return []
+        robot = self.keys.robot_of(item.key)
+        if robot != msg.robot:
+            self.fleet.reject_undecodable("wrong-robot")
+            self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
+            return []
+        return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id)
+
+    def _on_alive(self, item: Incoming) -> list[Message]:
+        robot = self.keys.robot_of(item.key)
+        if robot is not None:
+            alive = item.sample_kind == "PUT"
+            self.fleet.set_alive(robot, alive)
+            self.log.info("robot-alive" if alive else "robot-lost", robot=robot)
+        return []
+
+    def _on_announce(self, item: Incoming) -> list[Message]:
+        robot = self.keys.robot_of(item.key)
+        try:
+            msg = protocol.decode(Announce, item.payload, limit=self.settings.max_payload)
+            if msg.robot != robot:
+                raise ProtocolError("wrong-robot", f"announce on the key of robot {robot!r} names {msg.robot!r}")
+        except ProtocolError as err:
+            self.fleet.reject_undecodable(err.code)
+            answer = protocol.AnnounceReply(robot=robot or "", ok=False, reason=str(err))
+            reply(item.query, item.key, encode(answer))
+            return []
+        answer = self.fleet.announce(msg.robot, msg.node, msg.heading, self.step)
+        answer.epoch, answer.step_seconds, answer.step = self.epoch, self.settings.step_seconds, self.step
+        self._save()
+        reply(item.query, item.key, encode(answer))
+        self.log.info("robot-announced" if answer.ok else "announce-refused", robot=msg.robot, node=msg.node,
+                      reason=answer.reason)
+        return []
+
+    def _on_timeline(self, item: Incoming) -> list[Message]:
+        since = max(0, self.step - self.settings.history_steps)
+        reply(item.query, item.key, encode(self.fleet.timeline_document(self.graph.name, since)))
+        return []
+
+    def _on_status(self, item: Incoming) -> list[Message]:
+        reply(item.query, item.key, encode(self.status_document()))
+        return []
+
+    def _on_map(self, item: Incoming) -> list[Message]:
+        reply(item.query, item.key, self._map_doc)
+        return []
+
+    def _on_clock(self, item: Incoming) -> list[Message]:
+        reply(item.query, item.key, encode(self.clock()))
+        return []
+
+    # -- outgoing -----------------------------------------------------------------------
+    def status_document(self) -> dict[str, Any]:
+        f = self.fleet
+        return {
+            "version": protocol.SCHEMA_VERSION,
+            "fleet": self.keys.fleet,
+            "map": self.graph.name,
+            "step": self.step,
+            "epoch": self.epoch,
+            "step_seconds": self.settings.step_seconds,
+            "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "task": r.task,
+                              "last_progress_step": r.last_progress_step} for r in f.robots.values()},
+            "tasks": f.task_counts(),
+            "queued": len(f.queue),
+            "planning_latency": self.latency.percentiles(),
+            "rejected": dict(f.counters.rejected),
+            "plans_sent": f.counters.plans_sent,
+            "aside_moves": f.counters.aside_moves,
+            "tasks_done": f.counters.tasks_done,
+        }
+
+    def _save(self) -> None:
+        if self.store is not None:
+            self.store.save(self.fleet)
+
+    def _commit_and_publish(self, outbox: list[Message]) -> None:
+        if not outbox:
+            self._save()
+            return
+        self._save()  # durable before anyone hears of it
+        for m in outbox:
+            if isinstance(m, TaskStatus):
+                self._put(self.keys.task_status(m.task_id), encode(m))
+                if m.state == "planned":
+                    self.latency.planned(m.task_id)
+                self.log.info("task-status", task=m.task_id, state=m.state, robot=m.robot, reason=m.reason or None)
+            elif isinstance(m, RobotPlan):
+                self._put(self.keys.robot(m.robot, "plan"), encode(m))
+                self.log.info("plan-sent", robot=m.robot, order=m.order_id, start=m.start_step,
+                              arrival=m.start_step + len(m.path) - 1)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        if self.session is not None:
+            self.session.put(key, payload)
+
+
+# -- command line ---------------------------------------------------------------------------
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--map", required=True, help="map file (.map, .yaml native or Open-RMF)")
+    parser.add_argument("--eight-connected", action="store_true", help="grid maps: allow diagonal moves")
+    parser.add_argument("--level", help="Open-RMF nav graphs: the level to serve")
+    parser.add_argument("--fleet", default="default", help="fleet name: the key prefix is chronofleet/<fleet> (default: default)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help="run as the Zenoh router listening here (default tcp/127.0.0.1:7447); repeatable")
+    where.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="join an existing Zenoh network as a client instead; repeatable")
+    parser.add_argument("--step-seconds", type=float, default=1.0, help="length of one time step (default 1 s)")
+    parser.add_argument("--data", metavar="DIR", help="keep tasks, plans and robots in DIR/coordinator.sqlite; "
+                        "after a crash the daemon resumes from it")
+    parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) to start from (deploy/ has examples)")
+    parser.add_argument("--lead-steps", type=int, default=2,
+                        help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+
+
+def run_from_args(args) -> int:
+    from coordinator.mapfiles import load_map
+    from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
+
+    if args.step_seconds <= 0:
+        raise ValueError("--step-seconds must be positive")
+    graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
+    keys = Keys(args.fleet)
+    if args.connect:
+        config = session_config(mode="client", connect=args.connect, config_file=args.config)
+    else:
+        config = session_config(mode="router", listen=args.listen or [DEFAULT_ENDPOINT], config_file=args.config)
+    settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
+                              lead_steps=args.lead_steps)
+    log = EventLog(args.log_level, component="coordinator")
+    asyncio.run(Coordinator(graph, keys, config, settings, log).run())
+    return 0

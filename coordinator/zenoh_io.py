@@ -1,0 +1,123 @@
+"""Zenoh plumbing shared by the daemon, robots and tools: session config and the asyncio bridge.
+
+Facts this follows (../shared/notes/zenoh.md, measured on eclipse-zenoh 1.10):
+
+* A Python session can be the router itself (``mode: router`` + ``listen``), so the coordinator
+  needs nothing else installed; others join as clients (``connect``).
+* Shared memory is off: with it on, one router takes only ~350 same-host clients.
+* Multicast scouting is off and ``scouting/delay`` is 0 (a router then opens in ms, not 0.5 s),
+  so nothing leaves the endpoints we name.
+* Zenoh calls back on its own threads.  Callbacks here only append to a thread-safe queue; one
+  bridge thread hands batches to the event loop with ``call_soon_threadsafe``.  A callback never
+  blocks, so one slow consumer cannot stall the session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def session_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None,
+                   config_file: str | None = None, lease_ms: int | None = None) -> zenoh.Config:
+    """A Zenoh config for chronofleet: a file if given, then our safe defaults on top."""
+    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    if not config_file:
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/delay", "0")
+        config.insert_json5("transport/shared_memory/enabled", "false")
+        if mode == "router":
+            config.insert_json5("transport/unicast/max_sessions", "2000")
+    if lease_ms is not None:
+        config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    return config
+
+
+@dataclass
+class Incoming:
+    """One thing Zenoh handed us: a sample or a query, tagged with what it is for."""
+
+    kind: str
+    key: str
+    payload: bytes
+    query: Any = None
+    sample_kind: str = "PUT"
+
+
+class LoopBridge:
+    """Move samples and queries from Zenoh's threads into an asyncio loop, in batches."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, deliver: Callable[[list[Incoming]], None],
+                 max_batch: int = 512):
+        self._loop = loop
+        self._deliver = deliver
+        self._queue: queue.SimpleQueue[Incoming | None] = queue.SimpleQueue()
+        self._max_batch = max_batch
+        self._thread = threading.Thread(target=self._run, name="zenoh-bridge", daemon=True)
+        self._thread.start()
+
+    def sample_callback(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._queue.put(Incoming(kind, str(sample.key_expr), sample.payload.to_bytes(),
+                                     sample_kind=sample.kind.name if hasattr(sample.kind, "name") else str(sample.kind)))
+        return on_sample
+
+    def query_callback(self, kind: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            self._queue.put(Incoming(kind, str(query.key_expr), payload, query=query))
+        return on_query
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            batch = [item]
+            while len(batch) < self._max_batch:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    self._post(batch)
+                    return
+                batch.append(nxt)
+            self._post(batch)
+
+    def _post(self, batch: list[Incoming]) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self._deliver, batch)
+        except RuntimeError:  # the loop is closed: we are shutting down
+            for item in batch:
+                if item.query is not None:
+                    item.query.drop()
+
+    def close(self) -> None:
+        """Stop the bridge thread (after the session's callbacks can no longer fire)."""
+        self._queue.put(None)
+        self._thread.join(timeout=5)
+
+
+def reply(query: Any, key: str, payload: bytes) -> None:
+    """Answer a query and finalize it (an unfinalized query makes the caller wait its timeout)."""
+    with query:
+        query.reply(key, payload)
+
+
+def reply_error(query: Any, payload: bytes) -> None:
+    with query:
+        query.reply_err(payload)
