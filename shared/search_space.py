@@ -72,8 +72,11 @@ class SearchSpace:
             self.states_at.append(ids)
         self.moves: list[tuple[Move, ...]] = [self._build_moves(s) for s in range(len(self.state_node))]
         self.min_step_cost = self._min_step_cost()
-        self._reverse = self._reverse_matrix()
+        self._reverse = self._reverse_matrix(lambda m: m.cost)
+        self._reverse_excess = self._reverse_matrix(
+            lambda m: max(0.0, m.cost - self.min_step_cost * (m.rotation + m.tau)))
         self._cost_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._excess_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
         self._cache_size = heuristic_cache
 
     # -- states ---------------------------------------------------------------------------
@@ -137,14 +140,16 @@ class SearchSpace:
         return best
 
     # -- heuristic ------------------------------------------------------------------------
-    def _reverse_matrix(self) -> csr_matrix:
+    def _reverse_matrix(self, weight) -> csr_matrix:
+        """The state graph reversed (to search back from a goal), with ``weight(move)`` on arcs."""
         rows, cols, data = [], [], []
         best: dict[tuple[int, int], float] = {}
         for s, moves in enumerate(self.moves):
             for m in moves:
                 key = (m.next_state, s)
-                if m.cost < best.get(key, INF):
-                    best[key] = m.cost
+                w = weight(m)
+                if w < best.get(key, INF):
+                    best[key] = w
         for (r, c), w in best.items():
             rows.append(r)
             cols.append(c)
@@ -154,17 +159,31 @@ class SearchSpace:
 
     def cost_to_go(self, goal: int) -> np.ndarray:
         """Least cost from every state to node ``goal`` on the empty map (inf if unreachable)."""
-        cached = self._cost_to_go.get(goal)
+        return self._backward(goal, self._reverse, self._cost_to_go)
+
+    def excess_to_go(self, goal: int) -> np.ndarray:
+        """Least cost *above* ``min_step_cost`` per step from every state to ``goal``.
+
+        Every step before arrival costs at least ``min_step_cost``; what a path pays beyond that
+        (turns, rotation, distance not a whole number of steps) is its excess.  So a robot at
+        state s at step t that may only stop on the goal from step G on still has to pay at
+        least ``min_step_cost * (G - t) + excess_to_go[s]``: a much tighter bound than either
+        term alone when the goal frees up late.
+        """
+        return self._backward(goal, self._reverse_excess, self._excess_to_go)
+
+    def _backward(self, goal: int, matrix: csr_matrix, cache: OrderedDict) -> np.ndarray:
+        cached = cache.get(goal)
         if cached is not None:
-            self._cost_to_go.move_to_end(goal)
+            cache.move_to_end(goal)
             return cached
-        dist = dijkstra(self._reverse, directed=True, indices=self.states_at[goal], min_only=True)
+        dist = dijkstra(matrix, directed=True, indices=self.states_at[goal], min_only=True)
         # undo the tiny weight given to zero-cost moves, staying admissible
         dist = np.maximum(dist - _ZERO_WEIGHT * self.state_count, 0.0)
         dist.setflags(write=False)
-        self._cost_to_go[goal] = dist
-        if len(self._cost_to_go) > self._cache_size:
-            self._cost_to_go.popitem(last=False)
+        cache[goal] = dist
+        if len(cache) > self._cache_size:
+            cache.popitem(last=False)
         return dist
 
     def cost_to_go_reference(self, goal: int) -> list[float]:

@@ -119,10 +119,12 @@ def plan_robot(
     state_node, moves = space.state_node, space.moves
     wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
 
+    excess = space.excess_to_go(goal) if goal_from > start_step else None
+
     def bound(state: int, t: int) -> float:
         h = h_goal[state]
         wait_left = goal_from - t
-        return max(h, wait_left * step_cost) if wait_left > 0 else h
+        return max(h, wait_left * step_cost + excess[state]) if wait_left > 0 else h
 
     def first_free_departure(lane: int, depart: int, latest: int, tau: int) -> int | None:
         """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1."""

@@ -118,11 +118,13 @@ def plan_robot(
         holder = lane_holder.get(t * L + lane)
         return holder is None or holder == robot
 
+    excess = space.excess_to_go(goal) if goal_from > start_step else None
+
     def bound(state: int, t: int) -> float:
         h = h_goal[state]
         wait_left = goal_from - t
         if wait_left > 0:
-            return max(h, wait_left * step_cost)
+            return max(h, wait_left * step_cost + excess[state])
         return h
 
     # entries: (f, -g, tie, g, state, t); parents: key -> (parent key, move or None)
