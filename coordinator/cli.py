@@ -1,4 +1,4 @@
-"""The ``chronofleet`` command line: plan, audit, demo.
+"""The ``chronofleet`` command line: plan, audit, coordinator, dispatch, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file) end with
@@ -140,6 +140,29 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if report.ok and not plan.unplanned else 1
 
 
+# -- bench ----------------------------------------------------------------------------------
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Hand the rest of the command line to bench/<name>.py, imported only now.
+
+    The bench modules own their options (and load matplotlib and rich), so neither importing the
+    CLI nor any other subcommand pays for them.  ``bench`` is a repository directory, not part of
+    the installed packages: when it is not importable, the repository root is put on the path.
+    """
+    import importlib
+
+    name = f"bench.{args.bench_command}"
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        root = Path(__file__).resolve().parent.parent
+        if exc.name != "bench" or not (root / "bench" / "__init__.py").exists():
+            raise UsageError(f"cannot import {name} ({exc}); run from a chronofleet checkout") from None
+        sys.path.insert(0, str(root))
+        module = importlib.import_module(name)
+    return module.main(args.bench_args, prog=f"chronofleet bench {args.bench_command}")
+
+
 # -- parser ---------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -168,6 +191,24 @@ def build_parser() -> argparse.ArgumentParser:
     add_map_options(a)
     a.set_defaults(func=cmd_audit)
 
+    c = sub.add_parser("coordinator", help="run the coordinator daemon (Zenoh router, tasks in, plans out)",
+                       description="Run the coordinator: it owns the map and the reservation table, takes tasks "
+                                   "on chronofleet/<fleet>/tasks and sends each robot its timed path. "
+                                   "Keys and messages: docs/protocol.md.")
+    from coordinator import daemon
+
+    daemon.add_arguments(c)
+    c.set_defaults(func=daemon.run_from_args)
+
+    t = sub.add_parser("dispatch", help="put tasks to a running coordinator, follow them, audit the timeline",
+                       description="Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a "
+                                   "summary, then audit the coordinator's reservation timeline. Exit 0: all done "
+                                   "and clean; 1: conflicts; 3: some task did not finish.")
+    from coordinator import dispatcher
+
+    dispatcher.add_arguments(t)
+    t.set_defaults(func=dispatcher.run_from_args)
+
     d = sub.add_parser("demo", help="plan and audit a few robots on a paper map",
                        description="Plan random robots on one of the paper's maps and audit the result.")
     d.add_argument("--map", default=str(REPO_MAPS / "warehouse-small.yaml"), help="map file (default: warehouse-small)")
@@ -175,6 +216,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     d.add_argument("--out", help="also write the plan here")
     d.set_defaults(func=cmd_demo)
+
+    b = sub.add_parser("bench", help="run the paper's benchmark protocol or a MovingAI scenario",
+                       description="Benchmarks (bench/). Options: chronofleet bench paper --help, "
+                                   "chronofleet bench movingai --help.")
+    bench_sub = b.add_subparsers(dest="bench_command", required=True)
+    for name, text in (("paper", "the paper's Table 2 protocol; writes Tables 3-5, a CSV and plots"),
+                       ("movingai", "every planner on a MovingAI map and scen, against the lower bound")):
+        # the bench module parses these itself (cmd_bench); an unused prefix char keeps argparse
+        # from reading "--quick" and friends as options of this parser
+        s = bench_sub.add_parser(name, help=text, add_help=False, prefix_chars="\0")
+        s.add_argument("bench_args", nargs="*")
+    b.set_defaults(func=cmd_bench)
     return parser
 
 
