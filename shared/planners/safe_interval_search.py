@@ -29,7 +29,7 @@ from __future__ import annotations
 import heapq
 from bisect import bisect_left
 
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, default_horizon
+from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
@@ -93,38 +93,21 @@ def plan_robot(
     park_at_goal: bool = True,
 ) -> SearchResult:
     """Least-cost timed path for ``robot``; same contract as ``space_time_search.plan_robot``."""
-    graph = space.graph
-    node_ids = graph.node_ids
-    start_state = space.heading_state(start, start_heading)
-    h_goal = space.cost_to_go(goal)
-    if h_goal[start_state] == INF:
-        return SearchResult(None, INF, f"goal {node_ids[goal]} cannot be reached from {node_ids[start]} on this map", 0)
+    setup = prepare(space, table, robot, start, goal, start_step, start_heading, horizon, park_at_goal)
+    if isinstance(setup, SearchResult):
+        return setup
+    start_state, h_goal, goal_from, horizon = setup.start_state, setup.h_goal, setup.goal_from, setup.horizon
+    node_ids = space.graph.node_ids
     intervals = SafeIntervals(table, robot)
     interval_cache = intervals.cache
-    if park_at_goal:
-        park = table.parked_by_other(goal, robot)
-        if park is not None:
-            return SearchResult(None, INF, f"goal {node_ids[goal]} is occupied: robot {park[1]} is parked there", 0)
-        goal_from = max(table.last_step_held_by_others(goal, robot) + 1, start_step)
-    else:
-        goal_from = start_step
     start_iv = intervals.index_at(start, start_step)
-    if start_iv is None:
-        return SearchResult(None, INF, f"start {node_ids[start]} is held by robot "
-                            f"{table.node_holder_at(start, start_step)} at step {start_step}", 0)
-    if horizon is None:
-        horizon = default_horizon(space, table, start_state, goal, start_step)
 
     lane_holder, L = table.lane_holder, table.lane_count
     state_node, moves = space.state_node, space.moves
     wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
 
-    excess = space.excess_to_go(goal) if goal_from > start_step else None
-
     def bound(state: int, t: int) -> float:
-        h = h_goal[state]
-        wait_left = goal_from - t
-        return max(h, wait_left * step_cost + excess[state]) if wait_left > 0 else h
+        return setup.bound(state, t, step_cost)
 
     def first_free_departure(lane: int, depart: int, latest: int, tau: int) -> int | None:
         """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1."""

@@ -59,6 +59,50 @@ def default_horizon(space: SearchSpace, table: ReservationTable, start_state: in
     return max(table.last_step, start_step) + 3 * steps + slack
 
 
+@dataclass
+class SearchSetup:
+    """What both single-robot searches work out before their loop: the same checks, the same bound."""
+
+    start_state: int
+    h_goal: object
+    goal_from: int
+    horizon: int
+    excess: object
+
+    def bound(self, state: int, t: int, step_cost: float) -> float:
+        """Lower bound on the cost still to pay from ``state`` at step ``t`` (see module doc)."""
+        h = self.h_goal[state]
+        wait_left = self.goal_from - t
+        if wait_left > 0:
+            return max(h, wait_left * step_cost + self.excess[state])
+        return h
+
+
+def prepare(space: SearchSpace, table: ReservationTable, robot: str, start: int, goal: int, start_step: int,
+            start_heading: float | None, horizon: int | None, park_at_goal: bool) -> SearchSetup | SearchResult:
+    """Check that a search can succeed at all, or say at once why not (no expansion spent)."""
+    node_ids = space.graph.node_ids
+    start_state = space.heading_state(start, start_heading)
+    h_goal = space.cost_to_go(goal)
+    if h_goal[start_state] == INF:
+        return SearchResult(None, INF, f"goal {node_ids[goal]} cannot be reached from {node_ids[start]} on this map", 0)
+    goal_free_after = -1
+    if park_at_goal:
+        park = table.parked_by_other(goal, robot)
+        if park is not None:
+            return SearchResult(None, INF, f"goal {node_ids[goal]} is occupied: robot {park[1]} is parked there", 0)
+        goal_free_after = table.last_step_held_by_others(goal, robot)
+    if not table.node_free(start, start_step, robot):
+        return SearchResult(None, INF, f"start {node_ids[start]} is held by robot "
+                            f"{table.node_holder_at(start, start_step)} at step {start_step}", 0)
+    if horizon is None:
+        horizon = default_horizon(space, table, start_state, goal, start_step)
+    # the earliest step at which stopping on the goal is allowed
+    goal_from = max(goal_free_after + 1, start_step)
+    excess = space.excess_to_go(goal) if goal_from > start_step else None
+    return SearchSetup(start_state, h_goal, goal_from, horizon, excess)
+
+
 def plan_robot(
     space: SearchSpace,
     table: ReservationTable,
@@ -78,27 +122,12 @@ def plan_robot(
     or lane-step another robot holds in ``table``; ``table`` itself is not changed.  With
     ``park_at_goal`` the robot must be able to stay on its goal for ever after arriving.
     """
-    graph = space.graph
-    V = graph.node_count
-    node_ids = graph.node_ids
-    start_state = space.heading_state(start, start_heading)
-    h_goal = space.cost_to_go(goal)
-    if h_goal[start_state] == INF:
-        return SearchResult(None, INF, f"goal {node_ids[goal]} cannot be reached from {node_ids[start]} on this map", 0)
-    if park_at_goal:
-        park = table.parked_by_other(goal, robot)
-        if park is not None:
-            return SearchResult(None, INF, f"goal {node_ids[goal]} is occupied: robot {park[1]} is parked there", 0)
-        goal_free_after = table.last_step_held_by_others(goal, robot)
-    else:
-        goal_free_after = -1
-    if not table.node_free(start, start_step, robot):
-        return SearchResult(None, INF, f"start {node_ids[start]} is held by robot "
-                            f"{table.node_holder_at(start, start_step)} at step {start_step}", 0)
-    if horizon is None:
-        horizon = default_horizon(space, table, start_state, goal, start_step)
-    # earliest step at which stopping on the goal is allowed
-    goal_from = max(goal_free_after + 1, start_step)
+    setup = prepare(space, table, robot, start, goal, start_step, start_heading, horizon, park_at_goal)
+    if isinstance(setup, SearchResult):
+        return setup
+    start_state, goal_from, horizon = setup.start_state, setup.goal_from, setup.horizon
+    V = space.graph.node_count
+    node_ids = space.graph.node_ids
 
     # local names for the hot loop
     node_holder, lane_holder, parked = table.node_holder, table.lane_holder, table.parked
@@ -118,14 +147,8 @@ def plan_robot(
         holder = lane_holder.get(t * L + lane)
         return holder is None or holder == robot
 
-    excess = space.excess_to_go(goal) if goal_from > start_step else None
-
     def bound(state: int, t: int) -> float:
-        h = h_goal[state]
-        wait_left = goal_from - t
-        if wait_left > 0:
-            return max(h, wait_left * step_cost + excess[state])
-        return h
+        return setup.bound(state, t, step_cost)
 
     # entries: (f, -g, tie, g, state, t); parents: key -> (parent key, move or None)
     start_key = start_step * S + start_state
@@ -178,8 +201,7 @@ def plan_robot(
             if not ok or not node_free(m.target, arrive):
                 continue
             ns = m.next_state
-            h = h_goal[ns]
-            if h == INF:
+            if setup.h_goal[ns] == INF:
                 continue
             nk = arrive * S + ns
             ng = g + m.cost
