@@ -9,6 +9,11 @@ Rules (the paper's reservation semantics, made exact):
   once and swaps (also on long edges) are both impossible.
 * A robot that has arrived *parks*: it holds its node from its arrival step on, with no end, until
   it gets its next task (:meth:`ReservationTable.unpark`).
+* With ``gap=1`` ("no following") a robot may not hold a node or lane at a step next to one at
+  which another robot holds it: nobody drives into a node or onto a lane the step after someone
+  else left it.  Plans then stay safe to execute in order when robots run late, because every
+  robot that must wait for another waits for something planned strictly earlier (see
+  docs/planning.md, "Executing plans with delays").
 
 Robots are named by string ids; nodes and lanes by the integer indices of a
 :class:`~shared.compiled.CompiledGraph`.  A timed path is stored as a list of *positions*, one per
@@ -41,8 +46,11 @@ class TimedPath:
 class ReservationTable:
     """Node-steps, lane-steps and parked nodes, each with the robot that holds it."""
 
-    def __init__(self, graph: CompiledGraph):
+    def __init__(self, graph: CompiledGraph, gap: int = 0):
+        if gap not in (0, 1):
+            raise ValueError("gap must be 0 (the paper's rules) or 1 (no following)")
         self.graph = graph
+        self.gap = gap
         self._nodes_n = graph.node_count
         self.lane_count = max(graph.lane_count, 1)
         # key t * V + node  -> robot;  key t * L + lane -> robot
@@ -56,16 +64,20 @@ class ReservationTable:
 
     # -- queries --------------------------------------------------------------------------
     def node_free(self, node: int, step: int, robot: str) -> bool:
-        """True if ``robot`` may be on ``node`` at ``step``."""
-        holder = self.node_holder.get(step * self._nodes_n + node)
-        if holder is not None and holder != robot:
-            return False
+        """True if ``robot`` may be on ``node`` at ``step`` (with ``gap``, also at the steps beside it)."""
+        for t in range(step - self.gap, step + self.gap + 1):
+            holder = self.node_holder.get(t * self._nodes_n + node)
+            if holder is not None and holder != robot:
+                return False
         park = self.parked.get(node)
-        return park is None or park[1] == robot or step < park[0]
+        return park is None or park[1] == robot or step < park[0] - self.gap
 
     def lane_free(self, lane: int, step: int, robot: str) -> bool:
-        holder = self.lane_holder.get(step * self.lane_count + lane)
-        return holder is None or holder == robot
+        for t in range(step - self.gap, step + self.gap + 1):
+            holder = self.lane_holder.get(t * self.lane_count + lane)
+            if holder is not None and holder != robot:
+                return False
+        return True
 
     def node_holder_at(self, node: int, step: int) -> str | None:
         """Who holds ``node`` at ``step`` (a moving robot or one parked there), if anyone."""
@@ -148,7 +160,7 @@ class ReservationTable:
             if final >= self._nodes_n:
                 raise ReservationConflict(f"robot {robot!r} would park on an edge")
             after = self.last_step_held_by_others(final, robot)
-            if after > path.last_step:
+            if after + self.gap >= path.last_step and after >= 0:
                 raise ReservationConflict(
                     f"robot {robot!r} cannot park on {self.graph.node_ids[final]} from step "
                     f"{path.last_step}: robot {self.node_holder_at(final, after)!r} passes at step {after}")
@@ -227,7 +239,7 @@ class ReservationTable:
             raise ReservationConflict(
                 f"robot {robot!r} cannot park on {self.graph.node_ids[node]}: robot {other[1]!r} is parked there")
         after = self.last_step_held_by_others(node, robot)
-        if after >= from_step:
+        if after >= 0 and after + self.gap >= from_step:
             raise ReservationConflict(
                 f"robot {robot!r} cannot park on {self.graph.node_ids[node]} from step {from_step}: "
                 f"robot {self.node_holder_at(node, after)!r} passes at step {after}")

@@ -31,18 +31,41 @@ def random_problem(graph: Graph, seed: int, k: int, cost: CostModel) -> Problem 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(graph=maps(), seed=st.integers(0, 10_000), k=st.integers(1, 6),
-       wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]))
-def test_every_plan_passes_the_audit(graph: Graph, seed: int, k: int, wp: float, rotation: int):
+       wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]), gap=st.sampled_from([0, 1]))
+def test_every_plan_passes_the_audit(graph: Graph, seed: int, k: int, wp: float, rotation: int, gap: int):
     problem = random_problem(graph, seed, k, CostModel(wd=0.2, wp=wp, rotation_steps=rotation))
     if problem is None:
         return
-    plan = reservation_dijkstra.plan(problem, expansion_budget=20_000)
+    plan = reservation_dijkstra.plan(problem, expansion_budget=20_000, gap=gap)
     report = audit_plan(graph, plan.to_dict())
     assert report.ok, report.findings
+    if gap:
+        assert not following_moves(plan.to_dict())
     assert len(plan.robots) + len(plan.unplanned) == k
     assert [r.id for r in plan.robots] == [a.id for a in problem.agents if a.id in {r.id for r in plan.robots}]
     for u in plan.unplanned:
         assert u.reason
+
+
+def following_moves(doc) -> list[tuple[str, str, int]]:
+    """(follower, leader, step) wherever a robot is on a node the step after another robot was.
+
+    Written here from the plan text alone, like the audit, to check the planner's gap=1 rule.
+    """
+    paths = [(r["id"], r["path"]) for r in doc["robots"]] + [(u["id"], [u["start"]]) for u in doc["unplanned"]]
+    horizon = max(len(p) for _, p in paths)
+    at = {}
+    for rid, path in paths:
+        for t in range(horizon):
+            position = path[min(t, len(path) - 1)]
+            if "->" not in position:
+                at.setdefault((position, t), set()).add(rid)
+    found = []
+    for (position, t), robots in at.items():
+        for other in at.get((position, t - 1), ()):
+            for rid in robots - {other}:
+                found.append((rid, other, t))
+    return found
 
 
 def test_single_robot_cost_is_its_free_optimum():

@@ -27,7 +27,8 @@ def brute_force_cost(space, table, robot, start, goal, horizon):
     S, INF = space.state_count, math.inf
     cost = [[INF] * S for _ in range(horizon + 1)]
     cost[0][space.state(start)] = 0.0
-    goal_from = table.last_step_held_by_others(goal, robot) + 1
+    last = table.last_step_held_by_others(goal, robot)
+    goal_from = last + 1 + table.gap if last >= 0 else 0
     if table.parked_by_other(goal, robot):
         return INF
     best = INF
@@ -70,10 +71,10 @@ def random_walk(space, rng, start: int, steps: int) -> TimedPath:
     return TimedPath(0, positions)
 
 
-def fill_table(space, seed: int, others: int, avoid: set[int]) -> ReservationTable:
+def fill_table(space, seed: int, others: int, avoid: set[int], gap: int = 0) -> ReservationTable:
     """Reserve a few random, mutually conflict-free wandering robots (skipping clashing walks)."""
     rng = np.random.default_rng(seed)
-    table = ReservationTable(space.graph)
+    table = ReservationTable(space.graph, gap=gap)
     V = space.graph.node_count
     candidates = [n for n in range(V) if n not in avoid]
     for i in range(others):
@@ -88,16 +89,16 @@ def fill_table(space, seed: int, others: int, avoid: set[int]) -> ReservationTab
     return table
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(graph=maps(), seed=st.integers(0, 10_000), others=st.integers(0, 4),
-       wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]))
-def test_searches_match_brute_force(graph: Graph, seed: int, others: int, wp: float, rotation: int):
+       wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]), gap=st.sampled_from([0, 1]))
+def test_searches_match_brute_force(graph: Graph, seed: int, others: int, wp: float, rotation: int, gap: int):
     compiled = graph.compile()
     V = compiled.node_count
     rng = np.random.default_rng(seed)
     start, goal = int(rng.integers(V)), int(rng.integers(V))
     space = compiled.search_space(CostModel(wd=0.2, wp=wp, rotation_steps=rotation))
-    table = fill_table(space, seed, others, avoid={start})
+    table = fill_table(space, seed, others, avoid={start}, gap=gap)
     if not table.node_free(start, 0, "me"):
         return
     horizon = 18
@@ -119,7 +120,8 @@ def check_path_is_free(space, table, path: TimedPath, start: int, goal: int, cos
     for kind, idx, t in table.occupancy(path):
         free = table.node_free(idx, t, "me") if kind == "node" else table.lane_free(idx, t, "me")
         assert free, f"{kind} {idx} at step {t} is held by someone else"
-    assert table.last_step_held_by_others(goal, "me") < path.last_step
+    last = table.last_step_held_by_others(goal, "me")
+    assert last < 0 or last + table.gap < path.last_step
     table.reserve("me", path)  # the table's own check agrees
     table.release("me")
     assert cost >= 0
@@ -241,3 +243,20 @@ def test_scipy_heuristic_equals_the_readable_backward_dijkstra():
         fast = space.cost_to_go(goal)
         slow = space.cost_to_go_reference(goal)
         assert np.allclose(fast, slow, atol=1e-6)
+
+
+def test_no_following_keeps_a_step_between_robots():
+    """With gap=1 a robot may not enter a node the step after another robot left it."""
+    graph = grid_from_passable([[True, True, True, True]])
+    compiled = graph.compile()
+    idx = compiled.node_index
+    table = ReservationTable(compiled, gap=1)
+    # A drives 1,0 -> 2,0 -> 3,0 (leaving 1,0 at step 0, 2,0 at step 1)
+    table.reserve("A", TimedPath(0, [idx["1,0"], idx["2,0"], idx["3,0"]]))
+    space = compiled.search_space(CostModel(wd=1.0, wp=0.0))
+    for search in SEARCHES.values():
+        result = search(space, table, "B", idx["0,0"], idx["2,0"])
+        names = [compiled.node_ids[p] for p in result.path.positions]
+        # without the gap B could be on 1,0 at step 1; with it, one step later
+        assert names == ["0,0", "0,0", "1,0", "2,0"], names
+        assert table.node_free(idx["1,0"], 1, "B") is False

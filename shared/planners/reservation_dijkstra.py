@@ -40,8 +40,13 @@ def plan(
     max_retries: int = 3,
     expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
     time_limit: float | None = None,
+    gap: int = 0,
 ) -> Plan:
-    """Plan every robot of ``problem``; see the module docstring for the recovery rules."""
+    """Plan every robot of ``problem``; see the module docstring for the recovery rules.
+
+    ``gap=1`` forbids following (see :class:`~shared.reservations.ReservationTable`), which the
+    coordinator uses so that plans stay safe when robots run late.
+    """
     began = time.perf_counter()
     space = problem.space
     order = list(range(len(problem.agents)))
@@ -50,7 +55,7 @@ def plan(
     expansions = 0
     while True:
         attempts += 1
-        attempt = _plan_in_order(problem, space, order, stuck=set(), budget=expansion_budget)
+        attempt = _plan_in_order(problem, space, order, stuck=set(), budget=expansion_budget, gap=gap)
         expansions += attempt.expansions
         if best is None or attempt.better_than(best):
             best = attempt
@@ -65,7 +70,7 @@ def plan(
         # keep the robots that cannot be planned on their starts and plan the rest around them
         stuck = set(final.failed)
         while True:
-            attempt = _plan_in_order(problem, space, final.order, stuck=stuck, budget=expansion_budget)
+            attempt = _plan_in_order(problem, space, final.order, stuck=stuck, budget=expansion_budget, gap=gap)
             expansions += attempt.expansions
             attempts += 1
             newly = set(attempt.failed) - stuck
@@ -79,6 +84,7 @@ def plan(
             final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
+        "gap": gap,
         "attempts": attempts,
         "expansions": expansions,
     }
@@ -104,8 +110,8 @@ class _Attempt:
 
 
 def _plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int],
-                   budget: int) -> _Attempt:
-    table = ReservationTable(space.graph)
+                   budget: int, gap: int) -> _Attempt:
+    table = ReservationTable(space.graph, gap=gap)
     attempt = _Attempt(order, table)
     for i in order:
         if i in stuck:

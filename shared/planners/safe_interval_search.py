@@ -50,20 +50,20 @@ class SafeIntervals:
         found = self.cache.get(node)
         if found is not None:
             return found
-        robot = self.robot
+        robot, gap = self.robot, self.table.gap
         steps = self.table.node_steps.get(node)
         blocked = sorted(t for t, r in steps.items() if r != robot) if steps else []
         park = self.table.parked.get(node)
-        park_from = park[0] if park is not None and park[1] != robot else FOREVER
+        park_from = park[0] - gap if park is not None and park[1] != robot else FOREVER
         starts, ends = [], []
         lo = 0
         for t in blocked:
-            if t >= park_from:
+            if t - gap >= park_from:
                 break
-            if t > lo:
+            if t - gap > lo:
                 starts.append(lo)
-                ends.append(t - 1)
-            lo = t + 1
+                ends.append(t - gap - 1)
+            lo = max(lo, t + gap + 1)
         if park_from > lo:
             starts.append(lo)
             ends.append(park_from - 1 if park_from < FOREVER else FOREVER)
@@ -102,7 +102,7 @@ def plan_robot(
     interval_cache = intervals.cache
     start_iv = intervals.index_at(start, start_step)
 
-    lane_holder, L = table.lane_holder, table.lane_count
+    lane_holder, L, gap = table.lane_holder, table.lane_count, table.gap
     state_node, moves = space.state_node, space.moves
     wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
 
@@ -113,10 +113,10 @@ def plan_robot(
         """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1."""
         d = depart
         while d <= latest:
-            for x in range(d + tau - 1, d - 1, -1):
+            for x in range(d + tau - 1 + gap, d - 1 - gap, -1):
                 holder = lane_holder.get(x * L + lane)
                 if holder is not None and holder != robot:
-                    d = x + 1
+                    d = x + 1 + gap
                     break
             else:
                 return d
@@ -163,7 +163,7 @@ def plan_robot(
                 hi = min(latest_depart, v_ends[j] - tau)
                 if lo > hi:
                     d = None
-                elif tau == 1:  # the common case, inlined: first step in lo..hi with the lane free
+                elif tau == 1 and gap == 0:  # the common case, inlined: first step in lo..hi with the lane free
                     d = lo
                     while d <= hi:
                         holder = lane_holder.get(d * L + m.lane)

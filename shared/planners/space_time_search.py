@@ -98,7 +98,8 @@ def prepare(space: SearchSpace, table: ReservationTable, robot: str, start: int,
     if horizon is None:
         horizon = default_horizon(space, table, start_state, goal, start_step)
     # the earliest step at which stopping on the goal is allowed
-    goal_from = max(goal_free_after + 1, start_step)
+    after = goal_free_after + 1 + table.gap if goal_free_after >= 0 else 0
+    goal_from = max(after, start_step)
     excess = space.excess_to_go(goal) if goal_from > start_step else None
     return SearchSetup(start_state, h_goal, goal_from, horizon, excess)
 
@@ -136,16 +137,22 @@ def plan_robot(
     wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
     S = space.state_count
 
+    gap = table.gap
+
     def node_free(n: int, t: int) -> bool:
-        holder = node_holder.get(t * V + n)
-        if holder is not None and holder != robot:
-            return False
+        for x in range(t - gap, t + gap + 1):
+            holder = node_holder.get(x * V + n)
+            if holder is not None and holder != robot:
+                return False
         p = parked.get(n)
-        return p is None or p[1] == robot or t < p[0]
+        return p is None or p[1] == robot or t < p[0] - gap
 
     def lane_free(lane: int, t: int) -> bool:
-        holder = lane_holder.get(t * L + lane)
-        return holder is None or holder == robot
+        for x in range(t - gap, t + gap + 1):
+            holder = lane_holder.get(x * L + lane)
+            if holder is not None and holder != robot:
+                return False
+        return True
 
     def bound(state: int, t: int) -> float:
         return setup.bound(state, t, step_cost)
