@@ -8,13 +8,16 @@ from __future__ import annotations
 from typing import Callable
 
 from shared.plan import Plan
-from shared.planners import reservation_dijkstra
+from shared.planners import cbs, prioritized, reservation_dijkstra, whca
 from shared.planners.problem import Agent, Problem, ProblemError
 
 Planner = Callable[..., Plan]
 
 PLANNERS: dict[str, Planner] = {
     reservation_dijkstra.NAME: reservation_dijkstra.plan,
+    prioritized.NAME: prioritized.plan,
+    cbs.NAME: cbs.plan,
+    whca.NAME: whca.plan,
 }
 
 

@@ -44,10 +44,10 @@ from __future__ import annotations
 import heapq
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Sequence
 
-from shared.compiled import CompiledGraph
 from shared.plan import Plan
 from shared.planners.problem import Problem
 from shared.planners.results import build_plan
@@ -87,37 +87,71 @@ class Constraint:
     step: int
 
 
-def occupancy(table: ReservationTable, path: TimedPath, until: int) -> Iterator[tuple[str, int, int]]:
-    """Everything ``path`` holds, with the same rules as :meth:`ReservationTable.occupancy`,
-    plus its final node for every step after the path ends up to ``until`` (parking)."""
-    yield from table.occupancy(path)
-    final = path.positions[-1]
-    for t in range(path.last_step + 1, until + 1):
-        yield ("node", final, t)
+@dataclass(frozen=True)
+class Route:
+    """A robot's timed path and cost, with everything it holds as integer keys (computed once).
 
-
-def find_conflicts(graph: CompiledGraph, paths: Sequence[TimedPath]) -> tuple[Conflict | None, int]:
-    """The earliest conflict among ``paths`` (parked robots included) and how many there are.
-
-    The count is of (pair of robots, resource, step) triples.  Steps after the last path ends
-    need no check: every robot is then parked on its own goal, and goals are distinct.
+    ``node_keys`` are ``step * V + node`` and ``lane_keys`` ``step * L + lane``, derived with
+    :meth:`ReservationTable.occupancy`, the one definition of what a path holds.  Parking after
+    the path's end is not included (it lasts for ever); see :func:`find_conflicts`.
     """
-    table = ReservationTable(graph)
-    horizon = max((p.last_step for p in paths), default=0)
-    holders: dict[tuple[str, int, int], list[int]] = {}
+
+    path: TimedPath
+    cost: float
+    node_keys: tuple[int, ...]
+    lane_keys: tuple[int, ...]
+
+    @classmethod
+    def of(cls, table: ReservationTable, path: TimedPath, cost: float) -> "Route":
+        V, L = table.graph.node_count, table.lane_count
+        nodes, lanes = [], []
+        for kind, idx, t in table.occupancy(path):
+            if kind == "node":
+                nodes.append(t * V + idx)
+            else:
+                lanes.append(t * L + idx)
+        return cls(path, cost, tuple(nodes), tuple(lanes))
+
+    @property
+    def final(self) -> int:
+        return self.path.positions[-1]
+
+
+def find_conflicts(routes: Sequence[Route], V: int, L: int) -> tuple[Conflict | None, int]:
+    """The earliest conflict among ``routes`` (parked robots included) and how many there are.
+
+    The count (the high level's tie-breaker) adds one for every robot that finds a node or lane
+    already held at a step by an earlier robot of the list.  A robot holds its final node at
+    every step after its path ends; only steps up to the last path's end need checking, since
+    after that every robot is parked on its own goal and goals are distinct.
+    """
+    horizon = max((r.path.last_step for r in routes), default=0)
     first: Conflict | None = None
     count = 0
-    for robot, path in enumerate(paths):
-        for key in occupancy(table, path, horizon):
-            others = holders.get(key)
-            if others is None:
-                holders[key] = [robot]
-                continue
-            count += len(others)
-            if first is None or key[2] < first.step:
-                first = Conflict(key[0], key[1], key[2], others[0], robot)
-            others.append(robot)
+    for kind, size, keys_of in (("node", V, _node_keys_parked), ("lane", L, _lane_keys)):
+        holders: dict[int, int] = {}
+        for robot, route in enumerate(routes):
+            for key in keys_of(route, horizon, V):
+                other = holders.get(key)
+                if other is None:
+                    holders[key] = robot
+                    continue
+                count += 1  # a third robot on one resource is counted against the first only
+                step = key // size
+                if first is None or step < first.step:
+                    first = Conflict(kind, key % size, step, other, robot)
     return first, count
+
+
+def _node_keys_parked(route: Route, horizon: int, V: int) -> Iterator[int]:
+    yield from route.node_keys
+    final = route.final
+    for t in range(route.path.last_step + 1, horizon + 1):
+        yield t * V + final
+
+
+def _lane_keys(route: Route, horizon: int, V: int) -> Iterator[int]:
+    return iter(route.lane_keys)
 
 
 # -- low level -------------------------------------------------------------------------------
@@ -156,21 +190,17 @@ class AvoidanceTable:
     """node -> first step another robot is parked on it (after its path ends)."""
 
     @classmethod
-    def build(cls, table: ReservationTable, paths: Sequence[TimedPath | None], skip: int) -> "AvoidanceTable":
-        cat = cls()
-        V, L = table.graph.node_count, table.lane_count
-        for r, path in enumerate(paths):
-            if r == skip or path is None:
+    def build(cls, routes: Sequence[Route | None], skip: int) -> "AvoidanceTable":
+        nodes: Counter[int] = Counter()
+        lanes: Counter[int] = Counter()
+        parked: dict[int, int] = {}
+        for r, route in enumerate(routes):
+            if r == skip or route is None:
                 continue
-            for kind, idx, t in table.occupancy(path):
-                if kind == "node":
-                    key = t * V + idx
-                    cat.nodes[key] = cat.nodes.get(key, 0) + 1
-                else:
-                    key = t * L + idx
-                    cat.lanes[key] = cat.lanes.get(key, 0) + 1
-            cat.parked[path.positions[-1]] = path.last_step + 1
-        return cat
+            nodes.update(route.node_keys)
+            lanes.update(route.lane_keys)
+            parked[route.final] = route.path.last_step + 1
+        return cls(nodes, lanes, parked)
 
 
 @dataclass
@@ -209,7 +239,7 @@ def low_level(
     graph = space.graph
     V, L = graph.node_count, max(graph.lane_count, 1)
     S = space.state_count
-    h_goal = space.cost_to_go(goal)
+    h_goal = space.cost_to_go(goal).tolist()  # Python floats: numpy scalars are slow here
     if h_goal[start_state] == INF:
         return None
     horizon = rc.last_step + 1 + free_steps
@@ -221,10 +251,14 @@ def low_level(
     cat_lanes = cat.lanes if cat else {}
     cat_parked = cat.parked if cat else {}
 
+    # while the goal is still forbidden, every step costs at least step_cost, plus the excess
+    # any route to the goal pays beyond that (SearchSpace.excess_to_go): a tighter lower bound
+    excess = space.excess_to_go(goal).tolist() if goal_from > 0 else None
+
     def bound(state: int, t: int) -> float:
         h = h_goal[state]
         wait_left = goal_from - t
-        return max(h, wait_left * step_cost) if wait_left > 0 else h
+        return max(h, wait_left * step_cost + excess[state]) if wait_left > 0 else h
 
     def node_hits(n: int, t: int) -> int:
         p = cat_parked.get(n)
@@ -304,18 +338,17 @@ def _rebuild(space: SearchSpace, parent: dict, key: int) -> TimedPath:
 # -- high level ------------------------------------------------------------------------------
 @dataclass
 class _Node:
-    """A constraint-tree node: the constraint it adds to its parent, and every robot's path."""
+    """A constraint-tree node: the constraint it adds to its parent, and every robot's route."""
 
     parent: "_Node | None"
     constraint: Constraint | None
-    paths: list[TimedPath]
-    costs: list[float]
+    routes: list[Route]
     conflict: Conflict | None
     conflicts: int
+    cost: float = field(init=False)
 
-    @property
-    def cost(self) -> float:
-        return round(sum(self.costs), _DIGITS)
+    def __post_init__(self) -> None:
+        self.cost = round(sum(r.cost for r in self.routes), _DIGITS)
 
     def constraints_of(self, robot: int) -> list[Constraint]:
         found = []
@@ -340,17 +373,26 @@ class _Search:
     low_level_searches: int = 0
     low_level_expansions: int = 0
 
-    def replan(self, node: _Node | None, robot: int, constraints: list[Constraint],
-               paths: Sequence[TimedPath | None]) -> LowLevelResult | None:
-        g = self.space.graph
-        rc = RobotConstraints.collect(constraints, self.goals[robot], g.node_count, max(g.lane_count, 1))
-        cat = AvoidanceTable.build(self.table, paths, skip=robot)
+    @property
+    def V(self) -> int:
+        return self.space.graph.node_count
+
+    @property
+    def L(self) -> int:
+        return self.table.lane_count
+
+    def replan(self, robot: int, constraints: list[Constraint],
+               routes: Sequence[Route | None]) -> Route | None:
+        """The robot's best route under ``constraints``, ranked against the others' ``routes``."""
+        rc = RobotConstraints.collect(constraints, self.goals[robot], self.V, self.L)
+        cat = AvoidanceTable.build(routes, skip=robot)
         result = low_level(self.space, self.starts[robot], self.goals[robot], rc, cat,
                            self.deadline, self.free_steps[robot])
         self.low_level_searches += 1
-        if result is not None:
-            self.low_level_expansions += result.expansions
-        return result
+        if result is None:
+            return None
+        self.low_level_expansions += result.expansions
+        return Route.of(self.table, result.path, result.cost)
 
 
 def plan(problem: Problem, *, time_limit: float = DEFAULT_TIME_LIMIT, max_nodes: int | None = None) -> Plan:
@@ -376,24 +418,21 @@ def plan(problem: Problem, *, time_limit: float = DEFAULT_TIME_LIMIT, max_nodes:
                  planning_time_s=round(time.perf_counter() - began, 6))
     if isinstance(outcome, str):
         return build_plan(problem, NAME, {}, {a.id: outcome for a in agents}, stats)
-    found = {a.id: (outcome.paths[i], outcome.costs[i]) for i, a in enumerate(agents)}
+    found = {a.id: (r.path, r.cost) for a, r in zip(agents, outcome.routes)}
     return build_plan(problem, NAME, found, {}, stats)
 
 
 def _run(search: _Search, n: int, max_nodes: int | None, stats: dict[str, Any]) -> _Node | str:
     """The high-level best-first search; the solution node, or why there is none."""
-    paths: list[TimedPath | None] = [None] * n
-    costs: list[float] = [0.0] * n
+    routes: list[Route | None] = [None] * n
     for i in range(n):
-        result = search.replan(None, i, [], paths)
-        if result is None:
+        routes[i] = search.replan(i, [], routes)
+        if routes[i] is None:
             name = search.space.graph.node_ids
             return (f"robot {i}: goal {name[search.goals[i]]} cannot be reached from "
                     f"{name[search.space.state_node[search.starts[i]]]}; CBS plans all robots jointly or none")
-        paths[i], costs[i] = result.path, result.cost
-    graph = search.space.graph
-    conflict, count = find_conflicts(graph, paths)
-    root = _Node(None, None, list(paths), costs, conflict, count)
+    conflict, count = find_conflicts(routes, search.V, search.L)
+    root = _Node(None, None, list(routes), conflict, count)
     open_list = [(root.cost, root.conflicts, 0, root)]
     tie = 0
     while open_list:
@@ -418,12 +457,10 @@ def _children(search: _Search, node: _Node) -> Iterator[_Node]:
     assert c is not None
     for robot in (c.a, c.b):
         constraint = Constraint(robot, c.kind, c.index, c.step)
-        constraints = node.constraints_of(robot) + [constraint]
-        result = search.replan(node, robot, constraints, node.paths)
-        if result is None:
+        route = search.replan(robot, node.constraints_of(robot) + [constraint], node.routes)
+        if route is None:
             continue
-        paths = list(node.paths)
-        costs = list(node.costs)
-        paths[robot], costs[robot] = result.path, result.cost
-        conflict, count = find_conflicts(search.space.graph, paths)
-        yield _Node(node, constraint, paths, costs, conflict, count)
+        routes = list(node.routes)
+        routes[robot] = route
+        conflict, count = find_conflicts(routes, search.V, search.L)
+        yield _Node(node, constraint, routes, conflict, count)
