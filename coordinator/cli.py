@@ -200,6 +200,14 @@ def build_parser() -> argparse.ArgumentParser:
     daemon.add_arguments(c)
     c.set_defaults(func=daemon.run_from_args)
 
+    w = sub.add_parser("swarm", help="run N simulated robots against a coordinator (load and fault tests)",
+                       description="Spawn simulated robots in worker processes (one Zenoh session each): they "
+                                   "announce, follow their plans on the coordinator's clock and report progress.")
+    from robot_client import swarm
+
+    swarm.add_arguments(w)
+    w.set_defaults(func=swarm.run_from_args)
+
     t = sub.add_parser("dispatch", help="put tasks to a running coordinator, follow them, audit the timeline",
                        description="Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a "
                                    "summary, then audit the coordinator's reservation timeline. Exit 0: all done "

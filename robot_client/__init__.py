@@ -1,5 +1,24 @@
-"""Robot client: the embeddable side a robot runs to receive its timed path and report progress.
+"""Robot client: the embeddable side a robot runs to join a chronofleet coordinator over Zenoh.
 
-It is built on the protocol shared with the coordinator; see docs/architecture.md for where it
-fits.  The planning core it relies on lives in ``shared``.
+* :mod:`robot_client.driver` -- the :class:`Driver` seam to a robot's motion control
+  (``position``, ``move_to``, ``stop``) and :class:`SimulatedDriver`, a robot in software with
+  injectable :class:`Faults` (delay, slow, hang, die).
+* :mod:`robot_client.follower` -- :class:`PlanFollower`, the pure rules for keeping to a timed
+  plan on the coordinator's clock, and :class:`ExecutedTrack`, what the robot really did.
+* :mod:`robot_client.client` -- :class:`RobotClient` (announce, liveliness token, plan
+  subscriber, progress every step) and :class:`StepTicker`, one timer shared by every robot of
+  a session, so hundreds of robots in one process cost one thread.
+* :mod:`robot_client.swarm` -- ``chronofleet swarm``: N simulated robots in P spawned
+  processes, with resource figures and a recording the audit can check.
+
+Protocol: :mod:`shared.protocol` (keys and messages shared with the coordinator).
 """
+
+from robot_client.client import AnnounceError, AnnounceRefused, RobotClient, StepTicker, announce_all, fetch_map
+from robot_client.driver import Driver, DriverError, Faults, SimulatedDriver
+from robot_client.follower import ExecutedTrack, PlanFollower, StepReport
+
+__all__ = [
+    "AnnounceError", "AnnounceRefused", "Driver", "DriverError", "ExecutedTrack", "Faults", "PlanFollower",
+    "RobotClient", "SimulatedDriver", "StepReport", "StepTicker", "announce_all", "fetch_map",
+]

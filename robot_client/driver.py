@@ -1,0 +1,184 @@
+"""The seam between the robot client and a robot's motion control, plus a simulated robot.
+
+A real robot integrates chronofleet by implementing :class:`Driver`: three calls, so the
+vendor's motion stack stays its own.  The client (:mod:`robot_client.client`) calls them at the
+start of every coordinator step:
+
+1. ``position()`` -- where the robot is now: a node id, or ``"u->v"`` while it is on a lane that
+   takes several steps (the plan-file notation, docs/formats.md), and its heading in degrees
+   (``None`` if unknown).  This is the truth the client reports and records.
+2. ``move_to(next_position)`` -- the plan's entry for the next step: start driving to that node
+   or along that lane, to be there when the next step starts.  Giving the current position
+   means "hold here".
+3. ``stop()`` -- halt as soon as possible and hold (the plan was refused, the client hangs or
+   shuts down).
+
+The client never assumes a command succeeded: it reads ``position()`` at the next step and
+only then counts the entry as done, so a robot that is late stays late in the reports instead
+of being pretended on time.
+
+:class:`SimulatedDriver` is that robot in software, with the faults the coordinator must one day
+survive (:class:`Faults`).  Delay and slowness are physical, so the driver does them; hanging
+and dying are failures of the robot's computer, so the client (:meth:`RobotClient.hang`) and the
+swarm process (exit) do them, scheduled from the same :class:`Faults` record.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+from shared.graph import Graph
+from shared.plan import is_edge_position, split_edge_position
+
+DIE_EXIT_CODE = 17
+"""Exit status of a swarm process that dies on purpose (the ``die`` fault), so it is told apart
+from a crash."""
+
+
+class DriverError(RuntimeError):
+    """A command the robot cannot physically carry out (a jump to a node that is not adjacent)."""
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """What a robot must offer the client (see the module docstring for the calling pattern)."""
+
+    def position(self) -> tuple[str, float | None]:
+        """The robot's position now (node id or ``"u->v"``) and heading in degrees (or None)."""
+        ...
+
+    def move_to(self, next_position: str) -> None:
+        """Start driving so as to be at ``next_position`` when the next step starts."""
+        ...
+
+    def stop(self) -> None:
+        """Halt and hold the current position until told otherwise."""
+        ...
+
+
+@dataclass
+class Faults:
+    """Faults to inject into one simulated robot.
+
+    * ``delay_prob`` -- on each step the robot is told to change position, with this probability
+      it stalls: it stays put for the step and everything after shifts one step later.  (A step
+      it is told to hold cannot be delayed: it is standing still anyway.)  This breaks the
+      plan's timing on purpose.
+    * ``slow`` -- the robot moves only every other step it is told to move (half speed).
+    * ``hang_after`` -- seconds after the robot starts, its software freezes: no more progress,
+      no more driving, but its liveliness token stays (as with a deadlocked process).
+    * ``die_after`` -- seconds after start, its process exits without cleaning up.
+    """
+
+    delay_prob: float = 0.0
+    slow: bool = False
+    hang_after: float | None = None
+    die_after: float | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.delay_prob <= 1.0:
+            raise ValueError(f"delay probability must be in [0, 1], got {self.delay_prob}")
+        for name in ("hang_after", "die_after"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"{name} must be >= 0 seconds, got {value}")
+
+    @property
+    def any(self) -> bool:
+        return bool(self.delay_prob or self.slow or self.hang_after is not None or self.die_after is not None)
+
+
+@dataclass
+class DriverCounters:
+    """What the simulated robot did differently from what it was told, for the reports."""
+
+    moves: int = 0
+    stalls: int = 0
+    slow_skips: int = 0
+    stops: int = 0
+
+
+@dataclass
+class SimulatedDriver:
+    """A robot that carries out each command within the step it is given, unless a fault says no.
+
+    It knows the map only to refuse impossible moves (a robot cannot jump) and to turn its
+    heading as the lanes say.  With no faults, driven by the client, its position at step ``s``
+    is exactly ``plan.path[s - plan.start_step]`` and it parks after the end.
+    """
+
+    graph: Graph
+    node: str
+    heading: float | None = None
+    faults: Faults = field(default_factory=Faults)
+    seed: int | str = 0
+    counters: DriverCounters = field(default_factory=DriverCounters)
+
+    def __post_init__(self) -> None:
+        if self.node not in self.graph:
+            raise DriverError(f"start node {self.node!r} is not on map {self.graph.name!r}")
+        self._position = self.node
+        self._rng = random.Random(str(self.seed))
+        self._slow_phase = False
+        self.stopped = False
+
+    def position(self) -> tuple[str, float | None]:
+        return self._position, self.heading
+
+    def stop(self) -> None:
+        """Moves complete within their step, so nothing is in flight: just note the halt."""
+        if not self.stopped:
+            self.counters.stops += 1
+        self.stopped = True
+
+    def move_to(self, next_position: str) -> None:
+        self.stopped = False
+        if next_position == self._position:
+            return  # holding still cannot be delayed
+        self._check_reachable(next_position)
+        if self._skips_this_move():
+            return
+        self._advance(next_position)
+
+    # -- internals ------------------------------------------------------------------------
+    def _skips_this_move(self) -> bool:
+        """Apply the delay and slow faults: True if the robot does not move this step."""
+        if self.faults.slow:
+            self._slow_phase = not self._slow_phase
+            if self._slow_phase:
+                self.counters.slow_skips += 1
+                return True
+        if self.faults.delay_prob and self._rng.random() < self.faults.delay_prob:
+            self.counters.stalls += 1
+            return True
+        return False
+
+    def _check_reachable(self, target: str) -> None:
+        """Refuse a target that is not one step away: the next entry of some lane from here."""
+        here = self._position
+        if is_edge_position(here):
+            u, v = split_edge_position(here)
+            if target != v:
+                raise DriverError(f"robot on lane {here} can only go on to {v}, not {target}")
+            return
+        if is_edge_position(target):
+            u, v = split_edge_position(target)
+            if u != here or not self.graph.has_edge(u, v) or self.graph.edge(u, v).steps < 2:
+                raise DriverError(f"robot at {here} cannot enter lane {target}")
+            return
+        if target not in self.graph or not self.graph.has_edge(here, target) or self.graph.edge(here, target).steps != 1:
+            raise DriverError(f"robot at {here} cannot reach {target} in one step")
+
+    def _advance(self, target: str) -> None:
+        here = self._position
+        if is_edge_position(target):  # setting off along a long lane
+            u, v = split_edge_position(target)
+            self.heading = self.graph.edge(u, v).entry_angle
+        else:
+            source = split_edge_position(here)[0] if is_edge_position(here) else here
+            self.heading = self.graph.edge(source, target).exit_angle
+            self.node = target
+        self._position = target
+        self.counters.moves += 1

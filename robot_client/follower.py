@@ -1,0 +1,241 @@
+"""Following a timed plan on the coordinator's clock, step by step, without any I/O.
+
+This is the robot's half of the paper's contract: the coordinator reserved every node and lane
+of ``plan.path`` for one step each, so the robot must be at ``path[s - start_step]`` at step
+``s``.  :class:`PlanFollower` turns plans into one driver command per step and reports what the
+robot really did.  It is pure (a driver in, reports out) so its rules are tested without Zenoh;
+:class:`robot_client.client.RobotClient` is the thin shell that feeds it plans and publishes its
+reports.
+
+Rules
+-----
+* **An entry counts as done only when the driver says so**: the follower commands
+  ``path[cursor + 1]`` and advances ``cursor`` at the next step only if ``driver.position()``
+  is there.  A robot that stalls stays behind, and everything after shifts (it never skips
+  entries to catch up: that would break the timing the other way).
+* **A plan starts where the robot stands.**  It becomes active once its ``start_step`` has come
+  and the robot is on its first node.  If the plan reaches the robot late, the leading waits
+  on the first node are skipped (standing there is what the robot did anyway); if it is later
+  than that, the robot starts behind and says so (``late_starts``, ``lag``).
+* A plan that starts at the end of the current one waits until the robot gets there; a plan
+  that starts anywhere else cannot be driven: it is refused, the robot stops and reports
+  ``error`` until a plan it can drive arrives.
+* After the last entry the robot parks and reports ``arrived`` with the order id, every step,
+  so the coordinator can finish the task even if one report is lost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from robot_client.driver import Driver, DriverError
+from shared.plan import is_edge_position, split_edge_position
+from shared.protocol import RobotPlan
+
+
+@dataclass
+class StepReport:
+    """What the robot says about one step (the fields of :class:`shared.protocol.Progress`)."""
+
+    step: int
+    node: str
+    position: str
+    heading: float | None
+    state: str
+    order_id: str | None
+
+
+@dataclass
+class ExecutedTrack:
+    """Where the robot was at each step, run-length encoded (a parked robot costs nothing).
+
+    ``runs`` holds ``(step, position)`` for every step at which the position changed.
+    """
+
+    first_step: int | None = None
+    last_step: int | None = None
+    runs: list[tuple[int, str]] = field(default_factory=list)
+    gaps: int = 0
+
+    def add(self, step: int, position: str) -> None:
+        if self.last_step is not None and step <= self.last_step:
+            return  # already recorded (the clock never runs backwards within one track)
+        if self.last_step is not None and step > self.last_step + 1:
+            self.gaps += step - self.last_step - 1  # unobserved steps: it stood where it was last seen
+        if self.first_step is None:
+            self.first_step = step
+        if not self.runs or self.runs[-1][1] != position:
+            self.runs.append((step, position))
+        self.last_step = step
+
+    def path(self, from_step: int | None = None, to_step: int | None = None) -> list[str]:
+        """Positions for every step ``from_step .. to_step`` (default: the recorded span).
+
+        Before the first record the robot stood where it was first seen (robots record from the
+        moment they are accepted, standing on the node they announced); after the last it
+        stays where it was last seen.
+        """
+        if self.first_step is None or self.last_step is None:
+            return []
+        lo = self.first_step if from_step is None else from_step
+        hi = self.last_step if to_step is None else to_step
+        out: list[str] = []
+        index = 0
+        current = self.runs[0][1]
+        for step in range(lo, hi + 1):
+            while index < len(self.runs) and self.runs[index][0] <= step:
+                current = self.runs[index][1]
+                index += 1
+            out.append(current)
+        return out
+
+
+@dataclass
+class FollowerCounters:
+    """How the robot kept to its plans, for the swarm's report."""
+
+    plans_received: int = 0
+    plans_started: int = 0
+    plans_refused: int = 0
+    late_starts: int = 0
+    arrivals: int = 0
+    arrival_delay_steps: int = 0
+    max_lag: int = 0
+    driver_errors: int = 0
+
+
+class PlanFollower:
+    """One robot's plan-following state: the active plan, the cursor into it, the next plan."""
+
+    def __init__(self, robot_id: str, driver: Driver):
+        self.robot_id = robot_id
+        self.driver = driver
+        self.plan: RobotPlan | None = None
+        self.cursor = 0
+        self.pending: RobotPlan | None = None
+        self.error = ""
+        self.frozen = False
+        self.track = ExecutedTrack()
+        self.counters = FollowerCounters()
+        self._commanded: int | None = None
+        self._arrived_counted = False
+
+    # -- input ----------------------------------------------------------------------------
+    def offer(self, plan: RobotPlan) -> None:
+        """A plan arrived; it replaces any plan not yet started (the newest order update wins)."""
+        if plan.robot != self.robot_id or not plan.path:
+            self.counters.plans_refused += 1  # misaddressed or empty: nothing to drive, nothing to stop
+            return
+        current = self.plan
+        if current is not None and (plan.order_id, plan.order_update_id) == (current.order_id, current.order_update_id):
+            return  # the same order again
+        self.counters.plans_received += 1
+        self.pending = plan
+
+    def restart(self) -> None:
+        """The coordinator's clock changed (it restarted and forgot the fleet): forget the plans
+        and start a new track, since steps of the old clock cannot be compared with the new."""
+        self.plan, self.pending, self.error, self.cursor = None, None, "", 0
+        self._commanded = None
+        self.track = ExecutedTrack()
+
+    def freeze(self) -> None:
+        """The robot's software hangs: no more commands, no more reports (the driver is stopped)."""
+        self.frozen = True
+        self.driver.stop()
+
+    # -- one step -------------------------------------------------------------------------
+    def step(self, step: int) -> StepReport | None:
+        """Read the driver, move the plan on, command the next entry; None once frozen."""
+        position, heading = self.driver.position()
+        self.track.add(step, position)
+        if self.frozen:
+            return None
+        self._settle(position)
+        self._maybe_start(step, position)
+        self._note_arrival(step)
+        self._command_next()
+        return StepReport(step=step, node=self._last_node(position), position=position, heading=heading,
+                          state=self.state(), order_id=self.plan.order_id if self.plan else None)
+
+    def state(self) -> str:
+        if self.error:
+            return "error"
+        if self.plan is None:
+            return "idle"
+        if self.cursor >= len(self.plan.path) - 1:
+            return "arrived"
+        return "driving" if self.plan.path[self.cursor + 1] != self.plan.path[self.cursor] else "waiting"
+
+    def lag(self, step: int) -> int:
+        """Steps the robot is behind its active plan now (0 when on time, or with no plan)."""
+        if self.plan is None:
+            return 0
+        due = min(step - self.plan.start_step, len(self.plan.path) - 1)
+        return max(0, due - self.cursor)
+
+    # -- internals ------------------------------------------------------------------------
+    def _settle(self, position: str) -> None:
+        """Count the commanded entry as done if the robot is there."""
+        if self._commanded is not None and self.plan is not None and position == self.plan.path[self._commanded]:
+            self.cursor = self._commanded
+        self._commanded = None
+
+    def _maybe_start(self, step: int, position: str) -> None:
+        plan = self.pending
+        if plan is None or step < plan.start_step:
+            return
+        first = plan.path[0]
+        if not is_edge_position(position) and position == first:
+            self._activate(plan, step)
+        elif self.plan is not None and not self.error and self.cursor < len(self.plan.path) - 1 \
+                and self.plan.path[-1] == first:
+            return  # it follows on from the current plan: start it on arrival
+        else:
+            self.pending = None
+            self.counters.plans_refused += 1
+            self.error = (f"plan {plan.order_id}/{plan.order_update_id} starts at {first} "
+                          f"but robot {self.robot_id} is at {position}")
+            self.driver.stop()
+
+    def _activate(self, plan: RobotPlan, step: int) -> None:
+        first = plan.path[0]
+        leading = 0
+        while leading + 1 < len(plan.path) and plan.path[leading + 1] == first:
+            leading += 1
+        due = step - plan.start_step
+        self.plan, self.pending, self.error = plan, None, ""
+        self.cursor = min(due, leading)
+        self._arrived_counted = False
+        self.counters.plans_started += 1
+        if due > self.cursor:
+            self.counters.late_starts += 1
+        self._note_lag(step)
+
+    def _note_arrival(self, step: int) -> None:
+        self._note_lag(step)
+        if self.plan is not None and not self._arrived_counted and self.cursor >= len(self.plan.path) - 1:
+            self._arrived_counted = True
+            self.counters.arrivals += 1
+            self.counters.arrival_delay_steps += max(0, step - (self.plan.start_step + len(self.plan.path) - 1))
+
+    def _note_lag(self, step: int) -> None:
+        self.counters.max_lag = max(self.counters.max_lag, self.lag(step))
+
+    def _command_next(self) -> None:
+        if self.plan is None or self.error or self.cursor >= len(self.plan.path) - 1:
+            return
+        target = self.cursor + 1
+        try:
+            self.driver.move_to(self.plan.path[target])
+        except DriverError as exc:
+            self.counters.driver_errors += 1
+            self.error = f"driver refused {self.plan.path[target]}: {exc}"
+            self.driver.stop()
+            return
+        self._commanded = target
+
+    @staticmethod
+    def _last_node(position: str) -> str:
+        """The node a robot on a lane last left (VDA 5050's lastNodeId); a node is itself."""
+        return split_edge_position(position)[0] if is_edge_position(position) else position

@@ -1,0 +1,327 @@
+"""The robot side: plan following without the network, then real daemons and swarms on 127.0.0.1.
+
+The end-to-end tests run the coordinator daemon and ``chronofleet swarm`` as subprocesses on
+free ports, drive them with a Zenoh client session from the test, and check what the robots
+really did with the independent audit.  Every wait is bounded and every process is killed in a
+``finally``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import msgpack
+import pytest
+import zenoh
+
+from coordinator.mapfiles import load_map
+from coordinator.zenoh_io import session_config
+from robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
+                          SimulatedDriver, fetch_map)
+from robot_client.swarm import choose_starts
+from shared.audit import audit_plan, format_report
+from shared.graph import Graph, grid_from_passable
+from shared.protocol import Keys, RobotPlan
+
+REPO = Path(__file__).resolve().parent.parent
+SMALL = REPO / "maps" / "warehouse-small.yaml"
+STEP = 0.1
+
+
+# -- plan following, no network -------------------------------------------------------------
+
+def corridor(n: int = 6) -> Graph:
+    return grid_from_passable([[True] * n], name="corridor")
+
+
+def plan(path: list[str], start: int = 10, order: str = "t1", update: int = 1) -> RobotPlan:
+    return RobotPlan.from_path("r", order, update, start, path, epoch=0.0, step_seconds=STEP)
+
+
+def run(follower: PlanFollower, steps: range) -> list:
+    return [follower.step(s) for s in steps]
+
+
+def test_a_punctual_robot_is_where_the_plan_says_at_every_step():
+    path = ["0,0", "0,0", "1,0", "1,0", "2,0", "3,0"]
+    follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    follower.offer(plan(path, start=10))
+    reports = run(follower, range(10, 20))
+    assert follower.track.path(10, 19) == path + ["3,0"] * 4
+    assert [r.state for r in reports[:6]] == ["waiting", "driving", "waiting", "driving", "driving", "arrived"]
+    assert all(r.order_id == "t1" for r in reports)
+    assert reports[-1].heading == 0.0
+    assert follower.counters.arrivals == 1 and follower.counters.max_lag == 0
+
+
+def test_a_late_plan_skips_only_the_leading_waits_and_then_reports_its_lag():
+    path = ["0,0", "0,0", "0,0", "1,0", "2,0"]
+    on_time = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    on_time.offer(plan(path, start=10))
+    run(on_time, range(12, 16))  # two steps late: still on time (it was standing there anyway)
+    assert on_time.track.path(12, 15) == ["0,0", "1,0", "2,0", "2,0"]
+    assert on_time.counters.late_starts == 0
+    late = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    late.offer(plan(path, start=10))
+    run(late, range(14, 18))  # four steps late: it cannot jump, so it drives two steps behind
+    assert late.track.path(14, 17) == ["0,0", "1,0", "2,0", "2,0"]
+    assert late.counters.late_starts == 1 and late.counters.max_lag == 2
+    assert late.counters.arrival_delay_steps == 2
+
+
+def test_delay_shifts_everything_after_a_stall_and_slow_moves_every_other_step():
+    path = ["0,0", "1,0", "2,0", "3,0", "4,0"]
+    stalled = PlanFollower("r", SimulatedDriver(corridor(), "0,0", faults=Faults(delay_prob=0.4), seed=3))
+    stalled.offer(plan(path, start=0))
+    run(stalled, range(0, 30))
+    executed = stalled.track.path(0, 29)
+    stalls = stalled.driver.counters.stalls
+    assert stalls > 0
+    assert executed.index("4,0") == 4 + stalls  # every stall pushed the arrival one step later
+    assert [p for i, p in enumerate(executed) if i == 0 or p != executed[i - 1]] == path  # same route
+    slow = PlanFollower("r", SimulatedDriver(corridor(), "0,0", faults=Faults(slow=True)))
+    slow.offer(plan(path, start=0))
+    run(slow, range(0, 12))
+    assert slow.track.path(0, 8) == ["0,0", "0,0", "1,0", "1,0", "2,0", "2,0", "3,0", "3,0", "4,0"]
+
+
+def test_a_plan_that_does_not_start_at_the_robot_is_refused_and_the_robot_stays():
+    follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    follower.offer(plan(["3,0", "4,0"], start=0))
+    reports = run(follower, range(0, 3))
+    assert reports[-1].state == "error" and "starts at 3,0" in follower.error
+    assert follower.track.path(0, 2) == ["0,0"] * 3
+    follower.offer(plan(["0,0", "1,0"], start=3, order="t2"))  # a drivable plan clears the error
+    reports = run(follower, range(3, 6))
+    assert reports[-1].state == "arrived" and follower.track.path(3, 5) == ["0,0", "1,0", "1,0"]
+
+
+def test_a_plan_following_on_from_the_current_one_starts_on_arrival():
+    follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    follower.offer(plan(["0,0", "1,0", "2,0"], start=0, order="a"))
+    follower.step(0)
+    follower.offer(plan(["2,0", "3,0"], start=1, order="b"))
+    run(follower, range(1, 6))
+    assert follower.track.path(0, 5) == ["0,0", "1,0", "2,0", "3,0", "3,0", "3,0"]
+    assert follower.plan.order_id == "b" and follower.counters.plans_refused == 0
+
+
+def test_long_lanes_are_driven_entry_by_entry_and_jumps_are_refused():
+    graph = Graph(name="lanes")
+    for node, x in (("a", 0.0), ("b", 2.5), ("c", 3.5)):
+        graph.add_node(node, x, 0.0)
+    graph.add_edge("a", "b", 2.5)  # three steps
+    graph.add_edge("b", "c", 1.0)
+    follower = PlanFollower("r", SimulatedDriver(graph, "a"))
+    follower.offer(RobotPlan.from_path("r", "t", 1, 0, ["a", "a->b", "a->b", "b", "c"], 0.0, STEP))
+    reports = run(follower, range(0, 5))
+    assert follower.track.path(0, 4) == ["a", "a->b", "a->b", "b", "c"]
+    assert [r.node for r in reports] == ["a", "a", "a", "b", "c"]
+    with pytest.raises(DriverError):
+        SimulatedDriver(graph, "a").move_to("c")
+
+
+def test_the_track_is_run_length_encoded_and_expands_to_every_step():
+    track = ExecutedTrack()
+    for step, position in [(5, "a"), (6, "a"), (7, "b"), (8, "b"), (9, "b")]:
+        track.add(step, position)
+    assert track.runs == [(5, "a"), (7, "b")]
+    assert track.path() == ["a", "a", "b", "b", "b"]
+    assert track.path(3, 10) == ["a", "a", "a", "a", "b", "b", "b", "b"]
+
+
+# -- real processes -------------------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.1) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def stop_process(proc: subprocess.Popen, grace: float = 10.0) -> int | None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.returncode
+
+
+def cli(*args: str, log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *args], cwd=REPO,
+                            stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def query(session: zenoh.Session, key: str, timeout: float = 2.0) -> dict | None:
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is not None:
+            return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+    return None
+
+
+@contextlib.contextmanager
+def coordinator(tmp_path: Path, fleet: str) -> Iterator[tuple[str, zenoh.Session]]:
+    """A daemon on a free port and a client session to it, both closed at the end."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # four steps (0.4 s) between planning and a robot's first move, not the default two: a loaded
+    # test machine must not make plans arrive late, which the no-fault audit would rightly flag
+    proc = cli("coordinator", "--map", str(SMALL), "--listen", endpoint, "--fleet", fleet,
+               "--step-seconds", str(STEP), "--lead-steps", "4", log=tmp_path / f"coordinator-{fleet}.log")
+    session = None
+    try:
+        config = session_config(mode="client", connect=[endpoint])
+        config.insert_json5("connect/timeout_ms", "20000")  # the daemon may still be importing
+        session = zenoh.open(config)
+        wait_until(lambda: proc.poll() is not None or query(session, Keys(fleet).status, 0.5), 20, "the coordinator")
+        assert proc.poll() is None, (tmp_path / f"coordinator-{fleet}.log").read_text()
+        yield endpoint, session
+    finally:
+        if session is not None:
+            session.close()
+        stop_process(proc)
+
+
+def swarm(endpoint: str, fleet: str, log: Path, *args: str) -> subprocess.Popen:
+    return cli("swarm", "--map", str(SMALL), "--connect", endpoint, "--fleet", fleet, "--announce-timeout", "10",
+               *args, log=log)
+
+
+def robots_of(session: zenoh.Session, fleet: str) -> dict[str, dict]:
+    doc = query(session, Keys(fleet).status)
+    return doc["robots"] if doc else {}
+
+
+class StatusLog:
+    """Every task status the coordinator publishes, gathered by a callback that never blocks."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.latest: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.all_task_status, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        doc = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        with self._lock:
+            self.latest[doc["task_id"]] = doc
+
+    def states(self) -> dict[str, str]:
+        with self._lock:
+            return {t: d["state"] for t, d in self.latest.items()}
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(tmp_path):
+    fleet, count = "e2e", 8
+    keys = Keys(fleet)
+    graph = load_map(SMALL)
+    record, report = tmp_path / "executed.json", tmp_path / "report.json"
+    with coordinator(tmp_path, fleet) as (endpoint, session):
+        statuses = StatusLog(session, keys)
+        proc = swarm(endpoint, fleet, tmp_path / "swarm.log", "--count", str(count), "--processes", "2",
+                     "--seed", "4", "--duration", "60", "--record", str(record), "--report", str(report))
+        try:
+            robots = wait_until(lambda: len(robots_of(session, fleet)) == count and robots_of(session, fleet),
+                                30, "every robot to announce")
+            held = {r["node"] for r in robots.values()}
+            goals = random.Random(1).sample(sorted(set(graph.nodes) - held), count)
+            tasks = {f"t{i}": goal for i, goal in enumerate(goals)}
+            for task_id, goal in tasks.items():
+                session.put(keys.tasks, json.dumps({"id": task_id, "goal": goal}))
+            wait_until(lambda: statuses.states() == {t: "done" for t in tasks}
+                       or any(s in ("rejected", "failed") for s in statuses.states().values()),
+                       40, "every task to be done")
+            assert statuses.states() == {t: "done" for t in tasks}, statuses.latest
+            alive = robots_of(session, fleet)
+            assert all(r["alive"] and r["last_progress_step"] > 0 for r in alive.values())
+        finally:
+            code = stop_process(proc, grace=30)
+            statuses.close()
+    output = (tmp_path / "swarm.log").read_text()
+    assert code == 0, output
+    doc = json.loads(record.read_text())
+    audit = audit_plan(graph, doc)
+    assert audit.ok, format_report(audit)
+    paths = {r["id"]: r["path"] for r in doc["robots"]}
+    for task_id, goal in tasks.items():
+        assert goal in paths[statuses.latest[task_id]["robot"]], task_id
+    numbers = json.loads(report.read_text())
+    assert numbers["announced"] == count
+    assert numbers["counters"]["arrivals"] >= count
+    assert numbers["counters"]["late_starts"] == 0 and numbers["counters"]["max_lag"] == 0, numbers
+    assert numbers["resources"]["cpu_total_s"] > 0 and numbers["resources"]["peak_rss_per_robot_mib"] > 0
+    assert "resources:" in output
+
+
+def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_error(tmp_path):
+    fleet = "refuse"
+    keys = Keys(fleet)
+    with coordinator(tmp_path, fleet) as (endpoint, session):
+        graph = fetch_map(session, keys)
+        node = choose_starts(graph, 1, "random", seed=7)[0]  # the node `swarm --seed 7` picks
+        first = RobotClient(session, keys, "a", SimulatedDriver(graph, node))
+        try:
+            accepted = first.start(timeout=5)
+            assert accepted.ok and accepted.step_seconds == STEP
+            second = RobotClient(session, keys, "b", SimulatedDriver(graph, node))
+            with pytest.raises(AnnounceRefused) as refused:
+                second.start(timeout=5)
+            assert f"node {node} is held by robot a" in str(refused.value)
+            assert str(refused.value).startswith(f"robot b: announce at node {node} refused by the coordinator")
+            # the same through the command line: exit code 2 and the reason, at once
+            result = subprocess.run([sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL),
+                                     "--connect", endpoint, "--fleet", fleet, "--count", "1", "--seed", "7",
+                                     "--id-prefix", "b", "--duration", "5"],
+                                    cwd=REPO, capture_output=True, text=True, timeout=60)
+            assert result.returncode == 2, result.stdout + result.stderr
+            assert f"chronofleet swarm: error: robot b0: announce at node {node} refused by the coordinator: " \
+                   f"node {node} is held by robot a" in result.stderr
+            # the embedded robot kept reporting progress all along (its own ticker thread)
+            wait_until(lambda: robots_of(session, fleet).get("a", {}).get("last_progress_step", -1) > accepted.step + 5,
+                       5, "progress from the embedded robot")
+        finally:
+            first.close()
+
+
+def test_a_hung_robot_keeps_its_token_and_a_killed_process_loses_its_robots(tmp_path):
+    fleet = "faults"
+    with coordinator(tmp_path, fleet) as (endpoint, session):
+        proc = swarm(endpoint, fleet, tmp_path / "swarm.log", "--count", "4", "--processes", "2", "--seed", "2",
+                     "--duration", "4", "--hang", "r3", "--hang-after", "0.5", "--kill-after", "1.0",
+                     "--kill", "r0")
+        try:
+            wait_until(lambda: len(robots_of(session, fleet)) == 4, 30, "every robot to announce")
+            robots = wait_until(lambda: (lambda r: r if not r["r0"]["alive"] and not r["r1"]["alive"] else None)(
+                robots_of(session, fleet)), 10, "the killed process's robots to be lost")
+            first = robots["r3"]["last_progress_step"]
+            time.sleep(1.0)
+            later = robots_of(session, fleet)
+            assert later["r3"]["alive"] and later["r3"]["last_progress_step"] == first  # hung: silent, not gone
+            assert later["r2"]["alive"] and later["r2"]["last_progress_step"] > first + 5
+            assert proc.wait(timeout=40) == 0
+        finally:
+            stop_process(proc)
+    assert "process 0 (robots r0 .. r1) died on purpose" in (tmp_path / "swarm.log").read_text()
