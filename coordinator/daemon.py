@@ -32,8 +32,8 @@ from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
 from shared import protocol
 from shared.fleet import Fleet
 from shared.graph import Graph
-from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, RobotPlan, TaskStatus,
-                             encode)
+from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
+                             TaskStatus, encode)
 
 
 @dataclass
@@ -101,6 +101,10 @@ class Coordinator:
             self.epoch = float(meta["epoch"])
             robots, tasks = self.store.load()
             self.fleet.restore(robots, tasks, self.step)
+            # A robot that died while we were down never sends a DELETE for its token: count every
+            # restored robot as lost until the liveliness subscriber (history=True) sees its token.
+            for robot in self.fleet.robots.values():
+                self.fleet.set_alive(robot.id, False)
             self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
                           queued=len(self.fleet.queue))
         else:
@@ -172,6 +176,8 @@ class Coordinator:
         planned_any = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
         if planned_any:
             outbox += self.fleet.assign(self.step, self.epoch, self.settings.step_seconds)
+        if any(item.kind == "progress" for item in batch):
+            outbox += self.fleet.extend_releases(self.step)  # robots that waited may go on now
         self._commit_and_publish(outbox)
 
     def _handle(self, item: Incoming) -> list[Message]:
@@ -211,14 +217,23 @@ class Coordinator:
             self.fleet.reject_undecodable("wrong-robot")
             self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
             return []
-        return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id)
+        return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id, msg.plan_index)
 
     def _on_alive(self, item: Incoming) -> list[Message]:
         robot = self.keys.robot_of(item.key)
         if robot is not None:
-            alive = item.sample_kind == "PUT"
+            # zenoh-python 1.10's SampleKind has no ``.name``: the bridge hands us "SampleKind.PUT"
+            alive = str(item.sample_kind).rsplit(".", 1)[-1] == "PUT"
             self.fleet.set_alive(robot, alive)
             self.log.info("robot-alive" if alive else "robot-lost", robot=robot)
+            record = self.fleet.robots.get(robot)
+            if alive and record is not None and record.task is not None and record.plan:
+                # Back after a reconnect (its own, or our restart): it may have missed its plan or
+                # releases meanwhile.  Send the current plan again (same order update id, so the
+                # robot takes it as a re-send) with everything released so far.
+                return [RobotPlan.from_path(record.id, record.task, record.order_update, record.plan_start,
+                                            record.plan, self.epoch, self.settings.step_seconds,
+                                            released_index=record.released_index)]
         return []
 
     def _on_announce(self, item: Incoming) -> list[Message]:
@@ -296,7 +311,10 @@ class Coordinator:
             elif isinstance(m, RobotPlan):
                 self._put(self.keys.robot(m.robot, "plan"), encode(m))
                 self.log.info("plan-sent", robot=m.robot, order=m.order_id, start=m.start_step,
-                              arrival=m.start_step + len(m.path) - 1)
+                              arrival=m.start_step + len(m.path) - 1, released=m.released_index)
+            elif isinstance(m, Release):
+                self._put(self.keys.robot(m.robot, "release"), encode(m))
+                self.log.debug("released", robot=m.robot, order=m.order_id, index=m.released_index)
 
     def _put(self, key: str, payload: bytes) -> None:
         if self.session is not None:
@@ -335,7 +353,10 @@ def run_from_args(args) -> int:
     if args.connect:
         config = session_config(mode="client", connect=args.connect, config_file=args.config)
     else:
-        config = session_config(mode="router", listen=args.listen or [DEFAULT_ENDPOINT], config_file=args.config)
+        # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
+        # default is only for running without one
+        listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
+        config = session_config(mode="router", listen=listen, config_file=args.config)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps)
     log = EventLog(args.log_level, component="coordinator")

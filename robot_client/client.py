@@ -40,9 +40,10 @@ from robot_client.follower import PlanFollower
 from shared import protocol
 from shared.graph import Graph
 from shared.plan import is_edge_position
-from shared.protocol import Announce, AnnounceReply, Clock, Keys, Progress, ProtocolError, RobotPlan, encode
+from shared.protocol import Announce, AnnounceReply, Clock, Keys, Progress, ProtocolError, Release, RobotPlan, encode
 
 PLAN_RING = 8
+RELEASE_RING = 4  # only the newest release matters; older ones are implied by it
 """Plans buffered per robot between two steps (the oldest are dropped beyond that)."""
 MAP_LIMIT = 64 * 1024 * 1024
 """Largest map document a robot accepts (a 50x50 grid is about 0.3 MiB)."""
@@ -159,6 +160,13 @@ class StepTicker:
                 if on_step is not None:
                     on_step(current)
             assert self.epoch is not None and self.step_seconds is not None
+            # half a step later, robots held back at the step's start look for releases again:
+            # the robot they wait for reported at the same instant, so its release comes now
+            middle = self.epoch + (current + 0.5) * self.step_seconds
+            if not self._wake.wait(max(0.0, middle - time.time())) and self.current_step() == current:
+                with self._lock:
+                    for client in list(self._clients.values()):
+                        client.retry(current)
             next_start = self.epoch + (current + 1) * self.step_seconds
             self._wake.wait(max(0.0, next_start - time.time()) + 0.001)
 
@@ -242,6 +250,7 @@ class RobotClient:
         self._own_ticker = ticker is None
         self.ticker = ticker
         self._plans: Any = None
+        self._releases: Any = None
         self._token: Any = None
         self._progress: Any = None
 
@@ -270,6 +279,8 @@ class RobotClient:
         if self._plans is None:
             self._plans = self.session.declare_subscriber(self.keys.robot(self.robot_id, "plan"),
                                                           zenoh.handlers.RingChannel(PLAN_RING))
+            self._releases = self.session.declare_subscriber(self.keys.robot(self.robot_id, "release"),
+                                                             zenoh.handlers.RingChannel(RELEASE_RING))
         node, heading = self.driver.position()
         if is_edge_position(node):
             raise AnnounceError(f"robot {self.robot_id} is on lane {node}: it must announce on a node")
@@ -309,13 +320,26 @@ class RobotClient:
             if report is None or not publish or self.hung:
                 return
             msg = Progress(robot=self.robot_id, step=report.step, node=report.node, heading=report.heading,
-                           state=report.state, order_id=report.order_id, position=report.position)
+                           state=report.state, order_id=report.order_id, position=report.position,
+                           plan_index=report.plan_index)
             self._progress.put(encode(msg))
             self.counters.progress_sent += 1
         except Exception as exc:  # one robot's bug must not stop the others on the ticker
             self.counters.tick_errors += 1
             if self.counters.tick_errors <= 3:
                 self.log.error("tick-failed", robot=self.robot_id, step=step, error=repr(exc))
+
+    def retry(self, step: int) -> None:
+        """Mid-step: take releases that came since the step began and drive on if now allowed."""
+        if self.hung:
+            return
+        try:
+            self._take_plans()
+            self.follower.retry(step)
+        except Exception as exc:
+            self.counters.tick_errors += 1
+            if self.counters.tick_errors <= 3:
+                self.log.error("retry-failed", robot=self.robot_id, step=step, error=repr(exc))
 
     def _take_plans(self) -> None:
         while self._plans is not None and (sample := self._plans.try_recv()) is not None:
@@ -327,6 +351,15 @@ class RobotClient:
                 continue
             assert isinstance(plan, RobotPlan)
             self.follower.offer(plan)
+        while self._releases is not None and (sample := self._releases.try_recv()) is not None:
+            try:
+                release = protocol.decode(Release, sample.payload.to_bytes())
+            except ProtocolError as err:
+                self.counters.plans_undecodable += 1
+                self.log.warning("release-rejected", robot=self.robot_id, reason=str(err))
+                continue
+            assert isinstance(release, Release)
+            self.follower.release(release.order_id, release.order_update_id, release.released_index)
 
     # -- faults and shutdown --------------------------------------------------------------
     def hang(self) -> None:
@@ -346,7 +379,7 @@ class RobotClient:
         self._undeclare()
 
     def _undeclare(self) -> None:
-        for name in ("_token", "_progress", "_plans"):
+        for name in ("_token", "_progress", "_plans", "_releases"):
             handle = getattr(self, name)
             if handle is not None:
                 handle.undeclare()

@@ -22,6 +22,9 @@ Rules
   ``error`` until a plan it can drive arrives.
 * After the last entry the robot parks and reports ``arrived`` with the order id, every step,
   so the coordinator can finish the task even if one report is lost.
+* **It never drives past what is released** (``released_index``, extended by ``Release``
+  messages as the robots it must let pass have passed), and never ahead of the plan's step.
+  That is what keeps a fleet with late robots collision-free (docs/planning.md).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ class StepReport:
     heading: float | None
     state: str
     order_id: str | None
+    plan_index: int | None = None
 
 
 @dataclass
@@ -102,6 +106,7 @@ class FollowerCounters:
     arrival_delay_steps: int = 0
     max_lag: int = 0
     driver_errors: int = 0
+    held_steps: int = 0
 
 
 class PlanFollower:
@@ -119,6 +124,8 @@ class PlanFollower:
         self.counters = FollowerCounters()
         self._commanded: int | None = None
         self._arrived_counted = False
+        self.released = -1
+        self._releases: dict[tuple[str, int], int] = {}
 
     # -- input ----------------------------------------------------------------------------
     def offer(self, plan: RobotPlan) -> None:
@@ -131,6 +138,13 @@ class PlanFollower:
             return  # the same order again
         self.counters.plans_received += 1
         self.pending = plan
+
+    def release(self, order_id: str, order_update_id: int, released_index: int) -> None:
+        """The coordinator released more of an order (the current one, or one not started yet)."""
+        key = (order_id, order_update_id)
+        self._releases[key] = max(self._releases.get(key, -1), released_index)
+        if self.plan is not None and (self.plan.order_id, self.plan.order_update_id) == key:
+            self.released = max(self.released, released_index)
 
     def restart(self) -> None:
         """The coordinator's clock changed (it restarted and forgot the fleet): forget the plans
@@ -154,9 +168,10 @@ class PlanFollower:
         self._settle(position)
         self._maybe_start(step, position)
         self._note_arrival(step)
-        self._command_next()
+        self._command_next(step)
         return StepReport(step=step, node=self._last_node(position), position=position, heading=heading,
-                          state=self.state(), order_id=self.plan.order_id if self.plan else None)
+                          state=self.state(), order_id=self.plan.order_id if self.plan else None,
+                          plan_index=self.cursor if self.plan else None)
 
     def state(self) -> str:
         if self.error:
@@ -205,7 +220,11 @@ class PlanFollower:
             leading += 1
         due = step - plan.start_step
         self.plan, self.pending, self.error = plan, None, ""
-        self.cursor = min(due, leading)
+        key = (plan.order_id, plan.order_update_id)
+        whole = len(plan.path) - 1
+        self.released = whole if plan.released_index < 0 else max(plan.released_index, self._releases.pop(key, -1))
+        self._releases = {k: v for k, v in self._releases.items() if k[0] == plan.order_id and k[1] > plan.order_update_id}
+        self.cursor = min(due, leading, self.released)
         self._arrived_counted = False
         self.counters.plans_started += 1
         if due > self.cursor:
@@ -222,10 +241,21 @@ class PlanFollower:
     def _note_lag(self, step: int) -> None:
         self.counters.max_lag = max(self.counters.max_lag, self.lag(step))
 
-    def _command_next(self) -> None:
+    def retry(self, step: int) -> None:
+        """Within the same step: command the next entry if it was held back and is released now."""
+        if not self.frozen and self._commanded is None:
+            self._command_next(step, count_held=True)
+
+    def _command_next(self, step: int, count_held: bool = False) -> None:
         if self.plan is None or self.error or self.cursor >= len(self.plan.path) - 1:
             return
         target = self.cursor + 1
+        if target > self.released:
+            if count_held:
+                self.counters.held_steps += 1  # a whole step waiting for robots that must pass first
+            return
+        if self.plan.start_step + target > step + 1:
+            return  # never ahead of the plan: the entry is due at the next step at the earliest
         try:
             self.driver.move_to(self.plan.path[target])
         except DriverError as exc:

@@ -32,7 +32,7 @@ from typing import Any
 from shared.costs import CostModel
 from shared.graph import Graph
 from shared.planners.safe_interval_search import plan_robot
-from shared.protocol import AnnounceReply, Message, RobotPlan, TaskRequest, TaskStatus
+from shared.protocol import AnnounceReply, Message, Release, RobotPlan, TaskRequest, TaskStatus
 from shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from shared.search_space import INF
 
@@ -53,6 +53,8 @@ class RobotRecord:
     plan: list[str] = field(default_factory=list)
     alive: bool = True
     last_progress_step: int = -1
+    progress_index: int = 0          # index of ``plan`` the robot has reached
+    released_index: int = -1         # index of ``plan`` it may drive up to
 
     @property
     def idle(self) -> bool:
@@ -78,6 +80,7 @@ class TaskRecord:
     planned_arrival: int | None = None
     attempts: int = 0
     sequence: int = 0
+    last_attempt_step: int = -1      # a task that could not be planned is tried again next step
 
 
 @dataclass
@@ -97,11 +100,11 @@ class Fleet:
     """Robots, tasks and the reservation table of one fleet on one map."""
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
-                 history_steps: int = 32, max_plan_attempts: int = 20):
+                 history_steps: int = 32, max_plan_attempts: int = 20, gap: int = 1):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
-        self.table = ReservationTable(self.compiled)
+        self.table = ReservationTable(self.compiled, gap=gap)
         self.lead_steps = lead_steps
         self.history_steps = history_steps
         self.max_plan_attempts = max_plan_attempts
@@ -113,6 +116,7 @@ class Fleet:
         self._aside_ids = itertools.count(1)
         self.dirty_tasks: set[str] = set()
         self.dirty_robots: set[str] = set()
+        self._position_cache: dict[str, tuple[tuple[int, int], list[int]]] = {}
 
     # -- helpers ------------------------------------------------------------------------
     def _index(self, node: str) -> int:
@@ -135,7 +139,7 @@ class Fleet:
             self.counters.reject("node-taken")
             return AnnounceReply(robot=robot, ok=False, reason=f"node {node} is held by robot {holder} at step {step}")
         later = self.table.last_step_held_by_others(n, robot)
-        if later >= step:
+        if later >= 0 and later + self.table.gap >= step:
             self.counters.reject("node-taken")
             return AnnounceReply(robot=robot, ok=False, reason=(
                 f"node {node} is on robot {self.table.node_holder_at(n, later)}'s planned path at step {later}"))
@@ -164,8 +168,13 @@ class Fleet:
             record.alive = alive
             self.dirty_robots.add(robot)
 
-    def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None) -> list[Message]:
-        """A robot reports where it is; finish its task if it stands on the goal."""
+    def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
+                 plan_index: int | None = None) -> list[Message]:
+        """A robot reports where it is; finish its task when it has reached its plan's end.
+
+        ``plan_index`` (the index of its plan it has reached) is what releases the robots that
+        wait for it; robots that do not send it are taken to be on time.
+        """
         record = self.robots.get(robot)
         if record is None:
             self.counters.reject("unknown-robot")
@@ -182,9 +191,15 @@ class Fleet:
         if task is not None and task.state == "planned" and order_id == task.id:
             task.state = "active"
             out.append(self._status(task))
-        if record.task is not None and order_id == record.task and record.plan and node == record.plan[-1] \
-                and step >= record.arrival_step:
-            out += self._finish(record)
+        if record.task is not None and order_id == record.task and record.plan:
+            last = len(record.plan) - 1
+            if plan_index is None:  # a robot that does not count: assume it is where the plan says
+                plan_index = min(max(step - record.plan_start, 0), last) if node == record.plan[
+                    min(max(step - record.plan_start, 0), last)] else record.progress_index
+            if record.progress_index <= plan_index <= last:
+                record.progress_index = min(plan_index, record.released_index if record.released_index >= 0 else last)
+            if record.progress_index == last and node == record.plan[-1]:
+                out += self._finish(record)
         self.dirty_robots.add(robot)
         return out
 
@@ -240,9 +255,77 @@ class Fleet:
 
     # -- the clock ----------------------------------------------------------------------
     def tick(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
-        """Called every step: forget the past and plan what is queued."""
-        self.table.forget_before(step - self.history_steps)
-        return self.assign(step, epoch, step_seconds)
+        """Called every step: forget the past, plan what is queued, release what robots may drive."""
+        for robot in self.table.robots:
+            # a late robot's past is not forgotten until it has driven it: others wait on it
+            self.table.forget_before(min(step - self.history_steps, self._progress_step(robot)), robot)
+        out = self.assign(step, epoch, step_seconds)
+        return out + self.extend_releases(step)
+
+    # -- releasing plans as robots pass (execution that tolerates delays) ---------------
+    def _progress_step(self, robot: str) -> float:
+        """The plan step a robot has reached; infinite once it has finished its plan."""
+        record = self.robots.get(robot)
+        if record is None or record.task is None:
+            return INF
+        return record.plan_start + record.progress_index
+
+    def _positions(self, record: RobotRecord) -> list[int]:
+        cached = self._position_cache.get(record.id)
+        if cached is None or cached[0] != (record.plan_start, record.order_update):
+            cached = self._position_cache[record.id] = (
+                (record.plan_start, record.order_update), [self._position(p) for p in record.plan])
+        return cached[1]
+
+    def may_enter(self, record: RobotRecord, index: int) -> bool:
+        """True if ``record`` may drive on to ``plan[index]`` now.
+
+        It may once every other robot planned to hold the node (or lane) it enters at an earlier
+        step has driven past that step (Hönig et al.'s action dependencies, RA-L 2019).
+        """
+        positions = self._positions(record)
+        prev, here = positions[index - 1], positions[index]
+        if here == prev:
+            return True  # waiting or turning in place needs nothing new
+        V = self.compiled.node_count
+        step = record.plan_start + index
+        needs: list[tuple[dict[int, str] | None, int]] = []
+        if here < V:
+            needs.append((self.table.node_steps.get(here), step))
+        if prev < V:  # setting off along a lane: it is held from the departure step
+            edge = here - V if here >= V else self.compiled.edge_index[(prev, here)]
+            needs.append((self.table.lane_steps.get(int(self.compiled.edge_lane[edge])), step - 1))
+        for holders, until in needs:
+            for t, other in (holders or {}).items():
+                if other != record.id and t < until and self._progress_step(other) <= t:
+                    return False
+        return True
+
+    def extend_releases(self, step: int) -> list[Message]:
+        """Release more of every plan as far as its dependencies allow; one message per change.
+
+        Nothing beyond ``step + lead_steps`` is released: plans made from now on only use steps
+        after that, and a robot must also wait for them if they come first.
+        """
+        out: list[Message] = []
+        for record in self.robots.values():
+            if record.task is None or not record.plan:
+                continue
+            before = record.released_index
+            index = self._release_limit(record, step)
+            if index > before:
+                record.released_index = index
+                self.dirty_robots.add(record.id)
+                out.append(Release(robot=record.id, order_id=record.task, order_update_id=record.order_update,
+                                   released_index=index))
+        return out
+
+    def _release_limit(self, record: RobotRecord, step: int) -> int:
+        index = max(record.released_index, 0)
+        limit = min(len(record.plan) - 1, step + self.lead_steps - record.plan_start)
+        while index < limit and self.may_enter(record, index + 1):
+            index += 1
+        return index
 
     def assign(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
         """Give queued tasks to idle robots and plan them."""
@@ -250,12 +333,16 @@ class Fleet:
         self.queue.sort(key=lambda t: (-self.tasks[t].priority, self.tasks[t].sequence))
         for task_id in list(self.queue):
             task = self.tasks[task_id]
+            if task.last_attempt_step == step:
+                continue  # it failed this step already; nothing it waits for can change before the next
             robot = self._pick_robot(task)
             if robot is None:
                 continue
             messages = self._plan_task(task, robot, step, epoch, step_seconds)
-            if messages is None:
+            out += messages or []  # move-aside plans are reserved, so sent, even if the task is not planned
+            if task.state != "planned":
                 task.attempts += 1
+                task.last_attempt_step = step
                 if task.attempts >= self.max_plan_attempts:
                     self.queue.remove(task_id)
                     task.state, task.reason = "failed", (
@@ -263,7 +350,6 @@ class Fleet:
                     out.append(self._status(task))
                 continue
             self.queue.remove(task_id)
-            out += messages
         return out
 
     def _pick_robot(self, task: TaskRecord) -> RobotRecord | None:
@@ -291,8 +377,10 @@ class Fleet:
             out += aside
         plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds)
         if plan is None:
-            out += self._clear_route(robot, goal, step, epoch, step_seconds)
-            plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds)
+            moved = self._clear_route(robot, goal, step, epoch, step_seconds)
+            out += moved
+            # the same search on the same table fails the same way: search again only if robots moved
+            plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds) if moved else None
             if plan is None:
                 return out or None
         task.state, task.assigned = "planned", robot.id
@@ -323,10 +411,13 @@ class Fleet:
         names = [self.table.position_name(p) for p in path.positions]
         robot.task, robot.plan, robot.plan_start = order_id, names, step
         robot.order_update += 1
+        robot.progress_index, robot.released_index = 0, -1
+        robot.released_index = self._release_limit(robot, step)
         robot.heading = self._final_heading(names, robot.heading)
         self.counters.plans_sent += 1
         self.dirty_robots.add(robot.id)
-        return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds)
+        return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds,
+                                   released_index=robot.released_index)
 
     def _restore(self, robot: str, old: TimedPath | None, here: int, step: int) -> None:
         if old is not None:

@@ -185,19 +185,38 @@ class RobotPlan(Message):
     nodes: list[PlanNode]
     epoch: float
     step_seconds: float
+    released_index: int = -1
 
     @classmethod
     def from_path(cls, robot: str, order_id: str, update: int, start_step: int, path: list[str],
-                  epoch: float, step_seconds: float) -> "RobotPlan":
+                  epoch: float, step_seconds: float, released_index: int | None = None) -> "RobotPlan":
+        released = len(path) - 1 if released_index is None else released_index
         nodes: list[PlanNode] = []
         for i, position in enumerate(path):
             if "->" in position:
                 continue
             if nodes and nodes[-1].node_id == position:
                 continue
-            nodes.append(PlanNode(position, 2 * len(nodes), start_step + i))
+            nodes.append(PlanNode(position, 2 * len(nodes), start_step + i, released=i <= released))
         return cls(robot=robot, order_id=order_id, order_update_id=update, start_step=start_step,
-                   path=list(path), nodes=nodes, epoch=epoch, step_seconds=step_seconds)
+                   path=list(path), nodes=nodes, epoch=epoch, step_seconds=step_seconds,
+                   released_index=released)
+
+
+@dataclass
+class Release(Message):
+    """Published on ``robots/<id>/release``: the robot may now drive up to ``path[released_index]``.
+
+    VDA 5050's released "base" of an order, extended by the coordinator as the robots that must
+    pass a node or lane first have passed it (docs/planning.md, "Executing plans with delays").
+    A robot never drives beyond its released index, and never earlier than the plan's step.
+    """
+
+    KIND: ClassVar[str] = "release"
+    robot: str
+    order_id: str
+    order_update_id: int
+    released_index: int
 
 
 @dataclass
@@ -212,6 +231,7 @@ class Progress(Message):
     state: str = "idle"
     order_id: str | None = None
     position: str | None = None
+    plan_index: int | None = None
 
 
 @dataclass

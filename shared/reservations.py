@@ -61,6 +61,7 @@ class ReservationTable:
         self._paths: dict[str, TimedPath] = {}
         self._parked_node: dict[str, int] = {}
         self.node_steps: dict[int, dict[int, str]] = {}
+        self.lane_steps: dict[int, dict[int, str]] = {}
 
     # -- queries --------------------------------------------------------------------------
     def node_free(self, node: int, step: int, robot: str) -> bool:
@@ -175,6 +176,7 @@ class ReservationTable:
                 self.node_steps.setdefault(idx, {})[t] = robot
             else:
                 self.lane_holder[t * L + idx] = robot
+                self.lane_steps.setdefault(idx, {})[t] = robot
         self._paths[robot] = path
         if park:
             self.unpark(robot)
@@ -195,6 +197,7 @@ class ReservationTable:
                             steps.pop(t, None)
                 elif self.lane_holder.get(t * L + idx) == robot:
                     del self.lane_holder[t * L + idx]
+                    self.lane_steps.get(idx, {}).pop(t, None)
         self.unpark(robot)
 
     def unpark(self, robot: str) -> None:
@@ -205,15 +208,16 @@ class ReservationTable:
     def parked_node_of(self, robot: str) -> int | None:
         return self._parked_node.get(robot)
 
-    def forget_before(self, step: int) -> int:
-        """Drop every node-step and lane-step before ``step`` (the past); return how many.
+    def forget_before(self, step: int, robot: str | None = None) -> int:
+        """Drop every node-step and lane-step before ``step`` (of one robot, or all); return how many.
 
         A coordinator that runs for days calls this as time passes, so the table only holds the
         present and the future.  Parking spots are kept.
         """
         V, L = self._nodes_n, self.lane_count
         dropped = 0
-        for robot, path in list(self._paths.items()):
+        chosen = self._paths.items() if robot is None else [(robot, self._paths[robot])] if robot in self._paths else []
+        for robot, path in list(chosen):
             if path.first_step >= step:
                 continue
             keep_from = min(step - path.first_step, len(path.positions) - 1)
@@ -228,6 +232,7 @@ class ReservationTable:
                         dropped += 1
                 elif self.lane_holder.get(t * L + idx) == robot:
                     del self.lane_holder[t * L + idx]
+                    self.lane_steps.get(idx, {}).pop(t, None)
                     dropped += 1
             self._paths[robot] = TimedPath(path.first_step + keep_from, path.positions[keep_from:])
         return dropped

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 import numpy as np
 
 from coordinator.mapfiles import load_map
@@ -25,11 +27,13 @@ def plans(messages) -> list[RobotPlan]:
 
 
 def drive(fleet: Fleet, plan: RobotPlan) -> list:
-    """Report progress along the plan step by step, as a punctual robot would."""
+    """Tick the clock and report progress along the plan, as a punctual robot would."""
     out = []
     for i, position in enumerate(plan.path):
-        if "->" not in position:
-            out += fleet.progress(plan.robot, plan.start_step + i, position, None, plan.order_id)
+        out += fleet.tick(plan.start_step + i, EPOCH, DT)
+        assert fleet.robots[plan.robot].released_index >= i, "a punctual robot is never held back"
+        node = position.split("->")[0]
+        out += fleet.progress(plan.robot, plan.start_step + i, node, None, plan.order_id, plan_index=i)
     return out
 
 
@@ -146,3 +150,63 @@ def test_lifelong_random_tasks_stay_conflict_free():
         r["start"] = r["path"][0]
     report = audit_plan(fleet.graph, doc)
     assert report.ok, report.findings[:5]
+
+
+def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int = 200,
+                      respect_releases: bool = True, tasks_per_step: int = 1, every: int = 2):
+    """Robots that stall at random, driving only what the coordinator has released.
+
+    Returns (executed trajectories as a plan document, tasks done).
+    """
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    nodes = list(fleet.graph.nodes)
+    rng = np.random.default_rng(seed)
+    for i, n in enumerate(rng.choice(len(nodes), robots, replace=False)):
+        assert fleet.announce(f"r{i}", nodes[n], None, 0).ok
+    plans_of: dict[str, RobotPlan] = {}
+    index: dict[str, int] = {}
+    executed = {r: [] for r in fleet.robots}
+    done = 0
+    for step in range(steps):
+        if step % every == 0:
+            for k in range(tasks_per_step):
+                fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
+        for m in fleet.tick(step, EPOCH, DT):
+            if isinstance(m, RobotPlan):
+                plans_of[m.robot], index[m.robot] = m, 0
+        for rid in fleet.robots:
+            plan = plans_of.get(rid)
+            if plan is None:
+                executed[rid].append(fleet.robots[rid].node)
+                continue
+            i = index[rid]
+            released = fleet.robots[rid].released_index if respect_releases and fleet.robots[rid].task == plan.order_id \
+                else len(plan.path) - 1
+            stalled = rng.random() < delay_prob
+            if i + 1 < len(plan.path) and i + 1 <= released and plan.start_step + i + 1 <= step and not stalled:
+                i += 1
+            index[rid] = i
+            executed[rid].append(plan.path[i])
+            out = fleet.progress(rid, step, plan.path[i].split("->")[0], None, plan.order_id, plan_index=i)
+            done += sum(1 for s in statuses(out) if s[1] == "done")
+    doc = {"format": "chronofleet-plan", "version": 1, "start_step": 0, "unplanned": [],
+           "robots": [{"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in executed.items()]}
+    return doc, done, fleet
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_late_robots_never_collide_and_the_fleet_keeps_moving(seed):
+    """20 % of robot-steps stall; released steps keep the executed trajectories conflict-free."""
+    doc, done, fleet = run_delayed_fleet(0.2, seed)
+    report = audit_plan(fleet.graph, doc)
+    assert report.ok, [f.message for f in report.findings[:5]]
+    assert done >= 20  # no deadlock: tasks keep finishing
+
+
+def test_without_releases_the_same_delays_collide():
+    """The control: the same stalls, but robots drive their whole plan as soon as they can."""
+    collided = 0
+    for seed in range(3):
+        doc, _, fleet = run_delayed_fleet(0.2, seed, respect_releases=False)
+        collided += not audit_plan(fleet.graph, doc).ok
+    assert collided >= 1
