@@ -43,6 +43,7 @@ class DaemonSettings:
     lead_steps: int = 2
     history_steps: int = 32
     max_payload: int = protocol.MAX_PAYLOAD_BYTES
+    progress_timeout_steps: int = 50
 
 
 @dataclass
@@ -155,6 +156,9 @@ class Coordinator:
         while True:
             step = self.step
             try:
+                for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
+                    self.log.warning("robot-silent", robot=robot, step=step,
+                                     last_progress_step=self.fleet.robots[robot].last_progress_step)
                 self._commit_and_publish(self.fleet.tick(step, self.epoch, dt))
                 self._put(self.keys.clock, encode(self.clock()))
             except Exception as exc:  # a bug must not stop the clock; it is logged loudly
@@ -282,7 +286,7 @@ class Coordinator:
             "step": self.step,
             "epoch": self.epoch,
             "step_seconds": self.settings.step_seconds,
-            "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "task": r.task,
+            "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "silent": r.silent, "task": r.task,
                               "last_progress_step": r.last_progress_step} for r in f.robots.values()},
             "tasks": f.task_counts(),
             "queued": len(f.queue),
@@ -339,6 +343,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) to start from (deploy/ has examples)")
     parser.add_argument("--lead-steps", type=int, default=2,
                         help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
+    parser.add_argument("--progress-timeout", type=int, default=50, metavar="STEPS",
+                        help="a robot that sends no progress for this many steps gets no new tasks (default 50)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 
@@ -358,7 +364,7 @@ def run_from_args(args) -> int:
         listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
         config = session_config(mode="router", listen=listen, config_file=args.config)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
-                              lead_steps=args.lead_steps)
+                              lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout)
     log = EventLog(args.log_level, component="coordinator")
     asyncio.run(Coordinator(graph, keys, config, settings, log).run())
     return 0

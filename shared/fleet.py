@@ -55,6 +55,12 @@ class RobotRecord:
     last_progress_step: int = -1
     progress_index: int = 0          # index of ``plan`` the robot has reached
     released_index: int = -1         # index of ``plan`` it may drive up to
+    silent: bool = False             # executing, but no progress for longer than the timeout
+
+    @property
+    def available(self) -> bool:
+        """May be given a task: its token is there and it answers."""
+        return self.alive and not self.silent
 
     @property
     def idle(self) -> bool:
@@ -162,6 +168,21 @@ class Fleet:
         self.dirty_robots.add(robot)
         return AnnounceReply(robot=robot, ok=True)
 
+    def silent_robots(self, step: int, timeout_steps: int) -> list[str]:
+        """Mark robots (busy or idle) that sent no progress for ``timeout_steps`` steps.
+
+        A hung robot keeps its liveliness token, so only this notices it.  A silent robot gets no
+        new task; its reservations stay, so nobody drives into where it may still be.  Returns
+        the robots newly marked.
+        """
+        newly = []
+        for r in self.robots.values():
+            if r.alive and not r.silent and r.last_progress_step >= 0 and step - r.last_progress_step > timeout_steps:
+                r.silent = True
+                self.dirty_robots.add(r.id)
+                newly.append(r.id)
+        return newly
+
     def set_alive(self, robot: str, alive: bool) -> None:
         record = self.robots.get(robot)
         if record is not None and record.alive != alive:
@@ -183,6 +204,7 @@ class Fleet:
             self.counters.reject("unknown-node")
             return []
         record.last_progress_step = step
+        record.silent = False
         record.node = node
         if heading is not None:
             record.heading = heading
@@ -355,8 +377,8 @@ class Fleet:
     def _pick_robot(self, task: TaskRecord) -> RobotRecord | None:
         if task.robot is not None:
             r = self.robots.get(task.robot)
-            return r if r is not None and r.idle and r.alive else None
-        idle = [r for r in self.robots.values() if r.idle and r.alive]
+            return r if r is not None and r.idle and r.available else None
+        idle = [r for r in self.robots.values() if r.idle and r.available]
         if not idle:
             return None
         h = self.space.cost_to_go(self._index(task.goal))

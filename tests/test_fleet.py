@@ -210,3 +210,17 @@ def test_without_releases_the_same_delays_collide():
         doc, _, fleet = run_delayed_fleet(0.2, seed, respect_releases=False)
         collided += not audit_plan(fleet.graph, doc).ok
     assert collided >= 1
+
+
+def test_a_silent_robot_gets_no_new_task_until_it_speaks_again():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    fleet.announce("quiet", "0,0", None, 0)
+    fleet.announce("chatty", "19,19", None, 0)
+    for step in range(1, 12):
+        fleet.progress("chatty", step, "19,19", None, None)
+    assert fleet.silent_robots(11, timeout_steps=10) == ["quiet"]
+    fleet.submit(TaskRequest(id="t", goal="1,0"), 11)
+    (plan,) = plans(fleet.tick(11, EPOCH, DT))
+    assert plan.robot == "chatty"  # the nearest robot, "quiet", is not trusted with it
+    fleet.progress("quiet", 12, "0,0", None, None)
+    assert fleet.robots["quiet"].available
