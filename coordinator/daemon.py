@@ -44,6 +44,7 @@ class DaemonSettings:
     history_steps: int = 32
     max_payload: int = protocol.MAX_PAYLOAD_BYTES
     progress_timeout_steps: int = 50
+    planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
 
 
 @dataclass
@@ -84,6 +85,7 @@ class Coordinator:
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
+        self._assign_scheduled = False
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -159,7 +161,11 @@ class Coordinator:
                 for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
                     self.log.warning("robot-silent", robot=robot, step=step,
                                      last_progress_step=self.fleet.robots[robot].last_progress_step)
-                self._commit_and_publish(self.fleet.tick(step, self.epoch, dt))
+                self._commit_and_publish(self.fleet.tick(step, self.epoch, dt, clock=lambda: self.step,
+                                                         budget_s=self.settings.planning_slice_s))
+                if self.fleet.more_to_assign and not self._assign_scheduled:
+                    self._assign_scheduled = True
+                    asyncio.get_running_loop().call_soon(self._assign_more)
                 self._put(self.keys.clock, encode(self.clock()))
             except Exception as exc:  # a bug must not stop the clock; it is logged loudly
                 self.log.error("tick-failed", error=repr(exc), step=step)
@@ -179,10 +185,26 @@ class Coordinator:
                     reply_error(item.query, f"internal error: {exc!r}".encode())
         planned_any = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
         if planned_any:
-            outbox += self.fleet.assign(self.step, self.epoch, self.settings.step_seconds)
+            outbox += self._assign()
         if any(item.kind == "progress" for item in batch):
             outbox += self.fleet.extend_releases(self.step)  # robots that waited may go on now
         self._commit_and_publish(outbox)
+
+    def _assign(self) -> list[Message]:
+        """Plan queued tasks for a slice of time; come back for the rest after publishing these."""
+        out = self.fleet.assign(self.step, self.epoch, self.settings.step_seconds,
+                                clock=lambda: self.step, budget_s=self.settings.planning_slice_s)
+        if self.fleet.more_to_assign and not self._assign_scheduled:
+            self._assign_scheduled = True
+            asyncio.get_running_loop().call_soon(self._assign_more)
+        return out
+
+    def _assign_more(self) -> None:
+        self._assign_scheduled = False
+        try:
+            self._commit_and_publish(self._assign())
+        except Exception as exc:
+            self.log.error("assign-failed", error=repr(exc))
 
     def _handle(self, item: Incoming) -> list[Message]:
         handler = getattr(self, f"_on_{item.kind}")
@@ -234,10 +256,13 @@ class Coordinator:
             if alive and record is not None and record.task is not None and record.plan:
                 # Back after a reconnect (its own, or our restart): it may have missed its plan or
                 # releases meanwhile.  Send the current plan again (same order update id, so the
-                # robot takes it as a re-send) with everything released so far.
+                # robot takes it as a re-send) and a Release of everything released so far (a
+                # follower that ignores a re-sent plan still takes the release).
                 return [RobotPlan.from_path(record.id, record.task, record.order_update, record.plan_start,
                                             record.plan, self.epoch, self.settings.step_seconds,
-                                            released_index=record.released_index)]
+                                            released_index=record.released_index),
+                        Release(robot=record.id, order_id=record.task, order_update_id=record.order_update,
+                                released_index=record.released_index)]
         return []
 
     def _on_announce(self, item: Incoming) -> list[Message]:

@@ -25,9 +25,14 @@ Rules
 from __future__ import annotations
 
 import itertools
+import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Callable
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from shared.costs import CostModel
 from shared.graph import Graph
@@ -87,6 +92,7 @@ class TaskRecord:
     attempts: int = 0
     sequence: int = 0
     last_attempt_step: int = -1      # a task that could not be planned is tried again next step
+    waiting_for: str | None = None   # a busy robot that will park on the goal and must leave it first
 
 
 @dataclass
@@ -106,7 +112,7 @@ class Fleet:
     """Robots, tasks and the reservation table of one fleet on one map."""
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
-                 history_steps: int = 32, max_plan_attempts: int = 20, gap: int = 1):
+                 history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -123,6 +129,9 @@ class Fleet:
         self.dirty_tasks: set[str] = set()
         self.dirty_robots: set[str] = set()
         self._position_cache: dict[str, tuple[tuple[int, int], list[int]]] = {}
+        self.more_to_assign = False
+        self.last_failure = ""
+        self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
     def _index(self, node: str) -> int:
@@ -246,13 +255,21 @@ class Fleet:
             return "unknown-node", f"goal {task.goal!r} is not a node of map {self.graph.name!r}"
         if task.robot is not None and task.robot not in self.robots:
             return "unknown-robot", f"robot {task.robot!r} has not announced itself to this coordinator"
-        h = self.space.cost_to_go(self._index(task.goal))
+        goal = self._index(task.goal)
         candidates = [self.robots[task.robot]] if task.robot else list(self.robots.values())
-        if candidates and all(h[self.space.state(self._index(r.plan[-1] if r.plan else r.node))] == INF
-                              for r in candidates):
+        if candidates and not any(self._reachable(self._index(r.plan[-1] if r.plan else r.node), goal)
+                                  for r in candidates):
             who = f"robot {task.robot}" if task.robot else "any robot"
             return "unreachable", f"goal {task.goal} cannot be reached from where {who} is"
         return None
+
+    def _reachable(self, source: int, goal: int) -> bool:
+        """Can a robot on ``source`` ever reach ``goal``?  Same strongly connected component: yes
+        at once (the usual case, and cheap); otherwise ask the exact cost-to-go."""
+        if self._components[source] == self._components[goal]:
+            return True
+        h = self.space.cost_to_go(goal)
+        return bool(h[self.space.state(source)] != INF)
 
     def submit(self, task: TaskRequest, step: int) -> list[Message]:
         """Accept or reject a decoded task.  Returns its status message."""
@@ -276,12 +293,13 @@ class Fleet:
         self.counters.reject(code)
 
     # -- the clock ----------------------------------------------------------------------
-    def tick(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+    def tick(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
+             budget_s: float | None = None) -> list[Message]:
         """Called every step: forget the past, plan what is queued, release what robots may drive."""
         for robot in self.table.robots:
             # a late robot's past is not forgotten until it has driven it: others wait on it
             self.table.forget_before(min(step - self.history_steps, self._progress_step(robot)), robot)
-        out = self.assign(step, epoch, step_seconds)
+        out = self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
         return out + self.extend_releases(step)
 
     # -- releasing plans as robots pass (execution that tolerates delays) ---------------
@@ -349,26 +367,44 @@ class Fleet:
             index += 1
         return index
 
-    def assign(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
-        """Give queued tasks to idle robots and plan them."""
+    def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
+               budget_s: float | None = None) -> list[Message]:
+        """Give queued tasks to idle robots and plan them.
+
+        With ``clock`` each plan starts at the step it gives (planning many tasks takes time, and
+        a plan stamped with a step already past would reach its robot late).  With ``budget_s``
+        planning stops after that many seconds, so the caller can publish what is ready and
+        come back (``more_to_assign`` says whether there is more).
+        """
         out: list[Message] = []
+        began = time.perf_counter()
+        self.more_to_assign = False
         self.queue.sort(key=lambda t: (-self.tasks[t].priority, self.tasks[t].sequence))
         for task_id in list(self.queue):
+            if budget_s is not None and time.perf_counter() - began > budget_s:
+                self.more_to_assign = True
+                break
+            if clock is not None:
+                step = clock()
             task = self.tasks[task_id]
             if task.last_attempt_step == step:
                 continue  # it failed this step already; nothing it waits for can change before the next
             robot = self._pick_robot(task)
             if robot is None:
                 continue
+            task.waiting_for = None
             messages = self._plan_task(task, robot, step, epoch, step_seconds)
             out += messages or []  # move-aside plans are reserved, so sent, even if the task is not planned
             if task.state != "planned":
-                task.attempts += 1
                 task.last_attempt_step = step
+                if task.waiting_for is not None:
+                    continue
+                task.attempts += 1
                 if task.attempts >= self.max_plan_attempts:
                     self.queue.remove(task_id)
                     task.state, task.reason = "failed", (
-                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} attempts")
+                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} "
+                        f"attempts (last search: {self.last_failure})")
                     out.append(self._status(task))
                 continue
             self.queue.remove(task_id)
@@ -391,6 +427,9 @@ class Fleet:
         parked = self.table.parked_by_other(goal, robot.id)
         if parked is not None:
             blocker = self.robots.get(parked[1])
+            if blocker is not None and not blocker.idle and blocker.available:
+                task.waiting_for = blocker.id  # it will finish and then be moved aside: not a failure
+                return None
             if blocker is None or not blocker.idle:
                 return None
             aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal})
@@ -422,6 +461,7 @@ class Fleet:
         result = plan_robot(self.space, self.table, robot.id, here, goal, start_step=depart,
                             start_heading=robot.heading)
         if not result.ok:
+            self.last_failure = result.reason
             self.table.park(robot.id, here, step) if old is None else self._restore(robot.id, old, here, step)
             return None
         path = TimedPath(step, [here] * self.lead_steps + result.path.positions)
@@ -475,25 +515,35 @@ class Fleet:
                     frontier.append(v)
         return None
 
+    MAX_ASIDE_DEPTH = 3
+    """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
+
     def _move_aside(self, robot: RobotRecord, step: int, epoch: float, step_seconds: float,
-                    avoid: set[int]) -> list[Message] | None:
+                    avoid: set[int], depth: int = 0) -> list[Message] | None:
         spot = self._free_spot(self._index(robot.node), step, avoid)
         if spot is None:
             return None
-        plan = self._plan_robot(robot, f"{ASIDE_PREFIX}{next(self._aside_ids)}", spot, step, epoch, step_seconds)
+        order = f"{ASIDE_PREFIX}{next(self._aside_ids)}"
+        plan = self._plan_robot(robot, order, spot, step, epoch, step_seconds)
+        out: list[Message] = []
+        if plan is None and depth + 1 < self.MAX_ASIDE_DEPTH:
+            # boxed in by other idle robots (a row of parked robots in an aisle): they go first
+            out = self._clear_route(robot, spot, step, epoch, step_seconds, avoid=avoid, depth=depth + 1)
+            plan = self._plan_robot(robot, order, spot, step, epoch, step_seconds) if out else None
         if plan is None:
-            return None
+            return out or None
         self.counters.aside_moves += 1
-        return [plan]
+        return out + [plan]
 
     def _clear_route(self, robot: RobotRecord, goal: int, step: int, epoch: float,
-                     step_seconds: float) -> list[Message]:
+                     step_seconds: float, avoid: set[int] = frozenset(), depth: int = 0) -> list[Message]:
         """Move aside the idle robots parked on ``robot``'s free-map route to ``goal``."""
         route = self._free_route(robot, goal)
+        keep_clear = set(avoid) | route | {self._index(robot.node)}
         out: list[Message] = []
         for other in list(self.robots.values()):
-            if other.id != robot.id and other.idle and self._index(other.node) in route:
-                moved = self._move_aside(other, step, epoch, step_seconds, avoid=route)
+            if other.id != robot.id and other.idle and other.available and self._index(other.node) in route:
+                moved = self._move_aside(other, step, epoch, step_seconds, avoid=keep_clear, depth=depth)
                 if moved:
                     out += moved
         return out
@@ -579,3 +629,10 @@ class Fleet:
             u, v = name.split("->")
             return self.compiled.node_count + self.compiled.edge_index[(self._index(u), self._index(v))]
         return self._index(name)
+
+
+def _strong_components(graph) -> np.ndarray:
+    """Strongly connected component label of every node (one-way lanes can split a map)."""
+    n = graph.node_count
+    adjacency = csr_matrix((np.ones(graph.edge_count), (graph.edge_source, graph.edge_target)), shape=(n, n))
+    return connected_components(adjacency, directed=True, connection="strong")[1]
