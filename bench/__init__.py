@@ -272,7 +272,7 @@ def write_csv(path: Path, rows: Sequence[Any], cls: type) -> Path:
     """Write dataclass rows as a CSV file with a header (the whole file at once)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=csv_columns(cls))
+        writer = csv.DictWriter(f, fieldnames=csv_columns(cls), lineterminator="\n")
         writer.writeheader()
         writer.writerows(csv_cells(r) for r in rows)
     return path
