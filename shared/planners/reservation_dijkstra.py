@@ -37,7 +37,7 @@ NAME = "reservation-dijkstra"
 def plan(
     problem: Problem,
     *,
-    max_retries: int = 3,
+    max_retries: int = 10,
     expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
     time_limit: float | None = None,
     gap: int = 0,
