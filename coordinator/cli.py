@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from coordinator.mapfiles import load_map, load_scen, load_tasks
@@ -22,7 +21,6 @@ from shared.mapformats import MapFormatError, check_scen_on_graph
 from shared.plan import Plan
 from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
 
-REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
 DEFAULT_PLANNER = "reservation-dijkstra"
 
 
@@ -115,31 +113,6 @@ def cmd_audit(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-# -- demo -----------------------------------------------------------------------------------
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    graph = load_map(args.map)
-    agents = random_agents(graph, args.robots, seed=args.seed, min_distance=15)
-    problem = Problem(graph, agents, CostModel())
-    began = time.perf_counter()
-    plan = get_planner(DEFAULT_PLANNER)(problem)
-    elapsed = time.perf_counter() - began
-    print(f"chronofleet demo: {args.robots} robots on {graph.name} ({len(graph)} nodes, {graph.edge_count()} edges)")
-    print(summary_line(plan))
-    print(f"  per robot: {1000 * elapsed / max(1, args.robots):.2f} ms")
-    for r in plan.robots:
-        waits = sum(1 for a, b in zip(r.path, r.path[1:]) if a == b)
-        print(f"  robot {r.id:>3}: {r.start:>6} -> {r.goal:<6} arrives step {r.arrival_step:>3}, "
-              f"waits {waits:>2}, cost {r.cost:.2f}")
-    for u in plan.unplanned:
-        print(f"  unplanned robot {u.id}: {u.reason}")
-    report = audit_plan(graph, plan.to_dict())
-    print(format_report(report))
-    if args.out:
-        print(f"plan written to {write_plan(plan, args.out)}")
-    return 0 if report.ok and not plan.unplanned else 1
-
-
 # -- bench ----------------------------------------------------------------------------------
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -217,13 +190,22 @@ def build_parser() -> argparse.ArgumentParser:
     dispatcher.add_arguments(t)
     t.set_defaults(func=dispatcher.run_from_args)
 
-    d = sub.add_parser("demo", help="plan and audit a few robots on a paper map",
-                       description="Plan random robots on one of the paper's maps and audit the result.")
-    d.add_argument("--map", default=str(REPO_MAPS / "warehouse-small.yaml"), help="map file (default: warehouse-small)")
-    d.add_argument("--robots", type=int, default=10, help="number of robots (default 10)")
-    d.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
-    d.add_argument("--out", help="also write the plan here")
-    d.set_defaults(func=cmd_demo)
+    r = sub.add_parser("render", help="draw a plan, timeline or recorded run: a PNG still or a GIF",
+                       description="Draw the map, the robots, their trails and goals: -o OUT.png for one step "
+                                   "(default: the last, with whole routes), -o OUT.gif for an animation.")
+    from coordinator import render
+
+    render.add_arguments(r)
+    r.set_defaults(func=render.run_from_args)
+
+    d = sub.add_parser("demo", help="run coordinator, robots and dispatcher together and audit the run",
+                       description="Start the coordinator, a swarm of simulated robots and a dispatcher on a free "
+                                   "loopback port, audit the plans and what the robots did, and draw the run. "
+                                   "--offline only plans and audits.")
+    from coordinator import demo
+
+    demo.add_arguments(d)
+    d.set_defaults(func=demo.run_from_args)
 
     b = sub.add_parser("bench", help="run the paper's benchmark protocol or a MovingAI scenario",
                        description="Benchmarks (bench/). Options: chronofleet bench paper --help, "

@@ -285,7 +285,7 @@ class Coordinator:
         return []
 
     def _on_timeline(self, item: Incoming) -> list[Message]:
-        since = max(0, self.step - self.settings.history_steps)
+        since = self.step  # every current plan started at or before now: no robot needs padding
         reply(item.query, item.key, encode(self.fleet.timeline_document(self.graph.name, since)))
         return []
 

@@ -10,7 +10,6 @@ conflicts, 3 some task did not finish.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from dataclasses import dataclass, field

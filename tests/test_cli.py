@@ -73,8 +73,20 @@ def test_unknown_node_in_tasks_file_is_refused(tmp_path):
     assert "99,99" in result.stderr and "not a node" in result.stderr
 
 
-def test_demo_plans_and_audits_ten_robots():
-    result = chronofleet("demo")
+def test_offline_demo_plans_and_audits_ten_robots(tmp_path):
+    result = chronofleet("demo", "--offline", "--robots", "10", "--out", str(tmp_path))
     assert result.returncode == 0, result.stdout + result.stderr
     assert "solved 10/10 robots" in result.stdout
     assert "audit: OK" in result.stdout
+    assert (tmp_path / "plan.json").exists()
+
+
+def test_live_demo_runs_coordinator_robots_and_dispatcher(tmp_path):
+    """What `make demo` runs: real processes on loopback; both audits must find nothing."""
+    result = chronofleet("demo", "--robots", "6", "--tasks", "12", "--rate", "6", "--step-seconds", "0.1",
+                         "--timeout", "60", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "12 of 12" in result.stdout
+    assert "conflicts in what robots did (run audit)" in result.stdout
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert len(run["robots"]) == 6

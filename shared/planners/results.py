@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from shared.plan import Plan, RobotPlan, Unplanned
-from shared.planners.problem import Agent, Problem
+from shared.planners.problem import Problem
 from shared.reservations import TimedPath
 
 

@@ -96,7 +96,7 @@ def plan_robot(
     setup = prepare(space, table, robot, start, goal, start_step, start_heading, horizon, park_at_goal)
     if isinstance(setup, SearchResult):
         return setup
-    start_state, h_goal, goal_from, horizon = setup.start_state, setup.h_goal, setup.goal_from, setup.horizon
+    start_state, h_goal, horizon = setup.start_state, setup.h_goal, setup.horizon
     node_ids = space.graph.node_ids
     intervals = SafeIntervals(table, robot)
     interval_cache = intervals.cache

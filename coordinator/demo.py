@@ -1,0 +1,232 @@
+"""``chronofleet demo``: the whole system on one machine, in about a minute.
+
+It starts, as real processes talking over Zenoh on a free loopback port:
+
+1. the coordinator daemon (with its embedded router) on a paper map,
+2. a swarm of simulated robots (some of which stall now and then),
+3. a dispatcher that sends random tasks and follows them,
+
+then audits both the coordinator's reservation timeline and what the robots actually did (their
+recorded positions, step by step), prints a summary table and draws a picture of the run.
+``--offline`` only plans and audits, without any network (the planning core alone).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from coordinator.dispatcher import Dispatcher, random_tasks, summarize
+from coordinator.mapfiles import load_map
+from coordinator.planfiles import read_plan_document, write_plan
+from coordinator.zenoh_io import session_config
+from shared.audit import audit_plan, format_report
+from shared.protocol import Keys
+
+REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--map", default=str(REPO_MAPS / "warehouse-small.yaml"), help="map (default: warehouse-small)")
+    parser.add_argument("--robots", type=int, default=12, help="simulated robots (default 12)")
+    parser.add_argument("--tasks", type=int, default=36, help="random tasks to dispatch (default 36)")
+    parser.add_argument("--rate", type=float, default=4.0, help="tasks per second (default 4)")
+    parser.add_argument("--step-seconds", type=float, default=0.2, help="coordinator step (default 0.2 s)")
+    parser.add_argument("--delay-prob", type=float, default=0.1,
+                        help="chance a robot stalls for a step when it should move (default 0.1)")
+    parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    parser.add_argument("--timeout", type=float, default=90.0, help="give up waiting for tasks after this (default 90 s)")
+    parser.add_argument("--out", default="demo-out", help="folder for the recording, plan and picture (default demo-out)")
+    parser.add_argument("--offline", action="store_true", help="only plan and audit (no daemon, no robots, no network)")
+
+
+def run_from_args(args) -> int:
+    return run_offline(args) if args.offline else run_live(args)
+
+
+# -- offline: the planning core alone -------------------------------------------------------
+
+def run_offline(args) -> int:
+    from coordinator.cli import summary_line
+    from shared.instances import random_agents
+    from shared.planners import Problem, reservation_dijkstra
+
+    graph = load_map(args.map)
+    agents = random_agents(graph, args.robots, seed=args.seed, min_distance=15)
+    plan = reservation_dijkstra.plan(Problem(graph, agents))
+    print(f"chronofleet demo --offline: {args.robots} robots on {graph.name} ({len(graph)} nodes)")
+    print(summary_line(plan))
+    for r in plan.robots:
+        waits = sum(1 for a, b in zip(r.path, r.path[1:]) if a == b)
+        print(f"  robot {r.id:>3}: {r.start:>6} -> {r.goal:<6} arrives step {r.arrival_step:>3}, waits {waits:>2}, cost {r.cost:.2f}")
+    for u in plan.unplanned:
+        print(f"  unplanned robot {u.id}: {u.reason}")
+    report = audit_plan(graph, plan.to_dict())
+    print(format_report(report))
+    out = Path(args.out)
+    write_plan(plan, out / "plan.json")
+    _picture(graph, plan.to_dict(), out / "plan.png")
+    return 0 if report.ok and not plan.unplanned else 1
+
+
+# -- live: daemon, swarm, dispatcher --------------------------------------------------------
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "coordinator.cli", *args]
+
+
+def _wait_for_robots(dispatcher: Dispatcher, keys: Keys, count: int, timeout: float) -> int:
+    deadline = time.monotonic() + timeout
+    seen = 0
+    while time.monotonic() < deadline:
+        try:
+            seen = len(dispatcher.query(keys.status, timeout=2.0)["robots"])
+        except (TimeoutError, RuntimeError):
+            seen = 0
+        if seen >= count:
+            return seen
+        time.sleep(0.3)
+    return seen
+
+
+def _open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
+    """A client session, once the daemon (still importing) listens on ``endpoint``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(session_config(mode="client", connect=[endpoint]))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _stop(proc: subprocess.Popen | None, timeout: float = 15.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def run_live(args) -> int:
+    graph = load_map(args.map)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("demo")
+    record, swarm_report = out / "run.json", out / "swarm.json"
+    for stale in (record, swarm_report):
+        stale.unlink(missing_ok=True)
+    print(f"chronofleet demo: coordinator on {endpoint}, {args.robots} robots and {args.tasks} tasks on "
+          f"{graph.name} ({len(graph)} nodes), steps of {args.step_seconds} s, robots stall with p={args.delay_prob}")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    daemon_log = open(out / "coordinator.log", "w")
+    daemon = swarm = None
+    try:
+        daemon = subprocess.Popen(_cli("coordinator", "--map", args.map, "--listen", endpoint, "--fleet", keys.fleet,
+                                       "--step-seconds", str(args.step_seconds)), stderr=daemon_log, env=env)
+        swarm = subprocess.Popen(_cli("swarm", "--count", str(args.robots), "--map", args.map, "--connect", endpoint,
+                                      "--fleet", keys.fleet, "--delay-prob", str(args.delay_prob),
+                                      "--seed", str(args.seed), "--duration", str(args.timeout + 30),
+                                      "--record", str(record), "--report", str(swarm_report)),
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        with _open_when_ready(endpoint, timeout=20.0) as session:
+            dispatcher = Dispatcher(session, keys)
+            try:
+                announced = _wait_for_robots(dispatcher, keys, args.robots, timeout=30.0)
+                print(f"  {announced} robots announced")
+                began = time.perf_counter()
+                dispatcher.send(random_tasks(graph, args.tasks, args.seed, "demo-"), args.rate)
+                finished = dispatcher.wait(args.timeout)
+                elapsed = time.perf_counter() - began
+                watches = list(dispatcher.watches.values())
+                timeline = dispatcher.query(keys.timeline)
+                status = dispatcher.query(keys.status)
+            finally:
+                dispatcher.close()
+        _stop(swarm)  # it writes the recording as it stops
+        swarm_out = swarm.stdout.read() if swarm.stdout else ""
+    finally:
+        _stop(swarm)
+        _stop(daemon)
+        daemon_log.close()
+    timeline_report = audit_plan(graph, timeline)
+    (out / "timeline.json").write_text(json.dumps(timeline))
+    executed = read_plan_document(record) if record.exists() else None
+    run_report = audit_plan(graph, executed) if executed is not None else None
+    numbers = json.loads(swarm_report.read_text()) if swarm_report.exists() else {}
+    _print_summary(watches, elapsed, status, timeline_report, run_report, numbers)
+    if executed is not None:
+        _picture(graph, executed, out / "run.png")
+    if run_report is None:
+        print("the swarm wrote no recording; its output was:\n" + swarm_out[-2000:])
+    ok = finished and timeline_report.ok and run_report is not None and run_report.ok
+    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/run.png")
+    return 0 if ok else 1
+
+
+def _print_summary(watches, elapsed, status, timeline_report, run_report, numbers) -> None:
+    done = sum(1 for w in watches if w.final == "done")
+    planned = [w.latency_ms("planned") for w in watches if w.latency_ms("planned") is not None]
+    counters = numbers.get("counters", {})
+    rows = [
+        ("tasks done", f"{done} of {len(watches)} in {elapsed:.1f} s"),
+        ("put -> planned (median / p99)",
+         f"{np.percentile(planned, 50):.1f} / {np.percentile(planned, 99):.1f} ms" if planned else "-"),
+        ("robot stalls injected", str(counters.get("stalls", "-"))),
+        ("steps robots waited for a release", str(counters.get("held_steps", "-"))),
+        ("conflicts in the plans (timeline audit)", str(len(timeline_report.findings))),
+        ("conflicts in what robots did (run audit)", "-" if run_report is None else str(len(run_report.findings))),
+        ("coordinator planning latency p50 / p99",
+         f"{status['planning_latency']['p50_ms']} / {status['planning_latency']['p99_ms']} ms"),
+        ("rejected inputs", str(sum(status.get("rejected", {}).values()))),
+    ]
+    try:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title="chronofleet demo")
+        table.add_column("what")
+        table.add_column("result", justify="right")
+        for what, value in rows:
+            table.add_row(what, value)
+        Console().print(table)
+    except ImportError:
+        for what, value in rows:
+            print(f"  {what:<44} {value}")
+    print(summarize(watches))
+    if not timeline_report.ok:
+        print("timeline " + format_report(timeline_report))
+    if run_report is not None and not run_report.ok:
+        print("run " + format_report(run_report))
+
+
+def _picture(graph, doc, path: Path) -> None:
+    try:
+        from coordinator.render import render_run_png
+    except ImportError:
+        return
+    try:
+        render_run_png(graph, doc, path)
+        print(f"picture: {path}")
+    except Exception as exc:  # a picture is a bonus; the audit is the result
+        print(f"(no picture: {exc})")
