@@ -112,7 +112,8 @@ class Fleet:
     """Robots, tasks and the reservation table of one fleet on one map."""
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
-                 history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1):
+                 history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
+                 expansion_budget: int = 30_000):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -120,6 +121,9 @@ class Fleet:
         self.lead_steps = lead_steps
         self.history_steps = history_steps
         self.max_plan_attempts = max_plan_attempts
+        # a live coordinator retries a failed search every step, so each try is kept short:
+        # a failing search must not hold up everything else on the event loop for long
+        self.expansion_budget = expansion_budget
         self.robots: dict[str, RobotRecord] = {}
         self.tasks: dict[str, TaskRecord] = {}
         self.queue: list[str] = []
@@ -459,7 +463,7 @@ class Fleet:
         old = self.table.path_of(robot.id)
         self.table.release(robot.id)
         result = plan_robot(self.space, self.table, robot.id, here, goal, start_step=depart,
-                            start_heading=robot.heading)
+                            start_heading=robot.heading, expansion_budget=self.expansion_budget)
         if not result.ok:
             self.last_failure = result.reason
             self.table.park(robot.id, here, step) if old is None else self._restore(robot.id, old, here, step)
