@@ -86,6 +86,8 @@ class Coordinator:
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
         self._assign_scheduled = False
+        self._pending: list[Incoming] = []
+        self._drain_scheduled = False
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -116,11 +118,25 @@ class Coordinator:
     async def run(self) -> None:
         """Serve until SIGTERM / SIGINT (or :meth:`stop`), then close everything in order."""
         loop = asyncio.get_running_loop()
+        # Not loop.add_signal_handler: that delivers a signal as a byte in the loop's self-pipe, and
+        # the bridge's call_soon_threadsafe wakeups fill that pipe (278 one-byte writes) whenever
+        # the loop is busy for a moment under a stream of progress; the signal is then dropped
+        # ("Exception ignored when trying to write to the signal wakeup fd") and the daemon never
+        # stops.  A plain handler runs in this thread whatever the pipe holds; the callback it
+        # queues runs on the next loop iteration even if its own wakeup byte does not fit.
+        previous: dict[int, Any] = {}
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
-                loop.add_signal_handler(sig, self.stop)
-            except (NotImplementedError, RuntimeError):  # not the main thread
+                previous[sig] = signal.signal(sig, lambda *_: loop.call_soon_threadsafe(self.stop))
+            except ValueError:  # not the main thread
                 pass
+        try:
+            await self._serve(loop)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    async def _serve(self, loop: asyncio.AbstractEventLoop) -> None:
         self._restore()
         bridge = LoopBridge(loop, self._on_batch)
         k = self.keys
@@ -174,6 +190,40 @@ class Coordinator:
 
     # -- incoming -----------------------------------------------------------------------
     def _on_batch(self, batch: list[Incoming]) -> None:
+        """Take a batch the bridge posted; batches that come while one is pending are merged.
+
+        Under a stream of progress the bridge posts many small batches, each as soon as it has
+        one.  Handled one by one they cost one fsync'd commit each, the loop falls behind, the
+        backlog of callbacks grows without bound and even SIGTERM waits behind it.  Merged,
+        whatever piled up while the loop was busy is handled with one commit.
+        """
+        if self._stopping.is_set():
+            self._drop(batch)
+            return
+        self._pending.extend(batch)
+        if not self._drain_scheduled:
+            self._drain_scheduled = True
+            asyncio.get_running_loop().call_soon(self._drain)
+
+    def _drain(self) -> None:
+        self._drain_scheduled = False
+        batch, self._pending = self._pending, []
+        if self._stopping.is_set():
+            self._drop(batch)
+            return
+        self._process(batch)
+
+    @staticmethod
+    def _drop(batch: list[Incoming]) -> None:
+        """Shutting down: input not handled yet is not answered (nothing was accepted from it)."""
+        for item in batch:
+            if item.query is not None:
+                try:
+                    item.query.drop()
+                except Exception:  # the session may be closed already
+                    pass
+
+    def _process(self, batch: list[Incoming]) -> None:
         outbox: list[Message] = []
         for item in batch:
             try:
