@@ -36,6 +36,10 @@ from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolE
                              TaskStatus, encode)
 
 
+class DataDirMismatch(ValueError):
+    """The --data folder belongs to a coordinator with another map or step length."""
+
+
 @dataclass
 class DaemonSettings:
     step_seconds: float = 1.0
@@ -102,7 +106,12 @@ class Coordinator:
         if self.store is None:
             return
         meta = self.store.meta()
-        if "epoch" in meta and meta.get("map") == self.graph.name and meta.get("step_seconds") == self.settings.step_seconds:
+        if "epoch" in meta and (meta.get("map"), meta.get("step_seconds")) != (self.graph.name, self.settings.step_seconds):
+            raise DataDirMismatch(
+                f"{self.store.path} holds the state of a coordinator on map {meta.get('map')!r} with steps of "
+                f"{meta.get('step_seconds')} s; this one serves {self.graph.name!r} with {self.settings.step_seconds} s. "
+                "Use another --data folder, or the same map and --step-seconds to resume.")
+        if "epoch" in meta:
             self.epoch = float(meta["epoch"])
             robots, tasks = self.store.load()
             self.fleet.restore(robots, tasks, self.step)

@@ -407,8 +407,8 @@ class Fleet:
                 if task.attempts >= self.max_plan_attempts:
                     self.queue.remove(task_id)
                     task.state, task.reason = "failed", (
-                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} "
-                        f"attempts (last search: {self.last_failure})")
+                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} attempts"
+                        + (f" (last search: {self.last_failure})" if self.last_failure else ""))
                     out.append(self._status(task))
                 continue
             self.queue.remove(task_id)

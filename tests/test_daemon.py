@@ -874,3 +874,23 @@ def test_sigterm_under_a_stream_of_progress_still_ends_the_daemon(islands_map: P
         if client is not None:
             client.close()
         daemon.kill()
+
+
+def test_a_data_folder_of_another_map_is_refused_with_a_reason(islands_map: Path, tmp_path: Path):
+    """Resuming from state made on another map would reserve nodes that do not exist: refuse."""
+    data = tmp_path / "data"
+    first = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(islands_map),
+                              "--listen", free_endpoint(), "--data", str(data), "--step-seconds", "0.05"],
+                             cwd=REPO, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: (data / "coordinator.sqlite").exists(), timeout=WAIT)
+        time.sleep(0.5)
+    finally:
+        first.terminate()
+        first.wait(timeout=10)
+    other = subprocess.run([sys.executable, "-m", "coordinator.cli", "coordinator", "--map",
+                            str(REPO / "maps" / "warehouse-small.yaml"), "--listen", free_endpoint(),
+                            "--data", str(data), "--step-seconds", "0.05"],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert other.returncode == 2
+    assert "holds the state of a coordinator on map" in other.stderr and "Traceback" not in other.stderr
