@@ -121,6 +121,8 @@ class Coordinator:
                 self.fleet.set_alive(robot.id, False)
             self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
                           queued=len(self.fleet.queue))
+            for problem in self.fleet.restore_problems:
+                self.log.error("restore-conflict", detail=problem)
         else:
             self.store.set_meta(epoch=self.epoch, map=self.graph.name, step_seconds=self.settings.step_seconds)
 

@@ -135,6 +135,7 @@ class Fleet:
         self._position_cache: dict[str, tuple[tuple[int, int], list[int]]] = {}
         self.more_to_assign = False
         self.last_failure = ""
+        self.restore_problems: list[str] = []
         self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
@@ -619,7 +620,12 @@ class Fleet:
                     raise ReservationConflict("no saved plan")
                 self.table.reserve(record.id, path)
             except ReservationConflict:
-                self.table.park(record.id, self._index(record.node), step)
+                try:
+                    self.table.park(record.id, self._index(record.node), step)
+                except ReservationConflict as exc:
+                    # saved state that contradicts itself: keep serving, say so, trust no task to it
+                    record.silent = True
+                    self.restore_problems.append(f"robot {record.id}: {exc}")
         self.table.forget_before(step - self.history_steps)
         self.queue = [t.id for t in sorted(self.tasks.values(), key=lambda t: t.sequence) if t.state == "accepted"]
         self._sequence = itertools.count(max((t.sequence for t in self.tasks.values()), default=0) + 1)
