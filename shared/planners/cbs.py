@@ -51,6 +51,7 @@ from typing import Any, Iterator, Sequence
 from shared.plan import Plan
 from shared.planners.problem import Problem
 from shared.planners.results import build_plan
+from shared.planners.space_time_search import rebuild_steps
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
@@ -289,7 +290,7 @@ def low_level(
         closed.add(key)
         u = state_node[s]
         if u == goal and t >= goal_from:
-            return LowLevelResult(_rebuild(space, parent, key), g, expansions)
+            return LowLevelResult(TimedPath(0, rebuild_steps(space, parent, key)[0]), g, expansions)
         expansions += 1
         if expansions % _DEADLINE_CHECK_EVERY == 0 and time.perf_counter() > deadline:
             raise _OutOfTime
@@ -314,25 +315,6 @@ def low_level(
     return None
 
 
-def _rebuild(space: SearchSpace, parent: dict, key: int) -> TimedPath:
-    """Positions per step (node index, or V + edge while on a long edge) from the parent chain."""
-    S, V = space.state_count, space.graph.node_count
-    chain = []
-    while key != -1:
-        prev, move = parent[key]
-        chain.append((key, move))
-        key = prev
-    chain.reverse()
-    positions = [space.state_node[chain[0][0] % S]]
-    for _, move in chain[1:]:
-        here = positions[-1]
-        if move is None:
-            positions.append(here)
-            continue
-        positions.extend([here] * move.rotation)
-        positions.extend([V + move.edge] * (move.tau - 1))
-        positions.append(move.target)
-    return TimedPath(0, positions)
 
 
 # -- high level ------------------------------------------------------------------------------

@@ -221,8 +221,17 @@ def plan_robot(
                         f"(step {horizon}); every way is held by other robots", expansions)
 
 
-def _rebuild(parent: dict, key: int, space: SearchSpace, start_step: int) -> TimedPath:
-    """Turn the parent chain ending at ``key`` into one position per step."""
+ON_EDGE = -1
+"""The state recorded for steps spent on a long edge, where a robot is in no (node, heading) state."""
+
+
+def rebuild_steps(space: SearchSpace, parent: dict, key: int) -> tuple[list[int], list[int]]:
+    """Positions and states per step along a time-expanded search's parent chain ending at ``key``.
+
+    ``parent[key]`` is ``(previous key, move or None for a wait)`` with ``key = step * S + state``;
+    every time-expanded search here (this one, CBS's low level, WHCA*'s window) records that.
+    Positions are node indices, or ``V + edge`` while on a long edge (state :data:`ON_EDGE`).
+    """
     S, V = space.state_count, space.graph.node_count
     chain = []
     while key != -1:
@@ -230,14 +239,23 @@ def _rebuild(parent: dict, key: int, space: SearchSpace, start_step: int) -> Tim
         chain.append((key, move))
         key = prev
     chain.reverse()
-    first_state = chain[0][0] % S
-    positions = [space.state_node[first_state]]
+    state = chain[0][0] % S
+    positions, states = [space.state_node[state]], [state]
     for key, move in chain[1:]:
         here = positions[-1]
         if move is None:  # a wait
             positions.append(here)
+            states.append(state)
             continue
         positions.extend([here] * move.rotation)
+        states.extend([state] * move.rotation)
         positions.extend([V + move.edge] * (move.tau - 1))
+        states.extend([ON_EDGE] * (move.tau - 1))
+        state = key % S
         positions.append(move.target)
-    return TimedPath(start_step, positions)
+        states.append(state)
+    return positions, states
+
+
+def _rebuild(parent: dict, key: int, space: SearchSpace, start_step: int) -> TimedPath:
+    return TimedPath(start_step, rebuild_steps(space, parent, key)[0])

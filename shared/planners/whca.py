@@ -70,14 +70,13 @@ from typing import Any
 from shared.plan import Plan
 from shared.planners.problem import Problem
 from shared.planners.results import build_plan
+from shared.planners.space_time_search import rebuild_steps
 from shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
 NAME = "whca"
 DEFAULT_WINDOW = 16
 WINDOW_EXPANSION_BUDGET = 200_000
-ON_EDGE = -1
-"""The state recorded for a step the robot spends on a long edge."""
 
 
 # -- the windowed search ---------------------------------------------------------------------
@@ -86,7 +85,7 @@ class WindowPath:
     """What one windowed search found: positions and search states from ``start_step`` on.
 
     ``positions`` use the :class:`~shared.reservations.TimedPath` encoding; ``states[k]`` is the
-    search state at ``positions[k]`` (:data:`ON_EDGE` on a long edge; while a robot stands to
+    search state at ``positions[k]`` (:data:`shared.planners.space_time_search.ON_EDGE` on a long edge; while a robot stands to
     rotate, the state it had before the move).  ``estimate`` is the windowed objective: cost
     inside the window plus the true distance from where the window ends.
     """
@@ -167,7 +166,7 @@ def window_search(
         if at_goal or t >= window_end:
             if not at_goal and not free_to_hold(u, t):
                 continue  # the window ends here, but someone arrives here just after it
-            positions, states = _rebuild(space, parent, key)
+            positions, states = rebuild_steps(space, parent, key)
             pad = max(0, hold_until - t)
             positions.extend([u] * pad)
             states.extend([s] * pad)
@@ -203,33 +202,6 @@ def _push(heap: list, best: dict, parent: dict, closed: set, key: int, g: float,
     best[key] = g
     parent[key] = (from_key, move)
     heapq.heappush(heap, (g + h, -g, tie, g, state, step))
-
-
-def _rebuild(space: SearchSpace, parent: dict, key: int) -> tuple[list[int], list[int]]:
-    """Positions and states per step along the parent chain ending at ``key``."""
-    S, V = space.state_count, space.graph.node_count
-    chain = []
-    while key != -1:
-        prev, move = parent[key]
-        chain.append((key, move))
-        key = prev
-    chain.reverse()
-    state = chain[0][0] % S
-    positions, states = [space.state_node[state]], [state]
-    for key, move in chain[1:]:
-        here = positions[-1]
-        if move is None:
-            positions.append(here)
-            states.append(state)
-            continue
-        positions.extend([here] * move.rotation)
-        states.extend([state] * move.rotation)
-        positions.extend([V + move.edge] * (move.tau - 1))
-        states.extend([ON_EDGE] * (move.tau - 1))
-        state = key % S
-        positions.append(move.target)
-        states.append(state)
-    return positions, states
 
 
 # -- cost of an executed trajectory ----------------------------------------------------------
