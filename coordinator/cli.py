@@ -103,11 +103,32 @@ def cmd_plan(args: argparse.Namespace) -> int:
 # -- audit ----------------------------------------------------------------------------------
 
 def cmd_audit(args: argparse.Namespace) -> int:
-    graph = load_map_from(args)
+    """A plan, timeline or recorded run file; or, with --live, a running fleet."""
+    from coordinator import live_audit
+
+    live_only = [opt for opt, value in (("--connect", args.connect), ("--duration", args.duration),
+                                        ("--record", args.record)) if value is not None]
+    if args.live:
+        if args.plan:
+            raise UsageError("give either a file to audit or --live, not both")
+        if args.map:
+            raise UsageError("--live audits against the coordinator's own map: leave out --map")
+        return live_audit.run_from_args(args)
+    if not args.plan:
+        raise UsageError("say what to audit: a plan, timeline or run file (with --map MAP), "
+                         "or --live --duration SECONDS for a running fleet")
+    if live_only:
+        raise UsageError(f"{', '.join(live_only)} only apply with --live")
     try:
         doc = read_plan_document(args.plan)
     except FileNotFoundError:
         raise UsageError(f"no plan file {args.plan}") from None
+    if live_audit.is_run_document(doc):
+        graph = load_map_from(args) if args.map else live_audit.run_graph(doc)
+        return 0 if live_audit.print_reports(live_audit.audit_run_document(graph, doc)) else 1
+    if not args.map:
+        raise UsageError("auditing a plan file needs --map MAP")
+    graph = load_map_from(args)
     report = audit_plan(graph, doc)
     print(format_report(report))
     return 0 if report.ok else 1
@@ -159,9 +180,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("audit", help="check a plan for conflicts, independently of the planners",
                        description="Re-derive every robot's occupancy from the map and the plan and report "
-                                   "vertex, edge and swap conflicts and invalid moves. Exit 1 on any finding.")
-    a.add_argument("plan", help="plan file (.json or .msgpack)")
-    add_map_options(a)
+                                   "vertex, edge and swap conflicts and invalid moves. A recorded run file: its "
+                                   "timeline and executed trajectories. --live: watch a running fleet for "
+                                   "--duration seconds and audit both. Exit 1 on any finding, 2 on errors.")
+    a.add_argument("plan", nargs="?", help="plan, timeline or recorded run file (.json or .msgpack)")
+    add_map_options(a, required=False)
+    live = a.add_argument_group("live audit (coordinator/live_audit.py)")
+    live.add_argument("--live", action="store_true",
+                      help="watch a running fleet, then audit its timeline and what the robots did")
+    live.add_argument("--connect", action="append", metavar="ENDPOINT",
+                      help="coordinator's Zenoh endpoint (default tcp/127.0.0.1:7447); repeatable")
+    live.add_argument("--fleet", default="default", help="fleet name (default: default)")
+    live.add_argument("--duration", type=float, metavar="SECONDS", help="how long to watch (required with --live)")
+    live.add_argument("--record", metavar="FILE", help="write the run here (.json, or .msgpack)")
     a.set_defaults(func=cmd_audit)
 
     c = sub.add_parser("coordinator", help="run the coordinator daemon (Zenoh router, tasks in, plans out)",

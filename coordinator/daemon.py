@@ -346,7 +346,7 @@ class Coordinator:
         return []
 
     def _on_timeline(self, item: Incoming) -> list[Message]:
-        since = self.step  # every current plan started at or before now: no robot needs padding
+        since = max(0, self.step - self.settings.history_steps)
         reply(item.query, item.key, encode(self.fleet.timeline_document(self.graph.name, since)))
         return []
 

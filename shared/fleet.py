@@ -136,6 +136,7 @@ class Fleet:
         self.more_to_assign = False
         self.last_failure = ""
         self.restore_problems: list[str] = []
+        self._recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
         self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
@@ -177,6 +178,7 @@ class Fleet:
         self.table.release(robot)
         self.table.park(robot, n, step)
         record.node, record.heading, record.alive = node, heading, True
+        self._remember(record, step)
         record.plan, record.plan_start = [node], step
         record.last_progress_step = step
         self.dirty_robots.add(robot)
@@ -304,6 +306,9 @@ class Fleet:
         for robot in self.table.robots:
             # a late robot's past is not forgotten until it has driven it: others wait on it
             self.table.forget_before(min(step - self.history_steps, self._progress_step(robot)), robot)
+        for recent in self._recent.values():
+            for t in [t for t in recent if t < step - self.history_steps]:
+                del recent[t]
         out = self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
         return out + self.extend_releases(step)
 
@@ -476,6 +481,7 @@ class Fleet:
             self._restore(robot.id, old, here, step)
             raise
         names = [self.table.position_name(p) for p in path.positions]
+        self._remember(robot, step)
         robot.task, robot.plan, robot.plan_start = order_id, names, step
         robot.order_update += 1
         robot.progress_index, robot.released_index = 0, -1
@@ -570,23 +576,34 @@ class Fleet:
 
     # -- views --------------------------------------------------------------------------
     def timeline_document(self, map_name: str, since: int) -> dict[str, Any]:
-        """The live reservations from step ``since`` on, in the plan-file format (docs/formats.md).
+        """Every robot's planned positions from step ``since`` on, in the plan-file format.
 
-        A robot whose current plan starts later was parked on that plan's first node until then
-        (plans start where the robot is parked), so its path is padded with that node.
+        Built from each robot's current plan and, before that plan started, the plans it
+        replaced (kept for ``history_steps``); a robot with no record for a step was parked on
+        its plan's first node (plans start where the robot stands).  These are the planned
+        steps, not what late robots actually did: that is what robots report as progress.
         """
         robots = []
-        timeline = self.table.timeline()
         for rid in sorted(self.robots):
-            start, path = timeline.get(rid, (since, [self.robots[rid].node]))
-            if start <= since:
-                path = path[min(since - start, len(path) - 1):]
-            else:
-                path = [path[0]] * (start - since) + path
+            record = self.robots[rid]
+            plan = record.plan or [record.node]
+            recent = self._recent.get(rid, {})
+            end = max(since, record.plan_start + len(plan) - 1)
+            path = [recent.get(t, plan[0]) if t < record.plan_start else plan[min(t - record.plan_start, len(plan) - 1)]
+                    for t in range(since, end + 1)]
             robots.append({"id": rid, "start": path[0], "goal": path[-1], "path": path, "cost": 0.0})
         return {"format": "chronofleet-plan", "version": 1, "map": map_name, "planner": "coordinator",
                 "start_step": since, "cost_model": self.space.cost_model.to_dict(), "stats": {},
                 "robots": robots, "unplanned": []}
+
+    def _remember(self, record: RobotRecord, until: int) -> None:
+        """Keep the steps before ``until`` of the plan ``record`` is about to replace."""
+        plan = record.plan
+        if not plan:
+            return
+        recent = self._recent.setdefault(record.id, {})
+        for t in range(max(record.plan_start, until - self.history_steps), until):
+            recent[t] = plan[min(t - record.plan_start, len(plan) - 1)]
 
     def task_counts(self) -> dict[str, int]:
         counts: dict[str, int] = {}
