@@ -442,13 +442,13 @@ class Fleet:
                 return None
             if blocker is None or not blocker.idle:
                 return None
-            aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal})
+            aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal}, keep={robot.id})
             if aside is None:
                 return None
             out += aside
         plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds)
         if plan is None:
-            moved = self._clear_route(robot, goal, step, epoch, step_seconds)
+            moved = self._clear_route(robot, goal, step, epoch, step_seconds, keep={robot.id})
             out += moved
             # the same search on the same table fails the same way: search again only if robots moved
             plan = self._plan_robot(robot, task.id, goal, step, epoch, step_seconds) if moved else None
@@ -462,8 +462,15 @@ class Fleet:
 
     def _plan_robot(self, robot: RobotRecord, order_id: str, goal: int, step: int, epoch: float,
                     step_seconds: float) -> RobotPlan | None:
-        """Plan ``robot`` from its parked node to ``goal``; reserve and return the plan message."""
-        here = self._index(robot.node if robot.idle else robot.plan[-1])
+        """Plan idle ``robot`` from its parked node to ``goal``; reserve and return the plan message.
+
+        Only an idle robot is ever planned: replacing an order the robot may already be driving
+        (or may not have received yet) would free reservations it still needs.
+        """
+        if not robot.idle:
+            self.last_failure = f"robot {robot.id} already has order {robot.task}"
+            return None
+        here = self._index(robot.plan[-1] if robot.plan else robot.node)
         depart = step + self.lead_steps
         self.table.unpark(robot.id)
         old = self.table.path_of(robot.id)
@@ -530,7 +537,13 @@ class Fleet:
     """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
 
     def _move_aside(self, robot: RobotRecord, step: int, epoch: float, step_seconds: float,
-                    avoid: set[int], depth: int = 0) -> list[Message] | None:
+                    avoid: set[int], keep: set[str], depth: int = 0) -> list[Message] | None:
+        """Send idle ``robot`` to the nearest free spot outside ``avoid``.
+
+        ``keep`` are robots that must not be moved on the way (the one being planned): a robot
+        gets at most one new order per planning round, so no order ever replaces another one
+        that the robot may not have received yet.
+        """
         spot = self._free_spot(self._index(robot.node), step, avoid)
         if spot is None:
             return None
@@ -539,22 +552,24 @@ class Fleet:
         out: list[Message] = []
         if plan is None and depth + 1 < self.MAX_ASIDE_DEPTH:
             # boxed in by other idle robots (a row of parked robots in an aisle): they go first
-            out = self._clear_route(robot, spot, step, epoch, step_seconds, avoid=avoid, depth=depth + 1)
+            out = self._clear_route(robot, spot, step, epoch, step_seconds, avoid=avoid, keep=keep,
+                                    depth=depth + 1)
             plan = self._plan_robot(robot, order, spot, step, epoch, step_seconds) if out else None
         if plan is None:
             return out or None
         self.counters.aside_moves += 1
         return out + [plan]
 
-    def _clear_route(self, robot: RobotRecord, goal: int, step: int, epoch: float,
-                     step_seconds: float, avoid: set[int] = frozenset(), depth: int = 0) -> list[Message]:
+    def _clear_route(self, robot: RobotRecord, goal: int, step: int, epoch: float, step_seconds: float,
+                     avoid: set[int] = frozenset(), keep: set[str] = frozenset(), depth: int = 0) -> list[Message]:
         """Move aside the idle robots parked on ``robot``'s free-map route to ``goal``."""
         route = self._free_route(robot, goal)
         keep_clear = set(avoid) | route | {self._index(robot.node)}
+        keep = set(keep) | {robot.id}
         out: list[Message] = []
         for other in list(self.robots.values()):
-            if other.id != robot.id and other.idle and other.available and self._index(other.node) in route:
-                moved = self._move_aside(other, step, epoch, step_seconds, avoid=keep_clear, depth=depth)
+            if other.id not in keep and other.idle and other.available and self._index(other.node) in route:
+                moved = self._move_aside(other, step, epoch, step_seconds, avoid=keep_clear, keep=keep, depth=depth)
                 if moved:
                     out += moved
         return out

@@ -171,8 +171,14 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
         if step % every == 0:
             for k in range(tasks_per_step):
                 fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
+        new_orders: set[str] = set()
         for m in fleet.tick(step, EPOCH, DT):
             if isinstance(m, RobotPlan):
+                # a robot gets at most one order a round, starting where it stands
+                assert m.robot not in new_orders, f"robot {m.robot} got two orders at step {step}"
+                new_orders.add(m.robot)
+                here = executed[m.robot][-1] if executed[m.robot] else fleet.robots[m.robot].node
+                assert m.path[0] == here, f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, robot is at {here}"
                 plans_of[m.robot], index[m.robot] = m, 0
         for rid in fleet.robots:
             plan = plans_of.get(rid)
@@ -192,6 +198,13 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
     doc = {"format": "chronofleet-plan", "version": 1, "start_step": 0, "unplanned": [],
            "robots": [{"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in executed.items()]}
     return doc, done, fleet
+
+
+def test_a_crowded_fleet_gets_one_order_per_robot_at_a_time():
+    """Many robots, a task every step: moving aside chains a lot, and still never double-books."""
+    doc, done, fleet = run_delayed_fleet(0.0, 4, robots=90, steps=150, tasks_per_step=2, every=1)
+    assert audit_plan(fleet.graph, doc).ok
+    assert fleet.counters.aside_moves > 0 and done > 50
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
