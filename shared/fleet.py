@@ -390,6 +390,7 @@ class Fleet:
         began = time.perf_counter()
         self.more_to_assign = False
         self.queue.sort(key=lambda t: (-self.tasks[t].priority, self.tasks[t].sequence))
+        idle = [r for r in self.robots.values() if r.idle and r.available]
         for task_id in list(self.queue):
             if budget_s is not None and time.perf_counter() - began > budget_s:
                 self.more_to_assign = True
@@ -399,7 +400,9 @@ class Fleet:
             task = self.tasks[task_id]
             if task.last_attempt_step == step:
                 continue  # it failed this step already; nothing it waits for can change before the next
-            robot = self._pick_robot(task)
+            if task.robot is None and not idle:
+                continue  # nobody free for it this round
+            robot = self._pick_robot(task, idle)
             if robot is None:
                 continue
             task.waiting_for = None
@@ -420,11 +423,16 @@ class Fleet:
             self.queue.remove(task_id)
         return out
 
-    def _pick_robot(self, task: TaskRecord) -> RobotRecord | None:
+    def _pick_robot(self, task: TaskRecord, idle: list[RobotRecord]) -> RobotRecord | None:
+        """The robot the task names, if idle; else the idle robot with the cheapest route.
+
+        ``idle`` is the round's list of idle robots (made once per round: a fleet of a thousand
+        robots with a thousand queued tasks must not rescan the fleet per task).
+        """
         if task.robot is not None:
             r = self.robots.get(task.robot)
             return r if r is not None and r.idle and r.available else None
-        idle = [r for r in self.robots.values() if r.idle and r.available]
+        idle[:] = [r for r in idle if r.idle]  # some got orders earlier in this round
         if not idle:
             return None
         h = self.space.cost_to_go(self._index(task.goal))
