@@ -537,6 +537,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``chronofleet render``: bad input is a ValueError, which the CLI reports with exit code 2."""
+    from coordinator.live_audit import RUN_FORMAT
     from coordinator.mapfiles import load_map
     from coordinator.planfiles import read_plan_document
 
@@ -552,6 +553,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     doc = read_plan_document(document)
     source = document.name
+    if isinstance(doc, dict) and doc.get("format") == RUN_FORMAT:
+        # a recorded run (``audit --live --record``): replay what the robots did
+        if not isinstance(doc.get("executed"), dict):
+            raise ValueError(f"{document}: the recorded run has no executed trajectories")
+        doc = doc["executed"]
+        source = f"{document.name} (executed)"
     if kind == ".png":
         draw_still(graph, doc, out, step=args.step, trail=args.trail, source=source)
         print(f"wrote {out}")

@@ -112,6 +112,11 @@ def test_live_audit_of_a_running_fleet_and_of_its_recording(tmp_path):
                              text=True, timeout=30)
     assert offline.returncode == 0, offline.stdout + offline.stderr
 
+    replay = tmp_path / "replay.gif"
+    rendered = subprocess.run(cli("render", str(record), "--map", str(MAP), "-o", str(replay), "--max-frames", "10"),
+                              cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert rendered.returncode == 0 and replay.stat().st_size > 0, rendered.stdout + rendered.stderr
+
     a, b = plant_vertex_conflict(run)
     planted = tmp_path / "planted.json"
     planted.write_text(json.dumps(run))
