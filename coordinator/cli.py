@@ -1,4 +1,4 @@
-"""The ``chronofleet`` command line: plan, audit, coordinator, dispatch, demo, bench.
+"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, render, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file) end with
@@ -8,6 +8,7 @@ exit code 2 and one clear line; an audit that finds conflicts ends with exit cod
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
@@ -159,6 +160,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # -- parser ---------------------------------------------------------------------------------
 
+SHELL_COMMANDS = [
+    ("coordinator", "coordinator.daemon", "run the coordinator daemon (Zenoh router, tasks in, plans out)",
+     "Run the coordinator: it owns the map and the reservation table, takes tasks on "
+     "chronofleet/<fleet>/tasks and sends each robot its timed path. Keys and messages: docs/protocol.md."),
+    ("swarm", "robot_client.swarm", "run N simulated robots against a coordinator (load and fault tests)",
+     "Spawn simulated robots in worker processes (one Zenoh session each): they announce, follow their "
+     "plans on the coordinator's clock and report progress."),
+    ("dispatch", "coordinator.dispatcher", "put tasks to a running coordinator, follow them, audit the timeline",
+     "Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a summary, then audit the "
+     "coordinator's reservation timeline. Exit 0: all done and clean; 1: conflicts; 3: some task did not finish."),
+    ("render", "coordinator.render", "draw a plan, timeline or recorded run: a PNG still or a GIF",
+     "Draw the map, the robots, their trails and goals: -o OUT.png for one step (default: the last, with "
+     "whole routes), -o OUT.gif for an animation."),
+    ("demo", "coordinator.demo", "run coordinator, robots and dispatcher together and audit the run",
+     "Start the coordinator, a swarm of simulated robots and a dispatcher on a free loopback port, audit "
+     "the plans and what the robots did, and draw the run. --offline only plans and audits."),
+]
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="chronofleet", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -195,48 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--record", metavar="FILE", help="write the run here (.json, or .msgpack)")
     a.set_defaults(func=cmd_audit)
 
-    c = sub.add_parser("coordinator", help="run the coordinator daemon (Zenoh router, tasks in, plans out)",
-                       description="Run the coordinator: it owns the map and the reservation table, takes tasks "
-                                   "on chronofleet/<fleet>/tasks and sends each robot its timed path. "
-                                   "Keys and messages: docs/protocol.md.")
-    from coordinator import daemon
-
-    daemon.add_arguments(c)
-    c.set_defaults(func=daemon.run_from_args)
-
-    w = sub.add_parser("swarm", help="run N simulated robots against a coordinator (load and fault tests)",
-                       description="Spawn simulated robots in worker processes (one Zenoh session each): they "
-                                   "announce, follow their plans on the coordinator's clock and report progress.")
-    from robot_client import swarm
-
-    swarm.add_arguments(w)
-    w.set_defaults(func=swarm.run_from_args)
-
-    t = sub.add_parser("dispatch", help="put tasks to a running coordinator, follow them, audit the timeline",
-                       description="Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a "
-                                   "summary, then audit the coordinator's reservation timeline. Exit 0: all done "
-                                   "and clean; 1: conflicts; 3: some task did not finish.")
-    from coordinator import dispatcher
-
-    dispatcher.add_arguments(t)
-    t.set_defaults(func=dispatcher.run_from_args)
-
-    r = sub.add_parser("render", help="draw a plan, timeline or recorded run: a PNG still or a GIF",
-                       description="Draw the map, the robots, their trails and goals: -o OUT.png for one step "
-                                   "(default: the last, with whole routes), -o OUT.gif for an animation.")
-    from coordinator import render
-
-    render.add_arguments(r)
-    r.set_defaults(func=render.run_from_args)
-
-    d = sub.add_parser("demo", help="run coordinator, robots and dispatcher together and audit the run",
-                       description="Start the coordinator, a swarm of simulated robots and a dispatcher on a free "
-                                   "loopback port, audit the plans and what the robots did, and draw the run. "
-                                   "--offline only plans and audits.")
-    from coordinator import demo
-
-    demo.add_arguments(d)
-    d.set_defaults(func=demo.run_from_args)
+    # the commands whose options live in their own module: (name, module, help, description)
+    for name, module_name, short, long in SHELL_COMMANDS:
+        module = importlib.import_module(module_name)
+        command = sub.add_parser(name, help=short, description=long)
+        module.add_arguments(command)
+        command.set_defaults(func=module.run_from_args)
 
     b = sub.add_parser("bench", help="run the paper's benchmark protocol or a MovingAI scenario",
                        description="Benchmarks (bench/). Options: chronofleet bench paper --help, "
