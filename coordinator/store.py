@@ -6,7 +6,7 @@ messages that announce it, so a task is reported ``accepted`` only once it would
 ``kill -9``.
 
 Tables: ``meta`` (the clock's epoch and step length, the map name), ``tasks`` and ``robots`` (one
-JSON document per record, as :meth:`shared.fleet.Fleet.snapshot` gives them).
+JSON document per record: ``dataclasses.asdict`` of the fleet's ``TaskRecord`` and ``RobotRecord``).
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -634,15 +634,9 @@ class Fleet:
             counts[t.state] = counts.get(t.state, 0) + 1
         return counts
 
-    def snapshot(self) -> dict[str, Any]:
-        """Everything needed to rebuild this fleet after a restart (see ``restore``)."""
-        return {"robots": [asdict(r) for r in self.robots.values()],
-                "tasks": [asdict(t) for t in self.tasks.values()],
-                "queue": list(self.queue)}
-
     # -- restart ------------------------------------------------------------------------
     def restore(self, robots: list[dict[str, Any]], tasks: list[dict[str, Any]], step: int) -> None:
-        """Rebuild robots, tasks and reservations from saved records (see ``snapshot``).
+        """Rebuild robots, tasks and reservations from saved records (``dataclasses.asdict`` of each).
 
         Each robot's saved plan is reserved again from ``step - history_steps`` on (robots kept
         driving while the coordinator was down) and it parks at its end; unfinished tasks that
