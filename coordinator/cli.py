@@ -1,4 +1,4 @@
-"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, render, demo, bench.
+"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, watch, render, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file) end with
@@ -170,6 +170,9 @@ SHELL_COMMANDS = [
     ("dispatch", "coordinator.dispatcher", "put tasks to a running coordinator, follow them, audit the timeline",
      "Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a summary, then audit the "
      "coordinator's reservation timeline. Exit 0: all done and clean; 1: conflicts; 3: some task did not finish."),
+    ("watch", "coordinator.watch", "a live terminal view of a running fleet",
+     "Redraw the coordinator's status a few times a second: tasks by state, planning latency, rejected "
+     "inputs and a row per robot. --once prints one snapshot."),
     ("render", "coordinator.render", "draw a plan, timeline or recorded run: a PNG still or a GIF",
      "Draw the map, the robots, their trails and goals: -o OUT.png for one step (default: the last, with "
      "whole routes), -o OUT.gif for an animation."),

@@ -19,7 +19,7 @@ def chronofleet(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.parametrize("command", ["plan", "audit", "coordinator", "swarm", "dispatch", "render", "demo", "bench"])
+@pytest.mark.parametrize("command", ["plan", "audit", "coordinator", "swarm", "dispatch", "watch", "render", "demo", "bench"])
 def test_every_subcommand_has_help(command):
     result = chronofleet(command, "--help")
     assert result.returncode == 0

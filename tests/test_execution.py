@@ -43,6 +43,9 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
                                      "--record", str(record), "--report", str(report)),
                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         time.sleep(3.0)
+        watch = subprocess.run(cli("watch", "--connect", endpoint, "--once"), cwd=REPO, capture_output=True,
+                               text=True, timeout=30)
+        assert watch.returncode == 0 and "r0" in watch.stdout and "step" in watch.stdout, watch.stdout + watch.stderr
         dispatch = subprocess.run(cli("dispatch", "--connect", endpoint, "--random", "40", "--seed", "7",
                                       "--rate", "8", "--timeout", "12", "--quiet"),
                                   cwd=REPO, capture_output=True, text=True, timeout=60)
