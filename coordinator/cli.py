@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, MapFormatError, ProblemError, FileNotFoundError, ValueError) as exc:
+    except (UsageError, MapFormatError, ProblemError, FileNotFoundError, ValueError, TimeoutError) as exc:
         print(f"chronofleet {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -116,6 +116,18 @@ class Dispatcher:
             raise RuntimeError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         raise TimeoutError(f"no answer on {key} within {timeout} s: is the coordinator running?")
 
+    def query_with_retries(self, key: str, attempts: int = 3, timeout: float = 5.0) -> Any:
+        """:meth:`query`, asked again a few times: after a coordinator restart, clients take a
+        few seconds to find its queryables again."""
+        for attempt in range(attempts):
+            try:
+                return self.query(key, timeout=timeout)
+            except TimeoutError:
+                if attempt == attempts - 1:
+                    raise
+                time.sleep(1.0)
+        raise AssertionError("unreachable")
+
     def map(self) -> Graph:
         return protocol.graph_from_document(self.query(self.keys.map))
 
@@ -201,7 +213,11 @@ def run_from_args(args) -> int:
                     print(f"  {w.request.id:<16} {w.final or 'unfinished':<10} robot {w.robot or '-':<8} {lat}"
                           + (f"  ({w.reason})" if w.reason else ""))
             print(summarize(watches))
-            timeline = dispatcher.query(keys.timeline)
+            try:
+                timeline = dispatcher.query_with_retries(keys.timeline)
+            except TimeoutError as exc:  # e.g. the coordinator restarted and is still coming back
+                print(f"timeline: not audited: {exc}")
+                return 3
             report = audit_plan(graph, timeline)
             print("timeline " + format_report(report))
         finally:
