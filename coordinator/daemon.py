@@ -397,6 +397,8 @@ class Coordinator:
                 self._put(self.keys.task_status(m.task_id), encode(m))
                 if m.state == "planned":
                     self.latency.planned(m.task_id)
+                elif m.state in ("failed", "rejected"):
+                    self.latency.received.pop(m.task_id, None)  # never planned: no latency to keep
                 self.log.info("task-status", task=m.task_id, state=m.state, robot=m.robot, reason=m.reason or None)
             elif isinstance(m, RobotPlan):
                 self._put(self.keys.robot(m.robot, "plan"), encode(m))
