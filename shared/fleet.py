@@ -17,9 +17,14 @@ Rules
   the paper's method.  Its path is reserved, and it parks on the goal.
 * **Moving aside.** If the goal is the parking spot of an idle robot, or the search fails while
   idle robots stand on the route, those robots are first sent to the nearest free nodes.
-* **Completion.** A robot's progress at its goal finishes the task; the robot is idle again
-  and the next queued task may take it (lifelong operation).
-* **The past is forgotten**: reservations older than ``history_steps`` are dropped.
+* **Releases.** Plans are made with no following (``gap=1``) and released step by step: a robot
+  may drive on to a node or lane once every robot planned there earlier has driven past it
+  (:meth:`Fleet.may_enter`), so late robots never collide (docs/planning.md).
+* **Completion.** A robot's progress at the end of its plan finishes the task; the robot is idle
+  again and the next queued task may take it (lifelong operation).
+* **Silence.** A robot without progress for the timeout is given no new task.
+* **The past is forgotten**: reservations older than ``history_steps`` are dropped, but never
+  before the robot that holds them has driven them.
 """
 
 from __future__ import annotations
