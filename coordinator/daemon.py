@@ -82,7 +82,12 @@ class Coordinator:
         self.config = config
         self.settings = settings
         self.log = log
-        self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps)
+        # a lost robot's plan is taken over only after its token has been gone (or its progress
+        # silent) for 10 s or the progress timeout, whichever is longer: reconnecting clients and
+        # Zenoh's own lease for hung hosts take that long
+        strand_after = max(settings.progress_timeout_steps, math.ceil(10.0 / settings.step_seconds))
+        self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
+                           strand_after_steps=strand_after)
         self.store = Store(settings.data_dir) if settings.data_dir else None
         self.epoch = time.time()
         self.latency = LatencyLog()
@@ -118,7 +123,7 @@ class Coordinator:
             # A robot that died while we were down never sends a DELETE for its token: count every
             # restored robot as lost until the liveliness subscriber (history=True) sees its token.
             for robot in self.fleet.robots.values():
-                self.fleet.set_alive(robot.id, False)
+                self.fleet.set_alive(robot.id, False, self.step)
             self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
                           queued=len(self.fleet.queue))
             for problem in self.fleet.restore_problems:
@@ -311,7 +316,7 @@ class Coordinator:
         if robot is not None:
             # zenoh-python 1.10's SampleKind has no ``.name``: the bridge hands us "SampleKind.PUT"
             alive = str(item.sample_kind).rsplit(".", 1)[-1] == "PUT"
-            self.fleet.set_alive(robot, alive)
+            self.fleet.set_alive(robot, alive, self.step)
             self.log.info("robot-alive" if alive else "robot-lost", robot=robot)
             record = self.fleet.robots.get(robot)
             if alive and record is not None and record.task is not None and record.plan:

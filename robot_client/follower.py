@@ -107,6 +107,7 @@ class FollowerCounters:
     max_lag: int = 0
     driver_errors: int = 0
     held_steps: int = 0
+    plan_updates: int = 0
 
 
 class PlanFollower:
@@ -198,6 +199,13 @@ class PlanFollower:
 
     def _maybe_start(self, step: int, position: str) -> None:
         plan = self.pending
+        if plan is not None and self._is_update_of_current(plan):
+            # the coordinator re-planned the rest of this order (around a lost robot): keep going
+            key = (plan.order_id, plan.order_update_id)
+            self.plan, self.pending = plan, None
+            self.released = max(plan.released_index, self._releases.pop(key, -1), self.released)
+            self.counters.plan_updates += 1
+            return
         if plan is None or step < plan.start_step:
             return
         first = plan.path[0]
@@ -212,6 +220,15 @@ class PlanFollower:
             self.error = (f"plan {plan.order_id}/{plan.order_update_id} starts at {first} "
                           f"but robot {self.robot_id} is at {position}")
             self.driver.stop()
+
+    def _is_update_of_current(self, plan: RobotPlan) -> bool:
+        """A newer version of the order being driven that agrees with everything driven so far
+        (VDA 5050: an order update continues from the released base)."""
+        current = self.plan
+        return (current is not None and plan.order_id == current.order_id
+                and plan.order_update_id > current.order_update_id and plan.start_step == current.start_step
+                and plan.path[: self.cursor + 1] == current.path[: self.cursor + 1]
+                and plan.path[: self.released + 1] == current.path[: self.released + 1])
 
     def _activate(self, plan: RobotPlan, step: int) -> None:
         first = plan.path[0]

@@ -66,6 +66,8 @@ class RobotRecord:
     progress_index: int = 0          # index of ``plan`` the robot has reached
     released_index: int = -1         # index of ``plan`` it may drive up to
     silent: bool = False             # executing, but no progress for longer than the timeout
+    stranded: bool = False           # lost mid-plan: held where it may be, others routed around
+    lost_since: int = -1             # step its token vanished (-1: it is there)
 
     @property
     def available(self) -> bool:
@@ -108,6 +110,7 @@ class FleetCounters:
     tasks_done: int = 0
     plans_sent: int = 0
     aside_moves: int = 0
+    stranded: int = 0
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1
@@ -118,7 +121,7 @@ class Fleet:
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
-                 expansion_budget: int = 30_000):
+                 expansion_budget: int = 30_000, strand_after_steps: int = 100):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -129,6 +132,7 @@ class Fleet:
         # a live coordinator retries a failed search every step, so each try is kept short:
         # a failing search must not hold up everything else on the event loop for long
         self.expansion_budget = expansion_budget
+        self.strand_after_steps = strand_after_steps
         self.robots: dict[str, RobotRecord] = {}
         self.tasks: dict[str, TaskRecord] = {}
         self.queue: list[str] = []
@@ -142,6 +146,7 @@ class Fleet:
         self.last_failure = ""
         self.restore_problems: list[str] = []
         self._recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
+        self._strand_retry: dict[str, int] = {}
         self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
@@ -182,7 +187,7 @@ class Fleet:
             record.task = None
         self.table.release(robot)
         self.table.park(robot, n, step)
-        record.node, record.heading, record.alive = node, heading, True
+        record.node, record.heading, record.alive, record.stranded = node, heading, True, False
         self._remember(record, step)
         record.plan, record.plan_start = [node], step
         record.last_progress_step = step
@@ -204,10 +209,12 @@ class Fleet:
                 newly.append(r.id)
         return newly
 
-    def set_alive(self, robot: str, alive: bool) -> None:
+    def set_alive(self, robot: str, alive: bool, step: int) -> None:
+        """The robot's liveliness token appeared or vanished at ``step``."""
         record = self.robots.get(robot)
         if record is not None and record.alive != alive:
             record.alive = alive
+            record.lost_since = -1 if alive else step
             self.dirty_robots.add(robot)
 
     def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
@@ -314,8 +321,145 @@ class Fleet:
         for recent in self._recent.values():
             for t in [t for t in recent if t < step - self.history_steps]:
                 del recent[t]
-        out = self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
+        out = self.strand_lost_robots(step, epoch, step_seconds)
+        out += self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
         return out + self.extend_releases(step)
+
+    # -- robots that stop mid-plan: hold them where they may be, route the others around --
+    def strand_lost_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Deal with every robot that was lost or fell silent while executing a plan.
+
+        Only after ``strand_after_steps`` without its token or its progress: a coordinator that
+        restarts sees every robot's token come back within seconds, and that is no reason to
+        take their tasks away.
+
+        Such a robot may be anywhere on the stretch of its plan it was released for, and the
+        robots planned to pass there after it would wait for it for ever.  So: the robots
+        planned through that stretch are given new plans (an update of the same order: what
+        they were already released for is kept, the rest is planned again from there), then
+        every node of the stretch is held by the lost robot, and its task goes back to the
+        queue.  All of it or nothing: if any of those robots cannot be routed around now, the
+        fleet is left as it is (safe: they wait) and it is tried again next step.
+        """
+        out: list[Message] = []
+        for x in list(self.robots.values()):
+            quiet_since = x.last_progress_step if x.alive else x.lost_since
+            if x.task is not None and not x.available and not x.stranded and x.plan \
+                    and step - quiet_since >= self.strand_after_steps and step >= self._strand_retry.get(x.id, 0):
+                self._strand_retry[x.id] = step + 5  # a failed try is not repeated every step
+                out += self._strand(x, step, epoch, step_seconds)
+        return out
+
+    def _stretch_of(self, x: RobotRecord) -> dict[int, int]:
+        """Nodes where ``x`` may be (from its progress to its release), with the first plan step."""
+        positions = self._positions(x)
+        V = self.compiled.node_count
+        stretch: dict[int, int] = {}
+        last = max(x.progress_index, x.released_index)
+        for i in range(x.progress_index, last + 1):
+            p = positions[i]
+            ends = [p] if p < V else [int(self.compiled.edge_source[p - V]), int(self.compiled.edge_target[p - V])]
+            for n in ends:
+                stretch.setdefault(n, x.plan_start + i)
+        return stretch
+
+    def _strand(self, x: RobotRecord, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        stretch = self._stretch_of(x)
+        gap = self.table.gap
+        affected: set[str] = set()
+        for n, t_n in stretch.items():
+            for t, other in self.table.node_steps.get(n, {}).items():
+                if other != x.id and t + gap >= t_n:
+                    affected.add(other)
+        reroutes = [self.robots[r] for r in sorted(affected)]
+        if any(r.task is None or not r.plan or not r.available for r in reroutes):
+            return []  # an idle or lost robot in the way: nothing to route now
+        saved = {r.id: self.table.path_of(r.id) for r in reroutes + [x]}
+        try:
+            messages = self._route_around(x, reroutes, stretch, step, epoch, step_seconds)
+        except ReservationConflict:
+            messages = None
+        if messages is None:
+            self._undo(saved, x)
+            return []
+        self._requeue_task_of(x)
+        x.stranded = True
+        self.counters.stranded += 1
+        self.dirty_robots.add(x.id)
+        return messages
+
+    def _route_around(self, x: RobotRecord, reroutes: list[RobotRecord], stretch: dict[int, int], step: int,
+                      epoch: float, step_seconds: float) -> list[Message] | None:
+        V = self.compiled.node_count
+        frontier: dict[str, int] = {}
+        for r in reroutes:
+            index = max(r.released_index, r.progress_index)
+            if self._positions(r)[index] >= V:
+                return None  # it may be mid-lane: cannot start a new plan there
+            frontier[r.id] = index
+            self.table.truncate(r.id, r.plan_start + index)
+        self.table.truncate(x.id, x.plan_start + max(x.progress_index, x.released_index))
+        for n, t_n in stretch.items():
+            self.table.hold(x.id, n, t_n)
+        continued = []
+        for r in reroutes:
+            names = self._continue_plan(r, frontier[r.id], step)
+            if names is None:
+                return None
+            continued.append((r, names))
+        messages: list[Message] = []
+        for r, names in continued:  # only now, when every robot could be routed, change records
+            r.plan = names
+            r.order_update += 1
+            self.dirty_robots.add(r.id)
+            self.counters.plans_sent += 1
+            messages.append(RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names, epoch,
+                                                step_seconds, released_index=r.released_index))
+        return messages
+
+    def _continue_plan(self, r: RobotRecord, index: int, step: int) -> list[str] | None:
+        """Keep ``r``'s plan up to ``index``, wait there as needed, plan again to its goal; reserve it.
+
+        Returns the new plan's positions (from the same first step as the old plan, so the indices
+        the robot has reached and been released for stay the same), or None.
+        """
+        kept = self.table.path_of(r.id)
+        assert kept is not None
+        here, since = self._positions(r)[index], r.plan_start + index
+        depart = max(since, step + self.lead_steps)
+        waited = TimedPath(kept.first_step, kept.positions + [here] * (depart - since))
+        self.table.release(r.id)
+        self.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
+        goal = self._index(r.plan[-1])
+        result = plan_robot(self.space, self.table, r.id, here, goal, start_step=depart,
+                            expansion_budget=self.expansion_budget)
+        if not result.ok:
+            self.last_failure = result.reason
+            return None
+        self.table.release(r.id)
+        self.table.reserve(r.id, TimedPath(kept.first_step, waited.positions + result.path.positions[1:]))
+        tail = [self.table.position_name(p) for p in [here] * (depart - since) + result.path.positions[1:]]
+        return r.plan[: index + 1] + tail
+
+    def _undo(self, saved: dict[str, TimedPath | None], x: RobotRecord) -> None:
+        """Put every touched robot's reservations back as they were (each parked at its plan's end)."""
+        for rid in saved:
+            self.table.release(rid)
+        for rid, path in saved.items():
+            if path is not None:
+                self.table.reserve(rid, path)
+
+    def _requeue_task_of(self, x: RobotRecord) -> None:
+        task = self.tasks.get(x.task or "")
+        x.task = None
+        if task is None or task.state not in ("planned", "active"):
+            return
+        if task.robot == x.id:
+            task.state, task.reason = "failed", f"robot {x.id} was lost while executing it"
+        else:
+            task.state, task.assigned, task.reason = "accepted", None, f"robot {x.id} was lost; planned again"
+            self.queue.append(task.id)
+        self.dirty_tasks.add(task.id)
 
     # -- releasing plans as robots pass (execution that tolerates delays) ---------------
     def _progress_step(self, robot: str) -> float:
@@ -453,8 +597,8 @@ class Fleet:
             if blocker is not None and not blocker.idle and blocker.available:
                 task.waiting_for = blocker.id  # it will finish and then be moved aside: not a failure
                 return None
-            if blocker is None or not blocker.idle:
-                return None
+            if blocker is None or not blocker.idle or not blocker.available:
+                return None  # a lost robot cannot be sent anywhere
             aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal}, keep={robot.id})
             if aside is None:
                 return None
@@ -557,6 +701,8 @@ class Fleet:
         gets at most one new order per planning round, so no order ever replaces another one
         that the robot may not have received yet.
         """
+        if not robot.available:
+            return None
         spot = self._free_spot(self._index(robot.node), step, avoid)
         if spot is None:
             return None

@@ -60,6 +60,7 @@ class ReservationTable:
         self.parked: dict[int, tuple[int, str]] = {}
         self._paths: dict[str, TimedPath] = {}
         self._parked_node: dict[str, int] = {}
+        self._held_nodes: dict[str, set[int]] = {}
         self.node_steps: dict[int, dict[int, str]] = {}
         self.lane_steps: dict[int, dict[int, str]] = {}
 
@@ -204,6 +205,39 @@ class ReservationTable:
         node = self._parked_node.pop(robot, None)
         if node is not None and self.parked.get(node, (0, None))[1] == robot:
             del self.parked[node]
+        for held in self._held_nodes.pop(robot, ()):
+            if self.parked.get(held, (0, None))[1] == robot:
+                del self.parked[held]
+
+    def hold(self, robot: str, node: int, from_step: int) -> None:
+        """Block ``node`` for ``robot`` from ``from_step`` on, like parking, besides its parking spot.
+
+        For a robot that stopped answering: it may be anywhere on the stretch it was released
+        for, so every node of that stretch stays its own until it speaks again.
+        """
+        other = self.parked_by_other(node, robot)
+        if other is not None:
+            raise ReservationConflict(
+                f"robot {robot!r} cannot hold {self.graph.node_ids[node]}: robot {other[1]!r} is parked there")
+        steps = self.node_steps.get(node, {})
+        later = [t for t, r in steps.items() if r != robot and t + self.gap >= from_step]
+        if later:
+            raise ReservationConflict(
+                f"robot {robot!r} cannot hold {self.graph.node_ids[node]} from step {from_step}: "
+                f"robot {steps[min(later)]!r} passes at step {min(later)}")
+        self.parked[node] = (from_step, robot)
+        self._held_nodes.setdefault(robot, set()).add(node)
+
+    def truncate(self, robot: str, last_step: int) -> TimedPath | None:
+        """Keep ``robot``'s reservations up to step ``last_step`` only (no parking): its plan is
+        about to be cut there and continued.  Returns what is kept."""
+        path = self._paths.get(robot)
+        if path is None:
+            return None
+        kept = TimedPath(path.first_step, path.positions[: max(0, last_step - path.first_step) + 1])
+        self.release(robot)
+        self.reserve(robot, kept, park=False)
+        return kept
 
     def parked_node_of(self, robot: str) -> int | None:
         return self._parked_node.get(robot)

@@ -153,12 +153,15 @@ def test_lifelong_random_tasks_stay_conflict_free():
 
 
 def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int = 200,
-                      respect_releases: bool = True, tasks_per_step: int = 1, every: int = 2):
+                      respect_releases: bool = True, tasks_per_step: int = 1, every: int = 2,
+                      deaths: dict[str, int] | None = None):
     """Robots that stall at random, driving only what the coordinator has released.
 
-    Returns (executed trajectories as a plan document, tasks done).
+    ``deaths`` maps robots to the step at which they stop for good (no moves, no reports, their
+    token gone).  Returns (executed trajectories as a plan document, tasks done, the fleet).
     """
-    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    deaths = deaths or {}
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), strand_after_steps=10)
     nodes = list(fleet.graph.nodes)
     rng = np.random.default_rng(seed)
     for i, n in enumerate(rng.choice(len(nodes), robots, replace=False)):
@@ -177,11 +180,22 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
                 # a robot gets at most one order a round, starting where it stands
                 assert m.robot not in new_orders, f"robot {m.robot} got two orders at step {step}"
                 new_orders.add(m.robot)
+                old = plans_of.get(m.robot)
+                if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id:
+                    # an update of the order it drives: it agrees with all the robot has driven
+                    assert m.path[: index[m.robot] + 1] == old.path[: index[m.robot] + 1]
+                    plans_of[m.robot] = m
+                    continue
                 here = executed[m.robot][-1] if executed[m.robot] else fleet.robots[m.robot].node
                 assert m.path[0] == here, f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, robot is at {here}"
                 plans_of[m.robot], index[m.robot] = m, 0
         for rid in fleet.robots:
             plan = plans_of.get(rid)
+            if rid in deaths and step >= deaths[rid]:
+                if step == deaths[rid]:
+                    fleet.set_alive(rid, False, step)  # its token vanishes
+                executed[rid].append(executed[rid][-1] if executed[rid] else fleet.robots[rid].node)
+                continue
             if plan is None:
                 executed[rid].append(fleet.robots[rid].node)
                 continue
@@ -237,3 +251,18 @@ def test_a_silent_robot_gets_no_new_task_until_it_speaks_again():
     assert plan.robot == "chatty"  # the nearest robot, "quiet", is not trusted with it
     fleet.progress("quiet", 12, "0,0", None, None)
     assert fleet.robots["quiet"].available
+
+
+def test_the_fleet_is_routed_around_a_robot_that_dies_mid_plan():
+    """A robot stops for good while driving: the others get updated plans around where it may
+    be, its task goes to another robot, nobody collides with it, and the work goes on."""
+    fleet_len = 160
+    doc, done_with_death, fleet = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1,
+                                                    deaths={"r3": 40, "r7": 60})
+    report = audit_plan(fleet.graph, doc)
+    assert report.ok, [f.message for f in report.findings[:5]]
+    # r7 dies while driving (r3 happens to be parked at the time, and simply stays parked)
+    assert fleet.robots["r7"].stranded and fleet.counters.stranded >= 1, fleet.counters
+    assert not fleet.robots["r7"].available and fleet.robots["r7"].task is None
+    _, done_without, _ = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1)
+    assert done_with_death > 0.6 * done_without  # the fleet did not grind to a halt
