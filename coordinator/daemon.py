@@ -195,6 +195,10 @@ class Coordinator:
                                      last_progress_step=self.fleet.robots[robot].last_progress_step)
                 self._commit_and_publish(self.fleet.tick(step, self.epoch, dt, clock=lambda: self.step,
                                                          budget_s=self.settings.planning_slice_s))
+                while self.fleet.newly_stranded:
+                    robot = self.fleet.newly_stranded.pop()
+                    self.log.warning("robot-stranded", robot=robot, step=step,
+                                     detail="held where it may be; the robots planned through there were re-routed")
                 if self.fleet.more_to_assign and not self._assign_scheduled:
                     self._assign_scheduled = True
                     asyncio.get_running_loop().call_soon(self._assign_more)

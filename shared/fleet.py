@@ -147,6 +147,7 @@ class Fleet:
         self.restore_problems: list[str] = []
         self._recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
         self._strand_retry: dict[str, int] = {}
+        self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
         self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
@@ -385,6 +386,7 @@ class Fleet:
         self._requeue_task_of(x)
         x.stranded = True
         self.counters.stranded += 1
+        self.newly_stranded.append(x.id)
         self.dirty_robots.add(x.id)
         return messages
 
@@ -598,6 +600,7 @@ class Fleet:
                 task.waiting_for = blocker.id  # it will finish and then be moved aside: not a failure
                 return None
             if blocker is None or not blocker.idle or not blocker.available:
+                self.last_failure = f"goal {task.goal} is held by robot {parked[1]}, which is lost or silent"
                 return None  # a lost robot cannot be sent anywhere
             aside = self._move_aside(blocker, step, epoch, step_seconds, avoid={goal}, keep={robot.id})
             if aside is None:
