@@ -214,21 +214,6 @@ def _status(dispatcher: Dispatcher, keys: Keys, rtts: list[float]) -> dict[str, 
     return status
 
 
-def _wait_announced(dispatcher: Dispatcher, keys: Keys, count: int, timeout: float) -> int:
-    """Robots the daemon knows, polled until all ``count`` are there or ``timeout`` passes."""
-    deadline = time.monotonic() + timeout
-    seen = 0
-    while time.monotonic() < deadline:
-        try:
-            seen = len(dispatcher.query(keys.status, timeout=5.0)["robots"])
-        except (TimeoutError, RuntimeError):
-            seen = 0
-        if seen >= count:
-            break
-        time.sleep(0.5)
-    return seen
-
-
 def _read_log(path: Path, result: RunResult) -> None:
     """Count the daemon's JSON log lines by level; keep a few warnings and errors for the report."""
     levels: dict[str, int] = {}
@@ -276,7 +261,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str) -> RunResult:
                 dispatcher = Dispatcher(session, keys)
                 try:
                     t_announce = time.monotonic()
-                    result.announced = _wait_announced(dispatcher, keys, spec.robots, timeout=settle_s)
+                    result.announced = dispatcher.wait_for_robots(spec.robots, timeout=settle_s)
                     result.announce_seconds = time.monotonic() - t_announce
                     if result.announced < spec.robots:
                         raise RuntimeError(f"only {result.announced} of {spec.robots} robots announced "

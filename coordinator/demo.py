@@ -90,20 +90,6 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "coordinator.cli", *args]
 
 
-def _wait_for_robots(dispatcher: Dispatcher, keys: Keys, count: int, timeout: float) -> int:
-    deadline = time.monotonic() + timeout
-    seen = 0
-    while time.monotonic() < deadline:
-        try:
-            seen = len(dispatcher.query(keys.status, timeout=2.0)["robots"])
-        except (TimeoutError, RuntimeError):
-            seen = 0
-        if seen >= count:
-            return seen
-        time.sleep(0.3)
-    return seen
-
-
 def _open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
     """A client session, once the daemon (still importing) listens on ``endpoint``."""
     deadline = time.monotonic() + timeout
@@ -152,7 +138,7 @@ def run_live(args) -> int:
         with _open_when_ready(endpoint, timeout=20.0) as session:
             dispatcher = Dispatcher(session, keys)
             try:
-                announced = _wait_for_robots(dispatcher, keys, args.robots, timeout=30.0)
+                announced = dispatcher.wait_for_robots(args.robots, timeout=30.0)
                 print(f"  {announced} robots announced")
                 began = time.perf_counter()
                 dispatcher.send(random_tasks(graph, args.tasks, args.seed, "demo-"), args.rate)

@@ -128,6 +128,21 @@ class Dispatcher:
                 time.sleep(1.0)
         raise AssertionError("unreachable")
 
+    def wait_for_robots(self, count: int, timeout: float) -> int:
+        """Poll the status until the coordinator knows ``count`` robots (or ``timeout`` passes);
+        returns how many it knows."""
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < deadline:
+            try:
+                seen = len(self.query(self.keys.status, timeout=min(5.0, timeout))["robots"])
+            except (TimeoutError, RuntimeError):
+                seen = 0
+            if seen >= count:
+                break
+            time.sleep(0.3)
+        return seen
+
     def map(self) -> Graph:
         return protocol.graph_from_document(self.query(self.keys.map))
 
