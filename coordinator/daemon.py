@@ -49,6 +49,7 @@ class DaemonSettings:
     max_payload: int = protocol.MAX_PAYLOAD_BYTES
     progress_timeout_steps: int = 50
     planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
+    strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
 
 
 @dataclass
@@ -85,7 +86,7 @@ class Coordinator:
         # a lost robot's plan is taken over only after its token has been gone (or its progress
         # silent) for 10 s or the progress timeout, whichever is longer: reconnecting clients and
         # Zenoh's own lease for hung hosts take that long
-        strand_after = max(settings.progress_timeout_steps, math.ceil(10.0 / settings.step_seconds))
+        strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after)
         self.store = Store(settings.data_dir) if settings.data_dir else None
@@ -442,6 +443,9 @@ def add_arguments(parser) -> None:
                         help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
     parser.add_argument("--progress-timeout", type=int, default=50, metavar="STEPS",
                         help="a robot that sends no progress for this many steps gets no new tasks (default 50)")
+    parser.add_argument("--strand-after", type=float, default=10.0, metavar="SECONDS",
+                        help="a robot lost (or silent) this long while driving is held where it may be and "
+                             "the others are routed around it (default 10; at least the progress timeout)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 
@@ -461,7 +465,8 @@ def run_from_args(args) -> int:
         listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
         config = session_config(mode="router", listen=listen, config_file=args.config)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
-                              lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout)
+                              lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
+                              strand_after_s=args.strand_after)
     log = EventLog(args.log_level, component="coordinator")
     asyncio.run(Coordinator(graph, keys, config, settings, log).run())
     return 0

@@ -383,7 +383,7 @@ class Fleet:
         if messages is None:
             self._undo(saved, x)
             return []
-        self._requeue_task_of(x)
+        messages += self._requeue_task_of(x)
         x.stranded = True
         self.counters.stranded += 1
         self.newly_stranded.append(x.id)
@@ -451,17 +451,18 @@ class Fleet:
             if path is not None:
                 self.table.reserve(rid, path)
 
-    def _requeue_task_of(self, x: RobotRecord) -> None:
+    def _requeue_task_of(self, x: RobotRecord) -> list[Message]:
+        """The lost robot's task: back in the queue, or failed if it named that robot."""
         task = self.tasks.get(x.task or "")
         x.task = None
         if task is None or task.state not in ("planned", "active"):
-            return
+            return []
         if task.robot == x.id:
             task.state, task.reason = "failed", f"robot {x.id} was lost while executing it"
         else:
             task.state, task.assigned, task.reason = "accepted", None, f"robot {x.id} was lost; planned again"
             self.queue.append(task.id)
-        self.dirty_tasks.add(task.id)
+        return [self._status(task)]
 
     # -- releasing plans as robots pass (execution that tolerates delays) ---------------
     def _progress_step(self, robot: str) -> float:

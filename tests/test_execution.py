@@ -66,3 +66,56 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
     executed = json.loads(record.read_text())
     result = audit_plan(load_map(MAP), executed)
     assert result.ok, [f.message for f in result.findings[:10]]
+
+
+def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
+    """A robot hangs while driving (its token stays): after the timeout the coordinator holds it
+    where it may be, re-routes whoever needed to pass, fails its task, and nobody collides."""
+    import zenoh
+
+    from coordinator.demo import _open_when_ready
+    from coordinator.dispatcher import Dispatcher, random_tasks
+    from shared.instances import hop_distances
+    from shared.protocol import Keys, TaskRequest
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    record = tmp_path / "executed.json"
+    graph = load_map(MAP)
+    daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--listen", endpoint, "--step-seconds", "0.1",
+                                  "--progress-timeout", "10", "--strand-after", "1.5"),
+                              cwd=REPO, stderr=subprocess.PIPE, text=True)
+    swarm = None
+    try:
+        swarm = subprocess.Popen(cli("swarm", "--count", "6", "--map", str(MAP), "--connect", endpoint,
+                                     "--duration", "20", "--seed", "2", "--hang", "r0", "--hang-after", "2.5",
+                                     "--record", str(record)),
+                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        keys = Keys("default")
+        with _open_when_ready(endpoint, timeout=20.0) as session:
+            dispatcher = Dispatcher(session, keys)
+            try:
+                assert dispatcher.wait_for_robots(6, timeout=20.0) == 6
+                where = dispatcher.query(keys.status)["robots"]["r0"]["node"]
+                far = max(hop_distances(graph, where).items(), key=lambda kv: kv[1])[0]
+                dispatcher.send([TaskRequest(id="hung-task", goal=far, robot="r0")], None)
+                time.sleep(1.0)
+                dispatcher.send(random_tasks(graph, 10, 3, "other-"), 2.0)
+                dispatcher.wait(timeout=25.0)
+                watches = dispatcher.watches
+            finally:
+                dispatcher.close()
+        out, _ = swarm.communicate(timeout=60)
+    finally:
+        for proc in (swarm, daemon):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    log = daemon.stderr.read()
+    assert '"robot-stranded"' in log and '"robot": "r0"' in log, log[-2000:]
+    assert watches["hung-task"].final == "failed" and "lost" in watches["hung-task"].reason
+    assert sum(1 for w in watches.values() if w.final == "done") >= 8
+    result = audit_plan(graph, json.loads(record.read_text()))
+    assert result.ok, [f.message for f in result.findings[:10]]
