@@ -50,6 +50,7 @@ class DaemonSettings:
     progress_timeout_steps: int = 50
     planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
+    replan_delay_steps: int = 0     # re-time a robot this many steps late (0: never)
 
 
 @dataclass
@@ -88,7 +89,7 @@ class Coordinator:
         # Zenoh's own lease for hung hosts take that long
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
-                           strand_after_steps=strand_after)
+                           strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps)
         self.store = Store(settings.data_dir) if settings.data_dir else None
         self.epoch = time.time()
         self.latency = LatencyLog()
@@ -446,6 +447,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--strand-after", type=float, default=10.0, metavar="SECONDS",
                         help="a robot lost (or silent) this long while driving is held where it may be and "
                              "the others are routed around it (default 10; at least the progress timeout)")
+    parser.add_argument("--replan-delay", type=int, default=0, metavar="STEPS",
+                        help="re-time a robot that runs this many steps behind its plan and re-route those "
+                             "waiting for it (default 0: never; see docs/planning.md)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 
@@ -466,7 +470,7 @@ def run_from_args(args) -> int:
         config = session_config(mode="router", listen=listen, config_file=args.config)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
-                              strand_after_s=args.strand_after)
+                              strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay)
     log = EventLog(args.log_level, component="coordinator")
     asyncio.run(Coordinator(graph, keys, config, settings, log).run())
     return 0

@@ -111,6 +111,7 @@ class FleetCounters:
     plans_sent: int = 0
     aside_moves: int = 0
     stranded: int = 0
+    retimed: int = 0
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1
@@ -121,7 +122,7 @@ class Fleet:
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
-                 expansion_budget: int = 30_000, strand_after_steps: int = 100):
+                 expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -133,6 +134,7 @@ class Fleet:
         # a failing search must not hold up everything else on the event loop for long
         self.expansion_budget = expansion_budget
         self.strand_after_steps = strand_after_steps
+        self.replan_delay_steps = replan_delay_steps  # 0: never
         self.robots: dict[str, RobotRecord] = {}
         self.tasks: dict[str, TaskRecord] = {}
         self.queue: list[str] = []
@@ -147,6 +149,7 @@ class Fleet:
         self.restore_problems: list[str] = []
         self._recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
         self._strand_retry: dict[str, int] = {}
+        self._retime_retry: dict[str, int] = {}
         self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
         self._components = _strong_components(self.compiled)
 
@@ -323,6 +326,7 @@ class Fleet:
             for t in [t for t in recent if t < step - self.history_steps]:
                 del recent[t]
         out = self.strand_lost_robots(step, epoch, step_seconds)
+        out += self.retime_late_robots(step, epoch, step_seconds)
         out += self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
         return out + self.extend_releases(step)
 
@@ -351,6 +355,57 @@ class Fleet:
                 out += self._strand(x, step, epoch, step_seconds)
         return out
 
+    def retime_late_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Re-plan around a robot that runs more than ``replan_delay_steps`` behind its plan.
+
+        The robots planned after it on the stretch where it may be would wait for it however
+        late it is.  They get order updates that avoid that stretch, and the late robot gets one
+        that continues from where it is released to, from now on: its plan matches its pace
+        again.  All of it or nothing, as for a lost robot (and at most once per delay bound).
+        """
+        out: list[Message] = []
+        if self.replan_delay_steps <= 0:
+            return out
+        for r in list(self.robots.values()):
+            if r.task is None or not r.plan or not r.available or r.progress_index >= len(r.plan) - 1:
+                continue
+            late = step - (r.plan_start + r.progress_index)
+            if late > self.replan_delay_steps and step >= self._retime_retry.get(r.id, 0):
+                self._retime_retry[r.id] = step + self.replan_delay_steps
+                out += self._reroute(r, step, epoch, step_seconds, keep_x_going=True) or []
+        return out
+
+    def _reroute(self, x: RobotRecord, step: int, epoch: float, step_seconds: float,
+                 keep_x_going: bool) -> list[Message] | None:
+        """The robots planned through ``x``'s stretch after it, re-planned around it (see callers).
+
+        Returns their order updates (and ``x``'s, with ``keep_x_going``), or None if it cannot be
+        done now, in which case nothing has changed.
+        """
+        stretch = self._stretch_of(x)
+        gap = self.table.gap
+        affected: set[str] = set()
+        for n, t_n in stretch.items():
+            for t, other in self.table.node_steps.get(n, {}).items():
+                if other != x.id and t + gap >= t_n:
+                    affected.add(other)
+        reroutes = [self.robots[r] for r in sorted(affected)]
+        if any(r.task is None or not r.plan or not r.available for r in reroutes):
+            return None  # an idle or lost robot in the way: nothing to route now
+        if keep_x_going and not reroutes:
+            return None  # nobody waits for it: no reason to touch its plan
+        saved = {r.id: self.table.path_of(r.id) for r in reroutes + [x]}
+        try:
+            messages = self._route_around(x, reroutes, stretch, step, epoch, step_seconds, keep_x_going)
+        except ReservationConflict:
+            messages = None
+        if messages is None:
+            self._undo(saved, x)
+            return None
+        if keep_x_going:
+            self.counters.retimed += 1
+        return messages
+
     def _stretch_of(self, x: RobotRecord) -> dict[int, int]:
         """Nodes where ``x`` may be (from its progress to its release), with the first plan step."""
         positions = self._positions(x)
@@ -365,24 +420,9 @@ class Fleet:
         return stretch
 
     def _strand(self, x: RobotRecord, step: int, epoch: float, step_seconds: float) -> list[Message]:
-        stretch = self._stretch_of(x)
-        gap = self.table.gap
-        affected: set[str] = set()
-        for n, t_n in stretch.items():
-            for t, other in self.table.node_steps.get(n, {}).items():
-                if other != x.id and t + gap >= t_n:
-                    affected.add(other)
-        reroutes = [self.robots[r] for r in sorted(affected)]
-        if any(r.task is None or not r.plan or not r.available for r in reroutes):
-            return []  # an idle or lost robot in the way: nothing to route now
-        saved = {r.id: self.table.path_of(r.id) for r in reroutes + [x]}
-        try:
-            messages = self._route_around(x, reroutes, stretch, step, epoch, step_seconds)
-        except ReservationConflict:
-            messages = None
+        messages = self._reroute(x, step, epoch, step_seconds, keep_x_going=False)
         if messages is None:
-            self._undo(saved, x)
-            return []
+            return []  # not now: tried again later, everybody waits safely meanwhile
         messages += self._requeue_task_of(x)
         x.stranded = True
         self.counters.stranded += 1
@@ -391,8 +431,12 @@ class Fleet:
         return messages
 
     def _route_around(self, x: RobotRecord, reroutes: list[RobotRecord], stretch: dict[int, int], step: int,
-                      epoch: float, step_seconds: float) -> list[Message] | None:
+                      epoch: float, step_seconds: float, keep_x_going: bool = False) -> list[Message] | None:
+        """Re-plan ``reroutes`` around ``x``'s stretch; with ``keep_x_going`` re-plan ``x`` too
+        (from its release, after the others), otherwise hold the stretch for it for good."""
         V = self.compiled.node_count
+        if keep_x_going and self._positions(x)[max(x.progress_index, x.released_index)] >= V:
+            return None
         frontier: dict[str, int] = {}
         for r in reroutes:
             index = max(r.released_index, r.progress_index)
@@ -409,6 +453,11 @@ class Fleet:
             if names is None:
                 return None
             continued.append((r, names))
+        if keep_x_going:  # the holds only kept the others off its stretch while they planned
+            names = self._continue_plan(x, max(x.progress_index, x.released_index), step)
+            if names is None:
+                return None
+            continued.append((x, names))
         messages: list[Message] = []
         for r, names in continued:  # only now, when every robot could be routed, change records
             r.plan = names

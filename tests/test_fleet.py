@@ -154,14 +154,16 @@ def test_lifelong_random_tasks_stay_conflict_free():
 
 def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int = 200,
                       respect_releases: bool = True, tasks_per_step: int = 1, every: int = 2,
-                      deaths: dict[str, int] | None = None):
+                      deaths: dict[str, int] | None = None, slow: dict[str, float] | None = None,
+                      replan_delay_steps: int = 0):
     """Robots that stall at random, driving only what the coordinator has released.
 
     ``deaths`` maps robots to the step at which they stop for good (no moves, no reports, their
     token gone).  Returns (executed trajectories as a plan document, tasks done, the fleet).
     """
-    deaths = deaths or {}
-    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), strand_after_steps=10)
+    deaths, slow = deaths or {}, slow or {}
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), strand_after_steps=10,
+                  replan_delay_steps=replan_delay_steps)
     nodes = list(fleet.graph.nodes)
     rng = np.random.default_rng(seed)
     for i, n in enumerate(rng.choice(len(nodes), robots, replace=False)):
@@ -177,15 +179,15 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
         new_orders: set[str] = set()
         for m in fleet.tick(step, EPOCH, DT):
             if isinstance(m, RobotPlan):
-                # a robot gets at most one order a round, starting where it stands
-                assert m.robot not in new_orders, f"robot {m.robot} got two orders at step {step}"
-                new_orders.add(m.robot)
                 old = plans_of.get(m.robot)
                 if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id:
                     # an update of the order it drives: it agrees with all the robot has driven
                     assert m.path[: index[m.robot] + 1] == old.path[: index[m.robot] + 1]
                     plans_of[m.robot] = m
                     continue
+                # a robot gets at most one new order a round, starting where it stands
+                assert m.robot not in new_orders, f"robot {m.robot} got two orders at step {step}"
+                new_orders.add(m.robot)
                 here = executed[m.robot][-1] if executed[m.robot] else fleet.robots[m.robot].node
                 assert m.path[0] == here, f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, robot is at {here}"
                 plans_of[m.robot], index[m.robot] = m, 0
@@ -202,7 +204,7 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
             i = index[rid]
             released = fleet.robots[rid].released_index if respect_releases and fleet.robots[rid].task == plan.order_id \
                 else len(plan.path) - 1
-            stalled = rng.random() < delay_prob
+            stalled = rng.random() < slow.get(rid, delay_prob)
             if i + 1 < len(plan.path) and i + 1 <= released and plan.start_step + i + 1 <= step and not stalled:
                 i += 1
             index[rid] = i
@@ -266,3 +268,16 @@ def test_the_fleet_is_routed_around_a_robot_that_dies_mid_plan():
     assert not fleet.robots["r7"].available and fleet.robots["r7"].task is None
     _, done_without, _ = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1)
     assert done_with_death > 0.6 * done_without  # the fleet did not grind to a halt
+
+
+@pytest.mark.parametrize("seed", [0, 4, 5])
+def test_very_late_robots_are_re_timed_without_any_collision(seed):
+    """Two robots stall 70-80 % of the time (and one dies): past the delay bound a late robot's
+    plan is re-timed from where it is and those waiting for it are re-routed; nothing collides.
+    (Whether the fleet gets more done is another matter: see docs/planning.md.)"""
+    slow = {"r1": 0.8, "r2": 0.7}
+    doc, done, fleet = run_delayed_fleet(0.1, seed, robots=24, steps=200, tasks_per_step=1, every=1,
+                                         slow=slow, deaths={"r5": 60}, replan_delay_steps=8)
+    report = audit_plan(fleet.graph, doc)
+    assert report.ok, [f.message for f in report.findings[:5]]
+    assert fleet.counters.retimed > 0 and done > 50
