@@ -23,26 +23,17 @@ retries, and it makes every emitted plan conflict-free by construction.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 from shared.plan import Plan
 from shared.planners.problem import Problem
 from shared.planners.results import build_plan
+from shared.planners.sequential import plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, plan_robot
-from shared.reservations import ReservationTable, TimedPath
-from shared.search_space import SearchSpace
+
+STARVED = "starved by higher-priority robots: "
 
 NAME = "prioritized"
-
-
-@dataclass
-class _Pass:
-    """One pass over the robots in priority order."""
-
-    found: dict[int, tuple[TimedPath, float]] = field(default_factory=dict)
-    failed: dict[int, str] = field(default_factory=dict)
-    expansions: int = 0
 
 
 def plan(
@@ -60,13 +51,16 @@ def plan(
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
     space = problem.space
+    order = list(range(len(problem.agents)))  # static priority: input order
     passes = 1
-    result = _plan_pass(problem, space, stuck={}, budget=expansion_budget, deadline=deadline)
+    result = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, deadline=deadline,
+                           failure_prefix=STARVED)
     first_failures = len(result.failed)
     expansions = result.expansions
     stuck = dict(result.failed)
     while result.failed:  # someone failed: plan again around everyone who failed so far
-        result = _plan_pass(problem, space, stuck=stuck, budget=expansion_budget, deadline=None)
+        result = plan_in_order(problem, space, order, set(stuck), plan_robot, expansion_budget,
+                               failure_prefix=STARVED)
         expansions += result.expansions
         passes += 1
         stuck.update(result.failed)
@@ -79,28 +73,3 @@ def plan(
     found = {problem.agents[i].id: pc for i, pc in result.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in stuck.items()}
     return build_plan(problem, NAME, found, failed, stats)
-
-
-def _plan_pass(problem: Problem, space: SearchSpace, stuck: dict[int, str], budget: int,
-               deadline: float | None) -> _Pass:
-    """Plan every robot not in ``stuck``, in priority order, around the stuck ones parked at start."""
-    table = ReservationTable(space.graph)
-    result = _Pass()
-    for i in stuck:
-        agent = problem.agents[i]
-        table.park(agent.id, problem.start_index(agent), 0)
-    for i, agent in enumerate(problem.agents):
-        if i in stuck:
-            continue
-        if deadline is not None and time.perf_counter() > deadline:
-            result.failed[i] = "time limit reached before this robot was planned"
-            continue
-        found = plan_robot(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
-                           start_heading=agent.heading, expansion_budget=budget)
-        result.expansions += found.expansions
-        if found.ok:
-            table.reserve(agent.id, found.path)
-            result.found[i] = (found.path, found.cost)
-        else:
-            result.failed[i] = f"starved by higher-priority robots: {found.reason}"
-    return result

@@ -27,8 +27,9 @@ from shared.plan import Plan
 from shared.planners.problem import Agent, Problem
 from shared.planners.results import build_plan
 from shared.planners.safe_interval_search import plan_robot
+from shared.planners.sequential import Pass, plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
-from shared.reservations import ReservationTable, TimedPath
+from shared.reservations import ReservationTable
 from shared.search_space import SearchSpace
 
 NAME = "reservation-dijkstra"
@@ -50,12 +51,12 @@ def plan(
     began = time.perf_counter()
     space = problem.space
     order = list(range(len(problem.agents)))
-    best: _Attempt | None = None
+    best: Pass | None = None
     attempts = 0
     expansions = 0
     while True:
         attempts += 1
-        attempt = _plan_in_order(problem, space, order, stuck=set(), budget=expansion_budget, gap=gap)
+        attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap)
         expansions += attempt.expansions
         if best is None or attempt.better_than(best):
             best = attempt
@@ -70,7 +71,7 @@ def plan(
         # keep the robots that cannot be planned on their starts and plan the rest around them
         stuck = set(final.failed)
         while True:
-            attempt = _plan_in_order(problem, space, final.order, stuck=stuck, budget=expansion_budget, gap=gap)
+            attempt = plan_in_order(problem, space, final.order, stuck, plan_robot, expansion_budget, gap)
             expansions += attempt.expansions
             attempts += 1
             newly = set(attempt.failed) - stuck
@@ -91,44 +92,6 @@ def plan(
     found = {problem.agents[i].id: pc for i, pc in final.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
     return build_plan(problem, NAME, found, failed, stats)
-
-
-class _Attempt:
-    """One pass over the robots in a given order, with what it found."""
-
-    def __init__(self, order: list[int], table: ReservationTable):
-        self.order = order
-        self.table = table
-        self.found: dict[int, tuple[TimedPath, float]] = {}
-        self.failed: dict[int, str] = {}
-        self.expansions = 0
-
-    def better_than(self, other: "_Attempt") -> bool:
-        mine = (len(self.found), -sum(c for _, c in self.found.values()))
-        theirs = (len(other.found), -sum(c for _, c in other.found.values()))
-        return mine > theirs
-
-
-def _plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int],
-                   budget: int, gap: int) -> _Attempt:
-    table = ReservationTable(space.graph, gap=gap)
-    attempt = _Attempt(order, table)
-    for i in order:
-        if i in stuck:
-            table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
-    for i in order:
-        if i in stuck:
-            continue
-        agent = problem.agents[i]
-        result = plan_robot(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
-                            start_heading=agent.heading, expansion_budget=budget)
-        attempt.expansions += result.expansions
-        if result.ok:
-            table.reserve(agent.id, result.path)
-            attempt.found[i] = (result.path, result.cost)
-        else:
-            attempt.failed[i] = result.reason
-    return attempt
 
 
 def _fallback_diagnostic(problem: Problem, space: SearchSpace, table: ReservationTable, agent: Agent) -> str:

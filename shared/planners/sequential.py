@@ -1,0 +1,70 @@
+"""One pass of sequential planning: robots in a given order against one reservation table.
+
+Both ``reservation-dijkstra`` and ``prioritized`` are built from such passes; they differ in the
+single-robot search they use and in what they do when a robot fails (reorder and retry, or
+count it as starved).  Robots listed as *stuck* are parked on their starts from step 0 before
+anyone is planned, so the others plan around them and the pass's result is conflict-free even
+if they never move.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from shared.planners.problem import Problem
+from shared.planners.space_time_search import SearchResult
+from shared.reservations import ReservationTable, TimedPath
+from shared.search_space import SearchSpace
+
+Search = Callable[..., SearchResult]
+"""A single-robot search with the contract of ``space_time_search.plan_robot``."""
+
+
+@dataclass
+class Pass:
+    """What one pass found: paths and costs, or failure reasons, by robot index."""
+
+    order: list[int]
+    table: ReservationTable
+    found: dict[int, tuple[TimedPath, float]] = field(default_factory=dict)
+    failed: dict[int, str] = field(default_factory=dict)
+    expansions: int = 0
+
+    def better_than(self, other: "Pass") -> bool:
+        """More robots planned, then a lower sum of costs."""
+        mine = (len(self.found), -sum(c for _, c in self.found.values()))
+        theirs = (len(other.found), -sum(c for _, c in other.found.values()))
+        return mine > theirs
+
+
+def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int], search: Search,
+                  budget: int, gap: int = 0, deadline: float | None = None,
+                  failure_prefix: str = "") -> Pass:
+    """Plan every robot of ``order`` not in ``stuck``, in turn, around the stuck ones.
+
+    ``deadline`` (a ``time.perf_counter()`` value) ends the pass early: the robots not planned
+    by then fail with that reason.
+    """
+    table = ReservationTable(space.graph, gap=gap)
+    result = Pass(order, table)
+    for i in order:
+        if i in stuck:
+            table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
+    for i in order:
+        if i in stuck:
+            continue
+        if deadline is not None and time.perf_counter() > deadline:
+            result.failed[i] = "time limit reached before this robot was planned"
+            continue
+        agent = problem.agents[i]
+        found = search(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
+                       start_heading=agent.heading, expansion_budget=budget)
+        result.expansions += found.expansions
+        if found.ok:
+            table.reserve(agent.id, found.path)
+            result.found[i] = (found.path, found.cost)
+        else:
+            result.failed[i] = failure_prefix + found.reason
+    return result
