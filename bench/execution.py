@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from coordinator.demo import _open_when_ready, _stop, free_port
+from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
 from coordinator.mapfiles import load_map
 from coordinator.planfiles import read_plan_document
@@ -257,7 +257,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str) -> RunResult:
         try:
             daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=dlog, env=env)
             swarm = subprocess.Popen(swarm_cmd, stdout=slog, stderr=subprocess.STDOUT, env=env)
-            with _open_when_ready(endpoint, timeout=30.0) as session:
+            with open_when_ready(endpoint, timeout=30.0) as session:
                 dispatcher = Dispatcher(session, keys)
                 try:
                     t_announce = time.monotonic()
@@ -311,18 +311,18 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str) -> RunResult:
                     if feeder is not None:
                         feeder.close()
                     dispatcher.close()
-            _stop(swarm, timeout=90.0)  # on SIGTERM it collects the tracks and writes the recording
+            stop_process(swarm, timeout=90.0)  # on SIGTERM it collects the tracks and writes the recording
             result.swarm_exit = swarm.returncode
             result.daemon_cpu_total_s = proc_cpu_seconds(daemon.pid)
             result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
         except Exception as exc:  # a failed run is a result to report; the others still run
             result.error = (result.error + "; " if result.error else "") + f"{type(exc).__name__}: {exc}"
         finally:
-            _stop(swarm, timeout=90.0)
+            stop_process(swarm, timeout=90.0)
             if daemon is not None and result.daemon_hwm_mib is None:
                 result.daemon_cpu_total_s = proc_cpu_seconds(daemon.pid)
                 result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
-            _stop(daemon)
+            stop_process(daemon)
             result.daemon_exit = None if daemon is None else daemon.returncode
     if timeline is not None:
         tl = audit_plan(graph, timeline)

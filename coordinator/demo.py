@@ -90,8 +90,11 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "coordinator.cli", *args]
 
 
-def _open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
-    """A client session, once the daemon (still importing) listens on ``endpoint``."""
+def open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
+    """A client session, once the daemon (still importing) listens on ``endpoint``.
+
+    Used by the demo, the benchmarks and the end-to-end tests, which all start daemons.
+    """
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -102,7 +105,7 @@ def _open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
             time.sleep(0.2)
 
 
-def _stop(proc: subprocess.Popen | None, timeout: float = 15.0) -> None:
+def stop_process(proc: subprocess.Popen | None, timeout: float = 15.0) -> None:
     if proc is None or proc.poll() is not None:
         return
     proc.send_signal(signal.SIGTERM)
@@ -135,7 +138,7 @@ def run_live(args) -> int:
                                       "--seed", str(args.seed), "--duration", str(args.timeout + 30),
                                       "--record", str(record), "--report", str(swarm_report)),
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        with _open_when_ready(endpoint, timeout=20.0) as session:
+        with open_when_ready(endpoint, timeout=20.0) as session:
             dispatcher = Dispatcher(session, keys)
             try:
                 announced = dispatcher.wait_for_robots(args.robots, timeout=30.0)
@@ -149,11 +152,11 @@ def run_live(args) -> int:
                 status = dispatcher.query(keys.status)
             finally:
                 dispatcher.close()
-        _stop(swarm)  # it writes the recording as it stops
+        stop_process(swarm)  # it writes the recording as it stops
         swarm_out = swarm.stdout.read() if swarm.stdout else ""
     finally:
-        _stop(swarm)
-        _stop(daemon)
+        stop_process(swarm)
+        stop_process(daemon)
         daemon_log.close()
     timeline_report = audit_plan(graph, timeline)
     (out / "timeline.json").write_text(json.dumps(timeline))

@@ -7,23 +7,17 @@ positions step by step, must still pass the independent audit with zero conflict
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.mapfiles import load_map
 from shared.audit import audit_plan
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cli(*args: str) -> list[str]:
@@ -54,12 +48,7 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
         assert swarm.returncode == 0, out
     finally:
         for proc in (swarm, daemon):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_process(proc, timeout=10)
     numbers = json.loads(report.read_text())
     assert numbers["counters"]["arrivals"] >= 10, numbers   # the fleet kept working
     assert numbers["counters"]["stalls"] > 20, numbers      # and the faults really happened
@@ -71,9 +60,7 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
 def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
     """A robot hangs while driving (its token stays): after the timeout the coordinator holds it
     where it may be, re-routes whoever needed to pass, fails its task, and nobody collides."""
-    import zenoh
 
-    from coordinator.demo import _open_when_ready
     from coordinator.dispatcher import Dispatcher, random_tasks
     from shared.instances import hop_distances
     from shared.protocol import Keys, TaskRequest
@@ -91,7 +78,7 @@ def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
                                      "--record", str(record)),
                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         keys = Keys("default")
-        with _open_when_ready(endpoint, timeout=20.0) as session:
+        with open_when_ready(endpoint, timeout=20.0) as session:
             dispatcher = Dispatcher(session, keys)
             try:
                 assert dispatcher.wait_for_robots(6, timeout=20.0) == 6
@@ -107,12 +94,7 @@ def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
         out, _ = swarm.communicate(timeout=60)
     finally:
         for proc in (swarm, daemon):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_process(proc, timeout=10)
     log = daemon.stderr.read()
     assert '"robot-stranded"' in log and '"robot": "r0"' in log, log[-2000:]
     assert watches["hung-task"].final == "failed" and "lost" in watches["hung-task"].reason

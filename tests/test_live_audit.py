@@ -8,18 +8,15 @@ same file audited offline must pass, until a conflict is planted in it.
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import zenoh
 
-from coordinator.demo import free_port
+from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
 from coordinator.live_audit import RunRecorder
-from coordinator.zenoh_io import session_config
 from shared.audit import audit_plan
 from shared.graph import Graph
 from shared.protocol import Keys, Progress
@@ -34,37 +31,17 @@ def cli(*args: str) -> list[str]:
 
 
 def stop(proc: subprocess.Popen | None) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=5)
+    stop_process(proc, timeout=10)
 
 
 def wait_for_robots(endpoint: str, count: int, timeout: float) -> int:
-    """Poll the coordinator's status until ``count`` robots announced (the daemon may still be starting)."""
-    deadline = time.monotonic() + timeout
-    seen = 0
-    while time.monotonic() < deadline:
+    """Robots the coordinator knows, once it answers (the daemon may still be starting)."""
+    with open_when_ready(endpoint, timeout=timeout) as session:
+        helper = Dispatcher(session, Keys())
         try:
-            with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
-                helper = Dispatcher(session, Keys())
-                try:
-                    while seen < count and time.monotonic() < deadline:
-                        try:
-                            seen = len(helper.query(Keys().status, timeout=2.0)["robots"])
-                        except (TimeoutError, RuntimeError):
-                            pass
-                        time.sleep(0.2)
-                finally:
-                    helper.close()
-            return seen
-        except zenoh.ZError:
-            time.sleep(0.2)
-    return seen
+            return helper.wait_for_robots(count, timeout)
+        finally:
+            helper.close()
 
 
 def plant_vertex_conflict(run: dict) -> tuple[str, str]:
