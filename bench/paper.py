@@ -12,7 +12,13 @@ Protocol (defaults reproduce Table 2):
   cheap, and the primary runs serve as its (0.2, 0.8) row.  With CBS among the ablation
   planners the optimality ratio is reported there too;
 * a time limit per planner call of 300 s, as the paper gives CBS (``--cbs-time-limit``), passed
-  as ``time_limit=`` to every planner whose signature accepts one.
+  as ``time_limit=`` to every planner whose signature accepts one;
+* a give-up rule (``--give-up N``, default 3) that keeps the full protocol finite: once a planner
+  has timed out on N seeds of one (map, weights, k), it is not run on the remaining seeds of that k
+  nor on any larger k of that map and weights.  Those runs are written as *skipped* rows and count
+  as failures in every success rate (as a time-out would, and as the paper counts CBS time-outs);
+  the tables say how many there are.  Without it, CBS alone would spend 300 s on most of the 200
+  instances with k >= 25, about 17 hours.
 
 Each run is one CSV row (map, k, seed, weights, planner, time limit + the metrics of
 :mod:`bench.metrics`), appended and flushed as soon as it is measured, so an interrupted run
@@ -68,10 +74,14 @@ TIME_LIMIT_S = 300.0
 MIN_DISTANCE = 15
 FAIRNESS_K = 25
 
-QUICK = {"seeds": 2, "robot_counts": (5, 10, 25), "time_limit": 10.0, "memory_seeds": 1, "memory_max_time": 0.1}
+GIVE_UP = 3
+"""Time-outs of one planner at one (map, weights, k) after which it is not run there or at larger k."""
+
+QUICK = {"seeds": 2, "robot_counts": (5, 10, 25), "time_limit": 10.0, "memory_seeds": 1, "memory_max_time": 0.1,
+         "give_up": 2}
 """``--quick``: all five maps, k up to 25, 2 seeds, 10 s limit, memory on 1 seed: < 10 min on 2 cores."""
 FULL = {"seeds": SEEDS, "robot_counts": ROBOT_COUNTS, "time_limit": TIME_LIMIT_S, "memory_seeds": 3,
-        "memory_max_time": 5.0}
+        "memory_max_time": 5.0, "give_up": GIVE_UP}
 
 
 # -- configuration --------------------------------------------------------------------------
@@ -90,6 +100,7 @@ class Config:
     memory_seeds: int
     memory_max_time: float
     out: Path
+    give_up: int = GIVE_UP
     prefix: str = "paper"
     fairness_k: int = FAIRNESS_K
     fresh: bool = False
@@ -164,6 +175,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trace peak memory on the first N seeds of the primary weights (default 3; 0: off)")
     parser.add_argument("--memory-max-time", type=float,
                         help="only trace memory when the timed call took at most this many seconds (default 5)")
+    parser.add_argument("--give-up", type=int,
+                        help=f"after N time-outs of a planner at one (map, weights, k), skip its remaining seeds "
+                             f"there and every larger k on that map (counted as failures; default {GIVE_UP}, "
+                             f"--quick 2; 0: never skip)")
     parser.add_argument("--fairness-k", type=int, default=FAIRNESS_K,
                         help="robot count of the Table 5 fairness metrics (default %(default)s, as the paper)")
     parser.add_argument("--out", help=f"output directory (default {RESULTS_DIR})")
@@ -186,6 +201,9 @@ def config_from(args: argparse.Namespace) -> Config:
         raise ValueError("--seeds must be at least 1")
     planners = tuple(parse_planner_list(args.planners))
     ablation = tuple(parse_planner_list(args.ablation_planners)) if args.ablation_planners.strip() else ()
+    give_up = pick(args.give_up, "give_up")
+    if give_up < 0:
+        raise ValueError("--give-up must be 0 (off) or a positive number of time-outs")
     return Config(
         maps=maps,
         robot_counts=robots,
@@ -197,6 +215,7 @@ def config_from(args: argparse.Namespace) -> Config:
         memory_seeds=pick(args.memory_seeds, "memory_seeds"),
         memory_max_time=float(pick(args.memory_max_time, "memory_max_time")),
         out=Path(args.out) if args.out else RESULTS_DIR,
+        give_up=give_up,
         prefix="paper-quick" if args.quick else "paper",
         fairness_k=args.fairness_k,
         fresh=args.fresh,
@@ -256,6 +275,8 @@ class RunRow:
     mean_turns: float | None
     mean_distance: float | None
     error: str = ""
+    skipped: bool = False
+    """Not run, by the give-up rule (``error`` says why); a failure in every success rate."""
 
     @property
     def key(self) -> RunKey:
@@ -263,7 +284,7 @@ class RunRow:
 
 
 def _unmeasured_row(key: RunKey, robots: int, error: str, planning_time_s: float = 0.0,
-                    wall_time_s: float = 0.0) -> RunRow:
+                    wall_time_s: float = 0.0, skipped: bool = False) -> RunRow:
     """A failed row with no plan to measure: the planner raised, or the instance was not made."""
     return RunRow(map=key.map, k=key.k, seed=key.seed, wd=key.wd, wp=key.wp, planner=key.planner,
                   time_limit_s=key.time_limit_s, success=False, collision=False, timed_out=False, robots=robots,
@@ -271,7 +292,7 @@ def _unmeasured_row(key: RunKey, robots: int, error: str, planning_time_s: float
                   makespan=None, sum_of_costs=None, lower_bound=None, planning_time_s=planning_time_s,
                   wall_time_s=wall_time_s, peak_memory_mb=None, max_wait_steps=None, mean_delay=None,
                   starved_pct=None, optimality_ratio=None, turn_efficiency=None, mean_turns=None,
-                  mean_distance=None, error=error)
+                  mean_distance=None, error=error, skipped=skipped)
 
 
 def measure(key: RunKey, problem: Problem, run: PlannerRun, reference_soc: float | None,
@@ -376,6 +397,27 @@ def run_key(config: Config, inst: Instance, planner: str) -> RunKey:
     return RunKey(inst.map, inst.k, inst.seed, inst.weights[0], inst.weights[1], planner, config.time_limit)
 
 
+def given_up(config: Config, store: RunStore, inst: Instance, planner: str) -> str | None:
+    """Why ``planner`` is not run on ``inst`` under the give-up rule, or None if it is run.
+
+    It is given up at (map, weights, k) once it timed out on ``config.give_up`` earlier seeds of
+    that k, or on that many seeds of any smaller k.  Decided from the stored rows alone, so a
+    resumed run skips exactly what an uninterrupted one would.
+    """
+    if config.give_up <= 0:
+        return None
+    for k in sorted(kk for kk in config.robot_counts if kk <= inst.k):
+        seeds = range(config.seeds) if k < inst.k else range(inst.seed)
+        time_outs = 0
+        for seed in seeds:
+            key = RunKey(inst.map, k, seed, inst.weights[0], inst.weights[1], planner, config.time_limit)
+            row = store.rows.get(key)
+            time_outs += row is not None and row.timed_out
+        if time_outs >= config.give_up:
+            return f"skipped: {planner} timed out on {time_outs} seeds at k={k} (--give-up {config.give_up})"
+    return None
+
+
 def run_instance(config: Config, store: RunStore, graph: Graph, inst: Instance,
                  on_start: Callable[[str], None], on_row: Callable[[RunRow], None]) -> None:
     """Every pending planner on one instance; each row is stored before the next planner starts."""
@@ -393,8 +435,14 @@ def run_instance(config: Config, store: RunStore, graph: Graph, inst: Instance,
     problem = Problem(graph, agents, CostModel(*inst.weights))
     trace = inst.weights == PRIMARY_WEIGHTS and inst.seed < config.memory_seeds
     for planner in pending:
-        on_start(planner)
         key = run_key(config, inst, planner)
+        reason = given_up(config, store, inst, planner)
+        if reason is not None:
+            row = _unmeasured_row(key, inst.k, reason, skipped=True)
+            store.append(row)
+            on_row(row)
+            continue
+        on_start(planner)
         run = run_planner(planner, problem, time_limit=config.time_limit)
         memory = None
         if trace and run.plan is not None and run.wall_time_s <= config.memory_max_time:
@@ -433,7 +481,7 @@ def run_protocol(config: Config, *, show_progress: bool = True) -> list[RunRow]:
 
             def on_row(row: RunRow) -> None:
                 progress.advance(task)
-                if row.error or row.collision:
+                if (row.error or row.collision) and not row.skipped:
                     progress.console.print(f"  {row.planner} on {row.map} k={row.k} seed={row.seed}: "
                                            f"{row.error or 'collisions in the plan'}")
 
@@ -446,6 +494,15 @@ def run_protocol(config: Config, *, show_progress: bool = True) -> list[RunRow]:
 
 def _values(rows: Iterable[RunRow], attr: str) -> list[float]:
     return [float(v) for v in (getattr(r, attr) for r in rows) if v is not None]
+
+
+def _times(rows: Iterable[RunRow]) -> list[float]:
+    """Planning times of the runs that were made (a skipped run has none)."""
+    return _values((r for r in rows if not r.skipped), "planning_time_s")
+
+
+def skipped_count(rows: Iterable[RunRow]) -> str:
+    return str(sum(r.skipped for r in rows))
 
 
 def mean(values: Sequence[float]) -> float | None:
@@ -514,15 +571,16 @@ def table3(rows: Sequence[RunRow], planners: Sequence[str]) -> str:
         line("Success Rate", lambda rs: pct(rs, lambda r: r.success)),
         line("Collision Rate", lambda rs: pct(rs, lambda r: r.collision)),
         line("Time-outs", lambda rs: str(sum(r.timed_out for r in rs))),
+        line("Skipped after time-outs (failures)", skipped_count),
         line("Robots left unplanned", lambda rs: f"{sum(r.robots - r.solved for r in rs)} of {sum(r.robots for r in rs)}"),
         line("Makespan (avg., solved runs)", lambda rs: num(mean(_values(ok(rs), "makespan")))),
         line("Sum of Costs (avg., solved runs)", lambda rs: num(mean(_values(ok(rs), "sum_of_costs")), 2)),
         line(f"Sum of Costs (avg., {len(common)} instances all solved)",
              lambda rs: num(mean(_values([r for r in rs if r.key.instance in common], "sum_of_costs")), 2)),
-        line("Planning Time (avg. ± sd)", lambda rs: mean_sd_seconds(_values(rs, "planning_time_s"))),
-        line("Planning Time (median)", lambda rs: median_seconds(_values(rs, "planning_time_s"))),
+        line("Planning Time (avg. ± sd)", lambda rs: mean_sd_seconds(_times(rs))),
+        line("Planning Time (median)", lambda rs: median_seconds(_times(rs))),
         line(f"Planning Time (max @ k={k_max})",
-             lambda rs: format_seconds(max(_values([r for r in rs if r.k == k_max], "planning_time_s"), default=None))),
+             lambda rs: format_seconds(max(_times([r for r in rs if r.k == k_max]), default=None))),
         line("Memory Usage (peak MB, traced runs)", memory),
     ]
     return markdown_table(["Parameter", *planners], body)
@@ -535,9 +593,11 @@ def table4(rows: Sequence[RunRow], planners: Sequence[str]) -> str:
         groups = by_planner(r for r in rows if r.k == k)
         cells = {p: groups.get(p, []) for p in planners}
         body.append([f"k = {k}", "Success Rate"] + [pct(cells[p], lambda r: r.success) for p in planners])
-        body.append(["", "Planning Time (avg.)"] + [format_seconds(mean(_values(cells[p], "planning_time_s")))
+        body.append(["", "Time-outs + skipped"] + [f"{sum(r.timed_out for r in cells[p])} + {skipped_count(cells[p])}"
+                                                   for p in planners])
+        body.append(["", "Planning Time (avg.)"] + [format_seconds(mean(_times(cells[p])))
                                                     for p in planners])
-        body.append(["", "Planning Time (median)"] + [median_seconds(_values(cells[p], "planning_time_s"))
+        body.append(["", "Planning Time (median)"] + [median_seconds(_times(cells[p]))
                                                       for p in planners])
         body.append(["", "Makespan (avg., solved)"] + [num(mean(_values([r for r in cells[p] if r.success], "makespan")))
                                                        for p in planners])
@@ -584,7 +644,7 @@ def ablation_table(rows: Sequence[RunRow]) -> str:
                          num(mean(_values(ok, "mean_distance")), 2), num(mean(_values(ok, "mean_turns")), 2),
                          num(mean(_values(ok, "turn_efficiency")), 3), num(mean(_values(ok, "mean_delay")), 2),
                          num(mean(_values(ok, "sum_of_costs")), 2), num(mean(ratios), 3) if ratios else "-",
-                         median_seconds(_values(rs, "planning_time_s"))])
+                         median_seconds(_times(rs))])
     headers = ["(wd, wp)", "Planner", "Runs", "Success", "Distance / robot", "Turns / robot", "Turn Efficiency",
                "Mean Delay", "Sum of Costs (own weights)", "Optimality Ratio", "Planning Time (median)"]
     return markdown_table(headers, body)
@@ -597,11 +657,12 @@ def per_map_table(rows: Sequence[RunRow], planners: Sequence[str]) -> str:
         for planner in planners:
             rs = groups.get(planner, [])
             ok = [r for r in rs if r.success]
-            body.append([name, planner, len(rs), pct(rs, lambda r: r.success), pct(rs, lambda r: r.collision),
+            body.append([name, planner, len(rs), pct(rs, lambda r: r.success), skipped_count(rs),
+                         pct(rs, lambda r: r.collision),
                          num(mean(_values(ok, "makespan"))), num(mean(_values(ok, "sum_of_costs")), 2),
-                         median_seconds(_values(rs, "planning_time_s")),
-                         format_seconds(max(_values(rs, "planning_time_s"), default=None))])
-    headers = ["Map", "Planner", "Runs", "Success", "Collision", "Makespan (avg.)", "Sum of Costs (avg.)",
+                         median_seconds(_times(rs)),
+                         format_seconds(max(_times(rs), default=None))])
+    headers = ["Map", "Planner", "Runs", "Success", "Skipped", "Collision", "Makespan (avg.)", "Sum of Costs (avg.)",
                "Planning Time (median)", "Planning Time (max)"]
     return markdown_table(headers, body)
 
@@ -611,7 +672,9 @@ Definitions (bench/metrics.py): a run **succeeds** when every robot was planned 
 audit (shared/audit.py) found nothing; a **collision** is any vertex, edge or swap conflict the audit
 found (counted, never hidden; a colliding run is a failure). Makespan, sum of costs and the Table 5
 metrics are averaged over successful runs; planning time over all runs, including failures and
-time-outs. **Waiting time**: steps a robot stands on a node before it arrives (the run's value is the
+time-outs, but not over **skipped** runs: after `--give-up` time-outs of a planner at one (map,
+weights, k) its remaining seeds there and its larger k on that map are not run; a skipped run is a
+failure in every success rate and is counted in its own row. **Waiting time**: steps a robot stands on a node before it arrives (the run's value is the
 maximum over its robots). **Additional delay**: arrival step minus the robot's arrival alone on the
 map (same search core, empty reservation table). **Starved**: cost > 1.5 x the robot's unconstrained
 optimal cost. **Path optimality ratio**: sum of costs / CBS's sum of costs on the same instance, where
@@ -637,6 +700,8 @@ def markdown_report(config: Config, rows: Sequence[RunRow]) -> str:
         ["Ablation", f"{', '.join(config.ablation_planners) or 'none'} with "
                      f"{'; '.join(f'({a:g}, {b:g})' for a, b in config.weights())}"],
         ["Planner time limit", f"{config.time_limit:g} s (time_limit= for planners that accept it)"],
+        ["Give-up rule", f"after {config.give_up} time-outs at one (map, weights, k): skip the rest of that k "
+                         f"and larger k (failures)" if config.give_up else "off"],
         ["Planners", ", ".join(config.planners)],
         ["Memory traced", f"first {config.memory_seeds} seed(s), calls <= {config.memory_max_time:g} s"],
         ["Runs in this report", str(len(rows))],
@@ -705,7 +770,7 @@ def write_plots(config: Config, rows: Sequence[RunRow]) -> list[Path]:
         return 100.0 * sum(r.success for r in rs) / len(rs) if rs else None
 
     def median_time(rs: list[RunRow]) -> float | None:
-        values = _values(rs, "planning_time_s")
+        values = _times(rs)
         return statistics.median(values) if values else None
 
     return [

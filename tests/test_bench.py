@@ -255,6 +255,43 @@ def test_bench_paper_refuses_a_csv_with_other_columns(tmp_path):
         paper.main(paper_args(tmp_path))
 
 
+def test_bench_paper_gives_up_on_a_planner_after_its_time_outs(tmp_path, monkeypatch, capsys):
+    """--give-up 2: two time-outs at k=5 skip the third seed and all of k=10, also on resume."""
+    import bench.paper as paper
+
+    calls: list[tuple[str, int]] = []
+    real_run_planner = paper.run_planner
+
+    def cbs_always_times_out(name, problem, **kw) -> PlannerRun:
+        calls.append((name, len(problem.agents)))
+        if name != "cbs":
+            return real_run_planner(name, problem, **kw)
+        plan = Plan(map=problem.graph.name, planner=name, robots=[],
+                    unplanned=[Unplanned(a.id, a.start, a.goal, "time limit reached") for a in problem.agents],
+                    stats={"timed_out": True, "planning_time_s": 0.5})
+        return PlannerRun(name, plan, 0.5)
+
+    monkeypatch.setattr(paper, "run_planner", cbs_always_times_out)
+    args = ["--maps", "warehouse-small", "--robots", "5,10", "--seeds", "3",
+            "--planners", "reservation-dijkstra,cbs", "--ablation-planners", "", "--give-up", "2",
+            "--memory-seeds", "0", "--out", str(tmp_path), "--no-progress"]
+    assert paper.main(args) == 0
+    assert calls.count(("cbs", 5)) == 2 and ("cbs", 10) not in calls
+    assert calls.count(("reservation-dijkstra", 5)) == 3 and calls.count(("reservation-dijkstra", 10)) == 3
+    cbs = {(int(r["k"]), int(r["seed"])): r for r in csv_rows(tmp_path / "paper_runs.csv") if r["planner"] == "cbs"}
+    assert len(cbs) == 6 and not any(r["success"] == "True" for r in cbs.values())
+    assert [cbs[5, s]["skipped"] for s in range(3)] == ["False", "False", "True"]
+    assert all(cbs[10, s]["skipped"] == "True" and "at k=5" in cbs[10, s]["error"] for s in range(3))
+    tables = (tmp_path / "paper_tables.md").read_text()
+    assert "| Skipped after time-outs (failures) | 0 | 4 |" in tables
+    assert "| Success Rate | 100.0% | 0.0% |" in tables
+
+    calls.clear()
+    assert paper.main(args) == 0  # resumed: the skipped rows are rows, nothing is run again
+    assert calls == []
+    capsys.readouterr()
+
+
 # -- bench movingai and make bench ----------------------------------------------------------
 def test_bench_movingai_writes_csv_and_markdown(tmp_path, capsys):
     import bench.movingai as movingai
