@@ -22,6 +22,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.planning
+	$(BIN)/python -m bench.slow_robots
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -50,7 +50,7 @@ class DaemonSettings:
     progress_timeout_steps: int = 50
     planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
-    replan_delay_steps: int = 0     # re-time a robot this many steps late (0: never)
+    replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
 
 
 @dataclass
@@ -447,9 +447,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--strand-after", type=float, default=10.0, metavar="SECONDS",
                         help="a robot lost (or silent) this long while driving is held where it may be and "
                              "the others are routed around it (default 10; at least the progress timeout)")
-    parser.add_argument("--replan-delay", type=int, default=0, metavar="STEPS",
-                        help="re-time a robot that runs this many steps behind its plan and re-route those "
-                             "waiting for it (default 0: never; see docs/planning.md)")
+    parser.add_argument("--replan-delay", type=int, default=8, metavar="STEPS",
+                        help="a robot slow by its own measured pace and this many steps behind its plan is "
+                             "re-timed and planned at its pace; those waiting for it are re-routed "
+                             "(default 8; 0: never; see docs/planning.md)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 

@@ -49,6 +49,13 @@ from shared.search_space import INF
 ASIDE_PREFIX = "aside-"
 """Order ids of the internal move-aside orders."""
 
+PACE_SMOOTHING = 0.1
+"""Weight of the newest chance in a robot's pace (a moving average over about ten chances)."""
+SLOW_PACE = 0.7
+"""A robot that takes fewer than this share of its chances to move is planned at its pace."""
+MAX_DWELL = 8
+"""At most this many steps of standing are planned before each move of a slow robot."""
+
 
 @dataclass
 class RobotRecord:
@@ -68,6 +75,8 @@ class RobotRecord:
     silent: bool = False             # executing, but no progress for longer than the timeout
     stranded: bool = False           # lost mid-plan: held where it may be, others routed around
     lost_since: int = -1             # step its token vanished (-1: it is there)
+    pace: float = 1.0                # share of its chances to move that it took (moving average)
+    pace_step: int = -1              # last step that counted for ``pace``
 
     @property
     def available(self) -> bool:
@@ -250,12 +259,36 @@ class Fleet:
             if plan_index is None:  # a robot that does not count: assume it is where the plan says
                 plan_index = min(max(step - record.plan_start, 0), last) if node == record.plan[
                     min(max(step - record.plan_start, 0), last)] else record.progress_index
+            before = record.progress_index
             if record.progress_index <= plan_index <= last:
                 record.progress_index = min(plan_index, record.released_index if record.released_index >= 0 else last)
+            self._observe_pace(record, before, step)
             if record.progress_index == last and node == record.plan[-1]:
                 out += self._finish(record)
         self.dirty_robots.add(robot)
         return out
+
+    def _observe_pace(self, record: RobotRecord, before: int, step: int) -> None:
+        """Count whether the robot took its chance to move at ``step``: it was released past
+        ``before``, that move was due, and it is a move (standing still in a plan tests nothing).
+
+        Robots report after they drive a step, so a robot that keeps up counts 1 for every move
+        and a robot that stalls counts 0 for every step it stays put instead.
+        """
+        if step <= record.pace_step or before + 1 >= len(record.plan):
+            return
+        positions = self._positions(record)
+        if record.released_index > before and record.plan_start + before + 1 <= step \
+                and positions[before + 1] != positions[before]:
+            record.pace_step = step
+            record.pace += PACE_SMOOTHING * ((record.progress_index > before) - record.pace)
+
+    def dwell_of(self, record: RobotRecord) -> int:
+        """Steps to stand before each move when planning ``record``: 0 for a robot that keeps up,
+        about ``1 / pace - 1`` for one that is known to be slow (only with re-timing on)."""
+        if self.replan_delay_steps <= 0 or record.pace >= SLOW_PACE:
+            return 0
+        return min(MAX_DWELL, round(1.0 / max(record.pace, 1e-3)) - 1)
 
     def _finish(self, record: RobotRecord) -> list[Message]:
         out: list[Message] = []
@@ -370,6 +403,8 @@ class Fleet:
             if r.task is None or not r.plan or not r.available or r.progress_index >= len(r.plan) - 1:
                 continue
             late = step - (r.plan_start + r.progress_index)
+            if r.pace >= SLOW_PACE:
+                continue  # late from waiting for others: a new plan of its own would not help
             if late > self.replan_delay_steps and step >= self._retime_retry.get(r.id, 0):
                 self._retime_retry[r.id] = step + self.replan_delay_steps
                 out += self._reroute(r, step, epoch, step_seconds, keep_x_going=True) or []
@@ -483,7 +518,7 @@ class Fleet:
         self.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
         goal = self._index(r.plan[-1])
         result = plan_robot(self.space, self.table, r.id, here, goal, start_step=depart,
-                            expansion_budget=self.expansion_budget)
+                            expansion_budget=self.expansion_budget, dwell=self.dwell_of(r))
         if not result.ok:
             self.last_failure = result.reason
             return None
@@ -686,7 +721,8 @@ class Fleet:
         old = self.table.path_of(robot.id)
         self.table.release(robot.id)
         result = plan_robot(self.space, self.table, robot.id, here, goal, start_step=depart,
-                            start_heading=robot.heading, expansion_budget=self.expansion_budget)
+                            start_heading=robot.heading, expansion_budget=self.expansion_budget,
+                            dwell=self.dwell_of(robot))
         if not result.ok:
             self.last_failure = result.reason
             self.table.park(robot.id, here, step) if old is None else self._restore(robot.id, old, here, step)

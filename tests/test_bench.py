@@ -334,3 +334,14 @@ def test_bench_paper_divides_by_the_reference_planner_of_the_same_instance(tmp_p
     assert [float(r["optimality_ratio"]) for r in rows] == [1.0, 1.0]
     assert "1.000 (n=1)" in (tmp_path / "paper_tables.md").read_text()
     capsys.readouterr()
+
+
+def test_bench_slow_robots_writes_its_table(tmp_path, capsys):
+    import bench.slow_robots as slow_robots
+
+    out = tmp_path / "slow.md"
+    assert slow_robots.main(["--seeds", "1", "--robots", "8", "--steps", "40", "--out", str(out)]) == 0
+    table = [line for line in out.read_text().splitlines() if line.startswith("| ") and "Scenario" not in line]
+    assert [row.split(" | ")[0].strip("| ") for row in table] == list(slow_robots.SCENARIOS)
+    assert all(row.rstrip(" |").endswith("| 0") for row in table)  # zero executed conflicts
+    capsys.readouterr()

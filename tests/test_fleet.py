@@ -8,9 +8,10 @@ import pytest
 
 import numpy as np
 
+from bench.fleet_sim import simulate
 from coordinator.mapfiles import load_map
 from shared.audit import audit_plan
-from shared.fleet import ASIDE_PREFIX, Fleet
+from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
 from shared.graph import grid_from_passable
 from shared.protocol import RobotPlan, TaskRequest, TaskStatus
 
@@ -156,64 +157,18 @@ def run_delayed_fleet(delay_prob: float, seed: int, robots: int = 10, steps: int
                       respect_releases: bool = True, tasks_per_step: int = 1, every: int = 2,
                       deaths: dict[str, int] | None = None, slow: dict[str, float] | None = None,
                       replan_delay_steps: int = 0):
-    """Robots that stall at random, driving only what the coordinator has released.
+    """Robots that stall at random on warehouse-small, driving only what the coordinator has
+    released (bench/fleet_sim.py, which also checks every order it sends).
 
     ``deaths`` maps robots to the step at which they stop for good (no moves, no reports, their
     token gone).  Returns (executed trajectories as a plan document, tasks done, the fleet).
     """
-    deaths, slow = deaths or {}, slow or {}
     fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), strand_after_steps=10,
                   replan_delay_steps=replan_delay_steps)
-    nodes = list(fleet.graph.nodes)
-    rng = np.random.default_rng(seed)
-    for i, n in enumerate(rng.choice(len(nodes), robots, replace=False)):
-        assert fleet.announce(f"r{i}", nodes[n], None, 0).ok
-    plans_of: dict[str, RobotPlan] = {}
-    index: dict[str, int] = {}
-    executed = {r: [] for r in fleet.robots}
-    done = 0
-    for step in range(steps):
-        if step % every == 0:
-            for k in range(tasks_per_step):
-                fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
-        new_orders: set[str] = set()
-        for m in fleet.tick(step, EPOCH, DT):
-            if isinstance(m, RobotPlan):
-                old = plans_of.get(m.robot)
-                if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id:
-                    # an update of the order it drives: it agrees with all the robot has driven
-                    assert m.path[: index[m.robot] + 1] == old.path[: index[m.robot] + 1]
-                    plans_of[m.robot] = m
-                    continue
-                # a robot gets at most one new order a round, starting where it stands
-                assert m.robot not in new_orders, f"robot {m.robot} got two orders at step {step}"
-                new_orders.add(m.robot)
-                here = executed[m.robot][-1] if executed[m.robot] else fleet.robots[m.robot].node
-                assert m.path[0] == here, f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, robot is at {here}"
-                plans_of[m.robot], index[m.robot] = m, 0
-        for rid in fleet.robots:
-            plan = plans_of.get(rid)
-            if rid in deaths and step >= deaths[rid]:
-                if step == deaths[rid]:
-                    fleet.set_alive(rid, False, step)  # its token vanishes
-                executed[rid].append(executed[rid][-1] if executed[rid] else fleet.robots[rid].node)
-                continue
-            if plan is None:
-                executed[rid].append(fleet.robots[rid].node)
-                continue
-            i = index[rid]
-            released = fleet.robots[rid].released_index if respect_releases and fleet.robots[rid].task == plan.order_id \
-                else len(plan.path) - 1
-            stalled = rng.random() < slow.get(rid, delay_prob)
-            if i + 1 < len(plan.path) and i + 1 <= released and plan.start_step + i + 1 <= step and not stalled:
-                i += 1
-            index[rid] = i
-            executed[rid].append(plan.path[i])
-            out = fleet.progress(rid, step, plan.path[i].split("->")[0], None, plan.order_id, plan_index=i)
-            done += sum(1 for s in statuses(out) if s[1] == "done")
-    doc = {"format": "chronofleet-plan", "version": 1, "start_step": 0, "unplanned": [],
-           "robots": [{"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in executed.items()]}
-    return doc, done, fleet
+    run = simulate(fleet, robots=robots, steps=steps, seed=seed, delay_prob=delay_prob, slow=slow, deaths=deaths,
+                   tasks_per_step=tasks_per_step, every=every, respect_releases=respect_releases,
+                   epoch=EPOCH, step_seconds=DT)
+    return run.trajectories(), run.tasks_done, fleet
 
 
 def test_a_crowded_fleet_gets_one_order_per_robot_at_a_time():
@@ -256,16 +211,18 @@ def test_a_silent_robot_gets_no_new_task_until_it_speaks_again():
 
 
 def test_the_fleet_is_routed_around_a_robot_that_dies_mid_plan():
-    """A robot stops for good while driving: the others get updated plans around where it may
-    be, its task goes to another robot, nobody collides with it, and the work goes on."""
+    """Robots stop for good: those that die while driving are stranded (the others get updated
+    plans around where they may be, their tasks go to other robots), nobody collides with them,
+    and the work goes on."""
     fleet_len = 160
+    deaths = {"r3": 40, "r7": 60, "r11": 50}
     doc, done_with_death, fleet = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1,
-                                                    deaths={"r3": 40, "r7": 60})
+                                                    deaths=deaths)
     report = audit_plan(fleet.graph, doc)
     assert report.ok, [f.message for f in report.findings[:5]]
-    # r7 dies while driving (r3 happens to be parked at the time, and simply stays parked)
-    assert fleet.robots["r7"].stranded and fleet.counters.stranded >= 1, fleet.counters
-    assert not fleet.robots["r7"].available and fleet.robots["r7"].task is None
+    assert fleet.counters.stranded >= 1, fleet.counters  # at least one died while driving
+    for robot in deaths:  # stranded, or parked when it died: either way it holds no task
+        assert not fleet.robots[robot].available and fleet.robots[robot].task is None
     _, done_without, _ = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1)
     assert done_with_death > 0.6 * done_without  # the fleet did not grind to a halt
 
@@ -281,3 +238,29 @@ def test_very_late_robots_are_re_timed_without_any_collision(seed):
     report = audit_plan(fleet.graph, doc)
     assert report.ok, [f.message for f in report.findings[:5]]
     assert fleet.counters.retimed > 0 and done > 50
+
+
+def test_re_timing_leaves_a_fleet_that_keeps_up_alone():
+    """Only a robot slow by its own pace is re-timed: robots that are late because they waited
+    for others are not, so with ordinary stalls the delay bound changes nothing at all."""
+    runs = [run_delayed_fleet(0.05, 2, robots=24, steps=150, tasks_per_step=2, every=1, replan_delay_steps=bound)
+            for bound in (0, 8)]
+    (doc_off, done_off, _), (doc_on, done_on, fleet_on) = runs
+    assert fleet_on.counters.retimed == 0 and done_on == done_off and doc_on == doc_off
+    assert all(r.pace >= SLOW_PACE for r in fleet_on.robots.values())
+
+
+def test_a_slow_robot_is_measured_and_planned_at_its_pace():
+    """r1 takes one move in about seven: its pace is measured from its progress, and once the
+    delay bound is on, its plans stand before every move, so the others are planned around
+    where it really is; nothing collides."""
+    doc, done, fleet = run_delayed_fleet(0.05, 1, robots=24, steps=200, tasks_per_step=2, every=1,
+                                         slow={"r1": 0.85}, replan_delay_steps=8)
+    assert audit_plan(fleet.graph, doc).ok
+    r1 = fleet.robots["r1"]
+    assert r1.pace < SLOW_PACE and fleet.dwell_of(r1) >= 2
+    assert all(r.pace >= SLOW_PACE for name, r in fleet.robots.items() if name != "r1")
+    positions = r1.plan  # its newest plan: every move comes after standing dwell steps
+    moves = [i for i in range(1, len(positions)) if positions[i] != positions[i - 1] and "->" not in positions[i - 1]]
+    assert moves and all(positions[i - 3:i] == [positions[i - 1]] * 3 for i in moves if i >= 3)
+    assert Fleet(fleet.graph).dwell_of(r1) == 0  # without a delay bound, nobody is paced

@@ -22,11 +22,15 @@ from tests.strategies import maps
 SEARCHES = {"time-expanded": space_time_search.plan_robot, "safe-interval": safe_interval_search.plan_robot}
 
 
-def brute_force_cost(space, table, robot, start, goal, horizon):
-    """Least cost to reach ``goal`` and park there by ``horizon``, by DP over every (state, step)."""
+def brute_force_cost(space, table, robot, start, goal, horizon, dwell: int = 0):
+    """Least cost to reach ``goal`` and park there by ``horizon``, by DP over every (state, step).
+
+    With ``dwell`` the robot must stand that many steps on a node before each move, free of
+    charge (the DP also tracks how long it has stood, up to ``dwell``).
+    """
     S, INF = space.state_count, math.inf
-    cost = [[INF] * S for _ in range(horizon + 1)]
-    cost[0][space.state(start)] = 0.0
+    cost = [[[INF] * (dwell + 1) for _ in range(S)] for _ in range(horizon + 1)]
+    cost[0][space.state(start)][0] = 0.0
     last = table.last_step_held_by_others(goal, robot)
     goal_from = last + 1 + table.gap if last >= 0 else 0
     if table.parked_by_other(goal, robot):
@@ -34,25 +38,30 @@ def brute_force_cost(space, table, robot, start, goal, horizon):
     best = INF
     for t in range(horizon + 1):
         for s in range(S):
-            c = cost[t][s]
-            if c == INF:
-                continue
-            u = space.state_node[s]
-            if u == goal and t >= goal_from:
-                best = min(best, c)
-            if t + 1 <= horizon and table.node_free(u, t + 1, robot):
-                cost[t + 1][s] = min(cost[t + 1][s], c + space.cost_model.wait_cost)
-            for m in space.moves[s]:
-                depart, arrive = t + m.rotation, t + m.rotation + m.tau
-                if arrive > horizon:
+            for stood in range(dwell + 1):
+                c = cost[t][s][stood]
+                if c == INF:
                     continue
-                if not all(table.node_free(u, x, robot) for x in range(t + 1, depart + 1)):
+                u = space.state_node[s]
+                if u == goal and t >= goal_from:
+                    best = min(best, c)
+                if t + 1 <= horizon and table.node_free(u, t + 1, robot):
+                    waited = min(stood + 1, dwell)
+                    charge = space.cost_model.wait_cost if stood >= dwell else 0.0
+                    cost[t + 1][s][waited] = min(cost[t + 1][s][waited], c + charge)
+                if stood < dwell:
                     continue
-                if not all(table.lane_free(m.lane, x, robot) for x in range(depart, arrive)):
-                    continue
-                if not table.node_free(m.target, arrive, robot):
-                    continue
-                cost[arrive][m.next_state] = min(cost[arrive][m.next_state], c + m.cost)
+                for m in space.moves[s]:
+                    depart, arrive = t + m.rotation, t + m.rotation + m.tau
+                    if arrive > horizon:
+                        continue
+                    if not all(table.node_free(u, x, robot) for x in range(t + 1, depart + 1)):
+                        continue
+                    if not all(table.lane_free(m.lane, x, robot) for x in range(depart, arrive)):
+                        continue
+                    if not table.node_free(m.target, arrive, robot):
+                        continue
+                    cost[arrive][m.next_state][0] = min(cost[arrive][m.next_state][0], c + m.cost)
     return best
 
 
@@ -112,6 +121,47 @@ def test_searches_match_brute_force(graph: Graph, seed: int, others: int, wp: fl
         assert result.ok, f"{name} failed ({result.reason}) but brute force found cost {expected}"
         assert result.cost == pytest.approx(expected, abs=1e-9), name
         check_path_is_free(space, table, result.path, start, goal, result.cost)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=maps(), seed=st.integers(0, 10_000), others=st.integers(0, 4), dwell=st.integers(1, 3),
+       gap=st.sampled_from([0, 1]))
+def test_a_paced_robot_stands_before_every_move_at_the_least_cost(graph: Graph, seed: int, others: int,
+                                                                    dwell: int, gap: int):
+    """``dwell`` (a slow robot planned at its pace): the safe-interval search still finds the
+    brute-force optimum, and its path stands ``dwell`` steps on a node before every move."""
+    compiled = graph.compile()
+    V = compiled.node_count
+    rng = np.random.default_rng(seed)
+    start, goal = int(rng.integers(V)), int(rng.integers(V))
+    space = compiled.search_space(CostModel(wd=0.2, wp=0.8))
+    table = fill_table(space, seed, others, avoid={start}, gap=gap)
+    if not table.node_free(start, 0, "me"):
+        return
+    horizon = 24
+    expected = brute_force_cost(space, table, "me", start, goal, horizon, dwell=dwell)
+    result = safe_interval_search.plan_robot(space, table, "me", start, goal, horizon=horizon,
+                                             expansion_budget=10**6, dwell=dwell)
+    if expected == math.inf:
+        assert not result.ok and result.reason
+        return
+    assert result.ok, f"failed ({result.reason}) but brute force found cost {expected}"
+    assert result.cost == pytest.approx(expected, abs=1e-9)
+    check_path_is_free(space, table, result.path, start, goal, result.cost)
+    positions, stood = result.path.positions, 0
+    for here, there in zip(positions, positions[1:]):
+        if here == there:
+            stood += here < V  # standing on a node (not the steps along a long edge)
+            continue
+        if here < V:  # leaving a node
+            assert stood >= dwell, f"moved on after standing {stood} < {dwell} steps: {positions}"
+        stood = 0
+
+
+def test_dwell_is_at_least_zero():
+    space = grid_from_passable(np.ones((1, 3), dtype=bool)).compile().search_space(CostModel())
+    with pytest.raises(ValueError, match="dwell"):
+        safe_interval_search.plan_robot(space, ReservationTable(space.graph), "me", 0, 2, dwell=-1)
 
 
 def check_path_is_free(space, table, path: TimedPath, start: int, goal: int, cost: float):

@@ -22,6 +22,12 @@ check it against the model) while collapsing those steps, after Phillips & Likha
   park), which is exactly the time-expanded rule "nobody holds the goal after this step".
 
 Ordering, heuristic, horizon and budget are those of the time-expanded search.
+
+One option only this search has, for the coordinator: ``dwell`` steps of standing still before
+every move, so a robot that is known to drive slower than one edge per step is *planned at its
+pace* and the others are planned around where it will really be.  Those steps are part of its
+pace, not waiting, so they cost nothing; dominance still holds (an earlier arrival can always
+stand still until a later one's departure), and the horizon grows with the pace.
 """
 
 from __future__ import annotations
@@ -91,12 +97,24 @@ def plan_robot(
     horizon: int | None = None,
     expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
     park_at_goal: bool = True,
+    dwell: int = 0,
 ) -> SearchResult:
-    """Least-cost timed path for ``robot``; same contract as ``space_time_search.plan_robot``."""
+    """Least-cost timed path for ``robot``; same contract as ``space_time_search.plan_robot``.
+
+    With ``dwell > 0`` the robot stands at least ``dwell`` steps on every node before it moves on
+    (see the module doc); ``dwell=0`` is the plain search.
+    """
+    if dwell < 0:
+        raise ValueError(f"dwell must be >= 0 steps, got {dwell}")
     setup = prepare(space, table, robot, start, goal, start_step, start_heading, horizon, park_at_goal)
     if isinstance(setup, SearchResult):
         return setup
-    start_state, h_goal, horizon = setup.start_state, setup.h_goal, setup.horizon
+    start_state, h_goal = setup.start_state, setup.h_goal
+    if dwell and horizon is None:  # the default horizon's route length, at this robot's pace
+        base = max(table.last_step, start_step)
+        horizon = base + (1 + dwell) * (setup.horizon - base)
+    else:
+        horizon = setup.horizon
     node_ids = space.graph.node_ids
     intervals = SafeIntervals(table, robot)
     interval_cache = intervals.cache
@@ -151,7 +169,7 @@ def plan_robot(
             ns = m.next_state
             if h_goal[ns] == INF:
                 continue
-            earliest = t + m.rotation
+            earliest = t + m.rotation + dwell
             latest_depart = min(u_end, horizon - m.tau)
             if earliest > latest_depart:
                 continue
