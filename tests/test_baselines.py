@@ -212,6 +212,57 @@ def test_cbs_matches_exhaustive_joint_search(prob):
     assert plan.sum_of_costs == pytest.approx(expected, abs=1e-6)
 
 
+@st.composite
+def corridor_instances(draw) -> Problem:
+    """2-4 robots on a random map of one-cell corridors and junctions (where corridor reasoning,
+    cardinal conflicts and bypasses all occur), some lanes of length 2, sometimes rotation time."""
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = random.Random(seed)
+    w, h = rng.choice([(5, 3), (7, 3), (5, 5), (6, 4)])
+    rows = ["".join("." if y % 2 == 0 or x in (0, w - 1) or rng.random() < 0.25 else "@" for x in range(w))
+            for y in range(h)]
+    cells = _largest_component(rows)
+    rows = ["".join("." if (x, y) in cells else "@" for x in range(w)) for y in range(h)]
+    k = rng.randint(2, min(4, len(cells) // 2))
+    long_edges = {(grid_node_id(x, y), grid_node_id(x + 1, y)): 2.0
+                  for x, y in cells if (x + 1, y) in cells and rng.random() < 0.15}
+    g = grid(rows, long_edges, name=f"corridors-{seed}")
+    chosen = rng.sample([grid_node_id(x, y) for x, y in cells], 2 * k)
+    cost_model = CostModel(rotation_steps=1) if rng.random() < 0.3 else CostModel()
+    return problem(g, list(zip(chosen[:k], chosen[k:])), cost_model)
+
+
+@given(st.one_of(tiny_instances(), corridor_instances()))
+@settings(deadline=None, max_examples=60, suppress_health_check=[HealthCheck.too_slow])
+def test_improved_cbs_matches_plain_cbs(prob):
+    """Prioritization, bypass, the CG heuristic and corridor reasoning never change the optimum."""
+    plain = cbs.plan(prob, time_limit=2.0, improvements=False)
+    if plain.unplanned:
+        event("plain cbs gave up")
+        return
+    improved = cbs.plan(prob, time_limit=10.0)
+    assert not improved.unplanned, improved.unplanned
+    assert_clean(prob.graph, improved)
+    assert improved.sum_of_costs == pytest.approx(plain.sum_of_costs, abs=1e-6)
+    for key in ("bypasses", "corridor_splits"):
+        if improved.stats[key]:
+            event(f"improved cbs used {key}")
+
+
+def test_cbs_corridor_reasoning_keeps_the_optimum():
+    """Two robots meet head-on in a one-cell corridor: the corridor split finds the joint optimum."""
+    g = grid([".......", ".@@@.@.", "......."])
+    prob = problem(g, [("5,0", "5,2"), ("4,2", "4,0")])
+    improved = cbs.plan(prob, time_limit=20)
+    plain = cbs.plan(prob, time_limit=20, improvements=False)
+    assert not improved.unplanned and not plain.unplanned
+    assert improved.stats["corridor_splits"] > 0
+    assert_clean(g, improved)
+    expected = joint_optimum(prob)
+    assert improved.sum_of_costs == pytest.approx(expected, abs=1e-6)
+    assert plain.sum_of_costs == pytest.approx(expected, abs=1e-6)
+
+
 def test_cbs_conflicts_follow_the_reservation_rules():
     """find_conflicts sees what ReservationTable sees: same node, same lane, swaps, parked robots."""
     g = grid(["...."], long_edges={("1,0", "2,0"): 2.0})
@@ -221,20 +272,18 @@ def test_cbs_conflicts_follow_the_reservation_rules():
     V = c.node_count
 
     def route(first_positions: list[int]) -> cbs.Route:
-        return cbs.Route.of(table, TimedPath(0, first_positions), 0.0)
+        return cbs.Route.of(table, TimedPath(0, first_positions), 0)
 
     lane_12 = V + c.edge_index[(n["1,0"], n["2,0"])]
     lane_21 = V + c.edge_index[(n["2,0"], n["1,0"])]
     # head-on on the long lane: one goes 1->2 from step 0, the other 2->1 from step 1
     a = route([n["1,0"], lane_12, n["2,0"]])
     b = route([n["3,0"], n["2,0"], lane_21, n["1,0"]])
-    conflict, count = cbs.find_conflicts([a, b], V, table.lane_count)
-    assert conflict is not None and count >= 1
+    assert cbs.find_conflicts([a, b], V, table.lane_count)
     # a robot parked on its goal is hit by one passing later
     parked = route([n["1,0"]])
     passer = route([n["3,0"], n["2,0"], n["2,0"], lane_21, n["1,0"], n["0,0"]])
-    conflict, _ = cbs.find_conflicts([parked, passer], V, table.lane_count)
-    assert conflict == cbs.Conflict("node", n["1,0"], 4, 0, 1)
+    assert cbs.find_conflicts([parked, passer], V, table.lane_count) == [cbs.Conflict("node", n["1,0"], 4, 0, 1)]
 
 
 def test_cbs_time_limit_fails_every_robot():
