@@ -46,7 +46,7 @@ class SimulationResult:
 
     def trajectories(self) -> dict[str, Any]:
         """The executed trajectories as a plan document (step 0 on), for :func:`shared.audit.audit_plan`."""
-        return {"format": "chronofleet-plan", "version": 1, "start_step": 0, "unplanned": [],
+        return {"format": "chronofleet-plan", "version": 1, "planner": "executed", "start_step": 0, "unplanned": [],
                 "robots": [{"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in self.executed.items()]}
 
 

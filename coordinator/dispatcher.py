@@ -117,8 +117,13 @@ class Dispatcher:
         raise TimeoutError(f"no answer on {key} within {timeout} s: is the coordinator running?")
 
     def query_with_retries(self, key: str, attempts: int = 3, timeout: float = 5.0) -> Any:
-        """:meth:`query`, asked again a few times: after a coordinator restart, clients take a
-        few seconds to find its queryables again."""
+        """:meth:`query`, asked again a few times, a second apart.
+
+        After the coordinator restarts, a client that was connected before can get *zero
+        replies at once* for a while, although the queryable is there again: a known bug of
+        zenoh 1.10 (eclipse-zenoh/zenoh#2767, "Query immediately returns zero replies after
+        queryable reconnect"; a second later the same query works).  Fresh sessions are not
+        affected."""
         for attempt in range(attempts):
             try:
                 return self.query(key, timeout=timeout)

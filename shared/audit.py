@@ -30,6 +30,12 @@ Movement (per robot)
     Unplanned robots must stand on a node of the map (``unknown-node`` otherwise); they occupy
     their start at every step.
 
+    A document whose ``planner`` is ``"executed"`` holds what robots *did* (recorded from their
+    progress), not a plan, and two rules are relaxed for it: a lane may take *more* than tau
+    steps (a robot may be held up on it; it still cannot be faster), and a trajectory may start
+    or end on a lane (the recording starts and stops at some moment, wherever robots are).
+    Conflicts are checked exactly the same way.
+
 Occupancy
     A robot at node ``v`` at step ``t`` occupies ``v`` at ``t``.  A robot that departs node
     ``u`` along ``u -> v`` at step ``t`` occupies the lane during steps ``t .. t+tau-1`` (it also
@@ -70,6 +76,8 @@ from typing import Any, Iterable, Iterator
 from shared.graph import Graph
 
 PLAN_FORMAT = "chronofleet-plan"
+EXECUTED = "executed"
+"""The ``planner`` of a document of recorded trajectories (see the module doc)."""
 PLAN_VERSION = 1
 EDGE_MARK = "->"
 
@@ -152,6 +160,7 @@ class _Robot:
     goal: str
     path: list[str]  # an unplanned robot gets the one-entry path [start]
     planned: bool
+    executed: bool = False  # from an "executed" document: see the module doc
 
 
 def _is_edge_entry(entry: str) -> bool:
@@ -254,6 +263,9 @@ def _parse_document(doc: Any, report: AuditReport) -> list[_Robot]:
             robot = _parse_entry(raw, f"{key}[{i}]", len(robots), planned, findings)
             if robot is not None:
                 robots.append(robot)
+    if doc.get("planner") == EXECUTED:
+        for robot in robots:
+            robot.executed = True
     report.robots = sum(1 for r in robots if r.planned)
     report.unplanned = sum(1 for r in robots if not r.planned)
     return robots
@@ -338,7 +350,9 @@ def _check_lane_run(graph: Graph, robot: _Robot, entry: str, first: int, count: 
                     before: str | None, after: str | None) -> Iterator[Finding]:
     """A run of ``"u->v"`` entries must sit between node u and node v and last tau-1 steps."""
     source, target = _split_edge_entry(entry)
-    if before != source or after != target:
+    recording_began_here = robot.executed and before is None
+    recording_ended_here = robot.executed and after is None
+    if (before != source and not recording_began_here) or (after != target and not recording_ended_here):
         if before is None:
             problem = "the path starts on it"
         elif after is None:
@@ -352,7 +366,9 @@ def _check_lane_run(graph: Graph, robot: _Robot, entry: str, first: int, count: 
     if not graph.has_edge(source, target):
         return  # already reported by the entry check
     tau = graph[source][target].steps
-    if count + 1 != tau:
+    if recording_began_here or recording_ended_here:
+        return  # only part of the traversal was recorded
+    if count + 1 != tau and not (robot.executed and count + 1 > tau):
         yield _wrong_duration(robot, entry, first - 1, count + 1, tau)
 
 

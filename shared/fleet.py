@@ -469,14 +469,9 @@ class Fleet:
                       epoch: float, step_seconds: float, keep_x_going: bool = False) -> list[Message] | None:
         """Re-plan ``reroutes`` around ``x``'s stretch; with ``keep_x_going`` re-plan ``x`` too
         (from its release, after the others), otherwise hold the stretch for it for good."""
-        V = self.compiled.node_count
-        if keep_x_going and self._positions(x)[max(x.progress_index, x.released_index)] >= V:
-            return None
         frontier: dict[str, int] = {}
         for r in reroutes:
-            index = max(r.released_index, r.progress_index)
-            if self._positions(r)[index] >= V:
-                return None  # it may be mid-lane: cannot start a new plan there
+            index = self._node_frontier(r, max(r.released_index, r.progress_index))
             frontier[r.id] = index
             self.table.truncate(r.id, r.plan_start + index)
         self.table.truncate(x.id, x.plan_start + max(x.progress_index, x.released_index))
@@ -489,7 +484,7 @@ class Fleet:
                 return None
             continued.append((r, names))
         if keep_x_going:  # the holds only kept the others off its stretch while they planned
-            names = self._continue_plan(x, max(x.progress_index, x.released_index), step)
+            names = self._continue_plan(x, self._node_frontier(x, max(x.progress_index, x.released_index)), step)
             if names is None:
                 return None
             continued.append((x, names))
@@ -502,6 +497,17 @@ class Fleet:
             messages.append(RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names, epoch,
                                                 step_seconds, released_index=r.released_index))
         return messages
+
+    def _node_frontier(self, r: RobotRecord, index: int) -> int:
+        """The first index from ``index`` on where ``r``'s plan is on a node.
+
+        A new plan can only start on a node.  A robot released onto a lane drives on to its end
+        whatever happens, so its plan is kept up to there (those steps are reserved for it).
+        """
+        positions, V = self._positions(r), self.compiled.node_count
+        while positions[index] >= V:
+            index += 1  # a plan never ends on a lane
+        return index
 
     def _continue_plan(self, r: RobotRecord, index: int, step: int) -> list[str] | None:
         """Keep ``r``'s plan up to ``index``, wait there as needed, plan again to its goal; reserve it.

@@ -216,6 +216,35 @@ def test_misplaced_edge_entry(graph, path):
     assert kinds(report) <= {"misplaced-edge-entry"}
 
 
+def executed(*robots: dict) -> dict:
+    """Recorded trajectories: what robots did, not a plan (the audit relaxes two rules)."""
+    return {**plan(*robots), "planner": "executed"}
+
+
+def test_a_recorded_robot_may_be_slower_on_a_lane_but_not_faster(graph):
+    held_up = robot("1", ["A", "B", "B->C", "B->C", "B->C", "B->C", "C"])  # 5 steps on a tau=3 lane
+    assert audit_plan(graph, executed(held_up)).ok
+    assert only(audit_plan(graph, plan(held_up)), "wrong-duration")  # in a plan it is wrong
+    too_fast = robot("1", ["A", "B", "B->C", "C"])
+    assert only(audit_plan(graph, executed(too_fast)), "wrong-duration").where == "B->C"
+
+
+@pytest.mark.parametrize("path", [["B->C", "B->C", "C"], ["B", "B->C", "B->C"]])
+def test_a_recording_may_begin_or_end_on_a_lane(graph, path):
+    assert audit_plan(graph, executed(robot("1", path))).ok
+    jump = robot("1", ["A", "B->C", "B->C", "C"])  # still wrong: onto a lane from the wrong node
+    assert "misplaced-edge-entry" in kinds(audit_plan(graph, executed(jump)))
+
+
+def test_a_robot_held_up_on_a_lane_still_holds_it(graph):
+    doc = executed(
+        robot("slow", ["B", "B->C", "B->C", "B->C", "B->C", "C", "D"]),  # on B->C at steps 0..4
+        robot("next", ["A", "A", "A", "B", "B->C", "B->C", "C"]),   # onto it at step 3
+    )
+    f = only(audit_plan(graph, doc), "edge")
+    assert (f.robots, f.step, f.until, f.where) == (("slow", "next"), 3, 4, "B->C")
+
+
 def test_empty_path(graph):
     doc = plan({"id": "1", "start": "A", "goal": "B", "path": []})
     f = only(audit_plan(graph, doc), "empty-path")

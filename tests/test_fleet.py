@@ -12,7 +12,7 @@ from bench.fleet_sim import simulate
 from coordinator.mapfiles import load_map
 from shared.audit import audit_plan
 from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
-from shared.graph import grid_from_passable
+from shared.graph import Graph, grid_from_passable
 from shared.protocol import RobotPlan, TaskRequest, TaskStatus
 
 MAPS = Path(__file__).resolve().parent.parent / "maps"
@@ -264,3 +264,39 @@ def test_a_slow_robot_is_measured_and_planned_at_its_pace():
     moves = [i for i in range(1, len(positions)) if positions[i] != positions[i - 1] and "->" not in positions[i - 1]]
     assert moves and all(positions[i - 3:i] == [positions[i - 1]] * 3 for i in moves if i >= 3)
     assert Fleet(fleet.graph).dwell_of(r1) == 0  # without a delay bound, nobody is paced
+
+
+def stretched_grid(width: int, height: int) -> Graph:
+    """A grid whose east-west lanes are 2.5 long (three steps to drive) and north-south ones 1."""
+    graph = Graph(name="stretched")
+    for y in range(height):
+        for x in range(width):
+            graph.add_node(f"{x},{y}", 2.5 * x, float(y))
+    for y in range(height):
+        for x in range(width):
+            if x + 1 < width:
+                graph.add_edge(f"{x},{y}", f"{x + 1},{y}")
+            if y + 1 < height:
+                graph.add_edge(f"{x},{y}", f"{x},{y + 1}")
+    return graph
+
+
+def test_robots_that_die_among_long_lanes_are_stranded_safely():
+    """On lanes of three steps robots are often mid-lane when another one dies: one that is
+    planned through the dead robot's stretch is re-planned from its lane's end (where it has to
+    go anyway).  Nothing collides and the fleet keeps working.  Stranding still cannot happen
+    while a robot's goal lies inside the stretch or a robot is already on a lane into it: then
+    those robots wait (safely) and it is retried."""
+    stranded, done_with, done_without = 0, 0, 0
+    for seed in range(4):
+        fleet = Fleet(stretched_grid(7, 6), strand_after_steps=10)
+        run = simulate(fleet, robots=16, steps=200, seed=seed, delay_prob=0.1,
+                       deaths={"r1": 30, "r4": 45, "r6": 60}, tasks_per_step=1)
+        report = audit_plan(fleet.graph, run.trajectories())
+        assert report.ok, [f.message for f in report.findings[:5]]
+        stranded += fleet.counters.stranded
+        done_with += run.tasks_done
+        alive = simulate(Fleet(stretched_grid(7, 6)), robots=16, steps=200, seed=seed, delay_prob=0.1,
+                         tasks_per_step=1)
+        done_without += alive.tasks_done
+    assert stranded >= 3 and done_with > 0.6 * done_without, (stranded, done_with, done_without)
