@@ -158,6 +158,7 @@ class Fleet:
         self.restore_problems: list[str] = []
         self._recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
         self._strand_retry: dict[str, int] = {}
+        self._state_cache: dict[tuple[str, float | None], int] = {}
         self._retime_retry: dict[str, int] = {}
         self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
         self._components = _strong_components(self.compiled)
@@ -678,7 +679,18 @@ class Fleet:
         if not idle:
             return None
         h = self.space.cost_to_go(self._index(task.goal))
-        return min(idle, key=lambda r: (h[self.space.heading_state(self._index(r.node), r.heading)], r.id))
+        states = np.fromiter((self._search_state(r) for r in idle), dtype=np.int64, count=len(idle))
+        costs = h[states]
+        cheapest = costs.min()
+        return min((r for r, c in zip(idle, costs) if c == cheapest), key=lambda r: r.id)
+
+    def _search_state(self, robot: RobotRecord) -> int:
+        """The (node, heading) search state a robot stands in, cached: asked per task per robot."""
+        key = (robot.node, robot.heading)
+        state = self._state_cache.get(key)
+        if state is None:
+            state = self._state_cache[key] = self.space.heading_state(self._index(robot.node), robot.heading)
+        return state
 
     def _plan_task(self, task: TaskRecord, robot: RobotRecord, step: int, epoch: float,
                    step_seconds: float) -> list[Message] | None:
