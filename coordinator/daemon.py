@@ -452,6 +452,9 @@ def add_arguments(parser) -> None:
                              "re-timed and planned at its pace; those waiting for it are re-routed "
                              "(default 8; 0: never; see docs/planning.md)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    parser.add_argument("--profile", metavar="FILE",
+                        help="profile the event loop (cProfile) and write the stats to FILE on exit, "
+                             "for `python -m pstats FILE`")
 
 
 def run_from_args(args) -> int:
@@ -473,5 +476,15 @@ def run_from_args(args) -> int:
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay)
     log = EventLog(args.log_level, component="coordinator")
-    asyncio.run(Coordinator(graph, keys, config, settings, log).run())
+    coordinator = Coordinator(graph, keys, config, settings, log)
+    if not args.profile:
+        asyncio.run(coordinator.run())
+        return 0
+    import cProfile  # a developer's view of where the event loop's time goes
+
+    profiler = cProfile.Profile()
+    try:
+        profiler.runcall(asyncio.run, coordinator.run())
+    finally:
+        profiler.dump_stats(args.profile)
     return 0
