@@ -228,7 +228,8 @@ def _read_log(path: Path, result: RunResult) -> None:
     result.daemon_log_levels = levels
 
 
-def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool = False) -> RunResult:
+def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool = False,
+            daemon_args: tuple[str, ...] = ()) -> RunResult:
     """Start daemon and swarm, keep the fleet busy for ``spec.steps`` steps, stop, audit."""
     result = RunResult(spec)
     began_wall = time.monotonic()
@@ -245,6 +246,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                       "--step-seconds", str(spec.step_seconds), "--log-level", daemon_log_level)
     if profile:  # where the daemon's event loop spends its time: python -m pstats <workdir>/<run>/coordinator.prof
         daemon_cmd += ["--profile", str(out / "coordinator.prof")]
+    daemon_cmd += list(daemon_args)
     swarm_cmd = _cli("swarm", "--count", str(spec.robots), "--map", str(spec.map), "--connect", endpoint,
                      "--fleet", FLEET, "--processes", str(spec.processes), "--delay-prob", str(spec.delay_prob),
                      "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + 60)),
@@ -458,6 +460,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--big-step", type=float, default=0.1, help="coordinator step of run C, 1,000 robots (default 0.1)")
     p.add_argument("--runs", default=None, help="comma-separated subset of A,B,C (default: all; --quick: A,B)")
     p.add_argument("--daemon-log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--replan-delay", type=int, help="the daemon's --replan-delay (default: the daemon's)")
     p.add_argument("--daemon-profile", action="store_true",
                    help="profile the daemon's event loop: coordinator.prof in each run's folder (use --workdir)")
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
@@ -492,7 +495,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         workdir = args.workdir or Path(tmp)
         for spec in plan_runs(args):
             print(f"run {spec.describe()} ...", flush=True)
-            r = run_one(spec, workdir, args.daemon_log_level, profile=args.daemon_profile)
+            extra = ("--replan-delay", str(args.replan_delay)) if args.replan_delay is not None else ()
+            r = run_one(spec, workdir, args.daemon_log_level, profile=args.daemon_profile, daemon_args=extra)
             print(f"  done {r.done_in_window} tasks in {r.window_steps} steps, executed conflicts "
                   f"{_f(r.executed_conflicts)}, timeline conflicts {_f(r.timeline_conflicts)}, {r.wall_seconds:.0f} s"
                   + (f"; error: {r.error}" if r.error else ""), flush=True)

@@ -123,6 +123,7 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
                 i += 1
             index[rid] = i
             executed[rid].append(order.path[i])
-            out = fleet.progress(rid, step, order.path[i].split("->")[0], None, order.order_id, plan_index=i)
+            out = fleet.progress(rid, step, order.path[i].split("->")[0], None, order.order_id, plan_index=i,
+                                 released_index=released)
             result.done[rid] += sum(1 for s in out if isinstance(s, TaskStatus) and s.state == "done")
     return result

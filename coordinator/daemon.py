@@ -315,7 +315,8 @@ class Coordinator:
             self.fleet.reject_undecodable("wrong-robot")
             self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
             return []
-        return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id, msg.plan_index)
+        return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id, msg.plan_index,
+                                   released_index=msg.released_index)
 
     def _on_alive(self, item: Incoming) -> list[Message]:
         robot = self.keys.robot_of(item.key)

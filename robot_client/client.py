@@ -321,7 +321,7 @@ class RobotClient:
                 return
             msg = Progress(robot=self.robot_id, step=report.step, node=report.node, heading=report.heading,
                            state=report.state, order_id=report.order_id, position=report.position,
-                           plan_index=report.plan_index)
+                           plan_index=report.plan_index, released_index=report.released_index)
             self._progress.put(encode(msg))
             self.counters.progress_sent += 1
         except Exception as exc:  # one robot's bug must not stop the others on the ticker

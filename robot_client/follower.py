@@ -47,6 +47,7 @@ class StepReport:
     state: str
     order_id: str | None
     plan_index: int | None = None
+    released_index: int | None = None
 
 
 @dataclass
@@ -172,7 +173,8 @@ class PlanFollower:
         self._command_next(step)
         return StepReport(step=step, node=self._last_node(position), position=position, heading=heading,
                           state=self.state(), order_id=self.plan.order_id if self.plan else None,
-                          plan_index=self.cursor if self.plan else None)
+                          plan_index=self.cursor if self.plan else None,
+                          released_index=self.released if self.plan else None)
 
     def state(self) -> str:
         if self.error:

@@ -232,11 +232,12 @@ class Fleet:
             self.dirty_robots.add(robot)
 
     def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
-                 plan_index: int | None = None) -> list[Message]:
+                 plan_index: int | None = None, released_index: int | None = None) -> list[Message]:
         """A robot reports where it is; finish its task when it has reached its plan's end.
 
         ``plan_index`` (the index of its plan it has reached) is what releases the robots that
-        wait for it; robots that do not send it are taken to be on time.
+        wait for it; robots that do not send it are taken to be on time.  ``released_index`` (the
+        release the robot knew of when it drove) measures its pace; without it, it is not measured.
         """
         record = self.robots.get(robot)
         if record is None:
@@ -263,23 +264,27 @@ class Fleet:
             before = record.progress_index
             if record.progress_index <= plan_index <= last:
                 record.progress_index = min(plan_index, record.released_index if record.released_index >= 0 else last)
-            self._observe_pace(record, before, step)
+            if released_index is not None:
+                self._observe_pace(record, before, step, released_index)
             if record.progress_index == last and node == record.plan[-1]:
                 out += self._finish(record)
         self.dirty_robots.add(robot)
         return out
 
-    def _observe_pace(self, record: RobotRecord, before: int, step: int) -> None:
-        """Count whether the robot took its chance to move at ``step``: it was released past
-        ``before``, that move was due, and it is a move (standing still in a plan tests nothing).
+    def _observe_pace(self, record: RobotRecord, before: int, step: int, released: int) -> None:
+        """Count whether the robot took its chance to move at ``step``: it knew it was released
+        (``released``, from its own report) past ``before``, that move was due, and it is a move
+        (standing still in a plan tests nothing).
 
         Robots report after they drive a step, so a robot that keeps up counts 1 for every move
-        and a robot that stalls counts 0 for every step it stays put instead.
+        and a robot that stalls counts 0 for every step it stays put instead.  The robot's own
+        release matters: the coordinator may have released more since, which the robot could not
+        have known when it drove.
         """
         if step <= record.pace_step or before + 1 >= len(record.plan):
             return
         positions = self._positions(record)
-        if record.released_index > before and record.plan_start + before + 1 <= step \
+        if min(released, record.released_index) > before and record.plan_start + before + 1 <= step \
                 and positions[before + 1] != positions[before]:
             record.pace_step = step
             record.pace += PACE_SMOOTHING * ((record.progress_index > before) - record.pace)

@@ -232,6 +232,7 @@ class Progress(Message):
     order_id: str | None = None
     position: str | None = None
     plan_index: int | None = None
+    released_index: int | None = None  # the release it knew of when it drove this step
 
 
 @dataclass

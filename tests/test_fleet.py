@@ -300,3 +300,25 @@ def test_robots_that_die_among_long_lanes_are_stranded_safely():
                          tasks_per_step=1)
         done_without += alive.tasks_done
     assert stranded >= 3 and done_with > 0.6 * done_without, (stranded, done_with, done_without)
+
+
+def test_pace_counts_only_the_moves_a_robot_knew_it_could_make():
+    """A robot that stands still is slow only if it held the release for that move: a release
+    the coordinator made but the robot had not received yet (they cross on the wire) does not
+    count against it, and a robot that does not say what it held is not measured at all."""
+    def stand_still(reported_release):
+        fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), replan_delay_steps=8)
+        fleet.announce("r1", "0,0", None, 0)
+        fleet.submit(TaskRequest(id="t1", goal="9,0"), 0)
+        (plan,) = plans(fleet.tick(0, EPOCH, DT))
+        first_move = next(i for i in range(1, len(plan.path)) if plan.path[i] != plan.path[i - 1])
+        for step in range(plan.start_step + first_move, plan.start_step + first_move + 20):
+            fleet.tick(step, EPOCH, DT)
+            known = reported_release(fleet.robots["r1"].released_index, first_move)
+            fleet.progress("r1", step, plan.path[0], None, plan.order_id, plan_index=first_move - 1,
+                           released_index=known)
+        return fleet.robots["r1"].pace
+
+    assert stand_still(lambda coordinator, move: coordinator) < SLOW_PACE  # it could go and did not
+    assert stand_still(lambda coordinator, move: move - 1) == 1.0  # it never heard it could
+    assert stand_still(lambda coordinator, move: None) == 1.0  # it does not say: not judged
