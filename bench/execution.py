@@ -461,6 +461,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--runs", default=None, help="comma-separated subset of A,B,C (default: all; --quick: A,B)")
     p.add_argument("--daemon-log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--replan-delay", type=int, help="the daemon's --replan-delay (default: the daemon's)")
+    p.add_argument("--retry-backoff", type=int, help="the daemon's --retry-backoff (default: the daemon's)")
     p.add_argument("--daemon-profile", action="store_true",
                    help="profile the daemon's event loop: coordinator.prof in each run's folder (use --workdir)")
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
@@ -495,7 +496,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         workdir = args.workdir or Path(tmp)
         for spec in plan_runs(args):
             print(f"run {spec.describe()} ...", flush=True)
-            extra = ("--replan-delay", str(args.replan_delay)) if args.replan_delay is not None else ()
+            extra = tuple(part for flag, value in (("--replan-delay", args.replan_delay),
+                                                   ("--retry-backoff", args.retry_backoff)) if value is not None
+                          for part in (flag, str(value)))
             r = run_one(spec, workdir, args.daemon_log_level, profile=args.daemon_profile, daemon_args=extra)
             print(f"  done {r.done_in_window} tasks in {r.window_steps} steps, executed conflicts "
                   f"{_f(r.executed_conflicts)}, timeline conflicts {_f(r.timeline_conflicts)}, {r.wall_seconds:.0f} s"

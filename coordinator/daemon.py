@@ -51,6 +51,7 @@ class DaemonSettings:
     planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
+    retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
 
 
 @dataclass
@@ -89,7 +90,8 @@ class Coordinator:
         # Zenoh's own lease for hung hosts take that long
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
-                           strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps)
+                           strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
+                           retry_backoff_steps=settings.retry_backoff_steps)
         self.store = Store(settings.data_dir) if settings.data_dir else None
         self.epoch = time.time()
         self.latency = LatencyLog()
@@ -452,6 +454,9 @@ def add_arguments(parser) -> None:
                         help="a robot slow by its own measured pace and this many steps behind its plan is "
                              "re-timed and planned at its pace; those waiting for it are re-routed "
                              "(default 8; 0: never; see docs/planning.md)")
+    parser.add_argument("--retry-backoff", type=int, default=1, metavar="STEPS",
+                        help="a task that failed to plan is tried again after 1, 2, 4, ... steps, at most "
+                             "STEPS (default 1: every step)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--profile", metavar="FILE",
                         help="profile the event loop (cProfile) and write the stats to FILE on exit, "
@@ -475,7 +480,8 @@ def run_from_args(args) -> int:
         config = session_config(mode="router", listen=listen, config_file=args.config)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
-                              strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay)
+                              strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
+                              retry_backoff_steps=args.retry_backoff)
     log = EventLog(args.log_level, component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log)
     if not args.profile:

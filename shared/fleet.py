@@ -108,6 +108,7 @@ class TaskRecord:
     attempts: int = 0
     sequence: int = 0
     last_attempt_step: int = -1      # a task that could not be planned is tried again next step
+    next_attempt_step: int = 0       # ... or later, after repeated failures (Fleet.retry_backoff_steps)
     waiting_for: str | None = None   # a busy robot that will park on the goal and must leave it first
 
 
@@ -131,7 +132,8 @@ class Fleet:
 
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
-                 expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0):
+                 expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
+                 retry_backoff_steps: int = 1):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -144,6 +146,9 @@ class Fleet:
         self.expansion_budget = expansion_budget
         self.strand_after_steps = strand_after_steps
         self.replan_delay_steps = replan_delay_steps  # 0: never
+        # a failed search is tried again after 1, 2, 4, ... steps, at most this many: searches
+        # that fail (each a full expansion budget) must not crowd out those that would succeed
+        self.retry_backoff_steps = retry_backoff_steps
         self.robots: dict[str, RobotRecord] = {}
         self.tasks: dict[str, TaskRecord] = {}
         self.queue: list[str] = []
@@ -646,8 +651,8 @@ class Fleet:
             if clock is not None:
                 step = clock()
             task = self.tasks[task_id]
-            if task.last_attempt_step == step:
-                continue  # it failed this step already; nothing it waits for can change before the next
+            if task.last_attempt_step == step or step < task.next_attempt_step:
+                continue  # it failed this step already, or is backing off after failing again and again
             if task.robot is None and not idle:
                 continue  # nobody free for it this round
             robot = self._pick_robot(task, idle)
@@ -661,6 +666,7 @@ class Fleet:
                 if task.waiting_for is not None:
                     continue
                 task.attempts += 1
+                task.next_attempt_step = step + min(2 ** (task.attempts - 1), self.retry_backoff_steps)
                 if task.attempts >= self.max_plan_attempts:
                     self.queue.remove(task_id)
                     task.state, task.reason = "failed", (

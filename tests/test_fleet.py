@@ -322,3 +322,18 @@ def test_pace_counts_only_the_moves_a_robot_knew_it_could_make():
     assert stand_still(lambda coordinator, move: coordinator) < SLOW_PACE  # it could go and did not
     assert stand_still(lambda coordinator, move: move - 1) == 1.0  # it never heard it could
     assert stand_still(lambda coordinator, move: None) == 1.0  # it does not say: not judged
+
+
+@pytest.mark.parametrize("backoff, attempts", [(1, 32), (8, 7)])
+def test_a_task_that_keeps_failing_is_tried_less_and_less_often(backoff, attempts):
+    """Its goal is held by a lost robot: every search fails.  With --retry-backoff 8 it is tried
+    at steps 0, 1, 3, 7, 15, 23, 31 instead of every step, so failing searches leave the
+    coordinator's time to the tasks that can be planned."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), retry_backoff_steps=backoff)
+    fleet.announce("lost", "5,0", None, 0)
+    fleet.announce("r1", "0,0", None, 0)
+    fleet.set_alive("lost", False, 0)
+    fleet.submit(TaskRequest(id="t", goal="5,0"), 0)
+    for step in range(32):
+        fleet.tick(step, EPOCH, DT)
+    assert fleet.tasks["t"].attempts == attempts and fleet.tasks["t"].state == "accepted"
