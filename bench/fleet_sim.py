@@ -53,7 +53,8 @@ class SimulationResult:
 def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: float = 0.0,
              slow: dict[str, float] | None = None, deaths: dict[str, int] | None = None,
              tasks_per_step: int = 1, every: int = 1, respect_releases: bool = True,
-             epoch: float = 1000.0, step_seconds: float = 1.0) -> SimulationResult:
+             epoch: float = 1000.0, step_seconds: float = 1.0, starts: dict[str, str] | None = None,
+             tasks: dict[int, list[TaskRequest]] | None = None) -> SimulationResult:
     """Run ``robots`` robots (``r0``, ``r1``, ...) on ``fleet`` for ``steps`` steps.
 
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
@@ -61,13 +62,17 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     * ``tasks_per_step`` random goals are submitted every ``every`` steps (from step 0).
     * ``respect_releases=False`` is the control experiment: robots drive their whole plan as
       soon as each step is due, ignoring what the coordinator has released.
+    * ``starts`` (robot -> node) and ``tasks`` (step -> tasks to submit then) replace the random
+      starts and goals, for a scene set up by hand.
     """
     slow, deaths = slow or {}, deaths or {}
     nodes = list(fleet.graph.nodes)
     rng = np.random.default_rng(seed)
-    for i, n in enumerate(rng.choice(len(nodes), robots, replace=False)):
-        if not fleet.announce(f"r{i}", nodes[n], None, 0).ok:
-            raise ValueError(f"r{i} could not announce itself on {nodes[n]}")
+    if starts is None:
+        starts = {f"r{i}": nodes[n] for i, n in enumerate(rng.choice(len(nodes), robots, replace=False))}
+    for robot, node in starts.items():
+        if not fleet.announce(robot, node, None, 0).ok:
+            raise ValueError(f"{robot} could not announce itself on {node}")
     orders: dict[str, RobotPlan] = {}
     index: dict[str, int] = {}
     result = SimulationResult(fleet, {r: [] for r in fleet.robots}, {r: 0 for r in fleet.robots},
@@ -78,7 +83,10 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
         return executed[rid][-1] if executed[rid] else fleet.robots[rid].node
 
     for step in range(steps):
-        if step % every == 0:
+        if tasks is not None:
+            for task in tasks.get(step, []):
+                fleet.submit(task, step)
+        elif step % every == 0:
             for k in range(tasks_per_step):
                 fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
         new_orders: set[str] = set()
@@ -86,7 +94,8 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
             if not isinstance(m, RobotPlan):
                 continue
             old = orders.get(m.robot)
-            if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id:
+            if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id \
+                    and m.start_step == old.start_step:  # an update (as robot_client's follower tells them)
                 driven = index[m.robot] + 1
                 if m.path[:driven] != old.path[:driven]:
                     raise OrderViolation(f"step {step}: update {m.order_update_id} of {m.robot}'s order "

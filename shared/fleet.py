@@ -258,7 +258,7 @@ class Fleet:
             record.heading = heading
         out: list[Message] = []
         task = self.tasks.get(record.task) if record.task else None
-        if task is not None and task.state == "planned" and order_id == task.id:
+        if task is not None and task.state == "planned" and order_id == task.id and task.assigned == robot:
             task.state = "active"
             out.append(self._status(task))
         if record.task is not None and order_id == record.task and record.plan:
@@ -304,7 +304,7 @@ class Fleet:
     def _finish(self, record: RobotRecord) -> list[Message]:
         out: list[Message] = []
         task = self.tasks.get(record.task or "")
-        if task is not None:
+        if task is not None and task.assigned == record.id and task.state in ("planned", "active"):
             task.state = "done"
             self.counters.tasks_done += 1
             out.append(self._status(task))
@@ -453,16 +453,20 @@ class Fleet:
         return messages
 
     def _stretch_of(self, x: RobotRecord) -> dict[int, int]:
-        """Nodes where ``x`` may be (from its progress to its release), with the first plan step."""
+        """Nodes where ``x`` may be (from its progress to its release), with the first plan step.
+
+        A robot on a lane has left the lane's first node (others may already be released through
+        it) and is bound for its last: holding that one for good also closes the lane, since no
+        plan can drive a lane without arriving at its end.
+        """
         positions = self._positions(x)
         V = self.compiled.node_count
         stretch: dict[int, int] = {}
         last = max(x.progress_index, x.released_index)
         for i in range(x.progress_index, last + 1):
             p = positions[i]
-            ends = [p] if p < V else [int(self.compiled.edge_source[p - V]), int(self.compiled.edge_target[p - V])]
-            for n in ends:
-                stretch.setdefault(n, x.plan_start + i)
+            n = p if p < V else int(self.compiled.edge_target[p - V])
+            stretch.setdefault(n, x.plan_start + i)
         return stretch
 
     def _strand(self, x: RobotRecord, step: int, epoch: float, step_seconds: float) -> list[Message]:
@@ -488,9 +492,15 @@ class Fleet:
         self.table.truncate(x.id, x.plan_start + max(x.progress_index, x.released_index))
         for n, t_n in stretch.items():
             self.table.hold(x.id, n, t_n)
-        continued = []
+        continued, cut_short = [], []
         for r in reroutes:
-            names = self._continue_plan(r, frontier[r.id], step)
+            goal = None
+            if self._index(r.plan[-1]) in stretch:  # where it was going is where x may be
+                goal = self._free_spot(self._positions(r)[frontier[r.id]], step, avoid=set(stretch))
+                if goal is None:
+                    return None
+                cut_short.append(r)
+            names = self._continue_plan(r, frontier[r.id], step, goal=goal)
             if names is None:
                 return None
             continued.append((r, names))
@@ -507,7 +517,22 @@ class Fleet:
             self.counters.plans_sent += 1
             messages.append(RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names, epoch,
                                                 step_seconds, released_index=r.released_index))
+        for r in cut_short:
+            messages += self._give_up_task_of(r, f"its goal is held by robot {x.id}, which may be standing there")
         return messages
+
+    def _give_up_task_of(self, r: RobotRecord, why: str) -> list[Message]:
+        """``r`` drives its order to a spot short of the task's goal: the task goes back to the
+        queue (or fails, if it named ``r``).  The order stays ``r``'s until it ends there."""
+        task = self.tasks.get(r.task or "")
+        if task is None or task.state not in ("planned", "active") or task.assigned != r.id:
+            return []
+        if task.robot == r.id:
+            task.state, task.reason = "failed", f"robot {r.id} cannot reach it: {why}"
+        else:
+            task.state, task.assigned, task.reason = "accepted", None, f"{why}; planned again"
+            self.queue.append(task.id)
+        return [self._status(task)]
 
     def _node_frontier(self, r: RobotRecord, index: int) -> int:
         """The first index from ``index`` on where ``r``'s plan is on a node.
@@ -520,8 +545,9 @@ class Fleet:
             index += 1  # a plan never ends on a lane
         return index
 
-    def _continue_plan(self, r: RobotRecord, index: int, step: int) -> list[str] | None:
-        """Keep ``r``'s plan up to ``index``, wait there as needed, plan again to its goal; reserve it.
+    def _continue_plan(self, r: RobotRecord, index: int, step: int, goal: int | None = None) -> list[str] | None:
+        """Keep ``r``'s plan up to ``index``, wait there as needed, plan again to its goal (or to
+        ``goal``); reserve it.
 
         Returns the new plan's positions (from the same first step as the old plan, so the indices
         the robot has reached and been released for stay the same), or None.
@@ -533,7 +559,7 @@ class Fleet:
         waited = TimedPath(kept.first_step, kept.positions + [here] * (depart - since))
         self.table.release(r.id)
         self.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
-        goal = self._index(r.plan[-1])
+        goal = self._index(r.plan[-1]) if goal is None else goal
         result = plan_robot(self.space, self.table, r.id, here, goal, start_step=depart,
                             expansion_budget=self.expansion_budget, dwell=self.dwell_of(r))
         if not result.ok:

@@ -337,3 +337,20 @@ def test_a_task_that_keeps_failing_is_tried_less_and_less_often(backoff, attempt
     for step in range(32):
         fleet.tick(step, EPOCH, DT)
     assert fleet.tasks["t"].attempts == attempts and fleet.tasks["t"].state == "accepted"
+
+
+def test_a_robot_bound_for_where_a_lost_robot_may_be_stops_short_and_its_task_is_queued_again():
+    """In an aisle, r1 drives to 6,0 and r2 follows it to 3,0.  r1 dies on 2,0, released up to
+    4,0: it may be anywhere there, so r2 can never reach 3,0.  r2 is sent to a free spot before
+    the stretch instead, its task goes back to the queue with the reason, and r1 is stranded."""
+    aisle = grid_from_passable([[True] * 8], name="aisle")
+    fleet = Fleet(aisle, strand_after_steps=3)
+    run = simulate(fleet, robots=2, steps=40, seed=0, starts={"r1": "1,0", "r2": "0,0"},
+                   tasks={0: [TaskRequest(id="far", goal="6,0", robot="r1"),
+                              TaskRequest(id="near", goal="3,0", robot=None)]},
+                   deaths={"r1": 4})
+    assert audit_plan(fleet.graph, run.trajectories()).ok
+    r1, r2, near = fleet.robots["r1"], fleet.robots["r2"], fleet.tasks["near"]
+    assert r1.stranded and fleet.tasks["far"].state == "failed"
+    assert near.state == "accepted" and "held by robot r1" in near.reason, near
+    assert r2.task is None and run.executed["r2"][-1] in ("0,0", "1,0")  # it stopped short and is idle
