@@ -776,10 +776,12 @@ def test_sigkill_and_restart_loses_no_accepted_task(islands_map: Path, tmp_path:
         restored = daemon.wait_log("restored")
         assert restored["tasks"] == 6 and restored["robots"] == 3 and restored["queued"] == 3
         # the client session reconnects by itself (retry 1 s) and re-declares its tokens
-        after = wait_until(lambda: (s := _try_status(client)) and s["robots"]["busy"]["alive"] and s,
+        # (both robots' tokens: they come back one after the other)
+        after = wait_until(lambda: (s := _try_status(client)) and s["robots"]["busy"]["alive"]
+                           and s["robots"]["free"]["alive"] and s,
                            timeout=WAIT, what="the robots' tokens back at the restarted daemon")
         assert after["tasks"] == before["tasks"] and after["epoch"] == before["epoch"]
-        assert after["robots"]["busy"]["task"] == "d-1" and after["robots"]["free"]["alive"]
+        assert after["robots"]["busy"]["task"] == "d-1"
         assert not after["robots"]["doomed"]["alive"]  # its token never came back
         report = audit_plan(graph, client.query_doc(KEYS.timeline))
         assert report.ok, report.findings[:5]
