@@ -400,7 +400,8 @@ class Fleet:
         return out
 
     def retime_late_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
-        """Re-plan around a robot that runs more than ``replan_delay_steps`` behind its plan.
+        """Re-plan around a robot, slow by its own pace, that runs more than ``replan_delay_steps``
+        behind its plan.
 
         The robots planned after it on the stretch where it may be would wait for it however
         late it is.  They get order updates that avoid that stretch, and the late robot gets one
@@ -496,6 +497,8 @@ class Fleet:
         for r in reroutes:
             goal = None
             if self._index(r.plan[-1]) in stretch:  # where it was going is where x may be
+                if keep_x_going:
+                    return None  # x will move on: not a reason to take r's task away
                 goal = self._free_spot(self._positions(r)[frontier[r.id]], step, avoid=set(stretch))
                 if goal is None:
                     return None
