@@ -414,9 +414,9 @@ class Fleet:
         for r in list(self.robots.values()):
             if r.task is None or not r.plan or not r.available or r.progress_index >= len(r.plan) - 1:
                 continue
-            late = step - (r.plan_start + r.progress_index)
             if r.pace >= SLOW_PACE:
                 continue  # late from waiting for others: a new plan of its own would not help
+            late = step - (r.plan_start + r.progress_index)
             if late > self.replan_delay_steps and step >= self._retime_retry.get(r.id, 0):
                 self._retime_retry[r.id] = step + self.replan_delay_steps
                 out += self._reroute(r, step, epoch, step_seconds, keep_x_going=True) or []
@@ -487,7 +487,7 @@ class Fleet:
         (from its release, after the others), otherwise hold the stretch for it for good."""
         frontier: dict[str, int] = {}
         for r in reroutes:
-            index = self._node_frontier(r, max(r.released_index, r.progress_index))
+            index = self._node_frontier(r)
             frontier[r.id] = index
             self.table.truncate(r.id, r.plan_start + index)
         self.table.truncate(x.id, x.plan_start + max(x.progress_index, x.released_index))
@@ -508,7 +508,7 @@ class Fleet:
                 return None
             continued.append((r, names))
         if keep_x_going:  # the holds only kept the others off its stretch while they planned
-            names = self._continue_plan(x, self._node_frontier(x, max(x.progress_index, x.released_index)), step)
+            names = self._continue_plan(x, self._node_frontier(x), step)
             if names is None:
                 return None
             continued.append((x, names))
@@ -521,28 +521,33 @@ class Fleet:
             messages.append(RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names, epoch,
                                                 step_seconds, released_index=r.released_index))
         for r in cut_short:
-            messages += self._give_up_task_of(r, f"its goal is held by robot {x.id}, which may be standing there")
+            why = f"its goal is held by robot {x.id}, which may be standing there"
+            messages += self._hand_back_task(r, failed=f"robot {r.id} cannot reach it: {why}",
+                                             requeued=f"{why}; planned again")
         return messages
 
-    def _give_up_task_of(self, r: RobotRecord, why: str) -> list[Message]:
-        """``r`` drives its order to a spot short of the task's goal: the task goes back to the
-        queue (or fails, if it named ``r``).  The order stays ``r``'s until it ends there."""
+    def _hand_back_task(self, r: RobotRecord, *, failed: str, requeued: str) -> list[Message]:
+        """The task ``r`` executes goes back to the queue (or fails, if it named ``r``), with the
+        reason; nothing if ``r`` no longer holds it.  ``r``'s order itself is the caller's affair
+        (a robot cut short keeps driving it to where it now ends)."""
         task = self.tasks.get(r.task or "")
         if task is None or task.state not in ("planned", "active") or task.assigned != r.id:
             return []
         if task.robot == r.id:
-            task.state, task.reason = "failed", f"robot {r.id} cannot reach it: {why}"
+            task.state, task.reason = "failed", failed
         else:
-            task.state, task.assigned, task.reason = "accepted", None, f"{why}; planned again"
+            task.state, task.assigned, task.reason = "accepted", None, requeued
             self.queue.append(task.id)
         return [self._status(task)]
 
-    def _node_frontier(self, r: RobotRecord, index: int) -> int:
-        """The first index from ``index`` on where ``r``'s plan is on a node.
+    def _node_frontier(self, r: RobotRecord) -> int:
+        """The first index of ``r``'s plan, from what it has reached or been released for, that is
+        on a node.
 
         A new plan can only start on a node.  A robot released onto a lane drives on to its end
         whatever happens, so its plan is kept up to there (those steps are reserved for it).
         """
+        index = max(r.released_index, r.progress_index)
         positions, V = self._positions(r), self.compiled.node_count
         while positions[index] >= V:
             index += 1  # a plan never ends on a lane
@@ -583,16 +588,10 @@ class Fleet:
 
     def _requeue_task_of(self, x: RobotRecord) -> list[Message]:
         """The lost robot's task: back in the queue, or failed if it named that robot."""
-        task = self.tasks.get(x.task or "")
+        out = self._hand_back_task(x, failed=f"robot {x.id} was lost while executing it",
+                                   requeued=f"robot {x.id} was lost; planned again")
         x.task = None
-        if task is None or task.state not in ("planned", "active"):
-            return []
-        if task.robot == x.id:
-            task.state, task.reason = "failed", f"robot {x.id} was lost while executing it"
-        else:
-            task.state, task.assigned, task.reason = "accepted", None, f"robot {x.id} was lost; planned again"
-            self.queue.append(task.id)
-        return [self._status(task)]
+        return out
 
     # -- releasing plans as robots pass (execution that tolerates delays) ---------------
     def _progress_step(self, robot: str) -> float:
