@@ -17,6 +17,7 @@ Nothing here imports matplotlib or rich; the entry points do that when they run.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import datetime as _dt
@@ -44,8 +45,24 @@ PAPER_METHOD = "reservation-dijkstra"
 REFERENCE_PLANNER = "cbs"
 """The optimal baseline that path optimality ratios divide by."""
 
+# the paper's Table 2 protocol, shared by bench.paper and bench.planning
+PAPER_MAPS = ("warehouse-small", "warehouse-large", "office-narrow", "open-grid", "crossed-corridors")
+ROBOT_COUNTS = (5, 10, 25, 50)
+MIN_DISTANCE = 15
+"""Hops at least between a robot's start and goal."""
+
 PREFERRED_ORDER = (PAPER_METHOD, "prioritized", "cbs", "whca")
 """Column order of the paper's tables; planners registered later follow in name order."""
+
+
+def run_command(argv: list[str] | None, prog: str, doc: str,
+                add_arguments: typing.Callable[[argparse.ArgumentParser], None],
+                run: typing.Callable[[argparse.Namespace], int], epilog: str | None = None) -> int:
+    """The ``main`` of a benchmark command: its module doc as help, its options, its run."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.replace("``", ""), epilog=epilog,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 def registered_planners() -> list[str]:

@@ -23,6 +23,7 @@ from bench import (
     markdown_table,
     parse_int_list,
     parse_planner_list,
+    run_command,
     run_planner,
     write_csv,
 )
@@ -173,15 +174,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser(prog: str = "chronofleet bench movingai") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.replace("``", ""),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    return parser
-
-
 def main(argv: list[str] | None = None, prog: str = "chronofleet bench movingai") -> int:
-    return run(build_parser(prog).parse_args(argv))
+    return run_command(argv, prog, __doc__, add_arguments, run)
 
 
 if __name__ == "__main__":

@@ -43,9 +43,12 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from bench import (
     MAPS_DIR,
+    MIN_DISTANCE,
+    PAPER_MAPS,
     PAPER_METHOD,
     REFERENCE_PLANNER,
     RESULTS_DIR,
+    ROBOT_COUNTS,
     PlannerRun,
     csv_cells,
     csv_columns,
@@ -57,6 +60,7 @@ from bench import (
     parse_int_list,
     parse_planner_list,
     peak_memory_mb,
+    run_command,
     run_planner,
 )
 from bench.metrics import compute_metrics
@@ -65,13 +69,10 @@ from shared.graph import Graph
 from shared.instances import random_agents
 from shared.planners import Problem
 
-PAPER_MAPS = ("warehouse-small", "warehouse-large", "office-narrow", "open-grid", "crossed-corridors")
-ROBOT_COUNTS = (5, 10, 25, 50)
 SEEDS = 20
 PRIMARY_WEIGHTS = (0.2, 0.8)
 ABLATION_WEIGHTS = ((1.0, 0.0), (0.5, 0.5), (0.2, 0.8), (0.1, 0.9))
 TIME_LIMIT_S = 300.0
-MIN_DISTANCE = 15
 FAIRNESS_K = 25
 
 GIVE_UP = 3
@@ -802,18 +803,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser(prog: str = "chronofleet bench paper") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.replace("``", ""),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="Defaults reproduce the paper's Table 2 protocol in full, which takes "
-                                            "hours (CBS alone may use its 300 s on each k=50 instance); "
-                                            "--quick is the smoke-size version.")
-    add_arguments(parser)
-    return parser
-
-
 def main(argv: list[str] | None = None, prog: str = "chronofleet bench paper") -> int:
-    return run(build_parser(prog).parse_args(argv))
+    return run_command(argv, prog, __doc__, add_arguments, run,
+                       epilog="Defaults reproduce the paper's Table 2 protocol in full, which takes hours "
+                              "(CBS's 300 s time-outs, bounded by --give-up; the README's run used "
+                              "--cbs-time-limit 60); --quick is the smoke-size version.")
 
 
 if __name__ == "__main__":

@@ -36,14 +36,18 @@ from typing import Iterable, Sequence
 
 from bench import (
     MAPS_DIR,
+    MIN_DISTANCE,
+    PAPER_MAPS,
     PAPER_METHOD,
-    PlannerRun,
     RESULTS_DIR,
+    ROBOT_COUNTS,
+    PlannerRun,
     format_seconds,
     machine_markdown,
     markdown_table,
     parse_int_list,
     parse_planner_list,
+    run_command,
     run_planner,
     write_csv,
 )
@@ -53,12 +57,9 @@ from shared.graph import Graph
 from shared.instances import random_agents
 from shared.planners import Problem
 
-PAPER_MAPS = ("warehouse-small", "warehouse-large", "office-narrow", "open-grid", "crossed-corridors")
-ROBOT_COUNTS = (5, 10, 25, 50)
 MOVINGAI_MAP = MAPS_DIR / "warehouse-10-20-10-2-1.map"
 MOVINGAI_SCEN = MAPS_DIR / "warehouse-10-20-10-2-1-random-1.scen"
 MOVINGAI_AGENTS = (100, 200)
-MIN_DISTANCE = 15
 
 
 @dataclass
@@ -349,15 +350,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser(prog: str = "python -m bench.planning") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.replace("``", ""),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    return parser
-
-
 def main(argv: list[str] | None = None, prog: str = "python -m bench.planning") -> int:
-    return run(build_parser(prog).parse_args(argv))
+    return run_command(argv, prog, __doc__, add_arguments, run)
 
 
 if __name__ == "__main__":
