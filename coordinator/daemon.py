@@ -19,6 +19,7 @@ import asyncio
 import math
 import signal
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,10 @@ from shared.fleet import Fleet
 from shared.graph import Graph
 from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
                              TaskStatus, encode)
+
+
+ANNOUNCE_TOKEN_WAIT_S = 2.0
+"""How long an announce waits for its robot's liveliness token before it is refused."""
 
 
 class DataDirMismatch(ValueError):
@@ -91,7 +96,7 @@ class Coordinator:
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
-                           retry_backoff_steps=settings.retry_backoff_steps)
+                           retry_backoff_steps=settings.retry_backoff_steps, require_tokens=True)
         self.store = Store(settings.data_dir) if settings.data_dir else None
         self.epoch = time.time()
         self.latency = LatencyLog()
@@ -101,6 +106,8 @@ class Coordinator:
         self._assign_scheduled = False
         self._pending: list[Incoming] = []
         self._drain_scheduled = False
+        # announces that came before the robot's liveliness token did: answered when it comes
+        self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -193,24 +200,48 @@ class Coordinator:
         dt = self.settings.step_seconds
         while True:
             step = self.step
-            try:
-                for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
-                    self.log.warning("robot-silent", robot=robot, step=step,
-                                     last_progress_step=self.fleet.robots[robot].last_progress_step)
-                self._commit_and_publish(self.fleet.tick(step, self.epoch, dt, clock=lambda: self.step,
-                                                         budget_s=self.settings.planning_slice_s))
-                while self.fleet.newly_stranded:
-                    robot = self.fleet.newly_stranded.pop()
-                    self.log.warning("robot-stranded", robot=robot, step=step,
-                                     detail="held where it may be; the robots planned through there were re-routed")
-                if self.fleet.more_to_assign and not self._assign_scheduled:
-                    self._assign_scheduled = True
-                    asyncio.get_running_loop().call_soon(self._assign_more)
-                self._put(self.keys.clock, encode(self.clock()))
-            except Exception as exc:  # a bug must not stop the clock; it is logged loudly
-                self.log.error("tick-failed", error=repr(exc), step=step)
+            self._guarded("silent", lambda: self._mark_silent(step), step=step)
+            self._guarded("announce-expiry", self._expire_announces, step=step)
+            # one phase at a time, each committed and published on its own: a bug in one (logged
+            # with its traceback) must not stop the others, releases above all, for everyone
+            for name, phase in self.fleet.tick_phases(step, self.epoch, dt, clock=lambda: self.step,
+                                                      budget_s=self.settings.planning_slice_s):
+                self._guarded(name, lambda: self._commit_and_publish(phase()), step=step)
+            self._log_fleet_events()
+            if self.fleet.more_to_assign and not self._assign_scheduled:
+                self._assign_scheduled = True
+                asyncio.get_running_loop().call_soon(self._assign_more)
+            self._guarded("clock", lambda: self._put(self.keys.clock, encode(self.clock())), step=step)
             next_start = self.epoch + (step + 1) * dt
             await asyncio.sleep(max(0.0, next_start - time.time()))
+
+    def _mark_silent(self, step: int) -> None:
+        for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
+            self.log.warning("robot-silent", robot=robot, step=step,
+                             last_progress_step=self.fleet.robots[robot].last_progress_step)
+
+    def _guarded(self, what: str, call, **fields: Any) -> Any:
+        """Run ``call``; an exception (a bug) is counted and logged with its traceback, not raised.
+
+        The daemon must keep serving whatever one message or one phase does; the count
+        (``internal-error`` in the status) and the traceback in the log say that it happened.
+        """
+        try:
+            return call()
+        except Exception as exc:
+            self.fleet.reject_undecodable("internal-error")
+            self.log.error(f"{what}-failed", error=repr(exc), traceback=traceback.format_exc(), **fields)
+            return None
+
+    def _log_fleet_events(self) -> None:
+        """What the fleet noted for the log (robots stranded, implausible reports, claims...)."""
+        while self.fleet.newly_stranded:
+            robot = self.fleet.newly_stranded.pop()
+            self.log.warning("robot-stranded", robot=robot, step=self.step,
+                             detail="held where it may be; the robots planned through there were re-routed")
+        events, self.fleet.events = self.fleet.events, []
+        for event, fields in events:
+            self.log.warning(event, **fields)
 
     # -- incoming -----------------------------------------------------------------------
     def _on_batch(self, batch: list[Incoming]) -> None:
@@ -248,21 +279,29 @@ class Coordinator:
                     pass
 
     def _process(self, batch: list[Incoming]) -> None:
+        """Handle a batch: each message on its own, then plan and release, then one commit.
+
+        An exception in one message is counted and logged with its traceback; the others' messages
+        are kept, committed and published as usual.
+        """
         outbox: list[Message] = []
         for item in batch:
             try:
                 outbox += self._handle(item)
             except Exception as exc:  # never die of one message
                 self.fleet.reject_undecodable("internal-error")
-                self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc))
+                self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc),
+                               traceback=traceback.format_exc())
                 if item.query is not None:
-                    reply_error(item.query, f"internal error: {exc!r}".encode())
-        planned_any = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
-        if planned_any:
-            outbox += self._assign()
-        if any(item.kind == "progress" for item in batch):
-            outbox += self.fleet.extend_releases(self.step)  # robots that waited may go on now
+                    self._guarded("reply", lambda: reply_error(item.query, f"internal error: {exc!r}".encode()))
+            outbox += self.fleet.outbox
+            self.fleet.outbox = []
+        if any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox):
+            outbox += self._guarded("assign", self._assign) or []
+        if any(item.kind == "progress" for item in batch):  # robots that waited may go on now
+            outbox += self._guarded("release", lambda: self.fleet.extend_releases(self.step)) or []
         self._commit_and_publish(outbox)
+        self._log_fleet_events()
 
     def _assign(self) -> list[Message]:
         """Plan queued tasks for a slice of time; come back for the rest after publishing these."""
@@ -318,7 +357,7 @@ class Coordinator:
             self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
             return []
         return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id, msg.plan_index,
-                                   released_index=msg.released_index)
+                                   released_index=msg.released_index, now=self.step)
 
     def _on_alive(self, item: Incoming) -> list[Message]:
         robot = self.keys.robot_of(item.key)
@@ -327,6 +366,9 @@ class Coordinator:
             alive = str(item.sample_kind).rsplit(".", 1)[-1] == "PUT"
             self.fleet.set_alive(robot, alive, self.step)
             self.log.info("robot-alive" if alive else "robot-lost", robot=robot)
+            if alive:
+                for waiting, msg, _ in self._awaiting_token.pop(robot, []):
+                    self._answer_announce(waiting, msg)
             record = self.fleet.robots.get(robot)
             if alive and record is not None and record.task is not None and record.plan:
                 # Back after a reconnect (its own, or our restart): it may have missed its plan or
@@ -351,13 +393,34 @@ class Coordinator:
             answer = protocol.AnnounceReply(robot=robot or "", ok=False, reason=str(err))
             reply(item.query, item.key, encode(answer))
             return []
+        if msg.robot not in self.fleet.tokens:
+            # the token is declared just before the announce, but may reach us just after it
+            waiting = self._awaiting_token.setdefault(msg.robot, [])
+            if len(waiting) < 4:
+                waiting.append((item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S))
+                return []
+        self._answer_announce(item, msg)
+        return []
+
+    def _answer_announce(self, item: Incoming, msg: protocol.Announce) -> None:
         answer = self.fleet.announce(msg.robot, msg.node, msg.heading, self.step)
         answer.epoch, answer.step_seconds, answer.step = self.epoch, self.settings.step_seconds, self.step
-        self._save()
+        self._commit_and_publish(self.fleet.outbox)  # a task it was executing is queued again
+        self.fleet.outbox = []
         reply(item.query, item.key, encode(answer))
         self.log.info("robot-announced" if answer.ok else "announce-refused", robot=msg.robot, node=msg.node,
                       reason=answer.reason)
-        return []
+
+    def _expire_announces(self) -> None:
+        """Refuse the announces whose robot's liveliness token did not come in time (phantoms)."""
+        now = time.monotonic()
+        for robot in list(self._awaiting_token):
+            waiting = self._awaiting_token[robot]
+            for entry in [e for e in waiting if e[2] <= now]:
+                waiting.remove(entry)
+                self._answer_announce(entry[0], entry[1])  # no token: the fleet refuses it, with the reason
+            if not waiting:
+                del self._awaiting_token[robot]
 
     def _on_timeline(self, item: Incoming) -> list[Message]:
         since = max(0, self.step - self.settings.history_steps)

@@ -53,7 +53,7 @@ class Store:
     def save(self, fleet: Fleet) -> int:
         """Write every task and robot the fleet marked dirty, in one durable commit."""
         tasks = [(t, json.dumps(asdict(fleet.tasks[t]))) for t in fleet.dirty_tasks if t in fleet.tasks]
-        robots = [(r, json.dumps(asdict(fleet.robots[r]))) for r in fleet.dirty_robots if r in fleet.robots]
+        robots = [(r, json.dumps(fleet.robot_document(r))) for r in fleet.dirty_robots if r in fleet.robots]
         if not tasks and not robots:
             return 0
         with self._transaction():

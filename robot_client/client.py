@@ -284,6 +284,9 @@ class RobotClient:
         node, heading = self.driver.position()
         if is_edge_position(node):
             raise AnnounceError(f"robot {self.robot_id} is on lane {node}: it must announce on a node")
+        if self._token is None:
+            # the coordinator takes an announce only from a robot whose token is there (no phantoms)
+            self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))
         self.counters.announces += 1
         hello = Announce(robot=self.robot_id, node=node, heading=heading)
         replies = self.session.get(self.keys.robot(self.robot_id, "announce"), payload=encode(hello),

@@ -32,7 +32,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -55,6 +55,14 @@ SLOW_PACE = 0.7
 """A robot that takes fewer than this share of its chances to move is planned at its pace."""
 MAX_DWELL = 8
 """At most this many steps of standing are planned before each move of a slow robot."""
+FUTURE_STEPS = 2
+"""A progress report may name a step at most this far ahead of the coordinator's clock (clocks
+drift a little; a report from further ahead is a lie)."""
+STALE_STEPS = 30
+"""A progress report for a step this far behind the coordinator's clock is old news: ignored."""
+IMPLAUSIBLE_LIMIT = 5
+"""This many implausible progress reports in a row and the robot is taken for silent (given no
+task, and stranded like a lost robot if it was driving)."""
 
 
 @dataclass
@@ -77,11 +85,13 @@ class RobotRecord:
     lost_since: int = -1             # step its token vanished (-1: it is there)
     pace: float = 1.0                # share of its chances to move that it took (moving average)
     pace_step: int = -1              # last step that counted for ``pace``
+    implausible: int = 0             # implausible progress reports in a row
+    located: bool = True             # False: another robot stands where it was last known; it must announce
 
     @property
     def available(self) -> bool:
-        """May be given a task: its token is there and it answers."""
-        return self.alive and not self.silent
+        """May be given a task: its token is there, it answers, and we know where it is."""
+        return self.alive and not self.silent and self.located
 
     @property
     def idle(self) -> bool:
@@ -133,7 +143,7 @@ class Fleet:
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
-                 retry_backoff_steps: int = 1):
+                 retry_backoff_steps: int = 1, require_tokens: bool = False):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -166,6 +176,13 @@ class Fleet:
         self._state_cache: dict[tuple[str, float | None], int] = {}
         self._retime_retry: dict[str, int] = {}
         self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
+        self.outbox: list[Message] = []  # messages of calls that answer something else (announce); the shell sends them
+        self.events: list[tuple[str, dict[str, Any]]] = []  # (event, fields) for the shell to log; it empties it
+        # an announce counts only from a robot whose liveliness token is there (no phantoms); the
+        # daemon turns this on, tests of the pure logic may leave it off
+        self.require_tokens = require_tokens
+        self.tokens: set[str] = set()  # robots whose liveliness token is present now
+        self._claims: dict[int, tuple[str, int]] = {}  # node -> (robot, step): said it is there, others not yet routed off
         self._components = _strong_components(self.compiled)
 
     # -- helpers ------------------------------------------------------------------------
@@ -179,39 +196,132 @@ class Fleet:
 
     # -- robots -------------------------------------------------------------------------
     def announce(self, robot: str, node: str, heading: float | None, step: int) -> AnnounceReply:
-        """A robot says where it is.  Reserve it there, or say why not."""
+        """A robot says where it is: that is a fact to plan around, not a request.
+
+        It is held on that node from now on, whatever the table planned there: every robot
+        planned to pass is routed around it (or held back by the release gate until it can be),
+        and a task it was executing goes back to the queue (it lost its plan).  Refused only
+        when it cannot be true or cannot be trusted: an unknown node, no liveliness token (a
+        phantom), or another robot that answers and says it stands on that very node.
+        """
         if node not in self.graph:
             self.counters.reject("unknown-node")
             return AnnounceReply(robot=robot, ok=False, reason=f"node {node!r} is not on map {self.graph.name!r}")
-        n = self._index(node)
-        holder = self.table.node_holder_at(n, step)
-        if holder is not None and holder != robot:
-            self.counters.reject("node-taken")
-            return AnnounceReply(robot=robot, ok=False, reason=f"node {node} is held by robot {holder} at step {step}")
-        later = self.table.last_step_held_by_others(n, robot)
-        if later >= 0 and later + self.table.gap >= step:
-            self.counters.reject("node-taken")
+        if self.require_tokens and robot not in self.tokens:
+            self.counters.reject("no-token")
             return AnnounceReply(robot=robot, ok=False, reason=(
-                f"node {node} is on robot {self.table.node_holder_at(n, later)}'s planned path at step {later}"))
+                f"robot {robot} has no liveliness token ({robot}/alive): declare it before announcing"))
+        n = self._index(node)
+        park = self.table.parked_by_other(n, robot)
+        if park is not None:
+            other = self.robots.get(park[1])
+            if other is not None and other.available and not other.stranded and other.node == node:
+                self.counters.reject("node-contradiction")
+                return AnnounceReply(robot=robot, ok=False, reason=(
+                    f"robot {other.id} reports that it stands on {node}; two robots cannot stand on one node: "
+                    f"check both robots' localisation"))
         record = self.robots.get(robot)
         if record is None:
             record = self.robots[robot] = RobotRecord(robot, node, heading)
         elif record.task is not None:
-            # it comes back mid-order: drop the stale plan and plan its task again from here
-            task = self.tasks.get(record.task)
-            if task is not None and task.state in ("planned", "active"):
-                task.state, task.assigned = "accepted", None
-                self.dirty_tasks.add(task.id)
-                self.queue.append(task.id)
+            # it comes back mid-order (its own restart): its plan is gone, plan its task again from here
+            self.outbox += self._hand_back_task(record, failed=f"robot {robot} restarted while executing it",
+                                                requeued=f"robot {robot} restarted; planned again")
             record.task = None
-        self.table.release(robot)
-        self.table.park(robot, n, step)
-        record.node, record.heading, record.alive, record.stranded = node, heading, True, False
         self._remember(record, step)
-        record.plan, record.plan_start = [node], step
+        self.table.release(robot)
+        self._place(record, n, step)
+        record.heading, record.alive = heading, True
+        record.stranded, record.silent, record.located, record.implausible = False, False, True, 0
         record.last_progress_step = step
-        self.dirty_robots.add(robot)
         return AnnounceReply(robot=robot, ok=True)
+
+    def _place(self, record: RobotRecord, n: int, step: int) -> None:
+        """``record`` stands on node ``n`` from ``step`` on, idle: park it there by claim.
+
+        Another robot parked or holding there is known not to be there (it would have been a
+        contradiction): it keeps its other holds, but where it is is unknown until it announces.
+        Robots planned through ``n`` are routed around it now if they can be, later otherwise.
+        """
+        other = self.table.free_node(n) if self.table.parked_by_other(n, record.id) else None
+        if other is not None and other in self.robots:
+            displaced = self.robots[other]
+            displaced.located = False
+            self.dirty_robots.add(other)
+            self.events.append(("robot-displaced", {"robot": other, "node": self.compiled.node_ids[n],
+                                                    "by": record.id}))
+        self.table.claim(record.id, n, step)
+        record.node = self.compiled.node_ids[n]
+        record.plan, record.plan_start = [record.node], step
+        record.progress_index, record.released_index = 0, -1
+        record.order_update += 1
+        self.dirty_robots.add(record.id)
+        if self._planned_through(n, step, record.id):
+            self._claims[n] = (record.id, step)
+
+    def _planned_through(self, n: int, step: int, robot: str) -> list[str]:
+        """Robots other than ``robot`` planned to be on node ``n`` at ``step`` or later (or next to it)."""
+        gap = self.table.gap
+        return sorted({other for t, other in self.table.node_steps.get(n, {}).items()
+                       if other != robot and t + gap >= step})
+
+    def route_off_claims(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Give every robot planned through a node that a robot claimed (it said it stands there)
+        a plan that avoids it.
+
+        Each such robot keeps what it was already released for and is planned again from there;
+        the node is parked for the claimer, so the search avoids it.  One that cannot be routed
+        now is held back by the release gate (:meth:`may_enter`) and tried again next step.
+        """
+        out: list[Message] = []
+        for n, (claimer, since) in list(self._claims.items()):
+            if self.table.parked.get(n, (0, None))[1] != claimer:
+                del self._claims[n]  # the claimer has left (or was replanned): nothing to route off
+                continue
+            pending = False
+            for rid in self._planned_through(n, since, claimer):
+                r = self.robots.get(rid)
+                if r is None or r.task is None or not r.plan or r.stranded:
+                    pending = True
+                    continue
+                messages = self._route_off(r, n, claimer, step, epoch, step_seconds)
+                if messages is None:
+                    pending = True
+                else:
+                    out += messages
+            if not pending and not self._planned_through(n, since, claimer):
+                del self._claims[n]
+        return out
+
+    def _route_off(self, r: RobotRecord, n: int, claimer: str, step: int, epoch: float,
+                   step_seconds: float) -> list[Message] | None:
+        """An order update for ``r`` that avoids node ``n`` (claimed by ``claimer``), or None."""
+        saved = self.table.snapshot(r.id)
+        index = self._node_frontier(r)
+        goal = None
+        if self._index(r.plan[-1]) == n:
+            goal = self._free_spot(self._positions(r)[index], step, avoid={n})
+            if goal is None:
+                return None
+        try:
+            self.table.truncate(r.id, r.plan_start + index)
+            names = self._continue_plan(r, index, step, goal=goal)
+        except ReservationConflict:  # what it is released for already runs into the node
+            names = None
+        if names is None:
+            self.table.put_back(r.id, *saved)
+            return None
+        r.plan = names
+        r.order_update += 1
+        self.dirty_robots.add(r.id)
+        self.counters.plans_sent += 1
+        messages: list[Message] = [RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names,
+                                                       epoch, step_seconds, released_index=r.released_index)]
+        if goal is not None:
+            why = f"its goal is where robot {claimer} stands"
+            messages += self._hand_back_task(r, failed=f"robot {r.id} cannot reach it: {why}",
+                                             requeued=f"{why}; planned again")
+        return messages
 
     def silent_robots(self, step: int, timeout_steps: int) -> list[str]:
         """Mark robots (busy or idle) that sent no progress for ``timeout_steps`` steps.
@@ -230,6 +340,10 @@ class Fleet:
 
     def set_alive(self, robot: str, alive: bool, step: int) -> None:
         """The robot's liveliness token appeared or vanished at ``step``."""
+        if alive:
+            self.tokens.add(robot)
+        else:
+            self.tokens.discard(robot)
         record = self.robots.get(robot)
         if record is not None and record.alive != alive:
             record.alive = alive
@@ -237,12 +351,18 @@ class Fleet:
             self.dirty_robots.add(robot)
 
     def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
-                 plan_index: int | None = None, released_index: int | None = None) -> list[Message]:
+                 plan_index: int | None = None, released_index: int | None = None, *,
+                 now: int | None = None) -> list[Message]:
         """A robot reports where it is; finish its task when it has reached its plan's end.
 
         ``plan_index`` (the index of its plan it has reached) is what releases the robots that
-        wait for it; robots that do not send it are taken to be on time.  ``released_index`` (the
-        release the robot knew of when it drove) measures its pace; without it, it is not measured.
+        wait for it; robots that do not send it are taken to be where the plan says if they are
+        there.  ``released_index`` (the release the robot knew of when it drove) measures its
+        pace; without it, it is not measured.  ``now`` is the coordinator's step.
+
+        A report is checked before it changes anything (:meth:`_implausible`): one that cannot
+        be true is counted (``implausible-progress``), noted in :attr:`events`, and otherwise
+        ignored; a robot that sends nothing else is taken for silent.
         """
         record = self.robots.get(robot)
         if record is None:
@@ -251,30 +371,95 @@ class Fleet:
         if node not in self.graph:
             self.counters.reject("unknown-node")
             return []
+        if now is not None and step < now - STALE_STEPS or step < record.last_progress_step:
+            self.counters.reject("stale-progress")  # old news (a late message, a replay): nothing to learn
+            return []
+        counting = record.task is not None and order_id == record.task and bool(record.plan)
+        if counting and plan_index is None:
+            plan_index = self._index_of_uncounted(record, step, node)
+        why = self._implausible(record, step, node, plan_index if counting else None, now)
+        if why is not None:
+            self.counters.reject("implausible-progress")
+            record.implausible += 1
+            self.events.append(("implausible-progress", {"robot": robot, "step": step, "reason": why}))
+            if record.implausible >= IMPLAUSIBLE_LIMIT and not record.silent:
+                record.silent = True  # what it says cannot be trusted: like a robot that says nothing
+                self.dirty_robots.add(robot)
+                self.events.append(("robot-implausible", {"robot": robot, "reports": record.implausible}))
+            return []
+        record.implausible = 0
         record.last_progress_step = step
         record.silent = False
         record.node = node
         if heading is not None:
             record.heading = heading
+        self.dirty_robots.add(robot)
         out: list[Message] = []
         task = self.tasks.get(record.task) if record.task else None
         if task is not None and task.state == "planned" and order_id == task.id and task.assigned == robot:
             task.state = "active"
             out.append(self._status(task))
-        if record.task is not None and order_id == record.task and record.plan:
-            last = len(record.plan) - 1
-            if plan_index is None:  # a robot that does not count: assume it is where the plan says
-                plan_index = min(max(step - record.plan_start, 0), last) if node == record.plan[
-                    min(max(step - record.plan_start, 0), last)] else record.progress_index
+        if counting:
+            assert plan_index is not None
             before = record.progress_index
-            if record.progress_index <= plan_index <= last:
-                record.progress_index = min(plan_index, record.released_index if record.released_index >= 0 else last)
+            record.progress_index = max(record.progress_index, plan_index)
             if released_index is not None:
                 self._observe_pace(record, before, step, released_index)
-            if record.progress_index == last and node == record.plan[-1]:
+            if record.stranded:
+                if record.progress_index >= record.released_index:
+                    out += self._settle(record, step)  # back, and done with what it was released for
+            elif record.progress_index == len(record.plan) - 1 and node == record.plan[-1]:
                 out += self._finish(record)
-        self.dirty_robots.add(robot)
         return out
+
+    def _index_of_uncounted(self, record: RobotRecord, step: int, node: str) -> int:
+        """For a robot that does not send its plan index: the plan's index for ``step`` if it is
+        there, else the index it had reached (it is late)."""
+        last = len(record.plan) - 1
+        due = min(max(step - record.plan_start, 0), last, max(record.released_index, record.progress_index))
+        return due if self._node_at(record, due) == node else record.progress_index
+
+    def _node_at(self, record: RobotRecord, index: int) -> str:
+        """The node a robot at ``plan[index]`` reports: the node, or the lane's first node on a lane."""
+        return record.plan[index].split("->")[0]
+
+    def _implausible(self, record: RobotRecord, step: int, node: str, plan_index: int | None,
+                     now: int | None) -> str | None:
+        """Why a progress report cannot be true, or None.
+
+        * Its step is at most :data:`FUTURE_STEPS` ahead of the coordinator's clock.
+        * Counting its current order: the index is on the plan, never beyond what it was released
+          for, advanced by at most one entry per step since its last report (the leading waits
+          of a plan, which a robot that starts late skips, aside), and the reported node is the
+          plan's at that index (a lane's first node while on the lane).
+        * Otherwise (no order, another order, no index) it stands where the coordinator has it.
+        """
+        if now is not None and step > now + FUTURE_STEPS:
+            return f"step {step} is ahead of the coordinator's step {now}"
+        if plan_index is None:
+            expected = self._node_at(record, record.progress_index) if record.plan else record.node
+            if node != expected:
+                return f"it reports {node} but stands on {expected} as far as its orders go"
+            return None
+        last = len(record.plan) - 1
+        if not 0 <= plan_index <= last:
+            return f"plan index {plan_index} is not on its plan of {last + 1} entries"
+        if record.released_index >= 0 and plan_index > record.released_index:
+            return f"plan index {plan_index} is beyond its release ({record.released_index})"
+        start = record.progress_index
+        if start == 0:
+            while start < last and record.plan[start + 1] == record.plan[0]:
+                start += 1  # the leading waits: a plan that reaches a robot late starts after them
+        elapsed = step - record.last_progress_step if record.last_progress_step >= 0 else last
+        if plan_index - start > max(elapsed, 0):
+            return (f"plan index {plan_index} is {plan_index - record.progress_index} entries on from "
+                    f"{record.progress_index} in {max(elapsed, 0)} steps")
+        if plan_index < record.progress_index:
+            return f"plan index {plan_index} goes back from {record.progress_index}"
+        expected = self._node_at(record, plan_index)
+        if node != expected:
+            return f"it reports {node} but plan index {plan_index} is at {expected}"
+        return None
 
     def _observe_pace(self, record: RobotRecord, before: int, step: int, released: int) -> None:
         """Count whether the robot took its chance to move at ``step``: it knew it was released
@@ -362,17 +547,37 @@ class Fleet:
     # -- the clock ----------------------------------------------------------------------
     def tick(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
              budget_s: float | None = None) -> list[Message]:
-        """Called every step: forget the past, plan what is queued, release what robots may drive."""
+        """Called every step: forget the past, plan what is queued, release what robots may drive.
+
+        The daemon runs the same phases one by one (:meth:`tick_phases`), so that a bug in one
+        does not stop the others (releases above all) for everyone.
+        """
+        out: list[Message] = []
+        for _, phase in self.tick_phases(step, epoch, step_seconds, clock=clock, budget_s=budget_s):
+            out += phase()
+        return out
+
+    def tick_phases(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
+                    budget_s: float | None = None) -> list[tuple[str, Callable[[], list[Message]]]]:
+        """The phases of a tick, in order, as (name, call) pairs."""
+        return [
+            ("forget", lambda: self.forget_past(step)),
+            ("strand", lambda: self.strand_lost_robots(step, epoch, step_seconds)),
+            ("claims", lambda: self.route_off_claims(step, epoch, step_seconds)),
+            ("retime", lambda: self.retime_late_robots(step, epoch, step_seconds)),
+            ("assign", lambda: self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)),
+            ("release", lambda: self.extend_releases(step)),
+        ]
+
+    def forget_past(self, step: int) -> list[Message]:
+        """Drop reservations older than ``history_steps`` (never before their robot has driven them)."""
         for robot in self.table.robots:
             # a late robot's past is not forgotten until it has driven it: others wait on it
             self.table.forget_before(min(step - self.history_steps, self._progress_step(robot)), robot)
         for recent in self._recent.values():
             for t in [t for t in recent if t < step - self.history_steps]:
                 del recent[t]
-        out = self.strand_lost_robots(step, epoch, step_seconds)
-        out += self.retime_late_robots(step, epoch, step_seconds)
-        out += self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
-        return out + self.extend_releases(step)
+        return []
 
     # -- robots that stop mid-plan: hold them where they may be, route the others around --
     def strand_lost_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
@@ -412,7 +617,7 @@ class Fleet:
         if self.replan_delay_steps <= 0:
             return out
         for r in list(self.robots.values()):
-            if r.task is None or not r.plan or not r.available or r.progress_index >= len(r.plan) - 1:
+            if r.task is None or not r.plan or not r.available or r.stranded or r.progress_index >= len(r.plan) - 1:
                 continue
             if r.pace >= SLOW_PACE:
                 continue  # late from waiting for others: a new plan of its own would not help
@@ -437,17 +642,17 @@ class Fleet:
                 if other != x.id and t + gap >= t_n:
                     affected.add(other)
         reroutes = [self.robots[r] for r in sorted(affected)]
-        if any(r.task is None or not r.plan or not r.available for r in reroutes):
+        if any(r.task is None or not r.plan or not r.available or r.stranded for r in reroutes):
             return None  # an idle or lost robot in the way: nothing to route now
         if keep_x_going and not reroutes:
             return None  # nobody waits for it: no reason to touch its plan
-        saved = {r.id: self.table.path_of(r.id) for r in reroutes + [x]}
+        saved = {r.id: self.table.snapshot(r.id) for r in reroutes + [x]}
         try:
             messages = self._route_around(x, reroutes, stretch, step, epoch, step_seconds, keep_x_going)
         except ReservationConflict:
             messages = None
         if messages is None:
-            self._undo(saved, x)
+            self._undo(saved)
             return None
         if keep_x_going:
             self.counters.retimed += 1
@@ -475,6 +680,14 @@ class Fleet:
         if messages is None:
             return []  # not now: tried again later, everybody waits safely meanwhile
         messages += self._requeue_task_of(x)
+        # it keeps its order: if it comes back it drives on to the end of its release (a robot
+        # that is released onto a lane drives to the lane's end, which the stretch holds), and
+        # only then is it idle again (:meth:`_settle`)
+        frontier = self._node_frontier(x)
+        if frontier > x.released_index:
+            x.released_index = frontier
+            messages.append(Release(robot=x.id, order_id=x.task or "", order_update_id=x.order_update,
+                                    released_index=frontier))
         x.stranded = True
         self.counters.stranded += 1
         self.newly_stranded.append(x.id)
@@ -490,7 +703,7 @@ class Fleet:
             index = self._node_frontier(r)
             frontier[r.id] = index
             self.table.truncate(r.id, r.plan_start + index)
-        self.table.truncate(x.id, x.plan_start + max(x.progress_index, x.released_index))
+        self.table.truncate(x.id, x.plan_start + self._node_frontier(x))  # a lane is driven to its end
         for n, t_n in stretch.items():
             self.table.hold(x.id, n, t_n)
         continued, cut_short = [], []
@@ -578,20 +791,32 @@ class Fleet:
         tail = [self.table.position_name(p) for p in [here] * (depart - since) + result.path.positions[1:]]
         return r.plan[: index + 1] + tail
 
-    def _undo(self, saved: dict[str, TimedPath | None], x: RobotRecord) -> None:
-        """Put every touched robot's reservations back as they were (each parked at its plan's end)."""
+    def _undo(self, saved: dict[str, Any]) -> None:
+        """Put every touched robot's reservations back exactly as they were (``table.snapshot``)."""
         for rid in saved:
             self.table.release(rid)
-        for rid, path in saved.items():
-            if path is not None:
-                self.table.reserve(rid, path)
+        for rid, snapshot in saved.items():
+            self.table.put_back(rid, *snapshot)
 
     def _requeue_task_of(self, x: RobotRecord) -> list[Message]:
-        """The lost robot's task: back in the queue, or failed if it named that robot."""
-        out = self._hand_back_task(x, failed=f"robot {x.id} was lost while executing it",
-                                   requeued=f"robot {x.id} was lost; planned again")
+        """The lost robot's task: back in the queue, or failed if it named that robot.  The robot
+        keeps the order id (``x.task``), so that its progress on it is still understood."""
+        return self._hand_back_task(x, failed=f"robot {x.id} was lost while executing it",
+                                    requeued=f"robot {x.id} was lost; planned again")
+
+    def _settle(self, x: RobotRecord, step: int) -> list[Message]:
+        """A stranded robot is back and has driven all it was released for: it stands on its
+        plan's node there.  Its stretch is let go and it parks where it is, idle."""
+        here = self._positions(x)[x.progress_index]
+        if here >= self.compiled.node_count:
+            return []  # still on a lane: it drives on to the lane's end
+        self._remember(x, step)
+        self.table.release(x.id)
         x.task = None
-        return out
+        self._place(x, here, step)
+        x.stranded = False
+        self.events.append(("robot-settled", {"robot": x.id, "node": x.node, "step": step}))
+        return []
 
     # -- releasing plans as robots pass (execution that tolerates delays) ---------------
     def _progress_step(self, robot: str) -> float:
@@ -620,6 +845,10 @@ class Fleet:
             return True  # waiting or turning in place needs nothing new
         V = self.compiled.node_count
         step = record.plan_start + index
+        bound = here if here < V else int(self.compiled.edge_target[here - V])
+        park = self.table.parked.get(bound)
+        if park is not None and park[1] != record.id and park[0] <= step + self.table.gap:
+            return False  # someone stands (or may stand) there: planned past it, it claimed the node
         needs: list[tuple[dict[int, str] | None, int]] = []
         if here < V:
             needs.append((self.table.node_steps.get(here), step))
@@ -640,8 +869,8 @@ class Fleet:
         """
         out: list[Message] = []
         for record in self.robots.values():
-            if record.task is None or not record.plan:
-                continue
+            if record.task is None or not record.plan or record.stranded:
+                continue  # a stranded robot is released no further: the others were routed around it
             before = record.released_index
             index = self._release_limit(record, step)
             if index > before:
@@ -772,24 +1001,29 @@ class Fleet:
         if not robot.idle:
             self.last_failure = f"robot {robot.id} already has order {robot.task}"
             return None
-        here = self._index(robot.plan[-1] if robot.plan else robot.node)
+        parked = self.table.parked_node_of(robot.id)  # where an idle robot stands
+        here = parked if parked is not None else self._index(robot.plan[-1] if robot.plan else robot.node)
         depart = step + self.lead_steps
-        self.table.unpark(robot.id)
-        old = self.table.path_of(robot.id)
+        saved = self.table.snapshot(robot.id)
         self.table.release(robot.id)
         result = plan_robot(self.space, self.table, robot.id, here, goal, start_step=depart,
                             start_heading=robot.heading, expansion_budget=self.expansion_budget,
                             dwell=self.dwell_of(robot))
         if not result.ok:
             self.last_failure = result.reason
-            self.table.park(robot.id, here, step) if old is None else self._restore(robot.id, old, here, step)
+            self.table.put_back(robot.id, *saved)
             return None
         path = TimedPath(step, [here] * self.lead_steps + result.path.positions)
         try:
             self.table.reserve(robot.id, path)
-        except ReservationConflict:  # pragma: no cover - the search and the table disagree
-            self._restore(robot.id, old, here, step)
-            raise
+        except ReservationConflict as exc:
+            # the search starts at ``depart``; the steps before it, standing on ``here``, are only
+            # checked here.  In a consistent table an idle robot's spot is its own: say so loudly
+            self.table.put_back(robot.id, *saved)
+            self.last_failure = f"the reservation of the plan failed: {exc}"
+            self.counters.reject("plan-reservation-failed")
+            self.events.append(("plan-reservation-failed", {"robot": robot.id, "detail": str(exc)}))
+            return None
         names = [self.table.position_name(p) for p in path.positions]
         self._remember(robot, step)
         robot.task, robot.plan, robot.plan_start = order_id, names, step
@@ -801,15 +1035,6 @@ class Fleet:
         self.dirty_robots.add(robot.id)
         return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds,
                                    released_index=robot.released_index)
-
-    def _restore(self, robot: str, old: TimedPath | None, here: int, step: int) -> None:
-        if old is not None:
-            try:
-                self.table.reserve(robot, old)
-                return
-            except ReservationConflict:
-                pass
-        self.table.park(robot, here, step)
 
     def _final_heading(self, names: list[str], heading: float | None) -> float | None:
         """The exit angle of the last lane in ``names`` (the heading the robot will park with)."""
@@ -932,37 +1157,99 @@ class Fleet:
         return counts
 
     # -- restart ------------------------------------------------------------------------
-    def restore(self, robots: list[dict[str, Any]], tasks: list[dict[str, Any]], step: int) -> None:
-        """Rebuild robots, tasks and reservations from saved records (``dataclasses.asdict`` of each).
+    def robot_document(self, robot: str) -> dict[str, Any]:
+        """What is saved of a robot: its record, and what the table holds for it (exactly, so that a
+        restart rebuilds the same table: a stranded robot's held stretch, a claim, a cut plan)."""
+        doc = asdict(self.robots[robot])
+        path, parked, held = self.table.snapshot(robot)
+        name = self.compiled.node_ids
+        doc["reservation"] = {
+            "first_step": path.first_step if path else None,
+            "path": [self.table.position_name(p) for p in path.positions] if path else [],
+            "parked": [name[parked[0]], parked[1]] if parked else None,
+            "held": [[name[n], t] for n, t in held],
+        }
+        return doc
 
-        Each robot's saved plan is reserved again from ``step - history_steps`` on (robots kept
-        driving while the coordinator was down) and it parks at its end; unfinished tasks that
-        were only accepted are queued again in their original order.
+    def restore(self, robots: list[dict[str, Any]], tasks: list[dict[str, Any]], step: int) -> None:
+        """Rebuild robots, tasks and reservations from saved records (:meth:`robot_document`, and
+        ``dataclasses.asdict`` of each task).
+
+        Each robot gets back exactly what the table held for it.  Should that contradict another
+        robot's (a record written by hand, an older format), the robot is still where it was
+        last known: it claims that node, like an announce, and the robots planned through it
+        are routed around it; what is wrong is said in :attr:`restore_problems`.  Unfinished
+        tasks that were only accepted are queued again in their original order.
         """
         for doc in tasks:
             record = TaskRecord(**doc)
             self.tasks[record.id] = record
+        troubled: list[RobotRecord] = []
         for doc in robots:
+            doc = dict(doc)
+            reservation = doc.pop("reservation", None)
             record = RobotRecord(**doc)
             self.robots[record.id] = record
-            path = TimedPath(record.plan_start, [self._position(p) for p in record.plan]) if record.plan else None
             try:
-                if path is None:
-                    raise ReservationConflict("no saved plan")
-                self.table.reserve(record.id, path)
-            except ReservationConflict:
-                try:
-                    self.table.park(record.id, self._index(record.node), step)
-                except ReservationConflict as exc:
-                    # saved state that contradicts itself: keep serving, say so, trust no task to it
-                    record.silent = True
-                    self.restore_problems.append(f"robot {record.id}: {exc}")
+                self._reserve_saved(record, reservation)
+            except (ReservationConflict, KeyError, ValueError) as exc:
+                self.table.release(record.id)
+                self.restore_problems.append(f"robot {record.id}: {exc}; it is held where it was last seen, "
+                                             f"{record.node}")
+                troubled.append(record)
+        for record in troubled:  # after everybody else is back: a fact overrides a plan
+            if record.task is not None:
+                self._hand_back_task(record, failed=f"robot {record.id}'s saved plan could not be restored",
+                                     requeued=f"robot {record.id}'s saved plan could not be restored; planned again")
+                record.task = None
+            n = self._index(record.node)
+            park = self.table.parked_by_other(n, record.id)
+            if park is not None:
+                other = self.robots.get(park[1])
+                self.restore_problems.append(f"robots {record.id} and {park[1]} were both saved on {record.node}")
+                if other is not None:
+                    other.located = False  # neither can be trusted now: both must announce again
+                record.located = False
+                self.table.free_node(n)
+            self._place(record, n, step)
+        self._recover_claims()
         self.table.forget_before(step - self.history_steps)
         self.queue = [t.id for t in sorted(self.tasks.values(), key=lambda t: t.sequence) if t.state == "accepted"]
         self._sequence = itertools.count(max((t.sequence for t in self.tasks.values()), default=0) + 1)
         aside = [int(r.task[len(ASIDE_PREFIX):]) for r in self.robots.values()
                  if r.task and r.task.startswith(ASIDE_PREFIX)]
         self._aside_ids = itertools.count(max(aside, default=0) + 1)
+
+    def _reserve_saved(self, record: RobotRecord, reservation: dict[str, Any] | None) -> None:
+        """Put back what was saved for ``record``.
+
+        A saved reservation is what the live table held, and the live table only ever let two
+        robots' reservations meet where one claimed a node the other was planned through (see
+        :meth:`announce`): so it is put back as it was, and only a node parked or held twice is
+        a contradiction.  A record without one (an older format) is reserved along its plan,
+        checked, and parked at its end.
+        """
+        if reservation is None:
+            if not record.plan:
+                raise ReservationConflict("no saved plan")
+            self.table.reserve(record.id, TimedPath(record.plan_start, [self._position(p) for p in record.plan]))
+            return
+        path = TimedPath(int(reservation["first_step"]), [self._position(p) for p in reservation["path"]]) \
+            if reservation["path"] else None
+        parked = (self._index(reservation["parked"][0]), int(reservation["parked"][1])) \
+            if reservation["parked"] is not None else None
+        held = [(self._index(node), int(from_step)) for node, from_step in reservation["held"]]
+        for n, _ in ([parked] if parked else []) + held:
+            other = self.table.parked_by_other(n, record.id)
+            if other is not None:
+                raise ReservationConflict(f"node {self.compiled.node_ids[n]} is also saved for robot {other[1]}")
+        self.table.put_back(record.id, path, parked, held)
+
+    def _recover_claims(self) -> None:
+        """After a restore: the claimed nodes that robots are still planned through."""
+        for n, (from_step, robot) in self.table.parked.items():
+            if self._planned_through(n, from_step, robot):
+                self._claims[n] = (robot, from_step)
 
     def _position(self, name: str) -> int:
         """A plan entry (node id or ``"u->v"``) as a table position."""

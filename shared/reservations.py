@@ -242,6 +242,72 @@ class ReservationTable:
     def parked_node_of(self, robot: str) -> int | None:
         return self._parked_node.get(robot)
 
+    def held_nodes_of(self, robot: str) -> list[tuple[int, int]]:
+        """``(node, from_step)`` of every node :meth:`hold` keeps for ``robot`` (its parking spot aside)."""
+        return sorted((n, self.parked[n][0]) for n in self._held_nodes.get(robot, ())
+                      if self.parked.get(n, (0, None))[1] == robot)
+
+    def claim(self, robot: str, node: int, from_step: int) -> None:
+        """Park ``robot`` on ``node`` from ``from_step`` on, whoever is planned through it.
+
+        For a robot that *says* it stands there (an announce, a restore): that is a fact, not a
+        request, so nothing is checked against other robots' moving reservations; the caller
+        routes those robots around the node (and the release gate holds them back until then).
+        A node parked or held by another robot must be freed first (:meth:`free_node`): two
+        robots are never parked on one node.
+        """
+        other = self.parked_by_other(node, robot)
+        if other is not None:
+            raise ReservationConflict(
+                f"robot {robot!r} cannot claim {self.graph.node_ids[node]}: robot {other[1]!r} is parked there")
+        self.unpark(robot)
+        self.parked[node] = (from_step, robot)
+        self._parked_node[robot] = node
+
+    def free_node(self, node: int) -> str | None:
+        """Drop whatever parks on or holds ``node`` (its robot is known not to be there); return who."""
+        park = self.parked.pop(node, None)
+        if park is None:
+            return None
+        robot = park[1]
+        if self._parked_node.get(robot) == node:
+            del self._parked_node[robot]
+        self._held_nodes.get(robot, set()).discard(node)
+        return robot
+
+    def put_back(self, robot: str, path: TimedPath | None, parked: tuple[int, int] | None = None,
+                 held: list[tuple[int, int]] = ()) -> None:
+        """Write ``robot``'s reservations back exactly as they were taken from this table, unchecked.
+
+        Only for undoing a change to the table (the state before it was consistent by
+        construction).  Anything the robot holds now is dropped first.
+        """
+        self.release(robot)
+        V, L = self._nodes_n, self.lane_count
+        if path is not None:
+            for kind, idx, t in self.occupancy(path):
+                if kind == "node":
+                    self.node_holder[t * V + idx] = robot
+                    self.node_steps.setdefault(idx, {})[t] = robot
+                else:
+                    self.lane_holder[t * L + idx] = robot
+                    self.lane_steps.setdefault(idx, {})[t] = robot
+            self._paths[robot] = path
+        if parked is not None:
+            self.parked[parked[0]] = (parked[1], robot)
+            self._parked_node[robot] = parked[0]
+        for node, from_step in held:
+            self.parked[node] = (from_step, robot)
+            self._held_nodes.setdefault(robot, set()).add(node)
+
+    def snapshot(self, robot: str) -> tuple[TimedPath | None, tuple[int, int] | None, list[tuple[int, int]]]:
+        """What ``robot`` holds, for :meth:`put_back`: its path, its parking spot, its held nodes."""
+        node = self._parked_node.get(robot)
+        parked = (node, self.parked[node][0]) if node is not None and self.parked.get(node, (0, None))[1] == robot \
+            else None
+        path = self._paths.get(robot)
+        return (TimedPath(path.first_step, list(path.positions)) if path else None), parked, self.held_nodes_of(robot)
+
     def forget_before(self, step: int, robot: str | None = None) -> int:
         """Drop every node-step and lane-step before ``step`` (of one robot, or all); return how many.
 

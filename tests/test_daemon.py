@@ -552,12 +552,29 @@ def _try_announce(robot: "SimRobot") -> AnnounceReply | None:
         return None
 
 
-def test_a_robot_whose_token_appears_after_its_announce_still_gets_tasks(served):
+def test_an_announce_counts_only_with_the_robots_liveliness_token(served):
+    """No phantoms: an announce with no token behind it is refused (after waiting a moment for the
+    token, which may reach the coordinator just after the announce), so no robot without a
+    process behind it ever gets a task or holds a node."""
+    daemon, client = served
+    phantom = client.robot("phantom", "2,2", token=False)
+    refused = phantom.announce()
+    assert not refused.ok and "no liveliness token" in refused.reason
+    assert "phantom" not in client.status()["robots"] and client.status()["rejected"]["no-token"] == 1
+    # a token declared just after the announce was sent: the announce waits for it
+    late = client.robot("late", "2,2", token=False)
+    timer = threading.Timer(0.3, lambda: setattr(late, "token", client.session.liveliness().declare_token(
+        KEYS.robot("late", "alive"))))
+    timer.start()
+    assert late.announce().ok
+    timer.join()
+
+
+def test_a_robot_whose_token_vanishes_and_comes_back_gets_tasks_again(served):
     """Liveliness PUT means alive: a robot that reconnects (token re-declared) is not lost."""
     daemon, client = served
-    robot = client.robot("late", "2,2", token=False)
+    robot = client.robot("late", "2,2")
     assert robot.announce().ok
-    robot.token = client.session.liveliness().declare_token(KEYS.robot("late", "alive"))
     daemon.wait_log("robot-alive", robot="late")
     client.put_task({"id": "t-late", "goal": "2,0"})
     client.wait_state("t-late", "done")
@@ -657,7 +674,7 @@ def test_bad_progress_is_counted_not_fatal(served):
     client.wait_state("t-p", "done")
 
 
-def test_announce_refusals_say_why(islands_map: Path):
+def test_announce_refusals_say_why_and_an_announce_on_a_planned_path_is_a_fact(islands_map: Path):
     # a long lead keeps a1's planned path in the future long enough to announce onto it
     with serving(islands_map, "--lead-steps", "40") as (daemon, client):
         _check_announce_refusals(daemon, client)
@@ -669,21 +686,27 @@ def _check_announce_refusals(daemon: Daemon, client: Client) -> None:
     nowhere = client.robot("a2", "0,0").announce(node="42,42")
     assert not nowhere.ok and nowhere.reason == "node '42,42' is not on map 'two-islands'"
     taken = client.robot("a3", "0,0").announce()
-    assert not taken.ok and taken.reason.startswith("node 0,0 is held by robot a1 at step ")
-    # a node on another robot's planned path (a1 planned through 3,0 but not yet driving)
+    assert not taken.ok and taken.reason.startswith("robot a1 reports that it stands on 0,0")
+    # a node on another robot's planned path (a1 planned through 3,0 but not yet driving): the
+    # robot that says it stands there is there; a1 gets an order update around it
     client.put_task({"id": "t-a1", "goal": "5,0", "robot": "a1"})
     plan = client.wait_state("t-a1", "planned") and client.plans_for("t-a1")[0]
     assert "3,0" in plan.path
     on_path = client.robot("a4", "3,0").announce()
-    assert not on_path.ok and "on robot a1's planned path at step" in on_path.reason
+    assert on_path.ok
+    def updated() -> RobotPlan | None:
+        later = [p for p in client.plans_for("t-a1") if p.order_update_id > plan.order_update_id]
+        return later[-1] if later else None
+    update = wait_until(updated, what="a1's order update around a4")
+    assert "3,0" not in update.path and update.path[-1] == "5,0"
     # the payload must name the robot of the key
     impostor = client.robot("a5", "1,3").announce(robot="a1")
     assert not impostor.ok and "announce on the key of robot 'a5' names 'a1'" in impostor.reason
     garbage = protocol.decode(AnnounceReply, client.query(KEYS.robot("a6", "announce"), b"\xc1"))
     assert not garbage.ok and garbage.reason.startswith("undecodable: not valid msgpack")
     rejected = client.status()["rejected"]
-    assert rejected == {"unknown-node": 1, "node-taken": 2, "wrong-robot": 1, "undecodable": 1}
-    assert sorted(client.status()["robots"]) == ["a1"]
+    assert rejected == {"unknown-node": 1, "node-contradiction": 1, "wrong-robot": 1, "undecodable": 1}
+    assert sorted(client.status()["robots"]) == ["a1", "a4"]
     assert daemon.find_log("announce-refused", robot="a3")["reason"] == taken.reason
 
 
@@ -850,7 +873,7 @@ def test_sigterm_under_a_stream_of_progress_still_ends_the_daemon(islands_map: P
     try:
         daemon.wait_log("serving")
         client = Client(endpoint)
-        robots = [client.robot(f"f{i}", node, token=False) for i, node in enumerate(["0,0", "1,1", "2,2", "3,3"])]
+        robots = [client.robot(f"f{i}", node) for i, node in enumerate(["0,0", "1,1", "2,2", "3,3"])]
         assert all(r.announce().ok for r in robots)
 
         def publish() -> None:

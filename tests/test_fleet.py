@@ -77,12 +77,69 @@ def test_unreachable_goal_is_rejected():
     assert status.state == "rejected" and "cannot be reached" in status.reason
 
 
-def test_announce_on_unknown_or_taken_node_is_refused():
+def test_announce_on_an_unknown_node_or_onto_a_robot_that_answers_is_refused():
     fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
     assert not fleet.announce("r1", "nowhere", None, 0).ok
     assert fleet.announce("r1", "0,0", None, 0).ok
     reply = fleet.announce("r2", "0,0", None, 0)
-    assert not reply.ok and "held by robot r1" in reply.reason
+    assert not reply.ok and "robot r1 reports that it stands on 0,0" in reply.reason
+    assert fleet.counters.rejected == {"unknown-node": 1, "node-contradiction": 1}
+
+
+def test_an_announce_needs_the_robots_liveliness_token_when_tokens_are_required():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), require_tokens=True)
+    reply = fleet.announce("ghost", "0,0", None, 0)
+    assert not reply.ok and "no liveliness token" in reply.reason and "ghost" not in fleet.robots
+    fleet.set_alive("ghost", True, 0)
+    assert fleet.announce("ghost", "0,0", None, 0).ok
+    fleet.set_alive("ghost", False, 1)
+    assert not fleet.announce("ghost", "0,0", None, 2).ok
+
+
+def test_a_robot_that_announces_on_another_robots_path_is_held_there_and_the_other_routed_around():
+    """What a robot says about where it stands is a fact: the robot planned through that node
+    gets an order update that avoids it, and nobody is released into it meanwhile."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), lead_steps=6)
+    assert fleet.announce("mover", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t", goal="8,0", robot="mover"), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    assert "4,0" in plan.path
+    assert fleet.announce("here", "4,0", None, 1).ok  # it was there all along: a restart, a reconnect
+    updates = plans(fleet.tick(1, EPOCH, DT))
+    assert [(u.robot, u.order_id) for u in updates] == [("mover", "t")]
+    assert updates[0].order_update_id > plan.order_update_id and "4,0" not in updates[0].path
+    assert updates[0].path[-1] == "8,0"
+    assert fleet.table.parked_node_of("here") == fleet.compiled.node_index["4,0"]
+    report = audit_plan(fleet.graph, fleet.timeline_document("warehouse-small", 1))
+    assert report.ok, [f.message for f in report.findings[:5]]
+
+
+def test_a_claimed_node_is_never_released_to_a_robot_that_cannot_be_routed_off_it():
+    """A robot whose goal is the claimed node and which has nowhere else to go is held back."""
+    corridor = grid_from_passable(["....."])
+    fleet = Fleet(corridor, lead_steps=4)
+    assert fleet.announce("mover", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t", goal="4,0", robot="mover"), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    assert fleet.announce("blocker", "2,0", None, 1).ok
+    for step in range(1, 12):
+        fleet.tick(step, EPOCH, DT)
+        mover = fleet.robots["mover"]
+        positions = [mover.plan[i] for i in range(mover.released_index + 1)]
+        assert "2,0" not in positions and "1,0->2,0" not in positions, (step, positions)
+        fleet.progress("mover", step, mover.plan[mover.progress_index].split("->")[0], None, mover.task,
+                       plan_index=min(mover.released_index, mover.progress_index + 1), now=step)
+
+
+def test_an_announce_displaces_a_lost_robot_last_known_on_that_node():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("old", "0,0", None, 0).ok
+    fleet.set_alive("old", False, 1)
+    assert fleet.announce("new", "0,0", None, 2).ok
+    assert not fleet.robots["old"].located and not fleet.robots["old"].available
+    assert fleet.table.parked_node_of("new") == fleet.compiled.node_index["0,0"]
+    assert fleet.table.parked_node_of("old") is None
+    assert ("robot-displaced", {"robot": "old", "node": "0,0", "by": "new"}) in fleet.events
 
 
 def test_idle_robot_on_the_goal_is_moved_aside():
@@ -221,8 +278,10 @@ def test_the_fleet_is_routed_around_a_robot_that_dies_mid_plan():
     report = audit_plan(fleet.graph, doc)
     assert report.ok, [f.message for f in report.findings[:5]]
     assert fleet.counters.stranded >= 1, fleet.counters  # at least one died while driving
-    for robot in deaths:  # stranded, or parked when it died: either way it holds no task
-        assert not fleet.robots[robot].available and fleet.robots[robot].task is None
+    for robot in deaths:  # stranded (its order kept, its task handed back), or parked when it died
+        record = fleet.robots[robot]
+        assert not record.available and (record.task is None or record.stranded)
+        assert all(t.assigned != robot for t in fleet.tasks.values() if t.state in ("planned", "active"))
     _, done_without, _ = run_delayed_fleet(0.1, 3, robots=24, steps=fleet_len, tasks_per_step=1, every=1)
     assert done_with_death > 0.6 * done_without  # the fleet did not grind to a halt
 

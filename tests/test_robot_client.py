@@ -289,7 +289,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
             second = RobotClient(session, keys, "b", SimulatedDriver(graph, node))
             with pytest.raises(AnnounceRefused) as refused:
                 second.start(timeout=5)
-            assert f"node {node} is held by robot a" in str(refused.value)
+            assert f"robot a reports that it stands on {node}" in str(refused.value)
             assert str(refused.value).startswith(f"robot b: announce at node {node} refused by the coordinator")
             # the same through the command line: exit code 2 and the reason, at once
             result = subprocess.run([sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL),
