@@ -298,7 +298,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
                                     cwd=REPO, capture_output=True, text=True, timeout=60)
             assert result.returncode == 2, result.stdout + result.stderr
             assert f"chronofleet swarm: error: robot b0: announce at node {node} refused by the coordinator: " \
-                   f"node {node} is held by robot a" in result.stderr
+                   f"robot a reports that it stands on {node}" in result.stderr
             # the embedded robot kept reporting progress all along (its own ticker thread)
             wait_until(lambda: robots_of(session, fleet).get("a", {}).get("last_progress_step", -1) > accepted.step + 5,
                        5, "progress from the embedded robot")
