@@ -260,10 +260,11 @@ class Fleet:
             self._claims[n] = (record.id, step)
 
     def _planned_through(self, n: int, step: int, robot: str) -> list[str]:
-        """Robots other than ``robot`` planned to be on node ``n`` at ``step`` or later (or next to it)."""
+        """Robots other than ``robot`` planned to be on node ``n`` at ``step`` or later (or next to
+        it), or planned there earlier but not there yet (late)."""
         gap = self.table.gap
         return sorted({other for t, other in self.table.node_steps.get(n, {}).items()
-                       if other != robot and t + gap >= step})
+                       if other != robot and (t + gap >= step or self._progress_step(other) <= t)})
 
     def route_off_claims(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
         """Give every robot planned through a node that a robot claimed (it said it stands there)
@@ -371,12 +372,14 @@ class Fleet:
         if node not in self.graph:
             self.counters.reject("unknown-node")
             return []
-        if now is not None and step < now - STALE_STEPS or step < record.last_progress_step:
-            self.counters.reject("stale-progress")  # old news (a late message, a replay): nothing to learn
-            return []
         counting = record.task is not None and order_id == record.task and bool(record.plan)
         if counting and plan_index is None:
             plan_index = self._index_of_uncounted(record, step, node)
+        if now is not None and step < now - STALE_STEPS or step < record.last_progress_step \
+                or counting and plan_index is not None and plan_index < record.progress_index:
+            # old news (a late message, a replay, or what we heard first was a lie): nothing to learn
+            self.counters.reject("stale-progress")
+            return []
         why = self._implausible(record, step, node, plan_index if counting else None, now)
         if why is not None:
             self.counters.reject("implausible-progress")
@@ -454,8 +457,6 @@ class Fleet:
         if plan_index - start > max(elapsed, 0):
             return (f"plan index {plan_index} is {plan_index - record.progress_index} entries on from "
                     f"{record.progress_index} in {max(elapsed, 0)} steps")
-        if plan_index < record.progress_index:
-            return f"plan index {plan_index} goes back from {record.progress_index}"
         expected = self._node_at(record, plan_index)
         if node != expected:
             return f"it reports {node} but plan index {plan_index} is at {expected}"
@@ -846,9 +847,9 @@ class Fleet:
         V = self.compiled.node_count
         step = record.plan_start + index
         bound = here if here < V else int(self.compiled.edge_target[here - V])
-        park = self.table.parked.get(bound)
-        if park is not None and park[1] != record.id and park[0] <= step + self.table.gap:
-            return False  # someone stands (or may stand) there: planned past it, it claimed the node
+        claim = self._claims.get(bound)
+        if claim is not None and claim[0] != record.id:
+            return False  # a robot said it stands there, after this plan was made: never drive into it
         needs: list[tuple[dict[int, str] | None, int]] = []
         if here < V:
             needs.append((self.table.node_steps.get(here), step))
@@ -1000,6 +1001,11 @@ class Fleet:
         """
         if not robot.idle:
             self.last_failure = f"robot {robot.id} already has order {robot.task}"
+            return None
+        if any(claimer == robot.id for claimer, _ in self._claims.values()):
+            # a late robot is still planned through where it stands: the claim (and the release
+            # gate it sets) must stay until that robot is routed off, so it stays put meanwhile
+            self.last_failure = f"robot {robot.id} stands where another robot is still planned to pass"
             return None
         parked = self.table.parked_node_of(robot.id)  # where an idle robot stands
         here = parked if parked is not None else self._index(robot.plan[-1] if robot.plan else robot.node)
@@ -1213,7 +1219,7 @@ class Fleet:
                 self.table.free_node(n)
             self._place(record, n, step)
         self._recover_claims()
-        self.table.forget_before(step - self.history_steps)
+        self.forget_past(step)  # as every tick does: never a late robot's past, others wait on it
         self.queue = [t.id for t in sorted(self.tasks.values(), key=lambda t: t.sequence) if t.state == "accepted"]
         self._sequence = itertools.count(max((t.sequence for t in self.tasks.values()), default=0) + 1)
         aside = [int(r.task[len(ASIDE_PREFIX):]) for r in self.robots.values()
