@@ -158,6 +158,36 @@ def test_a_paced_robot_stands_before_every_move_at_the_least_cost(graph: Graph, 
         stood = 0
 
 
+def test_a_paced_robot_fills_a_late_goal_with_free_dwell_steps_rather_than_paid_waits():
+    """Regression (hypothesis found it on a random graph): the goal is held until step 5, and a
+    robot with ``dwell=1`` is cheaper driving there and back, two steps a move, than waiting.
+
+    On the path b - a - g - h the robot starts on a; A stands on g for steps 0..5 and then parks
+    on h.  Waiting on a and moving at step 5 costs 1 free step, 4 paid waits and 1 move: 1.0.
+    Going a -> b -> a -> g costs 3 moves and no waiting (each move comes after its free dwell
+    step): 0.6.  The search once priced every step before the goal frees at a full wait in its
+    lower bound (6 x 0.2 = 1.2 from the start), so it never looked at the 0.6 path.
+    """
+    g = Graph()
+    for i, name in enumerate(("b", "a", "g", "h")):
+        g.add_node(name, i, 0)
+    g.add_edge("b", "a")
+    g.add_edge("a", "g")
+    g.add_edge("g", "h")
+    compiled = g.compile()
+    idx = compiled.node_index
+    space = compiled.search_space(CostModel(wd=0.2, wp=0.0))
+    table = ReservationTable(compiled)
+    table.reserve("A", TimedPath(0, [idx["g"]] * 6 + [idx["h"]]))
+    horizon = 24
+    expected = brute_force_cost(space, table, "me", idx["a"], idx["g"], horizon, dwell=1)
+    assert expected == pytest.approx(0.6)
+    result = safe_interval_search.plan_robot(space, table, "me", idx["a"], idx["g"], horizon=horizon, dwell=1)
+    assert result.ok and result.cost == pytest.approx(expected)
+    assert [compiled.node_ids[p] for p in result.path.positions] == ["a", "a", "b", "b", "a", "a", "g"]
+    check_path_is_free(space, table, result.path, idx["a"], idx["g"], result.cost)
+
+
 def test_dwell_is_at_least_zero():
     space = grid_from_passable(np.ones((1, 3), dtype=bool)).compile().search_space(CostModel())
     with pytest.raises(ValueError, match="dwell"):

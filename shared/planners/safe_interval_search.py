@@ -27,7 +27,10 @@ One option only this search has, for the coordinator: ``dwell`` steps of standin
 every move, so a robot that is known to drive slower than one edge per step is *planned at its
 pace* and the others are planned around where it will really be.  Those steps are part of its
 pace, not waiting, so they cost nothing; dominance still holds (an earlier arrival can always
-stand still until a later one's departure), and the horizon grows with the pace.
+stand still until a later one's departure), the horizon grows with the pace, and the lower bound
+for a goal that frees up late prices a step at what it costs at that pace
+(:func:`least_step_cost_at_pace`), or the bound would pass over paths that fill the time with
+free dwell steps and extra moves instead of paid waits.
 """
 
 from __future__ import annotations
@@ -122,7 +125,8 @@ def plan_robot(
 
     lane_holder, L, gap = table.lane_holder, table.lane_count, table.gap
     state_node, moves = space.state_node, space.moves
-    wait_cost, step_cost = space.cost_model.wait_cost, space.min_step_cost
+    wait_cost = space.cost_model.wait_cost
+    step_cost = least_step_cost_at_pace(space, dwell)
 
     def bound(state: int, t: int) -> float:
         return setup.bound(state, t, step_cost)
@@ -203,6 +207,22 @@ def plan_robot(
                 j += 1
     return SearchResult(None, INF, f"no conflict-free path to {node_ids[goal]} within the horizon "
                         f"(step {horizon}); every way is held by other robots", expansions)
+
+
+def least_step_cost_at_pace(space: SearchSpace, dwell: int) -> float:
+    """The least a step can cost on average for a robot that stands ``dwell`` free steps per move.
+
+    The bound "the goal is held for k more steps, so at least k steps still have to be paid for"
+    (:meth:`space_time_search.SearchSetup.bound`) prices every step at ``space.min_step_cost``.
+    A paced robot's ``dwell`` steps cost nothing, so at that price the bound overestimates and
+    the search can return a dearer path: it never looks at the one that fills the time with free
+    dwell steps and extra moves instead of paid waiting.  Each move of ``rotation + tau >= 1``
+    steps pays at least ``min_step_cost`` for each of them (plus its excess, which
+    :meth:`SearchSpace.excess_to_go` counts) and brings ``dwell`` free ones, so spreading its
+    price over ``rotation + tau + dwell`` steps gives at least ``min_step_cost / (1 + dwell)`` per
+    step; a paid wait costs no less.
+    """
+    return space.min_step_cost / (1 + dwell)
 
 
 def _dominated(arrivals: list[tuple[int, float]], t: int, g: float, wait_cost: float) -> bool:
