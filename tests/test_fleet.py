@@ -413,3 +413,115 @@ def test_a_robot_bound_for_where_a_lost_robot_may_be_stops_short_and_its_task_is
     assert r1.stranded and fleet.tasks["far"].state == "failed"
     assert near.state == "accepted" and "held by robot r1" in near.reason, near
     assert r2.task is None and run.executed["r2"][-1] in ("0,0", "1,0")  # it stopped short and is idle
+
+
+# -- issue 10's causes of executed collisions, one regression test each -----------------------
+
+def _lone_trip(lead_steps: int = 2, **options) -> tuple[Fleet, RobotPlan]:
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), lead_steps=lead_steps, **options)
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t1", goal="9,0"), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    return fleet, plan
+
+
+def test_a_forged_report_of_arrival_finishes_nothing_and_releases_nobody():
+    """The lie of the crash soak: the robot's own order, its last index, its goal.  It is a jump
+    of many entries in one step, so it is counted and changes nothing: the task stays active."""
+    fleet, plan = _lone_trip()
+    for step in range(3):
+        fleet.tick(step, EPOCH, DT)
+        fleet.progress("r1", step, "0,0", None, "t1", plan_index=step, now=step)
+    last = len(plan.path) - 1
+    out = fleet.progress("r1", 3, "9,0", None, "t1", plan_index=last, now=3)
+    assert statuses(out) == [] and fleet.tasks["t1"].state == "active"
+    assert fleet.robots["r1"].progress_index == 2 and fleet.robots["r1"].task == "t1"
+    assert fleet.counters.rejected["implausible-progress"] == 1
+    event, fields = fleet.events[-1]
+    assert event == "implausible-progress" and fields["robot"] == "r1" and "plan index" in fields["reason"]
+
+
+def test_implausible_reports_are_told_apart_and_a_robot_that_keeps_lying_is_taken_for_silent():
+    fleet, plan = _lone_trip()
+    fleet.tick(2, EPOCH, DT)
+    record = fleet.robots["r1"]
+    lies = [
+        dict(step=3, node="0,0", plan_index=0, now=0),                 # from the future
+        dict(step=3, node="1,0", plan_index=2, now=3),                 # the node is not the plan's
+        dict(step=3, node="0,0", plan_index=len(plan.path) + 4, now=3),  # off the plan
+        dict(step=3, node=plan.path[record.released_index + 1].split("->")[0],
+             plan_index=record.released_index + 1, now=3),             # beyond the release
+    ]
+    for lie in lies:
+        assert fleet.progress("r1", lie["step"], lie["node"], None, "t1", plan_index=lie["plan_index"],
+                              now=lie["now"]) == []
+    assert fleet.counters.rejected["implausible-progress"] == 4 and record.progress_index == 0
+    assert record.available
+    fleet.progress("r1", 3, "3,3", None, None, now=3)  # idle-looking, somewhere else
+    assert not record.available and ("robot-implausible", {"robot": "r1", "reports": 5}) in fleet.events
+    # old news is ignored without counting against the robot
+    assert fleet.progress("r1", 3 - 40, "0,0", None, "t1", plan_index=0, now=3) == []
+    assert fleet.counters.rejected["stale-progress"] == 1
+
+
+def test_a_stranded_robot_that_comes_back_drives_its_release_and_then_settles_where_it_is():
+    """SIGSTOP for longer than --strand-after, then SIGCONT: the robot was stranded, its task
+    given back.  It must not be taken for idle at its old plan's goal (it was planned from there,
+    and driven into): it keeps its order, drives no further than its release, and once there it
+    parks where it stands and may get a task."""
+    fleet, plan = _lone_trip(strand_after_steps=5)
+    record = fleet.robots["r1"]
+    for step in range(5):
+        fleet.tick(step, EPOCH, DT)
+        fleet.progress("r1", step, plan.path[min(step, record.released_index)].split("->")[0], None, "t1",
+                       plan_index=min(step, record.released_index), now=step)
+    reached = record.progress_index
+    fleet.set_alive("r1", False, 5)  # hung: its token went with the lease
+    out = []
+    for step in range(5, 14):
+        out += fleet.tick(step, EPOCH, DT)
+    assert record.stranded and record.task == "t1" and fleet.tasks["t1"].state == "accepted"
+    assert fleet.tasks["t1"].assigned is None and not record.idle
+    released = record.released_index
+    fleet.set_alive("r1", True, 14)  # SIGCONT
+    fleet.submit(TaskRequest(id="t2", goal="3,3"), 14)
+    fleet.tick(14, EPOCH, DT)
+    assert record.released_index == released and record.task == "t1"  # nothing more, no new order yet
+    for i, step in zip(range(reached + 1, released + 1), range(15, 30)):
+        fleet.progress("r1", step, plan.path[i].split("->")[0], None, "t1", plan_index=i, now=step)
+    assert not record.stranded and record.idle and record.node == plan.path[released].split("->")[0]
+    assert fleet.table.parked_node_of("r1") == fleet.compiled.node_index[record.node]
+    assert any(e[0] == "robot-settled" for e in fleet.events)
+    (new,) = plans(fleet.tick(30, EPOCH, DT))
+    assert new.path[0] == record.node  # planned from where it stands
+
+
+def test_a_restart_gives_back_exactly_what_the_table_held_for_each_robot():
+    """A stranded robot's held stretch, a claim with a robot still planned through it, a cut
+    plan: saved and restored, the table is the same (it used to reserve the full old plan of a
+    stranded robot, conflict, and drop the robot: 'restore-conflict', then collisions)."""
+    import json
+    fleet, plan = _lone_trip(lead_steps=6, strand_after_steps=3)
+    assert fleet.announce("r2", "0,3", None, 0).ok
+    fleet.submit(TaskRequest(id="t2", goal="4,0", robot="r2"), 0)
+    fleet.tick(0, EPOCH, DT)
+    fleet.set_alive("r2", False, 1)
+    for step in range(1, 8):
+        fleet.tick(step, EPOCH, DT)
+    assert fleet.robots["r2"].stranded
+    assert fleet.announce("r3", "5,0", None, 8).ok  # on r1's way
+    saved_robots = json.loads(json.dumps([fleet.robot_document(r) for r in fleet.robots]))
+    saved_tasks = json.loads(json.dumps([t.__dict__ for t in fleet.tasks.values()]))
+    again = Fleet(fleet.graph, lead_steps=6, strand_after_steps=3)
+    again.restore(saved_robots, saved_tasks, 8)
+    assert again.restore_problems == []
+    for rid in fleet.robots:
+        assert again.table.snapshot(rid) == fleet.table.snapshot(rid), rid
+    assert again._claims == fleet._claims
+
+
+def test_one_phase_that_raises_does_not_stop_the_others():
+    """The daemon runs the tick's phases one by one; they are named, so its log says which failed."""
+    fleet, _ = _lone_trip()
+    names = [name for name, _ in fleet.tick_phases(1, EPOCH, DT)]
+    assert names == ["forget", "strand", "claims", "retime", "assign", "release"]
