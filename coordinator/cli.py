@@ -1,8 +1,10 @@
 """The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, watch, render, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
-what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file) end with
-exit code 2 and one clear line; an audit that finds conflicts ends with exit code 1.
+what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file, a data
+folder that cannot be used, a port already in use) end with exit code 2 and one clear line; an
+audit that finds conflicts ends with exit code 1.  Only named errors are taken for input problems
+(:data:`INPUT_ERRORS`); anything else is a bug and shows its traceback.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import importlib
 import sys
 from pathlib import Path
 
+from coordinator.errors import UsageError
 from coordinator.mapfiles import load_map, load_scen, load_tasks
 from coordinator.planfiles import read_plan_document, write_plan
 from shared.audit import audit_plan, format_report
@@ -24,9 +27,13 @@ from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
+INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError)
+"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError)."""
 
-class UsageError(Exception):
-    """Something the user can fix: reported in one line, exit code 2."""
+PLAIN_ERROR_COMMANDS = frozenset({"audit", "swarm", "dispatch", "watch", "render", "demo", "bench"})
+"""Commands whose modules still report some bad input as a plain ValueError, FileNotFoundError or
+TimeoutError rather than a named error: for them those are still taken as input problems.  For
+``plan`` and ``coordinator`` they are bugs, and keep their traceback."""
 
 
 # -- shared option groups -------------------------------------------------------------------
@@ -97,7 +104,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     for u in plan.unplanned:
         print(f"  unplanned robot {u.id} ({u.start} -> {u.goal}): {u.reason}")
     if args.out:
-        print(f"plan written to {write_plan(plan, args.out)}")
+        try:
+            written = write_plan(plan, args.out)
+        except OSError as exc:
+            raise UsageError(f"--out {args.out}: cannot write it ({exc.strerror or exc})") from None
+        print(f"plan written to {written}")
     return 0 if not plan.unplanned else 3
 
 
@@ -242,9 +253,18 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, MapFormatError, ProblemError, FileNotFoundError, ValueError, TimeoutError) as exc:
-        print(f"chronofleet {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except INPUT_ERRORS as exc:
+        return report_input_error(args.command, exc)
+    except (ValueError, FileNotFoundError, TimeoutError) as exc:
+        if args.command not in PLAIN_ERROR_COMMANDS:
+            raise
+        return report_input_error(args.command, exc)
+
+
+def report_input_error(command: str, exc: Exception) -> int:
+    """One line on stderr, exit code 2."""
+    print(f"chronofleet {command}: error: {exc}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from coordinator.errors import UsageError, session_open_error, zenoh_reason
 from coordinator.logs import EventLog
 from coordinator.store import Store
 from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
@@ -79,7 +80,8 @@ class LatencyLog:
 class Coordinator:
     """The daemon: one Zenoh session, one fleet, one event loop."""
 
-    def __init__(self, graph: Graph, keys: Keys, config: zenoh.Config, settings: DaemonSettings, log: EventLog):
+    def __init__(self, graph: Graph, keys: Keys, config: zenoh.Config, settings: DaemonSettings, log: EventLog,
+                 *, reset_state: bool = False):
         self.graph = graph
         self.keys = keys
         self.config = config
@@ -92,7 +94,10 @@ class Coordinator:
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
                            retry_backoff_steps=settings.retry_backoff_steps)
-        self.store = Store(settings.data_dir) if settings.data_dir else None
+        # the data folder is opened in _serve, once the session is up: a start that fails on its
+        # endpoint writes nothing; reset_state (--reset-state) moves the old state aside first
+        self.store: Store | None = None
+        self._reset_state = reset_state
         self.epoch = time.time()
         self.latency = LatencyLog()
         self.session: zenoh.Session | None = None
@@ -112,14 +117,19 @@ class Coordinator:
 
     # -- life cycle ---------------------------------------------------------------------
     def _restore(self) -> None:
-        if self.store is None:
+        """Open the data folder and rebuild the fleet from it (or start it, for a new folder).
+
+        :class:`Store` checks the whole folder first and refuses, with a ``StoreError`` naming the
+        file, state that cannot be read in full or that belongs to another map or step length.
+        """
+        if self.settings.data_dir is None:
             return
+        self.store = Store(self.settings.data_dir, self.graph, self.settings.step_seconds,
+                           reset_state=self._reset_state)
+        if self.store.moved_aside is not None:
+            self.log.warning("state-reset", moved_to=str(self.store.moved_aside),
+                             detail="--reset-state: the old state files were moved there; starting afresh")
         meta = self.store.meta()
-        if "epoch" in meta and (meta.get("map"), meta.get("step_seconds")) != (self.graph.name, self.settings.step_seconds):
-            raise DataDirMismatch(
-                f"{self.store.path} holds the state of a coordinator on map {meta.get('map')!r} with steps of "
-                f"{meta.get('step_seconds')} s; this one serves {self.graph.name!r} with {self.settings.step_seconds} s. "
-                "Use another --data folder, or the same map and --step-seconds to resume.")
         if "epoch" in meta:
             self.epoch = float(meta["epoch"])
             robots, tasks = self.store.load()
@@ -129,7 +139,7 @@ class Coordinator:
             for robot in self.fleet.robots.values():
                 self.fleet.set_alive(robot.id, False, self.step)
             self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
-                          queued=len(self.fleet.queue))
+                          queued=len(self.fleet.queue), generation=self.store.generation)
             for problem in self.fleet.restore_problems:
                 self.log.error("restore-conflict", detail=problem)
         else:
@@ -157,33 +167,43 @@ class Coordinator:
                 signal.signal(sig, handler)
 
     async def _serve(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._restore()
-        bridge = LoopBridge(loop, self._on_batch)
+        try:
+            session = zenoh.open(self.config)
+        except zenoh.ZError as exc:  # the port is taken, no router at --connect, ...
+            raise session_open_error(self.config, exc) from None
+        bridge: LoopBridge | None = None
         k = self.keys
-        with zenoh.open(self.config) as session:
-            self.session = session
-            declared = [
-                session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
-                session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
-                session.liveliness().declare_subscriber(k.all_robots("alive"), bridge.sample_callback("alive"),
-                                                        history=True),
-                session.declare_queryable(k.all_robots("announce"), bridge.query_callback("announce")),
-                session.declare_queryable(k.timeline, bridge.query_callback("timeline")),
-                session.declare_queryable(k.status, bridge.query_callback("status")),
-                session.declare_queryable(k.map, bridge.query_callback("map")),
-                session.declare_queryable(k.clock, bridge.query_callback("clock")),
-            ]
-            self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
-                          step_seconds=self.settings.step_seconds, durable=self.store is not None, step=self.step)
-            ticker = asyncio.create_task(self._tick_forever())
-            await self._stopping.wait()
-            ticker.cancel()
-            for d in declared:
-                d.undeclare()
-            self.session = None
-        bridge.close()
-        if self.store is not None:
-            self.store.close()
+        try:
+            with session:
+                self.session = session
+                self._restore()  # only now: a start that failed on its endpoint has written nothing
+                bridge = LoopBridge(loop, self._on_batch)
+                declared = [
+                    session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
+                    session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
+                    session.liveliness().declare_subscriber(k.all_robots("alive"), bridge.sample_callback("alive"),
+                                                            history=True),
+                    session.declare_queryable(k.all_robots("announce"), bridge.query_callback("announce")),
+                    session.declare_queryable(k.timeline, bridge.query_callback("timeline")),
+                    session.declare_queryable(k.status, bridge.query_callback("status")),
+                    session.declare_queryable(k.map, bridge.query_callback("map")),
+                    session.declare_queryable(k.clock, bridge.query_callback("clock")),
+                ]
+                self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
+                              step_seconds=self.settings.step_seconds, durable=self.store is not None,
+                              step=self.step)
+                ticker = asyncio.create_task(self._tick_forever())
+                await self._stopping.wait()
+                ticker.cancel()
+                for d in declared:
+                    d.undeclare()
+                self.session = None
+        finally:
+            if bridge is not None:  # after the session: its callbacks can no longer fire
+                bridge.close()
+            if self.store is not None:
+                self.store.close()
+                self.store = None
         self.log.info("stopped")
 
     def stop(self) -> None:
@@ -441,7 +461,11 @@ def add_arguments(parser) -> None:
                        help="join an existing Zenoh network as a client instead; repeatable")
     parser.add_argument("--step-seconds", type=float, default=1.0, help="length of one time step (default 1 s)")
     parser.add_argument("--data", metavar="DIR", help="keep tasks, plans and robots in DIR/coordinator.sqlite; "
-                        "after a crash the daemon resumes from it")
+                        "after a crash the daemon resumes from it, and refuses to start (exit 2) on state "
+                        "it cannot read in full (docs/formats.md)")
+    parser.add_argument("--reset-state", action="store_true",
+                        help="start afresh: move the state files in --data DIR into DIR/aside-<time>/ "
+                             "(nothing is deleted), e.g. after the coordinator refused damaged state")
     parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) to start from (deploy/ has examples)")
     parser.add_argument("--lead-steps", type=int, default=2,
                         help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
@@ -467,23 +491,35 @@ def run_from_args(args) -> int:
     from coordinator.mapfiles import load_map
     from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
 
-    if args.step_seconds <= 0:
-        raise ValueError("--step-seconds must be positive")
+    if not (args.step_seconds > 0 and math.isfinite(args.step_seconds)):
+        raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")
+    for option, value, least in (("--lead-steps", args.lead_steps, 0), ("--progress-timeout", args.progress_timeout, 1),
+                                 ("--strand-after", args.strand_after, 0), ("--replan-delay", args.replan_delay, 0),
+                                 ("--retry-backoff", args.retry_backoff, 1)):
+        if not (value >= least and math.isfinite(value)):
+            raise UsageError(f"{option} must be at least {least}, got {value}")
+    if args.reset_state and not args.data:
+        raise UsageError("--reset-state needs --data DIR: the folder whose state to move aside")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     keys = Keys(args.fleet)
-    if args.connect:
-        config = session_config(mode="client", connect=args.connect, config_file=args.config)
-    else:
-        # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
-        # default is only for running without one
-        listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
-        config = session_config(mode="router", listen=listen, config_file=args.config)
+    try:
+        if args.connect:
+            config = session_config(mode="client", connect=args.connect, config_file=args.config)
+        else:
+            # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
+            # default is only for running without one
+            listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
+            config = session_config(mode="router", listen=listen, config_file=args.config)
+    except zenoh.ZError as exc:  # an unreadable --config file, an endpoint that is no endpoint
+        given = [f"--config {args.config}"] if args.config else []
+        given += [f"--{opt} {e}" for opt in ("listen", "connect") for e in getattr(args, opt) or []]
+        raise UsageError(f"{' '.join(given) or 'Zenoh configuration'}: {zenoh_reason(exc)}") from None
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
                               retry_backoff_steps=args.retry_backoff)
     log = EventLog(args.log_level, component="coordinator")
-    coordinator = Coordinator(graph, keys, config, settings, log)
+    coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:
         asyncio.run(coordinator.run())
         return 0

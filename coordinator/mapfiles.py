@@ -1,9 +1,10 @@
 """Reading map, scenario and task files from disk: the thin I/O layer over shared.mapformats.
 
 The parsers in :mod:`shared.mapformats` are pure (text in, graph out); this module is the only
-place that opens the files, so the planning core stays testable without a file system.  Errors
-are :class:`~shared.mapformats.MapFormatError` naming the file; a missing file is the usual
-:class:`FileNotFoundError`.
+place that opens the files, so the planning core stays testable without a file system.  Every
+error is a :class:`~shared.mapformats.MapFormatError` naming the file: a malformed one, and also
+one that cannot be read at all (missing, a folder, not readable), so that a command reports it in
+one line like any other bad input.
 """
 
 from __future__ import annotations
@@ -29,11 +30,17 @@ TASK_KEYS = ("id", "start", "goal")
 
 
 def _read_text(path: Path) -> str:
-    """The file's text; a binary file is reported as a format error rather than a traceback."""
+    """The file's text; a binary or unreadable file is reported as a format error, not a traceback."""
     try:
         return path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise MapFormatError(path.name, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except FileNotFoundError:
+        raise MapFormatError(str(path), "no such file") from None
+    except IsADirectoryError:
+        raise MapFormatError(str(path), "is a folder; give the map (or scenario, or tasks) file in it") from None
+    except OSError as exc:
+        raise MapFormatError(str(path), f"cannot read it ({exc.strerror or exc})") from None
 
 
 def load_map(

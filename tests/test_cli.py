@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import msgpack
 import pytest
+
+from coordinator.mapfiles import load_map
+from coordinator.store import Store
+from tests.test_daemon import free_endpoint
 
 REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"
@@ -90,3 +98,110 @@ def test_live_demo_runs_coordinator_robots_and_dispatcher(tmp_path):
     assert "conflicts in what robots did (run audit)" in result.stdout
     run = json.loads((tmp_path / "run.json").read_text())
     assert len(run["robots"]) == 6
+
+
+# -- the coordinator's command line: one line and exit 2 for every bad input ---------------
+
+def coordinator(*args: str, prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """Start ``chronofleet coordinator`` on a free port; it must end by itself (here: refuse to start)."""
+    argv = [*prefix, sys.executable, "-m", "coordinator.cli", "coordinator", *args]
+    if "--listen" not in args and "--connect" not in args:
+        argv += ["--listen", free_endpoint()]
+    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+def one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> str:
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    line = lines[0]
+    assert line.startswith("chronofleet coordinator: error: "), line
+    for fragment in fragments:
+        assert fragment in line, f"{fragment!r} not in {line!r}"
+    return line
+
+
+def test_coordinator_map_that_is_a_folder_or_missing(tmp_path):
+    one_line_error(coordinator("--map", str(MAPS)), f"{MAPS}: is a folder")
+    one_line_error(coordinator("--map", str(tmp_path / "nowhere.yaml")), "nowhere.yaml: no such file")
+
+
+def test_coordinator_data_that_is_a_file_or_under_one(tmp_path):
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    one_line_error(coordinator("--map", str(MAPS / "figure1.yaml"), "--data", str(plain)),
+                   f"data folder {plain}: is a file, not a folder")
+    one_line_error(coordinator("--map", str(MAPS / "figure1.yaml"), "--data", str(plain / "data")),
+                   "cannot create or reach it", "Not a directory")
+
+
+def test_coordinator_data_folder_it_may_not_write(tmp_path):
+    """Root writes anywhere whatever the mode bits, so as root the coordinator runs as nobody."""
+    prefix: tuple[str, ...] = ()
+    if os.geteuid() == 0:
+        setpriv = shutil.which("setpriv")
+        if setpriv is None:
+            pytest.skip("running as root without setpriv to drop to nobody: root may write in any folder")
+        prefix = (setpriv, "--reuid=65534", "--regid=65534", "--clear-groups", "--")
+    root = Path(tempfile.mkdtemp(prefix="chronofleet-ro-"))  # not under pytest's folder, which nobody cannot enter
+    try:
+        readonly = root / "data"
+        figure1 = str(MAPS / "figure1.yaml")
+        store = Store(readonly, load_map(figure1), 1.0)  # a folder that holds state, made by its owner
+        store.set_meta(epoch=1.0, map="figure1", step_seconds=1.0)
+        store.close()
+        saved = {p.name: p.read_bytes() for p in readonly.iterdir()}
+        for folder in (root, readonly):
+            folder.chmod(0o555)
+        one_line_error(coordinator("--map", figure1, "--data", str(readonly), prefix=prefix),
+                       f"data folder {readonly}: cannot write in it (Permission denied)")
+        one_line_error(coordinator("--map", figure1, "--data", str(readonly / "new"), prefix=prefix),
+                       "cannot create or reach it (Permission denied")
+        assert {p.name: p.read_bytes() for p in readonly.iterdir()} == saved
+    finally:
+        for folder in (root, root / "data"):
+            folder.chmod(0o755)
+        shutil.rmtree(root)
+
+
+def test_coordinator_endpoint_problems_write_nothing(tmp_path):
+    """A port in use, or no router at --connect: one line naming the endpoint and the option that
+    changes it, and the data folder is not even made (it is opened once the session is up)."""
+    figure1 = str(MAPS / "figure1.yaml")
+    data = tmp_path / "data"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        one_line_error(coordinator("--map", figure1, "--listen", endpoint, "--data", str(data)),
+                       f"cannot listen on {endpoint}: the address is already in use", "choose another endpoint with --listen")
+    nobody_there = free_endpoint()
+    one_line_error(coordinator("--map", figure1, "--connect", nobody_there, "--data", str(data)),
+                   f"cannot reach a Zenoh router at {nobody_there}", "--connect")
+    assert not data.exists(), "a start that failed on its endpoint must not have made the data folder"
+
+
+def test_coordinator_option_mistakes(tmp_path):
+    figure1 = str(MAPS / "figure1.yaml")
+    one_line_error(coordinator("--map", figure1, "--reset-state"), "--reset-state needs --data")
+    one_line_error(coordinator("--map", figure1, "--step-seconds", "0"), "--step-seconds must be a positive")
+    one_line_error(coordinator("--map", figure1, "--retry-backoff", "0"), "--retry-backoff must be at least 1, got 0")
+    one_line_error(coordinator("--map", figure1, "--listen", "nowhere"), "--listen nowhere: Endpoints must be of the form")
+    one_line_error(coordinator("--map", figure1, "--config", str(tmp_path / "none.json5")),
+                   f"--config {tmp_path / 'none.json5'}", "No such file")
+
+
+def test_an_internal_error_is_not_taken_for_bad_input(monkeypatch):
+    """Only named errors are input problems: a ValueError from a bug in plan or coordinator keeps
+    its traceback instead of passing for a one-line usage error."""
+    from coordinator import cli, daemon
+
+    def bug(args):
+        raise ValueError("a bug, not the user's input")
+
+    monkeypatch.setattr(daemon, "run_from_args", bug)
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main(["coordinator", "--map", "x.yaml"])
+    monkeypatch.setattr(cli, "cmd_plan", bug)
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main(["plan", "--map", "x.yaml", "--random", "1"])

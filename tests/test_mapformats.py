@@ -566,8 +566,8 @@ def test_load_map_errors(tmp_path: Path) -> None:
     binary = tmp_path / "blob.map"
     binary.write_bytes(b"\xff\xfe\x00")
     expect_error(lambda: load_map(binary), "blob.map", "UTF-8")
-    with pytest.raises(FileNotFoundError):
-        load_map(tmp_path / "missing.map")
+    expect_error(lambda: load_map(tmp_path / "missing.map"), "missing.map", "no such file")
+    expect_error(lambda: load_map(tmp_path), str(tmp_path), "is a folder")
 
 
 def test_load_scen(tmp_path: Path) -> None:
