@@ -23,14 +23,15 @@ of that commit had been published, since the daemon publishes only after ``save`
 means lost commits; more means the generation file comes from an older copy of the folder.
 
 The generation file is two fixed-width text lines, ``chronofleet-generation <g> <crc32>``; commit
-``g`` overwrites line ``g % 2`` in place and ``fdatasync``\\s it.  A write torn by a crash leaves a
-line whose checksum fails next to the intact line of the commit before.  Measured on ext4 with a
-commit of 10 records (``PRAGMA synchronous=FULL``): WAL alone 0.25 ms (p50), with the in-place
-line 0.39 ms.  The textbook atomic write (a new file, fsync, rename, fsync of the folder) cost
-0.78 ms, and a rollback journal instead of the WAL (DELETE, TRUNCATE or PERSIST) 0.76-0.82 ms,
-which would still not notice a folder put back from an older copy, nor a hot journal lost after a
-crash in the middle of a commit.  The daemon commits once per batch of messages, so that cost is
-paid on every batch.
+``g`` overwrites line ``g % 2`` in place, then ``fdatasync``.  A write torn by a crash leaves a
+line whose checksum fails next to the intact line of the commit before.  The daemon commits once
+per batch of messages, so the cost is paid on every batch; measured by ``python -m bench.store``
+(bench/results/store.md: ext4, a commit of 10 robot records, ``synchronous=FULL``, p50): the WAL
+alone 0.36 ms, with the in-place line 0.52 ms.  The textbook atomic write instead (a new file,
+fsync, rename, fsync of the folder) cost 1.11 ms, and a rollback journal instead of the WAL
+(``journal_mode=DELETE``) 1.29 ms; the latter would keep committed data in the database file, but
+would still not notice a folder put back from an older copy, nor a hot journal lost after a crash
+in the middle of a commit.
 
 Checks on open
 --------------
@@ -39,13 +40,16 @@ a data folder that is a file, cannot be created or written, or is used by anothe
 coordinator (an exclusive ``flock`` on the folder); and, as :class:`DamagedState`, any saved state
 that cannot be read in full: a generation file missing or unreadable, a database missing, empty,
 not a database or failing ``PRAGMA integrity_check``, fewer (or more) commits than the generation
-file records, a ``meta`` value of the wrong type.  The check reads through a read-only connection
-(``immutable`` when there is no WAL) because a read-write one would, on closing, checkpoint what it
-could read into the database and delete the WAL: a damaged folder is left byte for byte as found.
-:meth:`Store.load` checks every record before the fleet is rebuilt from it: the fields are exactly
-those of ``RobotRecord`` / ``TaskRecord`` (read from the dataclasses, so fields added later are
-checked too; a record saved before a field with a default existed is fine), each of the type its
-annotation says, every node and lane on the map.
+file records, a ``meta`` value of the wrong type, a record that does not fit (below); and, as
+:class:`StateMismatch`, a folder saved by a coordinator with another map or step length.  The
+check reads everything through a read-only connection before anything is written
+(``immutable`` when there is no WAL), because a read-write one would, on closing, checkpoint what it
+could read into the database and delete the WAL: a damaged folder is left byte for byte as found
+(but for the ``-shm`` index, which SQLite rebuilds from the WAL).
+Every record is checked before the fleet is rebuilt from them (:meth:`Store.load` hands them
+out): the fields are exactly those of ``RobotRecord`` / ``TaskRecord`` (read from the dataclasses,
+so fields added later are checked too; a record saved before a field with a default existed is
+fine), each of the type its annotation says, every node and lane on the map.
 
 ``reset_state=True`` (``--reset-state``) first moves the state files into ``aside-<time>/`` inside
 the folder, deleting nothing, and starts afresh.
