@@ -445,3 +445,15 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
         if client is not None:
             client.close()
         daemon.kill()
+
+
+def test_the_store_benchmark_measures_every_variant(tmp_path: Path):
+    from bench import store as bench_store
+
+    out = tmp_path / "store.md"
+    assert bench_store.main(["--saves", "20", "--tasks", "50", "--dir", str(tmp_path), "--out", str(out)]) == 0
+    report = out.read_text()
+    for variant in bench_store.VARIANTS:
+        assert f"| {variant} | 20 |" in report
+    assert "| 50 |" in report
+    assert [p.name for p in tmp_path.iterdir()] == ["store.md"], "the benchmark's folders are removed"
