@@ -18,7 +18,8 @@ only then counts the entry as done, so a robot that is late stays late in the re
 of being pretended on time.
 
 :class:`SimulatedDriver` is that robot in software, with the faults the coordinator must one day
-survive (:class:`Faults`).  Delay and slowness are physical, so the driver does them; hanging
+survive (:class:`Faults`), and :class:`StoppingPoint` says where it would stand if it stopped
+now (what ``chronofleet swarm --state`` keeps on disk).  Delay and slowness are physical, so the driver does them; hanging
 and dying are failures of the robot's computer, so the client (:meth:`RobotClient.hang`) and the
 swarm process (exit) do them, scheduled from the same :class:`Faults` record.
 """
@@ -100,9 +101,33 @@ class DriverCounters:
     stops: int = 0
 
 
+@dataclass(frozen=True)
+class StoppingPoint:
+    """Where a robot stands once it has stopped: a node, never a lane.
+
+    A robot cannot stop between nodes and rejoin the fleet there (announces are on nodes), so a
+    robot whose computer fails mid-move finishes that move, and one on a lane drives it to its
+    end.  ``lane`` names the lane it finishes on the way (None if it is on a node or stepping to
+    one); ``node`` is then that lane's end.
+    """
+
+    node: str
+    heading: float | None
+    lane: str | None = None
+
+
 @dataclass
 class SimulatedDriver:
-    """A robot that carries out each command within the step it is given, unless a fault says no.
+    """A robot that carries out each command at the start of the next step, unless a fault says no.
+
+    Time is discrete, as in the reservation table: a robot stands at ``path[s]`` for the whole of
+    step ``s`` and is at ``path[s + 1]`` from the start of step ``s + 1``.  So ``move_to`` during a
+    step only puts the move *under way*; the robot is still where it stood until the move is
+    completed, which happens the next time anyone asks for its ``position()`` (the client does
+    that first thing every step) -- or never, if ``stop()`` comes first.  Keeping the move under
+    way until then is what lets ``chronofleet swarm`` record where every robot is going durably
+    *before* any of them gets there (robot_client/swarm_state.py): a swarm killed at any moment
+    leaves each robot on a node its state file names.
 
     It knows the map only to refuse impossible moves (a robot cannot jump) and to turn its
     heading as the lanes say.  With no faults, driven by the client, its position at step ``s``
@@ -120,29 +145,62 @@ class SimulatedDriver:
         if self.node not in self.graph:
             raise DriverError(f"start node {self.node!r} is not on map {self.graph.name!r}")
         self._position = self.node
+        self._under_way: str | None = None
         self._rng = random.Random(str(self.seed))
         self._slow_phase = False
         self.stopped = False
 
     def position(self) -> tuple[str, float | None]:
+        self._complete_move()
         return self._position, self.heading
 
     def stop(self) -> None:
-        """Moves complete within their step, so nothing is in flight: just note the halt."""
+        """Halt: a move still under way is not made (the robot has not left yet)."""
+        self._under_way = None
         if not self.stopped:
             self.counters.stops += 1
         self.stopped = True
 
     def move_to(self, next_position: str) -> None:
+        self._complete_move()
         self.stopped = False
         if next_position == self._position:
             return  # holding still cannot be delayed
         self._check_reachable(next_position)
         if self._skips_this_move():
             return
-        self._advance(next_position)
+        self._under_way = next_position
+
+    def stopping_point(self) -> StoppingPoint:
+        """Where the robot would stand if it stopped now: the end of the move under way (it is
+        made), and for a robot on a lane, the lane's end (it drives on to it)."""
+        position, heading = (self._under_way, self._heading_at(self._under_way)) if self._under_way is not None \
+            else (self._position, self.heading)
+        if not is_edge_position(position):
+            return StoppingPoint(position, heading)
+        u, v = split_edge_position(position)
+        return StoppingPoint(v, self.graph.edge(u, v).exit_angle, lane=position)
 
     # -- internals ------------------------------------------------------------------------
+    def _complete_move(self) -> None:
+        """The step the move was commanded in is over: the robot is there now."""
+        target, self._under_way = self._under_way, None
+        if target is not None:
+            self.heading = self._heading_at(target)
+            if not is_edge_position(target):
+                self.node = target
+            self._position = target
+            self.counters.moves += 1
+
+    def _heading_at(self, target: str) -> float | None:
+        """The heading after moving from the current position to ``target`` (one step away)."""
+        if is_edge_position(target):  # setting off along a long lane
+            u, v = split_edge_position(target)
+            return self.graph.edge(u, v).entry_angle
+        here = self._position
+        source = split_edge_position(here)[0] if is_edge_position(here) else here
+        return self.graph.edge(source, target).exit_angle
+
     def _skips_this_move(self) -> bool:
         """Apply the delay and slow faults: True if the robot does not move this step."""
         if self.faults.slow:
@@ -170,15 +228,3 @@ class SimulatedDriver:
             return
         if target not in self.graph or not self.graph.has_edge(here, target) or self.graph.edge(here, target).steps != 1:
             raise DriverError(f"robot at {here} cannot reach {target} in one step")
-
-    def _advance(self, target: str) -> None:
-        here = self._position
-        if is_edge_position(target):  # setting off along a long lane
-            u, v = split_edge_position(target)
-            self.heading = self.graph.edge(u, v).entry_angle
-        else:
-            source = split_edge_position(here)[0] if is_edge_position(here) else here
-            self.heading = self.graph.edge(source, target).exit_angle
-            self.node = target
-        self._position = target
-        self.counters.moves += 1
