@@ -146,17 +146,26 @@ class StepTicker:
 
     # -- running ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool] = lambda: False,
-            on_step: Callable[[int], None] | None = None) -> None:
-        """Tick until ``should_stop()`` (checked every step) or :meth:`close`; blocks the caller."""
+            on_step: Callable[[int], None] | None = None,
+            before_step: Callable[[int | None], None] | None = None) -> None:
+        """Tick until ``should_stop()`` (checked every step) or :meth:`close`; blocks the caller.
+
+        ``on_step(s)`` runs after the robots handled step ``s``; ``before_step(s)`` runs before
+        they read their drivers for it (for every step ticked, caught-up ones included), and
+        ``before_step(None)`` before they read them to announce again: the moments a simulator
+        records where its robots are before they are reported (robot_client/swarm_state.py).
+        """
         while not should_stop() and not self._wake.is_set():
             if self._poll_clock():
+                if before_step is not None:
+                    before_step(None)
                 self._reannounce_all()
             current = self.current_step()
             if current is None:
                 self._wake.wait(0.05)
                 continue
             if self.last_step is None or current > self.last_step:
-                self._tick_steps(current)
+                self._tick_steps(current, before_step)
                 if on_step is not None:
                     on_step(current)
             assert self.epoch is not None and self.step_seconds is not None
@@ -170,7 +179,7 @@ class StepTicker:
             next_start = self.epoch + (current + 1) * self.step_seconds
             self._wake.wait(max(0.0, next_start - time.time()) + 0.001)
 
-    def _tick_steps(self, current: int) -> None:
+    def _tick_steps(self, current: int, before_step: Callable[[int | None], None] | None = None) -> None:
         first = current if self.last_step is None else max(self.last_step + 1, current - self.MAX_CATCH_UP)
         if self.last_step is not None:
             self.stats.missed_steps += current - self.last_step - 1
@@ -178,6 +187,8 @@ class StepTicker:
         with self._lock:
             clients = list(self._clients.values())
             for step in range(first, current + 1):
+                if before_step is not None:
+                    before_step(step)
                 for client in clients:
                     client.tick(step, publish=step == current)
         busy = time.perf_counter() - began
