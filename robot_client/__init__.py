@@ -10,6 +10,8 @@
   a session, so hundreds of robots in one process cost one thread.
 * :mod:`robot_client.swarm` -- ``chronofleet swarm``: N simulated robots in P spawned
   processes, with resource figures and a recording the audit can check.
+* :mod:`robot_client.swarm_state` -- ``swarm --state DIR``: the simulated robots' positions on
+  disk, so a restarted swarm brings them back where they stood.
 
 Protocol: :mod:`shared.protocol` (keys and messages shared with the coordinator).
 """

@@ -13,6 +13,11 @@ with ``--record`` writes the tracks as a plan document that ``chronofleet audit`
 
 ``--duration`` counts from the moment every robot has announced; the announce phase is bounded
 by ``--announce-timeout``.  Without ``--duration`` the swarm runs until Ctrl-C or SIGTERM.
+
+With ``--state DIR`` the robots keep their physical positions on disk, one file per worker,
+written before every step in which any robot moves (robot_client/swarm_state.py), so a swarm
+that is killed and started again with the same command brings every robot back on the node it
+stood on instead of teleporting it to a fresh start.
 """
 
 from __future__ import annotations
@@ -32,10 +37,11 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Collection, Iterator, Mapping
 
 from robot_client.client import AnnounceError
-from robot_client.driver import DIE_EXIT_CODE, Faults
+from robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
+from robot_client.swarm_state import StateLock, StoredState, lay_out, move_aside, read_state, worker_file
 
 WORKER_SPAWN_SECONDS = 60.0
 """Allowance for a spawned worker to import Python, numpy and zenoh before it can announce."""
@@ -49,6 +55,7 @@ class RobotSpec:
     id: str
     start: str
     faults: Faults = field(default_factory=Faults)
+    heading: float | None = None
 
 
 @dataclass
@@ -64,6 +71,7 @@ class WorkerSpec:
     announce_timeout: float
     parent_pid: int
     log_level: str = "warning"
+    state_folder: str | None = None
 
 
 @dataclass
@@ -77,6 +85,8 @@ class SwarmPlan:
     duration: float | None
     record: Path | None
     report: Path | None
+    state_lock: StateLock | None = None
+    notes: list[str] = field(default_factory=list)
 
 
 def robot_ids(count: int, prefix: str) -> list[str]:
@@ -84,21 +94,41 @@ def robot_ids(count: int, prefix: str) -> list[str]:
     return [f"{prefix}{i:0{width}d}" for i in range(count)]
 
 
-def choose_starts(graph, count: int, starts: str, seed: int) -> list[str]:
-    """Distinct start nodes: random ones (seeded), or the starts of a .scen file's first rows."""
+def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[str] = ()) -> list[str]:
+    """Distinct start nodes: random ones (seeded) off the nodes in ``avoid``, or the starts of a
+    .scen file's first rows."""
     from coordinator.mapfiles import load_scen
     from shared.mapformats import check_scen_on_graph
 
     if count < 1:
         raise ValueError("--count must be at least 1")
     if starts == "random":
-        nodes = list(graph.nodes)
+        nodes = [n for n in graph.nodes if n not in avoid]
         if count > len(nodes):
-            raise ValueError(f"map {graph.name} has {len(nodes)} nodes: too few for {count} robots")
+            free = f"{len(nodes)} free nodes" if avoid else f"{len(nodes)} nodes"
+            raise ValueError(f"map {graph.name} has {free}: too few for {count} robots")
         return random.Random(seed).sample(nodes, count)
     rows = load_scen(starts, count)
     check_scen_on_graph(rows, graph, Path(starts).name)
     return [row.start for row in rows]
+
+
+def place_robots(graph, ids: list[str], args: argparse.Namespace, stored: Mapping[str, StoppingPoint]) \
+        -> dict[str, StoppingPoint]:
+    """Where each robot starts: where the state folder has it, or a fresh start that avoids those."""
+    fresh = [rid for rid in ids if rid not in stored]
+    taken = {p.node: rid for rid, p in stored.items()}
+    if args.starts == "random":
+        nodes = choose_starts(graph, len(fresh), args.starts, args.seed, taken) if fresh else []
+        chosen = dict(zip(fresh, nodes))
+    else:  # row i of the .scen file is robot i's start, when it has no stored position
+        rows = choose_starts(graph, len(ids), args.starts, args.seed)
+        chosen = {rid: node for rid, node in zip(ids, rows) if rid in fresh}
+        for rid, node in chosen.items():
+            if node in taken:
+                raise ValueError(f"{Path(args.starts).name}: robot {rid}'s start {node} is where robot "
+                                 f"{taken[node]} stands (the state folder says so)")
+    return {rid: stored[rid] if rid in stored else StoppingPoint(chosen[rid], None) for rid in ids}
 
 
 def split(items: list[Any], parts: int) -> list[list[Any]]:
@@ -127,7 +157,10 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     if args.duration is not None and args.duration <= 0:
         raise ValueError("--duration must be positive")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
-    starts = choose_starts(graph, args.count, args.starts, args.seed)
+    if args.count < 1:
+        raise ValueError("--count must be at least 1")
+    if args.reset_state and not args.state:
+        raise ValueError("--reset-state needs --state DIR (the folder to move aside)")
     ids = robot_ids(args.count, args.id_prefix)
     faults = {rid: Faults(delay_prob=args.delay_prob) for rid in ids}
     for option, names in (("--slow", args.slow), ("--hang", args.hang), ("--kill", [args.kill] if args.kill else [])):
@@ -140,19 +173,47 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
         faults[rid].hang_after = args.hang_after
     if args.kill_after is not None:
         faults[args.kill or ids[0]].die_after = args.kill_after
-    robots = [RobotSpec(rid, node, faults[rid]) for rid, node in zip(ids, starts)]
     processes = args.processes or default_processes(args.count)
     if processes < 1:
         raise ValueError("--processes must be at least 1")
+    notes: list[str] = []  # the command line is fine: only now touch the state folder
+    lock, stored = (open_state(Path(args.state), graph, args.reset_state, notes) if args.state
+                    else (None, StoredState(Path("."))))
+    places = place_robots(graph, ids, args, stored.robots)
+    robots = [RobotSpec(rid, places[rid].node, faults[rid], heading=places[rid].heading) for rid in ids]
     chunks = split(robots, min(processes, len(robots)))
     workers = [WorkerSpec(index=i, robots=chunk, connect=args.connect or [DEFAULT_ENDPOINT], fleet=args.fleet,
                           config_file=args.config, seed=args.seed, announce_timeout=args.announce_timeout,
-                          parent_pid=os.getpid(), log_level=args.log_level)
+                          parent_pid=os.getpid(), log_level=args.log_level, state_folder=args.state)
                for i, chunk in enumerate(chunks)]
+    if lock is not None:
+        lay_out(stored, graph.name, [{r.id: places[r.id] for r in chunk} for chunk in chunks])
+        lock.shared()  # from now on: this swarm's processes use the folder
+        kept = sorted(rid for rid in ids if rid in stored.robots)
+        notes.append(f"state {args.state}: {len(kept)} robot(s) where they stood, {len(ids) - len(kept)} on fresh starts"
+                     + (f"; {len(stored.robots) - len(kept)} stored robot(s) not in this swarm stay parked"
+                        if len(stored.robots) > len(kept) else ""))
     return SwarmPlan(map_name=graph.name, robots=robots, workers=workers,
                      endpoint=", ".join(args.connect or [DEFAULT_ENDPOINT]), duration=args.duration,
                      record=Path(args.record) if args.record else None,
-                     report=Path(args.report) if args.report else None)
+                     report=Path(args.report) if args.report else None, state_lock=lock, notes=notes)
+
+
+def open_state(folder: Path, graph, reset: bool, notes: list[str]) -> tuple[StateLock, StoredState]:
+    """Take the state folder for this swarm (waiting for a killed swarm's processes to end),
+    move it aside first with ``--reset-state``, and read where its robots stand."""
+    def say(text: str) -> None:
+        print(f"swarm: {text}", flush=True)
+
+    lock = StateLock(folder)
+    lock.exclusive(say=say)
+    if reset:
+        aside = move_aside(folder)
+        lock.close()
+        notes.append(f"state folder {folder} moved aside to {aside}; every robot on a fresh start")
+        lock = StateLock(folder)
+        lock.exclusive(say=say)
+    return lock, read_state(folder, graph)
 
 
 # -- resources (no psutil: the kernel's own numbers) ----------------------------------------
@@ -199,6 +260,7 @@ class WorkerResult:
     first_step: int | None = None
     last_step: int | None = None
     threads: int = 0
+    state: dict[str, Any] | None = None
 
 
 def _sum_counters(clients) -> dict[str, int]:
@@ -215,7 +277,8 @@ def _sum_counters(clients) -> dict[str, int]:
     return total
 
 
-def _result(spec: WorkerSpec, clients, ticker, cpu_at_ready: float, baseline: int, died: bool) -> WorkerResult:
+def _result(spec: WorkerSpec, clients, ticker, cpu_at_ready: float, baseline: int, died: bool,
+            recorder=None) -> WorkerResult:
     tracks = {c.robot_id: (c.follower.track.first_step, c.follower.track.last_step, c.follower.track.runs)
               for c in clients}
     firsts = [t[0] for t in tracks.values() if t[0] is not None]
@@ -226,7 +289,7 @@ def _result(spec: WorkerSpec, clients, ticker, cpu_at_ready: float, baseline: in
                         peak_rss_kib=peak_rss_kib(),
                         baseline_rss_kib=baseline, died=died, first_step=min(firsts, default=None),
                         last_step=max(lasts, default=None),
-                        threads=_os_threads())
+                        threads=_os_threads(), state=recorder.stats() if recorder is not None else None)
 
 
 def _os_threads() -> int:
@@ -276,9 +339,13 @@ def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> N
     from coordinator.zenoh_io import session_config
     from robot_client.client import RobotClient, StepTicker, announce_all, fetch_map
     from robot_client.driver import SimulatedDriver
+    from robot_client.swarm_state import StateRecorder
     from shared.protocol import Keys
 
     keys = Keys(spec.fleet)
+    if spec.state_folder is not None:  # held until this process ends, however it ends
+        state_lock = StateLock(Path(spec.state_folder))
+        state_lock.shared()
     log = EventLog(spec.log_level, component="swarm", worker=spec.index)
     deadline = time.monotonic() + spec.announce_timeout  # one bound for connecting, the map and announcing
 
@@ -298,8 +365,12 @@ def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> N
         baseline = proc_status_kib("VmRSS")
         ticker = StepTicker(session, keys, log)
         clients = [RobotClient(session, keys, r.id,
-                               SimulatedDriver(graph, r.start, faults=r.faults, seed=f"{spec.seed}:{r.id}"),
+                               SimulatedDriver(graph, r.start, heading=r.heading, faults=r.faults,
+                                               seed=f"{spec.seed}:{r.id}"),
                                ticker=ticker, log=log) for r in spec.robots]
+        recorder = None if spec.state_folder is None else StateRecorder(
+            worker_file(Path(spec.state_folder), spec.index), graph.name, spec.index,
+            {c.robot_id: c.driver for c in clients})
         outcome = announce_all(clients, timeout=remaining())
         refused = {rid: str(err) for rid, err in outcome.items() if err is not None}
         accepted = [c for c in clients if outcome.get(c.robot_id) is None]
@@ -315,19 +386,21 @@ def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> N
             now = time.monotonic()
             faults.apply_hangs(now)
             if faults.due_to_die(now):
-                _die(spec, events, accepted, ticker, cpu_at_ready, baseline)
+                _die(spec, events, accepted, ticker, cpu_at_ready, baseline, recorder)
 
-        ticker.run(should_stop, on_step)
+        ticker.run(should_stop, on_step, before_step=recorder.record if recorder is not None else None)
         for client in accepted:
-            client.close()
+            client.close()  # stops the driver: a move still under way is not made
         ticker.close()
-        result = _result(spec, accepted, ticker, cpu_at_ready, baseline, died=False)
+        if recorder is not None:
+            recorder.record(ticker.last_step)
+        result = _result(spec, accepted, ticker, cpu_at_ready, baseline, died=False, recorder=recorder)
     events.put(("done", spec.index, result))
 
 
-def _die(spec: WorkerSpec, events, clients, ticker, cpu_at_ready: float, baseline: int) -> None:
+def _die(spec: WorkerSpec, events, clients, ticker, cpu_at_ready: float, baseline: int, recorder) -> None:
     """The ``die`` fault: report what happened so far, then exit without closing anything."""
-    result = _result(spec, clients, ticker, cpu_at_ready, baseline, died=True)
+    result = _result(spec, clients, ticker, cpu_at_ready, baseline, died=True, recorder=recorder)
     events.put(("died", spec.index, result))
     events.close()
     events.join_thread()  # the report must leave before the process does
@@ -388,6 +461,8 @@ class Swarm:
         plan = self.plan
         self.say(f"{len(plan.robots)} robots on {plan.map_name} in {len(plan.workers)} process(es), "
                  f"coordinator at {plan.endpoint}")
+        for note in plan.notes:
+            self.say(note)
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         procs = [self.ctx.Process(target=worker_main, args=(w, self.events, self.stop), name=f"swarm-worker-{w.index}")
                  for w in plan.workers]
@@ -498,6 +573,10 @@ class Swarm:
             self.say(f"timer: {t['ticks']} ticks, {t['missed_steps']} steps handled late, "
                      f"tick work mean {t['mean_tick_ms']:.2f} ms, max {t['max_tick_ms']:.2f} ms (per process)")
             print(resource_line(summary["resources"]), file=self.out, flush=True)
+            if summary["state"] is not None:
+                st = summary["state"]
+                self.say(f"state: {st['writes']} writes in all (up to {st['robots']} robots a file), "
+                         f"mean {st['mean_write_ms']:.2f} ms, max {st['max_write_ms']:.2f} ms per write")
         if self.plan.record is not None and results:
             written = write_record(self.plan, results)
             self.say(f"executed trajectories of {written} robot(s) written to {self.plan.record}")
@@ -542,13 +621,19 @@ def summarize(plan: SwarmPlan, outcome: SwarmOutcome, results: list[WorkerResult
         "rss_per_robot_beyond_baseline_kib": round((peak - baseline) / robots, 1),
         "threads_per_process": max((r.threads for r in results), default=0),
     }
+    states = [r.state for r in results if r.state is not None]
+    state = None if not states else {
+        "writes": sum(s["writes"] for s in states), "robots": max(s["robots"] for s in states),
+        "mean_write_ms": round(sum(s["mean_write_ms"] * s["writes"] for s in states)
+                               / max(1, sum(s["writes"] for s in states)), 3),
+        "max_write_ms": max(s["max_write_ms"] for s in states)}
     return {"map": plan.map_name, "robots": len(plan.robots),
             "announced": sum(len(v) for v in outcome.announced.values()), "refused": outcome.refused,
             "failures": {str(k): v for k, v in outcome.failures.items()},
             "died": [r.index for r in results if r.died],
             "first_step": min((r.first_step for r in results if r.first_step is not None), default=None),
             "last_step": max((r.last_step for r in results if r.last_step is not None), default=None),
-            "counters": counters, "ticker": ticker, "resources": resources}
+            "counters": counters, "ticker": ticker, "resources": resources, "state": state}
 
 
 def resource_line(r: dict[str, Any]) -> str:
@@ -627,6 +712,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="FILE", help="write the executed trajectories as a plan document "
                         "(check it with: chronofleet audit FILE --map MAP)")
     parser.add_argument("--report", metavar="FILE", help="also write the final numbers as JSON")
+    parser.add_argument("--state", metavar="DIR", help="keep every robot's physical position in DIR (one file per "
+                        "process, written before each step in which a robot moves); a swarm started again with the "
+                        "same DIR puts the robots it finds there where they stood, the others on free nodes")
+    parser.add_argument("--reset-state", action="store_true",
+                        help="move the --state folder aside (renamed DIR.reset-<time>, nothing deleted) and start afresh")
     parser.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
 
 
