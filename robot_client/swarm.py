@@ -41,7 +41,8 @@ from typing import Any, Collection, Iterator, Mapping
 
 from robot_client.client import AnnounceError
 from robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
-from robot_client.swarm_state import StateLock, StoredState, lay_out, move_aside, read_state, worker_file
+from robot_client.swarm_state import (StateError, StateLock, StoredState, lay_out, move_aside, read_state,
+                                      worker_file)
 
 WORKER_SPAWN_SECONDS = 60.0
 """Allowance for a spawned worker to import Python, numpy and zenoh before it can announce."""
@@ -326,7 +327,7 @@ def worker_main(spec: WorkerSpec, events, stop) -> None:
     signal.signal(signal.SIGTERM, lambda *_: terminate.set())
     try:
         _run_worker(spec, events, stop, terminate)
-    except (ConnectionError, AnnounceError) as exc:  # ours: the message says it all
+    except (ConnectionError, AnnounceError, StateError) as exc:  # ours: the message says it all
         events.put(("failed", spec.index, str(exc)))
     except Exception as exc:  # reported to the parent, which prints it and exits non-zero
         events.put(("failed", spec.index, f"{type(exc).__name__}: {exc}"))
@@ -453,6 +454,7 @@ class Swarm:
         self.stop = self.ctx.Event()
         self.outcome = SwarmOutcome()
         self._interrupted = threading.Event()
+        self._told: set[int] = set()
 
     def say(self, text: str) -> None:
         print(f"swarm: {text}", file=self.out, flush=True)
@@ -524,16 +526,22 @@ class Swarm:
         self.say(f"{total}/{len(self.plan.robots)} robots announced in {self.outcome.announce_seconds:.2f} s")
         for rid, reason in sorted(self.outcome.refused.items()):
             print(f"chronofleet swarm: error: {reason}", file=sys.stderr, flush=True)
-        by_reason: dict[str, list[str]] = {}
-        for index, reason in sorted(self.outcome.failures.items()):
-            by_reason.setdefault(reason, []).append(str(index))
-        for reason, indices in by_reason.items():
-            print(f"chronofleet swarm: error: process {', '.join(indices)}: {reason}", file=sys.stderr, flush=True)
+        self._tell_failures()
         missing = len(self.plan.workers) - len(self.outcome.announced) - len(self.outcome.failures)
         if missing > 0 and not self._interrupted.is_set():
             print(f"chronofleet swarm: error: {missing} process(es) did not report their announces in time",
                   file=sys.stderr, flush=True)
         return total == len(self.plan.robots)
+
+    def _tell_failures(self) -> None:
+        """One line per reason for the processes that failed since the last time."""
+        by_reason: dict[str, list[str]] = {}
+        for index, reason in sorted(self.outcome.failures.items()):
+            if index not in self._told:
+                by_reason.setdefault(reason, []).append(str(index))
+                self._told.add(index)
+        for reason, indices in by_reason.items():
+            print(f"chronofleet swarm: error: process {', '.join(indices)}: {reason}", file=sys.stderr, flush=True)
 
     def _run_for_duration(self, procs) -> None:
         began = time.monotonic()
@@ -583,6 +591,7 @@ class Swarm:
         if self.plan.report is not None:
             self.plan.report.parent.mkdir(parents=True, exist_ok=True)
             self.plan.report.write_text(json.dumps(summary, indent=1) + "\n")
+        self._tell_failures()  # a process that failed after announcing (say, its state file became unwritable)
         if o.refused or o.failures or sum(len(v) for v in o.announced.values()) < len(self.plan.robots):
             return 2
         lost = [i for i in range(len(self.plan.workers)) if i not in o.results]

@@ -104,6 +104,12 @@ def test_at_every_point_of_every_step_the_file_names_where_the_robot_stands(tmp_
 
 # -- the files ------------------------------------------------------------------------------
 
+def test_a_write_that_fails_is_a_state_error_naming_the_file(tmp_path):
+    recorder = StateRecorder(tmp_path / "gone" / "worker-0.json", "corridor", 0, {"r": SimulatedDriver(corridor(), "0,0")})
+    with pytest.raises(StateError, match=r"cannot write state file .*worker-0.json: No such file or directory"):
+        recorder.record(1)
+
+
 def test_a_state_file_round_trips(tmp_path):
     graph = with_a_long_lane()
     robots = {"r1": StoppingPoint("a", 90.0), "r2": StoppingPoint("c", 0.0, lane="b->c"), "r3": StoppingPoint("b", None)}
@@ -411,6 +417,17 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
             if kill == "the whole swarm":
                 wait_until(moving, 20, "the robots to drive again")
                 time.sleep(0.6)
+
+        # the folder goes away under the running swarm: its processes stop (robots where they
+        # were last recorded) and it says why, rather than drive on with nothing on disk
+        state.rename(tmp_path / "state-gone")
+        held = {p["position"] for p in progress.snapshot().values()}
+        for i, goal in enumerate(sorted(set(graph.nodes) - held)[5::23][:count]):
+            session.put(keys.tasks, json.dumps({"id": f"u{i}", "goal": goal}))
+        assert swarm.wait(timeout=30) == 2
+        for i in (0, 1):
+            assert f"chronofleet swarm: error: process {i}: cannot write state file {worker_file(state, i)}: " \
+                   f"No such file or directory" in logs[-1].read_text()
     finally:
         if progress is not None:
             progress.close()
