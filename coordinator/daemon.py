@@ -42,10 +42,6 @@ ANNOUNCE_TOKEN_WAIT_S = 2.0
 """How long an announce waits for its robot's liveliness token before it is refused."""
 
 
-class DataDirMismatch(ValueError):
-    """The --data folder belongs to a coordinator with another map or step length."""
-
-
 @dataclass
 class DaemonSettings:
     step_seconds: float = 1.0
