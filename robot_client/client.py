@@ -86,11 +86,15 @@ class StepTicker:
     The clock comes from the announce replies and then from ``chronofleet/<fleet>/clock`` (kept in
     a one-slot ring and read once a step).  If the coordinator's epoch or step length changes
     (it restarted without its store and forgot the fleet), every robot announces itself again
-    where it stands.  Steps the timer could not handle in time (the process was starved) are
-    still ticked, in order, so tracks stay dense; only the newest is published.
+    where it stands.  A step or two the timer could not handle in time (the process was starved
+    for a moment) are still ticked, in order, so tracks stay dense; only the newest is published.
+    After a longer gap (the process was stopped, SIGSTOP) the missed steps are not replayed: the
+    robot stood still meanwhile, and driving them all at once on resuming would move it along
+    its plan in no time at all, with its moves dated to steps at which it did not move.  It is
+    simply late, and the release protocol copes with late robots.
     """
 
-    MAX_CATCH_UP = 100
+    MAX_CATCH_UP = 2
 
     def __init__(self, session: zenoh.Session, keys: Keys, log: EventLog | None = None):
         self.session = session
