@@ -184,7 +184,8 @@ class StepTicker:
             self._wake.wait(max(0.0, next_start - time.time()) + 0.001)
 
     def _tick_steps(self, current: int, before_step: Callable[[int | None], None] | None = None) -> None:
-        first = current if self.last_step is None else max(self.last_step + 1, current - self.MAX_CATCH_UP)
+        behind = current - self.last_step - 1 if self.last_step is not None else 0
+        first = current if self.last_step is None or behind > self.MAX_CATCH_UP else self.last_step + 1
         if self.last_step is not None:
             self.stats.missed_steps += current - self.last_step - 1
         began = time.perf_counter()
