@@ -324,11 +324,6 @@ def wait_until(predicate, timeout: float, what: str, interval: float = 0.05):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def stranded_since(log: Path, since: float) -> set[str]:
-    events = (json.loads(line) for line in log.read_text().splitlines() if line.startswith("{"))
-    return {e["robot"] for e in events if e["event"] == "robot-stranded" and e["ts"] >= since}
-
-
 def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_path):
     fleet, count, step = "state", 6, 0.2
     keys = Keys(fleet)
@@ -339,7 +334,7 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
                             endpoint=endpoint)
     daemon = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(SMALL),
                                "--listen", endpoint, "--fleet", fleet, "--step-seconds", str(step),
-                               "--lead-steps", "3", "--strand-after", "1", "--progress-timeout", "5"],
+                               "--lead-steps", "3"],
                               cwd=REPO, stdout=(tmp_path / "coordinator.log").open("w"), stderr=subprocess.STDOUT)
     session = swarm = progress = None
     logs = []
@@ -388,7 +383,6 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
             gone.exclusive(wait=20)  # the killed swarm's processes have all ended
             stored = read_state(state, graph).robots
             gone.close()
-            before = time.time()
             last = progress.snapshot()
             progress.restart_watch()
             # each robot is stored where it last said it was (a lane's end, had it been on one)
@@ -397,12 +391,8 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
             assert any(p["state"] == "driving" for p in last.values())  # killed while moving
             status = status_of(session, keys)["robots"]
             assert {rid: r["node"] for rid, r in status.items()} == {rid: p.node for rid, p in stored.items()}
-            # Today's coordinator refuses an announce on a node that another robot's plan passes
-            # later, even from the robot standing there (issue 10); once it has stranded the lost
-            # robots (their stretches held for good, the others routed around) it accepts them.
-            busy = {rid for rid, r in status.items() if r["task"]}
-            wait_until(lambda: busy <= stranded_since(tmp_path / "coordinator.log", before), 30,
-                       f"the coordinator to strand {sorted(busy)}", interval=0.2)
+            # started again at once, before the coordinator strands anybody: a robot that says
+            # where it stands is taken at its word, even on a node other robots' plans pass later
             swarm = start_swarm()  # the same command
             firsts = wait_until(lambda: (lambda f: f if len(f) == count else None)(progress.firsts()), 40,
                                 "every robot to report again")
