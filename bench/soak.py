@@ -95,6 +95,8 @@ FLEET = "soak"
 SWARM_NAMES = ("a", "b")
 SWARM_RECOVERY_S = 5.0
 """Allowance for a resumed or restarted swarm to be back before the next fault on it."""
+CONFLICT_ROWS = 80
+"""Executed conflicts listed in the markdown report (the JSON and conflicts.md have all)."""
 SWARM_RETRY_S = 3.0
 """A swarm that ended by itself (e.g. a robot's announce was refused) is started again this much later."""
 COORDINATOR_BACK_S = 60.0
@@ -151,8 +153,10 @@ def fault_schedule(spec: SoakSpec, rng: random.Random) -> list[Fault]:
     for _ in range(spec.coordinator_kills):
         at += rng.uniform(*spec.kill_gap)
         faults.append(Fault(at, "coordinator-kill"))
-    span_end = at + (rng.uniform(*spec.kill_gap) if spec.coordinator_kills else spec.warmup_seconds)
     kinds = ["swarm-kill"] * spec.swarm_kills + ["swarm-pause"] * spec.pauses
+    # the swarm faults share the coordinator kills' span, or get one of their own without them
+    own_span = len(kinds) * (sum(spec.kill_gap) / 2 + spec.pause_seconds)
+    span_end = at + rng.uniform(*spec.kill_gap) if spec.coordinator_kills else spec.warmup_seconds + own_span
     rng.shuffle(kinds)
     slot = (span_end - spec.warmup_seconds) / max(1, len(kinds))
     busy_until = dict.fromkeys(SWARM_NAMES, 0.0)
@@ -812,6 +816,30 @@ def audit_executed(graph: Graph, start: int, tracks: dict[str, list[tuple[str, s
             "report": format_report(report, lines_per_kind=20), "robots": len(tracks)}
 
 
+def lateness(reports: list[tuple], plans: list[dict[str, Any]]) -> Any:
+    """A function (robot, step) -> how many steps the robot was behind the plan it drove then.
+
+    From its report at that step (order and plan index) and the newest plan of that order heard
+    before the report; None when either is missing (a step nobody heard, a plan sent while this
+    process was cut off).
+    """
+    at = {(r[0], r[1]): r for r in reports}
+    by_order: dict[tuple[str, str], list[tuple[float, dict[str, Any]]]] = defaultdict(list)
+    for p in plans:
+        by_order[(p["plan"]["robot"], p["plan"]["order_id"])].append((p["received_at"], p["plan"]))
+
+    def late(robot: str, step: int) -> int | None:
+        report = at.get((robot, step))
+        if report is None or report[4] is None or report[5] is None:
+            return None
+        heard = [plan for received, plan in by_order.get((robot, report[4]), []) if received <= report[8]]
+        if not heard:
+            return None
+        return step - (heard[-1]["start_step"] + report[5])
+
+    return late
+
+
 def conflict_context(conflict: dict[str, Any], result: SoakResult, reports: list[tuple], plans: list[dict[str, Any]],
                      logs: list[list[dict[str, Any]]], step_seconds: float) -> str:
     """What is needed to explain one conflict, as markdown (see the module doc)."""
@@ -822,7 +850,8 @@ def conflict_context(conflict: dict[str, Any], result: SoakResult, reports: list
              + (f" .. {conflict['until']}" if conflict["until"] else "")
              + f" (positions: {', '.join(conflict['sources'])}"
              + (f"; {', '.join(conflict['after_jump'])} stood where it reappeared after a jump" if conflict["after_jump"] else "")
-             + ")", ""]
+             + f"; steps behind plan: {' / '.join(_f(x) for x in conflict.get('late', []))}"
+             + f"; {_f(conflict.get('after_restart_s'))} s after a coordinator restart)", ""]
     recent = [e for e in result.events if when - 90 <= e["at"] <= when + 5 and e["event"] not in ("coordinator-answers",)]
     lines += ["Faults and harness events before it (seconds before the conflict step began):", ""]
     lines += [f"- {when - e['at']:+.1f} s: {e['event']} "
@@ -889,6 +918,14 @@ def analyse(files: Path) -> tuple[SoakSpec, SoakResult]:
     sources = Counter(s for track in tracks.values() for _, s in track)
     result.recording = {"progress_messages": len(recorder.reports), "robots": len(tracks),
                         "steps_by_source": dict(sources), "dropped": dropped}
+    late = lateness(recorder.reports, plans)
+    epoch = result.epoch or 0.0
+    restarts = [inc["started_at"] for inc in result.incarnations.get("coordinator", [])[1:]]
+    for c in audit["conflicts"]:
+        c["late"] = [late(robot, c["step"]) for robot in c["robots"]]
+        when = epoch + c["step"] * spec.step_seconds
+        before = [t for t in restarts if t <= when]
+        c["after_restart_s"] = round(when - before[-1], 1) if before else None
     result.executed = {k: audit[k] for k in ("conflicts", "movement", "report", "robots")}
     result.executed["count"] = len(audit["conflicts"])
     result.executed["observed"] = sum(1 for c in audit["conflicts"] if c["observed"])
@@ -952,10 +989,15 @@ def render(r: SoakResult, spec: SoakSpec, files: Path) -> str:
     conflicts = r.executed.get("conflicts", [])
     if conflicts:
         lines += ["## Executed conflicts", "",
-                  markdown_table(["kind", "robots", "step", "where", "positions from", "reappeared there"],
+                  markdown_table(["kind", "robots", "step", "where", "positions from", "steps behind plan",
+                                  "s after a coordinator restart", "reappeared there"],
                                  [[c["kind"], " / ".join(c["robots"]),
                                    f"{c['step']}" + (f"..{c['until']}" if c["until"] else ""), c["where"],
-                                   ", ".join(c["sources"]), ", ".join(c["after_jump"]) or "-"] for c in conflicts]), "",
+                                   ", ".join(c["sources"]), " / ".join(_f(x) for x in c.get("late", [])),
+                                   _f(c.get("after_restart_s")), ", ".join(c["after_jump"]) or "-"]
+                                  for c in conflicts[:CONFLICT_ROWS]]), "",
+                  *([f"... and {len(conflicts) - CONFLICT_ROWS} more (all of them in the JSON)", ""]
+                    if len(conflicts) > CONFLICT_ROWS else []),
                   f"Context of each (faults before it, both robots' reports and plans, the coordinator's log about "
                   f"them): `conflicts.md` in the run folder ({files}).", ""]
     movement = r.executed.get("movement", [])
