@@ -594,7 +594,12 @@ class Fleet:
         they were already released for is kept, the rest is planned again from there), then
         every node of the stretch is held by the lost robot, and its task goes back to the
         queue.  All of it or nothing: if any of those robots cannot be routed around now, the
-        fleet is left as it is (safe: they wait) and it is tried again next step.
+        fleet is left as it is (safe: they wait) and it is tried again five steps later.
+
+        A robot that still cannot be stranded after twice that time (another lost robot, or an
+        idle one, is in the way) keeps its reservations, so everybody stays safe, but its task
+        is handed back: another robot can do it, or it fails with the reason, instead of
+        waiting for ever for a robot that may never come back.
         """
         out: list[Message] = []
         for x in list(self.robots.values()):
@@ -603,6 +608,9 @@ class Fleet:
                     and step - quiet_since >= self.strand_after_steps and step >= self._strand_retry.get(x.id, 0):
                 self._strand_retry[x.id] = step + 5  # a failed try is not repeated every step
                 out += self._strand(x, step, epoch, step_seconds)
+                if not x.stranded and step - quiet_since >= 2 * self.strand_after_steps:
+                    out += self._hand_back_task(x, failed=f"robot {x.id} was lost while executing it",
+                                                requeued=f"robot {x.id} was lost; planned again")
         return out
 
     def retime_late_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:

@@ -525,3 +525,30 @@ def test_one_phase_that_raises_does_not_stop_the_others():
     fleet, _ = _lone_trip()
     names = [name for name, _ in fleet.tick_phases(1, EPOCH, DT)]
     assert names == ["forget", "strand", "claims", "retime", "assign", "release"]
+
+
+def test_a_lost_robot_that_cannot_be_stranded_still_gives_its_task_back():
+    """Two robots lost one behind the other in a corridor: the one ahead cannot be stranded (the
+    one behind, lost too, cannot be routed around it), so its reservations stay and everybody
+    stays safe; but after twice the strand time its task goes back to the queue, instead of
+    waiting for ever for a robot that may never come back."""
+    corridor = grid_from_passable([[True] * 8], name="corridor")
+    fleet = Fleet(corridor, lead_steps=2, strand_after_steps=4)
+    assert fleet.announce("ahead", "2,0", None, 0).ok and fleet.announce("behind", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="far", goal="7,0", robot="ahead"), 0)
+    fleet.submit(TaskRequest(id="near", goal="6,0"), 0)
+    out = fleet.tick(0, EPOCH, DT)
+    assert statuses(out) == [("far", "planned"), ("near", "planned")] and fleet.tasks["near"].assigned == "behind"
+    fleet.set_alive("ahead", False, 1)
+    fleet.set_alive("behind", False, 1)
+    out = []
+    for step in range(1, 8):
+        out += fleet.tick(step, EPOCH, DT)
+    assert fleet.robots["behind"].stranded and ("near", "accepted") in statuses(out)  # nobody behind it
+    assert not fleet.robots["ahead"].stranded and fleet.tasks["far"].state == "planned"
+    out = []
+    for step in range(8, 12):
+        out += fleet.tick(step, EPOCH, DT)
+    assert ("far", "failed") in statuses(out)
+    assert "was lost while executing it" in fleet.tasks["far"].reason
+    assert fleet.table.path_of("ahead") is not None  # still reserved: it may be anywhere on it

@@ -2,7 +2,7 @@
 
 The soak itself runs the real daemon and two real swarms, kills and pauses them, and audits what
 the robots reported.  Its promise -- no executed conflict, no accepted task lost -- is issue 10's
-"Done when"; until the fixes for it are merged the soak finds collisions, hence the xfail.
+"Done when" (before its fixes the same soak found collisions: bench/results/soak.md keeps that run).
 
 The other tests check the harness's own reasoning on small hand-made inputs, so that a conflict
 the soak reports is one the robots really had.
@@ -15,8 +15,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from bench.soak import (SoakRecorder, SoakSpec, fault_schedule, merged_tracks, sat_where_it_reappeared,
                         task_outcomes, audit_executed, initial_starts, write_scen)
 from coordinator.mapfiles import load_map, load_scen
@@ -26,7 +24,6 @@ REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
 
 
-@pytest.mark.xfail(reason="issue 10: fixes being merged", strict=False)
 def test_the_quick_soak_has_no_executed_conflict_and_loses_no_task(tmp_path):
     run = subprocess.run([sys.executable, "-m", "bench.soak", "--quick", "--out", str(tmp_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=85)
