@@ -322,6 +322,7 @@ class RobotClient:
             # clock mean nothing now
             self.follower.restart()
         self.accepted = reply
+        self.follower.announced(reply.step)
         self.ticker.adopt(reply.epoch, reply.step_seconds)
         if self._token is None:
             self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))

@@ -109,6 +109,7 @@ class FollowerCounters:
     driver_errors: int = 0
     held_steps: int = 0
     plan_updates: int = 0
+    plans_stale: int = 0
 
 
 class PlanFollower:
@@ -128,12 +129,25 @@ class PlanFollower:
         self._arrived_counted = False
         self.released = -1
         self._releases: dict[tuple[str, int], int] = {}
+        self.announced_step: int | None = None  # plans made before it do not know where it stands
 
     # -- input ----------------------------------------------------------------------------
+    def announced(self, step: int) -> None:
+        """The coordinator accepted this robot's announce at ``step``: it knows where it stands."""
+        self.announced_step = step
+
     def offer(self, plan: RobotPlan) -> None:
-        """A plan arrived; it replaces any plan not yet started (the newest order update wins)."""
+        """A plan arrived; it replaces any plan not yet started (the newest order update wins).
+
+        A plan that starts before the step of the robot's announce was made before the
+        coordinator knew where the robot stands (a restarted robot gets its old order sent again
+        the moment its liveliness token appears, before its announce): it is dropped.
+        """
         if plan.robot != self.robot_id or not plan.path:
             self.counters.plans_refused += 1  # misaddressed or empty: nothing to drive, nothing to stop
+            return
+        if self.announced_step is not None and plan.start_step < self.announced_step:
+            self.counters.plans_stale += 1
             return
         current = self.plan
         if current is not None and (plan.order_id, plan.order_update_id) == (current.order_id, current.order_update_id):

@@ -54,6 +54,7 @@ class SimRobot:
     hung_until: int = -1       # its software is frozen before this step (SIGSTOP)
     token: bool = True
     track: list[str] = field(default_factory=list)
+    inbox: list[Message] | None = None  # while announcing: what arrives waits here, as in the client's ring
 
 
 class FaultyFleet:
@@ -89,6 +90,9 @@ class FaultyFleet:
     # -- the coordinator's side ---------------------------------------------------------
     def deliver(self, step: int, messages: list[Message]) -> None:
         for m in messages:
+            if isinstance(m, (RobotPlan, Release)) and self.robots[m.robot].inbox is not None:
+                self.robots[m.robot].inbox.append(m)
+                continue
             if isinstance(m, RobotPlan):
                 robot = self.robots[m.robot]
                 if self._running(robot, step):
@@ -137,14 +141,17 @@ class FaultyFleet:
     def robot_step(self, robot: SimRobot, step: int) -> None:
         if step < robot.down_until:
             return
-        if step == robot.down_until:  # its process is back: it announces where it physically is
+        if step == robot.down_until:  # its process is back: token first, then it announces where it is
             robot.follower = PlanFollower(robot.id, robot.driver)
             robot.token = True
-            self.fleet.set_alive(robot.id, True, step)
+            robot.inbox = []
+            self.coordinator_sees_token(robot, step)  # which sends its old order again, before the announce
             reply = self.fleet.announce(robot.id, robot.driver.position()[0], robot.driver.heading, step)
-            self.deliver(step, self.fleet.outbox)
-            self.fleet.outbox = []
             assert reply.ok or "two robots" in reply.reason, reply
+            robot.follower.announced(step)
+            waiting, robot.inbox = robot.inbox, None
+            self.deliver(step, waiting + self.fleet.outbox)
+            self.fleet.outbox = []
         if step < robot.hung_until:
             if step - robot.hung_since == self.LEASE and robot.token:
                 robot.token = False

@@ -106,6 +106,20 @@ def test_a_plan_that_does_not_start_at_the_robot_is_refused_and_the_robot_stays(
     assert reports[-1].state == "arrived" and follower.track.path(3, 5) == ["0,0", "1,0", "1,0"]
 
 
+def test_a_plan_made_before_the_robots_announce_is_dropped():
+    """A restarted robot's old order is sent again the moment its token appears, before its
+    announce is answered; driven, it would take the robot where the coordinator no longer has
+    it reserved (the crash soak caught one doing so)."""
+    follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    follower.announced(12)
+    follower.offer(plan(["0,0", "1,0", "2,0"], start=10, order="old"))
+    reports = run(follower, range(12, 15))
+    assert all(r.order_id is None for r in reports) and follower.track.path(12, 14) == ["0,0"] * 3
+    assert follower.counters.plans_stale == 1
+    follower.offer(plan(["0,0", "1,0"], start=15, order="new"))
+    assert run(follower, range(15, 17))[-1].order_id == "new"
+
+
 def test_a_plan_following_on_from_the_current_one_starts_on_arrival():
     follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
     follower.offer(plan(["0,0", "1,0", "2,0"], start=0, order="a"))
