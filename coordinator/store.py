@@ -456,10 +456,14 @@ def _reservation_problem(res: Any, graph: Graph) -> str | None:
     """What is wrong with a robot's saved reservation (``Fleet.robot_document``), or None.
 
     ``{"first_step": int | null, "path": [node or "u->v", ...], "parked": [node, step] | null,
-    "held": [[node, step], ...]}``: what the reservation table held for the robot.
+    "held": [[node, step], ...], "claim": step | null}``: what the reservation table held for the
+    robot, and since when it claims its parking spot while others are still planned through it.
     """
-    if not isinstance(res, dict) or set(res) != {"first_step", "path", "parked", "held"}:
-        return "must have exactly first_step, path, parked and held"
+    if not isinstance(res, dict) or not {"first_step", "path", "parked", "held"} <= set(res) \
+            or not set(res) <= {"first_step", "path", "parked", "held", "claim"}:
+        return "must have first_step, path, parked and held (and claim), nothing else"
+    if res.get("claim") is not None and not (isinstance(res["claim"], int) and not isinstance(res["claim"], bool)):
+        return "claim must be a step or null"
 
     def step_ok(value: Any) -> bool:
         return isinstance(value, int) and not isinstance(value, bool) and value >= 0

@@ -1182,6 +1182,8 @@ class Fleet:
             "path": [self.table.position_name(p) for p in path.positions] if path else [],
             "parked": [name[parked[0]], parked[1]] if parked else None,
             "held": [[name[n], t] for n, t in held],
+            # a node it claimed (said it stands there) that robots are still planned through
+            "claim": next((since for n, (claimer, since) in self._claims.items() if claimer == robot), None),
         }
         return doc
 
@@ -1206,6 +1208,9 @@ class Fleet:
             self.robots[record.id] = record
             try:
                 self._reserve_saved(record, reservation)
+                parked = self.table.parked_node_of(record.id)
+                if reservation is not None and reservation.get("claim") is not None and parked is not None:
+                    self._claims[parked] = (record.id, int(reservation["claim"]))
             except (ReservationConflict, KeyError, ValueError) as exc:
                 self.table.release(record.id)
                 self.restore_problems.append(f"robot {record.id}: {exc}; it is held where it was last seen, "
@@ -1226,7 +1231,6 @@ class Fleet:
                 record.located = False
                 self.table.free_node(n)
             self._place(record, n, step)
-        self._recover_claims()
         self.forget_past(step)  # as every tick does: never a late robot's past, others wait on it
         self.queue = [t.id for t in sorted(self.tasks.values(), key=lambda t: t.sequence) if t.state == "accepted"]
         self._sequence = itertools.count(max((t.sequence for t in self.tasks.values()), default=0) + 1)
@@ -1258,12 +1262,6 @@ class Fleet:
             if other is not None:
                 raise ReservationConflict(f"node {self.compiled.node_ids[n]} is also saved for robot {other[1]}")
         self.table.put_back(record.id, path, parked, held)
-
-    def _recover_claims(self) -> None:
-        """After a restore: the claimed nodes that robots are still planned through."""
-        for n, (from_step, robot) in self.table.parked.items():
-            if self._planned_through(n, from_step, robot):
-                self._claims[n] = (robot, from_step)
 
     def _position(self, name: str) -> int:
         """A plan entry (node id or ``"u->v"``) as a table position."""
