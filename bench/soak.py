@@ -41,11 +41,12 @@ What is reported
     numbers ``soak.json``; the run itself is kept as a ``chronofleet-run`` document
     (``run.json``: ``chronofleet audit run.json`` audits it again) next to the logs.
 
-Robots that restart must come back where they physically were.  By default
-(``--restart-at last-report``) a swarm's starts file is rewritten before each restart with
-every robot's last reported node, as a robot that keeps its localisation would come back (the
-simulated robot had at most one more step driven, and nobody was released behind it for that
-step).  ``--restart-at first-start`` restarts on the first start nodes instead: the robots
+Robots that restart must come back where they physically were.  By default (``--restart-at
+state``) every swarm runs with ``--state`` (a folder in the run folder): it keeps each robot's
+stopping point on disk and a restarted swarm brings its robots back there, as a robot keeps its
+localisation.  With ``--restart-at last-report`` a swarm's starts file is rewritten before each
+restart with every robot's last reported node instead (the simulated robot had at most one more
+step driven, and nobody was released behind it for that step).  ``--restart-at first-start`` restarts on the first start nodes instead: the robots
 teleport, and every conflict that follows is the simulation's fault (the report marks conflicts
 where a robot stood where it had just reappeared).  ``--swarm-args`` (e.g. ``--swarm-args
 "--state {state}"``) are passed to every start of a swarm, with ``{state}`` replaced by that
@@ -125,7 +126,7 @@ class SoakSpec:
     topology: str = "coordinator-router"
     swarm_args: str = ""
     coordinator_args: str = ""
-    restart_at: str = "last-report"
+    restart_at: str = "state"
     quick: bool = False
 
     @property
@@ -416,6 +417,8 @@ class Soak:
         self.swarms: dict[str, ManagedProcess] = {}
         for index, (name, count, scen) in enumerate(zip(SWARM_NAMES, counts, scens)):
             extra = shlex.split(spec.swarm_args.format(state=files / f"swarm-{name}.state", swarm=name, files=files))
+            if spec.restart_at == "state":  # the swarm keeps its robots' positions itself
+                extra += ["--state", str(files / f"swarm-{name}.state")]
             argv = _cli("swarm", "--count", str(count), "--map", spec.map, "--connect", self.endpoint,
                         "--fleet", FLEET, "--id-prefix", name, "--starts", str(scen), "--seed", str(spec.seed + index),
                         "--announce-timeout", "30", "--record", str(files / f"swarm-{name}-record.json"), *extra)
@@ -1088,10 +1091,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swarm-args", help="extra options for every swarm start; {state} is that swarm's state file "
                                         "in the run folder, {swarm} its name (e.g. \"--state {state}\")")
     p.add_argument("--coordinator-args", help="extra options for every coordinator start")
-    p.add_argument("--restart-at", choices=["last-report", "first-start"],
-                   help="where a restarted swarm's robots start: last-report (default; its starts file is rewritten "
-                        "with each robot's last reported node, as a robot that keeps its position would come back) "
-                        "or first-start (the swarm's first start nodes again: the robots teleport)")
+    p.add_argument("--restart-at", choices=["state", "last-report", "first-start"],
+                   help="where a restarted swarm's robots start: state (default; every swarm keeps its robots' "
+                        "positions with --state in the run folder), last-report (its starts file is rewritten with "
+                        "each robot's last reported node) or first-start (the swarm's first start nodes again: the "
+                        "robots teleport)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder of soak.md and soak.json (default bench/results)")
     p.add_argument("--files", type=Path, help="run folder: logs, recording, conflicts.md (default OUT/soak-run or soak-quick-run)")
     p.add_argument("--analyse", type=Path, metavar="FOLDER",
