@@ -170,6 +170,14 @@ class ReservationTable:
             if other_park is not None:
                 raise ReservationConflict(
                     f"robot {robot!r} cannot park on {self.graph.node_ids[final]}: robot {other_park[1]!r} is parked there")
+        self._write(robot, path, items)
+        if park:
+            self.unpark(robot)
+            self.parked[final] = (path.last_step, robot)
+            self._parked_node[robot] = final
+
+    def _write(self, robot: str, path: TimedPath, items: list[tuple[str, int, int]]) -> None:
+        """Enter ``path``'s node-steps and lane-steps (``items``, from :meth:`occupancy`) for ``robot``."""
         V, L = self._nodes_n, self.lane_count
         for kind, idx, t in items:
             if kind == "node":
@@ -179,10 +187,6 @@ class ReservationTable:
                 self.lane_holder[t * L + idx] = robot
                 self.lane_steps.setdefault(idx, {})[t] = robot
         self._paths[robot] = path
-        if park:
-            self.unpark(robot)
-            self.parked[final] = (path.last_step, robot)
-            self._parked_node[robot] = final
 
     def release(self, robot: str) -> None:
         """Drop every reservation of ``robot``, its parking spot included."""
@@ -283,16 +287,8 @@ class ReservationTable:
         construction).  Anything the robot holds now is dropped first.
         """
         self.release(robot)
-        V, L = self._nodes_n, self.lane_count
         if path is not None:
-            for kind, idx, t in self.occupancy(path):
-                if kind == "node":
-                    self.node_holder[t * V + idx] = robot
-                    self.node_steps.setdefault(idx, {})[t] = robot
-                else:
-                    self.lane_holder[t * L + idx] = robot
-                    self.lane_steps.setdefault(idx, {})[t] = robot
-            self._paths[robot] = path
+            self._write(robot, path, list(self.occupancy(path)))
         if parked is not None:
             self.parked[parked[0]] = (parked[1], robot)
             self._parked_node[robot] = parked[0]

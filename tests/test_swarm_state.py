@@ -33,13 +33,10 @@ from robot_client.swarm_state import (StateError, StateLock, StateRecorder, lay_
 from shared.graph import Graph, grid_from_passable
 from shared.plan import is_edge_position, split_edge_position
 from shared.protocol import Keys, RobotPlan
+from tests.test_robot_client import corridor, wait_until
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = REPO / "maps" / "warehouse-small.yaml"
-
-
-def corridor(n: int = 6) -> Graph:
-    return grid_from_passable([[True] * n], name="corridor")
 
 
 def with_a_long_lane() -> Graph:
@@ -312,16 +309,6 @@ def status_of(session, keys: Keys) -> dict | None:
         if reply.ok is not None:
             return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
     return None
-
-
-def wait_until(predicate, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_path):
