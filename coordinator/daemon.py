@@ -94,7 +94,7 @@ class Coordinator:
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
-                           retry_backoff_steps=settings.retry_backoff_steps, require_tokens=True)
+                           retry_backoff_steps=settings.retry_backoff_steps, require_presence=True)
         # the data folder is opened in _serve, once the session is up: a start that fails on its
         # endpoint writes nothing; reset_state (--reset-state) moves the old state aside first
         self.store: Store | None = None
@@ -465,7 +465,8 @@ class Coordinator:
             "step": self.step,
             "epoch": self.epoch,
             "step_seconds": self.settings.step_seconds,
-            "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "silent": r.silent, "task": r.task,
+            "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "silent": r.silent,
+                              "task": None if r.stranded else r.task, "stranded": r.stranded,
                               "last_progress_step": r.last_progress_step} for r in f.robots.values()},
             "tasks": f.task_counts(),
             "queued": len(f.queue),

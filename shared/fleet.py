@@ -85,13 +85,16 @@ class RobotRecord:
     lost_since: int = -1             # step its token vanished (-1: it is there)
     pace: float = 1.0                # share of its chances to move that it took (moving average)
     pace_step: int = -1              # last step that counted for ``pace``
-    implausible: int = 0             # implausible progress reports in a row
+    implausible: int = 0             # steps in a row with only implausible progress reports
+    implausible_step: int = -1       # the last step an implausible report counted for
     located: bool = True             # False: another robot stands where it was last known; it must announce
+    reporting: bool = True           # it has reported progress since it announced
 
     @property
     def available(self) -> bool:
-        """May be given a task: its token is there, it answers, and we know where it is."""
-        return self.alive and not self.silent and self.located
+        """May be given a task: its token is there, it answers (it has since it announced), and we
+        know where it is."""
+        return self.alive and not self.silent and self.located and self.reporting
 
     @property
     def idle(self) -> bool:
@@ -143,7 +146,7 @@ class Fleet:
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
-                 retry_backoff_steps: int = 1, require_tokens: bool = False):
+                 retry_backoff_steps: int = 1, require_presence: bool = False):
         self.graph = graph
         self.compiled = graph.compile()
         self.space = self.compiled.search_space(cost_model or CostModel())
@@ -178,9 +181,10 @@ class Fleet:
         self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
         self.outbox: list[Message] = []  # messages of calls that answer something else (announce); the shell sends them
         self.events: list[tuple[str, dict[str, Any]]] = []  # (event, fields) for the shell to log; it empties it
-        # an announce counts only from a robot whose liveliness token is there (no phantoms); the
-        # daemon turns this on, tests of the pure logic may leave it off
-        self.require_tokens = require_tokens
+        # presence, as the daemon sees it (tests of the pure logic may leave it off): an announce
+        # counts only from a robot whose liveliness token is there, and a robot gets a task only
+        # once it has reported progress since it announced (no phantoms, no robot that never reports)
+        self.require_presence = require_presence
         self.tokens: set[str] = set()  # robots whose liveliness token is present now
         self._claims: dict[int, tuple[str, int]] = {}  # node -> (robot, step): said it is there, others not yet routed off
         self._components = _strong_components(self.compiled)
@@ -207,7 +211,7 @@ class Fleet:
         if node not in self.graph:
             self.counters.reject("unknown-node")
             return AnnounceReply(robot=robot, ok=False, reason=f"node {node!r} is not on map {self.graph.name!r}")
-        if self.require_tokens and robot not in self.tokens:
+        if self.require_presence and robot not in self.tokens:
             self.counters.reject("no-token")
             return AnnounceReply(robot=robot, ok=False, reason=(
                 f"robot {robot} has no liveliness token ({robot}/alive): declare it before announcing"))
@@ -233,6 +237,7 @@ class Fleet:
         self._place(record, n, step)
         record.heading, record.alive = heading, True
         record.stranded, record.silent, record.located, record.implausible = False, False, True, 0
+        record.reporting = not self.require_presence  # no task before its first report: one that never reports gets none
         record.last_progress_step = step
         return AnnounceReply(robot=robot, ok=True)
 
@@ -245,11 +250,14 @@ class Fleet:
         """
         other = self.table.free_node(n) if self.table.parked_by_other(n, record.id) else None
         if other is not None and other in self.robots:
-            displaced = self.robots[other]
-            displaced.located = False
+            b = self.robots[other]
+            if b.task is not None and b.plan and b.progress_index < len(b.plan) - 1:
+                pass  # its plan ends there but it has not arrived: routed off like any robot planned through
+            else:
+                b.located = False  # it was said to stand there, and another robot does
+                self.events.append(("robot-displaced", {"robot": other, "node": self.compiled.node_ids[n],
+                                                        "by": record.id}))
             self.dirty_robots.add(other)
-            self.events.append(("robot-displaced", {"robot": other, "node": self.compiled.node_ids[n],
-                                                    "by": record.id}))
         self.table.claim(record.id, n, step)
         record.node = self.compiled.node_ids[n]
         record.plan, record.plan_start = [record.node], step
@@ -258,6 +266,10 @@ class Fleet:
         self.dirty_robots.add(record.id)
         if self._planned_through(n, step, record.id):
             self._claims[n] = (record.id, step)
+
+    def _claiming(self, robot: str) -> bool:
+        """Does ``robot`` stand on a node it claimed that others are still planned through?"""
+        return any(claimer == robot for claimer, _ in self._claims.values())
 
     def _planned_through(self, n: int, step: int, robot: str) -> list[str]:
         """Robots other than ``robot`` planned to be on node ``n`` at ``step`` or later (or next to
@@ -272,12 +284,15 @@ class Fleet:
 
         Each such robot keeps what it was already released for and is planned again from there;
         the node is parked for the claimer, so the search avoids it.  One that cannot be routed
-        now is held back by the release gate (:meth:`may_enter`) and tried again next step.
+        now is held back by the release gate (:meth:`may_enter`) and tried again next step; the
+        claimer gets no order meanwhile (its plan would put the late robot first again).  A
+        robot still held back after ``strand_after_steps`` (boxed in behind the claimer) gives
+        its task back, so that the task is done by another robot or fails with the reason.
         """
         out: list[Message] = []
         for n, (claimer, since) in list(self._claims.items()):
             if self.table.parked.get(n, (0, None))[1] != claimer:
-                del self._claims[n]  # the claimer has left (or was replanned): nothing to route off
+                del self._claims[n]  # the claimer has left (announced elsewhere): nothing to route off
                 continue
             pending = False
             for rid in self._planned_through(n, since, claimer):
@@ -288,6 +303,11 @@ class Fleet:
                 messages = self._route_off(r, n, claimer, step, epoch, step_seconds)
                 if messages is None:
                     pending = True
+                    if step - since >= self.strand_after_steps:
+                        where = self.compiled.node_ids[n]
+                        out += self._hand_back_task(
+                            r, failed=f"robot {r.id} is boxed in behind robot {claimer}, which stands on {where}",
+                            requeued=f"robot {r.id} is boxed in behind robot {claimer} on {where}; planned again")
                 else:
                     out += messages
             if not pending and not self._planned_through(n, since, claimer):
@@ -383,7 +403,9 @@ class Fleet:
         why = self._implausible(record, step, node, plan_index if counting else None, now)
         if why is not None:
             self.counters.reject("implausible-progress")
-            record.implausible += 1
+            if step > record.implausible_step:  # per step: a flood of lies between two true reports is one
+                record.implausible += 1
+                record.implausible_step = step
             self.events.append(("implausible-progress", {"robot": robot, "step": step, "reason": why}))
             if record.implausible >= IMPLAUSIBLE_LIMIT and not record.silent:
                 record.silent = True  # what it says cannot be trusted: like a robot that says nothing
@@ -391,6 +413,7 @@ class Fleet:
                 self.events.append(("robot-implausible", {"robot": robot, "reports": record.implausible}))
             return []
         record.implausible = 0
+        record.reporting = True
         record.last_progress_step = step
         record.silent = False
         record.node = node
@@ -909,7 +932,7 @@ class Fleet:
         began = time.perf_counter()
         self.more_to_assign = False
         self.queue.sort(key=lambda t: (-self.tasks[t].priority, self.tasks[t].sequence))
-        idle = [r for r in self.robots.values() if r.idle and r.available]
+        idle = [r for r in self.robots.values() if r.idle and r.available and not self._claiming(r.id)]
         for task_id in list(self.queue):
             if budget_s is not None and time.perf_counter() - began > budget_s:
                 self.more_to_assign = True
@@ -1010,7 +1033,7 @@ class Fleet:
         if not robot.idle:
             self.last_failure = f"robot {robot.id} already has order {robot.task}"
             return None
-        if any(claimer == robot.id for claimer, _ in self._claims.values()):
+        if self._claiming(robot.id):
             # a late robot is still planned through where it stands: the claim (and the release
             # gate it sets) must stay until that robot is routed off, so it stays put meanwhile
             self.last_failure = f"robot {robot.id} stands where another robot is still planned to pass"

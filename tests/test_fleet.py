@@ -87,7 +87,7 @@ def test_announce_on_an_unknown_node_or_onto_a_robot_that_answers_is_refused():
 
 
 def test_an_announce_needs_the_robots_liveliness_token_when_tokens_are_required():
-    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), require_tokens=True)
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), require_presence=True)
     reply = fleet.announce("ghost", "0,0", None, 0)
     assert not reply.ok and "no liveliness token" in reply.reason and "ghost" not in fleet.robots
     fleet.set_alive("ghost", True, 0)
@@ -456,11 +456,12 @@ def test_implausible_reports_are_told_apart_and_a_robot_that_keeps_lying_is_take
         assert fleet.progress("r1", lie["step"], lie["node"], None, "t1", plan_index=lie["plan_index"],
                               now=lie["now"]) == []
     assert fleet.counters.rejected["implausible-progress"] == 4 and record.progress_index == 0
-    assert record.available
-    fleet.progress("r1", 3, "3,3", None, None, now=3)  # idle-looking, somewhere else
+    assert record.available and record.implausible == 1  # counted per step: a flood of lies is one step
+    for step in range(4, 8):
+        fleet.progress("r1", step, "3,3", None, None, now=step)  # idle-looking, somewhere else
     assert not record.available and ("robot-implausible", {"robot": "r1", "reports": 5}) in fleet.events
     # old news is ignored without counting against the robot
-    assert fleet.progress("r1", 3 - 40, "0,0", None, "t1", plan_index=0, now=3) == []
+    assert fleet.progress("r1", 8 - 40, "0,0", None, "t1", plan_index=0, now=8) == []
     assert fleet.counters.rejected["stale-progress"] == 1
 
 
@@ -552,3 +553,15 @@ def test_a_lost_robot_that_cannot_be_stranded_still_gives_its_task_back():
     assert ("far", "failed") in statuses(out)
     assert "was lost while executing it" in fleet.tasks["far"].reason
     assert fleet.table.path_of("ahead") is not None  # still reserved: it may be anywhere on it
+
+
+def test_with_presence_required_a_robot_gets_a_task_only_once_it_reports():
+    """A robot with a token that announces and then never reports (a hung client, a phantom that
+    got hold of a token) is given no task, so none waits on it."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), require_presence=True)
+    fleet.set_alive("r1", True, 0)
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t1", goal="5,0"), 0)
+    assert plans(fleet.tick(0, EPOCH, DT)) == [] and fleet.tasks["t1"].state == "accepted"
+    fleet.progress("r1", 1, "0,0", None, None, now=1)
+    assert [p.order_id for p in plans(fleet.tick(1, EPOCH, DT))] == ["t1"]

@@ -85,7 +85,7 @@ class FaultyFleet:
         self.implausible_before = 0  # implausible reports counted by coordinators that were restarted
 
     def _new_fleet(self) -> Fleet:
-        return Fleet(self.graph, lead_steps=2, strand_after_steps=self.strand_after, require_tokens=True)
+        return Fleet(self.graph, lead_steps=2, strand_after_steps=self.strand_after, require_presence=True)
 
     # -- the coordinator's side ---------------------------------------------------------
     def deliver(self, step: int, messages: list[Message]) -> None:
