@@ -106,6 +106,7 @@ class ProtocolError(ValueError):
     """A message that cannot be accepted.  ``code`` is a stable reason for counting."""
 
     def __init__(self, code: str, detail: str):
+        detail = detail.replace("\r", "\\r").replace("\n", "\\n")  # one line, whatever it quotes
         if len(detail) > MAX_DETAIL:
             detail = detail[: MAX_DETAIL - 3] + "..."
         super().__init__(f"{code}: {detail}")
@@ -523,7 +524,8 @@ def check_document(doc: Any, limits: DecodeLimits, *, from_json: bool = False) -
             raise ProtocolError("too-deep", f"{where} is nested {depth} levels deep; the limit is {limits.max_depth}")
         if type(container) is dict:
             if len(container) > limits.max_fields:
-                raise ProtocolError("too-large", f"{where} has {len(container)} fields; the limit is {limits.max_fields}")
+                raise ProtocolError("too-large", f"{where} has {len(container)} fields; the limit is "
+                                                 f"{limits.max_fields}")
             for key in container:
                 if type(key) is not str:
                     raise ProtocolError("wrong-type", f"{where}: field names must be strings, got {type(key).__name__}")
@@ -545,7 +547,8 @@ def check_document(doc: Any, limits: DecodeLimits, *, from_json: bool = False) -
                 if not math.isfinite(value):
                     raise ProtocolError("out-of-range", f"{where}: {value} is not a finite number")
             elif kind is dict or kind is list:
-                stack.append((value, depth + 1, f"{where}.{key}" if type(container) is dict else f"{where}[{key}]"))
+                inner = f"{where}.{_name(key)}" if type(container) is dict else f"{where}[{key}]"
+                stack.append((value, depth + 1, inner))
             elif value is not None and kind is not bool:
                 raise ProtocolError("wrong-type", f"{where}: {kind.__name__} values are not used by this protocol")
 
@@ -559,6 +562,11 @@ def _check_string(value: str, limits: DecodeLimits, from_json: bool, where: str)
             value.encode("utf-8")
         except UnicodeEncodeError:
             raise ProtocolError("undecodable", f"{where}: a string holds a lone surrogate (\\ud800-\\udfff)") from None
+
+
+def _name(key: str) -> str:
+    """A field name as error details show it: escaped if it is not plain, and short."""
+    return key if len(key) <= 40 and key.isprintable() else _short(repr(key)[1:-1])
 
 
 def _short(value: Any, most: int = 40) -> str:
@@ -629,7 +637,7 @@ def from_document(cls: type, doc: dict[str, Any], *, where: str | None = None) -
     known = {r.name for r in rules}
     unknown = [k for k in doc if k not in known]
     if unknown:
-        names = ", ".join(_short(repr(k)[1:-1]) for k in sorted(map(str, unknown))[:5])
+        names = ", ".join(_name(str(k)) for k in sorted(map(str, unknown))[:5])
         more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
         raise ProtocolError("unknown-field", f"{owner} has no field(s) {names}{more}")
     values: dict[str, Any] = {}
