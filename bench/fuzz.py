@@ -161,11 +161,12 @@ class FleetWatch:
 
     def _robot(self, sample: zenoh.Sample) -> str | None:
         key = str(sample.key_expr)
-        robot = self.keys.robot_of(key)
-        if robot is None:
+        chunk = key.split("/")[3] if key.count("/") == 4 else ""
+        if "*" in chunk or "$" in chunk:  # told apart here, not by Keys.robot_of: this checks it
             with self._lock:
                 self.wildcard_keys[key] += 1
-        return robot
+            return None
+        return self.keys.robot_of(key)
 
     def _on_plan(self, sample: zenoh.Sample) -> None:
         robot = self._robot(sample)
