@@ -1162,6 +1162,9 @@ def render(r: FuzzResult, total_s: float) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="bounded run: 2,000 messages, 3 phantom spots, 20 s drain (~40 s in all)")
+    parser.add_argument("--ablation", action="store_true",
+                        help="the --quick run once per input attacked and once with none (~6 min): "
+                             "bench/results/fuzz-ablation.md")
     parser.add_argument("--seed", type=int, default=1, help="seed of starts, goals and hostile messages (default 1)")
     parser.add_argument("--messages", type=int, help="hostile messages (default 10,000; --quick 2,000)")
     parser.add_argument("--robots", type=int, help="simulated robots (default 20)")
@@ -1198,7 +1201,52 @@ def settings_from_args(args: argparse.Namespace) -> FuzzSettings:
     return s
 
 
+ABLATION = [("none (control)", (), ()), ("tasks", ("task",), ()), ("progress", ("progress",), ()),
+            ("progress: forged completions only", ("progress",), ("forged-finish",)),
+            ("progress: stale steps only", ("progress",), ("stale-step",)),
+            ("strangers", ("stranger",), ()), ("announces", ("announce",), ()),
+            ("announces: phantoms without a token only", ("announce",), ("phantom-no-token", "taken-node")),
+            ("queries", ("query",), ())]
+"""The ablation's runs: a name, the inputs attacked and (if not all) the kinds of message sent."""
+
+ABLATION_HEADERS = ["inputs attacked", "sent", "daemon alive", "0 internal errors", "no log errors",
+                    "0 executed conflicts", "0 done early", "every valid task done", "executed conflicts",
+                    "done early", "valid done", "uncaught exceptions", "run error"]
+
+
+def run_ablation(args: argparse.Namespace) -> int:
+    """The bounded run once per input attacked (and once with none), to see which input breaks
+    which promise; one table in bench/results/fuzz-ablation.md."""
+    began = time.monotonic()
+    rows = []
+    for i, (name, categories, kinds) in enumerate(ABLATION):
+        settings = FuzzSettings.quick_run(args.seed, args.workdir / f"run-{i}" if args.workdir else None)
+        settings.categories, settings.kinds = categories, kinds
+        if kinds:  # a single kind: fewer messages, about its share of all traffic in the full mix
+            settings.messages, settings.rate = 400, 32.0
+        print(f"ablation: {name} ...", flush=True)
+        r = run(settings)
+        rows.append((name, r.hostile_sent, *(_mark(ok) for ok in r.verdicts.values()), r.executed_conflicts,
+                     f"{len(r.done_early)} of {r.done_checked}", f"{r.valid_done} of {r.valid_put}",
+                     len(r.tracebacks), r.error))
+    text = "\n".join([
+        "# Fuzz ablation: which input breaks which promise", "",
+        f"Measured by `python -m bench.fuzz --ablation` in {time.monotonic() - began:.0f} s: the `--quick` run "
+        f"(2,000 messages at 160/s, 20 robots, seed {args.seed}) once per input attacked and once with none; a "
+        "single kind of message is 400 messages at 32/s (about its share of the full mix).", "",
+        "## Machine", "", "\n".join(f"- **{k}**: {v}" for k, v in machine_description().items()), "",
+        markdown_table(ABLATION_HEADERS, rows), ""])
+    out = args.out or RESULTS_DIR / "fuzz-ablation.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(markdown_table(ABLATION_HEADERS, rows))
+    print(f"written to {out}")
+    return 0
+
+
 def run_from_args(args: argparse.Namespace) -> int:
+    if args.ablation:
+        return run_ablation(args)
     settings = settings_from_args(args)
     out = args.out or RESULTS_DIR / ("fuzz-quick.md" if settings.quick else "fuzz.md")
     began = time.monotonic()
