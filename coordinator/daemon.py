@@ -19,6 +19,7 @@ import asyncio
 import math
 import signal
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from coordinator.errors import UsageError, session_open_error, zenoh_reason
 from coordinator.logs import EventLog
 from coordinator.store import Store
 from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
@@ -36,8 +38,8 @@ from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolE
                              TaskStatus, encode)
 
 
-class DataDirMismatch(ValueError):
-    """The --data folder belongs to a coordinator with another map or step length."""
+ANNOUNCE_TOKEN_WAIT_S = 2.0
+"""How long an announce waits for its robot's liveliness token before it is refused."""
 
 
 @dataclass
@@ -79,7 +81,8 @@ class LatencyLog:
 class Coordinator:
     """The daemon: one Zenoh session, one fleet, one event loop."""
 
-    def __init__(self, graph: Graph, keys: Keys, config: zenoh.Config, settings: DaemonSettings, log: EventLog):
+    def __init__(self, graph: Graph, keys: Keys, config: zenoh.Config, settings: DaemonSettings, log: EventLog,
+                 *, reset_state: bool = False):
         self.graph = graph
         self.keys = keys
         self.config = config
@@ -91,8 +94,11 @@ class Coordinator:
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
-                           retry_backoff_steps=settings.retry_backoff_steps)
-        self.store = Store(settings.data_dir) if settings.data_dir else None
+                           retry_backoff_steps=settings.retry_backoff_steps, require_tokens=True)
+        # the data folder is opened in _serve, once the session is up: a start that fails on its
+        # endpoint writes nothing; reset_state (--reset-state) moves the old state aside first
+        self.store: Store | None = None
+        self._reset_state = reset_state
         self.epoch = time.time()
         self.latency = LatencyLog()
         self.session: zenoh.Session | None = None
@@ -101,6 +107,8 @@ class Coordinator:
         self._assign_scheduled = False
         self._pending: list[Incoming] = []
         self._drain_scheduled = False
+        # announces that came before the robot's liveliness token did: answered when it comes
+        self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -112,14 +120,19 @@ class Coordinator:
 
     # -- life cycle ---------------------------------------------------------------------
     def _restore(self) -> None:
-        if self.store is None:
+        """Open the data folder and rebuild the fleet from it (or start it, for a new folder).
+
+        :class:`Store` checks the whole folder first and refuses, with a ``StoreError`` naming the
+        file, state that cannot be read in full or that belongs to another map or step length.
+        """
+        if self.settings.data_dir is None:
             return
+        self.store = Store(self.settings.data_dir, self.graph, self.settings.step_seconds,
+                           reset_state=self._reset_state)
+        if self.store.moved_aside is not None:
+            self.log.warning("state-reset", moved_to=str(self.store.moved_aside),
+                             detail="--reset-state: the old state files were moved there; starting afresh")
         meta = self.store.meta()
-        if "epoch" in meta and (meta.get("map"), meta.get("step_seconds")) != (self.graph.name, self.settings.step_seconds):
-            raise DataDirMismatch(
-                f"{self.store.path} holds the state of a coordinator on map {meta.get('map')!r} with steps of "
-                f"{meta.get('step_seconds')} s; this one serves {self.graph.name!r} with {self.settings.step_seconds} s. "
-                "Use another --data folder, or the same map and --step-seconds to resume.")
         if "epoch" in meta:
             self.epoch = float(meta["epoch"])
             robots, tasks = self.store.load()
@@ -129,7 +142,7 @@ class Coordinator:
             for robot in self.fleet.robots.values():
                 self.fleet.set_alive(robot.id, False, self.step)
             self.log.info("restored", robots=len(robots), tasks=len(tasks), step=self.step,
-                          queued=len(self.fleet.queue))
+                          queued=len(self.fleet.queue), generation=self.store.generation)
             for problem in self.fleet.restore_problems:
                 self.log.error("restore-conflict", detail=problem)
         else:
@@ -157,33 +170,43 @@ class Coordinator:
                 signal.signal(sig, handler)
 
     async def _serve(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._restore()
-        bridge = LoopBridge(loop, self._on_batch)
+        try:
+            session = zenoh.open(self.config)
+        except zenoh.ZError as exc:  # the port is taken, no router at --connect, ...
+            raise session_open_error(self.config, exc) from None
+        bridge: LoopBridge | None = None
         k = self.keys
-        with zenoh.open(self.config) as session:
-            self.session = session
-            declared = [
-                session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
-                session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
-                session.liveliness().declare_subscriber(k.all_robots("alive"), bridge.sample_callback("alive"),
-                                                        history=True),
-                session.declare_queryable(k.all_robots("announce"), bridge.query_callback("announce")),
-                session.declare_queryable(k.timeline, bridge.query_callback("timeline")),
-                session.declare_queryable(k.status, bridge.query_callback("status")),
-                session.declare_queryable(k.map, bridge.query_callback("map")),
-                session.declare_queryable(k.clock, bridge.query_callback("clock")),
-            ]
-            self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
-                          step_seconds=self.settings.step_seconds, durable=self.store is not None, step=self.step)
-            ticker = asyncio.create_task(self._tick_forever())
-            await self._stopping.wait()
-            ticker.cancel()
-            for d in declared:
-                d.undeclare()
-            self.session = None
-        bridge.close()
-        if self.store is not None:
-            self.store.close()
+        try:
+            with session:
+                self.session = session
+                self._restore()  # only now: a start that failed on its endpoint has written nothing
+                bridge = LoopBridge(loop, self._on_batch)
+                declared = [
+                    session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
+                    session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
+                    session.liveliness().declare_subscriber(k.all_robots("alive"), bridge.sample_callback("alive"),
+                                                            history=True),
+                    session.declare_queryable(k.all_robots("announce"), bridge.query_callback("announce")),
+                    session.declare_queryable(k.timeline, bridge.query_callback("timeline")),
+                    session.declare_queryable(k.status, bridge.query_callback("status")),
+                    session.declare_queryable(k.map, bridge.query_callback("map")),
+                    session.declare_queryable(k.clock, bridge.query_callback("clock")),
+                ]
+                self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
+                              step_seconds=self.settings.step_seconds, durable=self.store is not None,
+                              step=self.step)
+                ticker = asyncio.create_task(self._tick_forever())
+                await self._stopping.wait()
+                ticker.cancel()
+                for d in declared:
+                    d.undeclare()
+                self.session = None
+        finally:
+            if bridge is not None:  # after the session: its callbacks can no longer fire
+                bridge.close()
+            if self.store is not None:
+                self.store.close()
+                self.store = None
         self.log.info("stopped")
 
     def stop(self) -> None:
@@ -193,24 +216,48 @@ class Coordinator:
         dt = self.settings.step_seconds
         while True:
             step = self.step
-            try:
-                for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
-                    self.log.warning("robot-silent", robot=robot, step=step,
-                                     last_progress_step=self.fleet.robots[robot].last_progress_step)
-                self._commit_and_publish(self.fleet.tick(step, self.epoch, dt, clock=lambda: self.step,
-                                                         budget_s=self.settings.planning_slice_s))
-                while self.fleet.newly_stranded:
-                    robot = self.fleet.newly_stranded.pop()
-                    self.log.warning("robot-stranded", robot=robot, step=step,
-                                     detail="held where it may be; the robots planned through there were re-routed")
-                if self.fleet.more_to_assign and not self._assign_scheduled:
-                    self._assign_scheduled = True
-                    asyncio.get_running_loop().call_soon(self._assign_more)
-                self._put(self.keys.clock, encode(self.clock()))
-            except Exception as exc:  # a bug must not stop the clock; it is logged loudly
-                self.log.error("tick-failed", error=repr(exc), step=step)
+            self._guarded("silent", lambda: self._mark_silent(step), step=step)
+            self._guarded("announce-expiry", self._expire_announces, step=step)
+            # one phase at a time, each committed and published on its own: a bug in one (logged
+            # with its traceback) must not stop the others, releases above all, for everyone
+            for name, phase in self.fleet.tick_phases(step, self.epoch, dt, clock=lambda: self.step,
+                                                      budget_s=self.settings.planning_slice_s):
+                self._guarded(name, lambda: self._commit_and_publish(phase()), step=step)
+            self._log_fleet_events()
+            if self.fleet.more_to_assign and not self._assign_scheduled:
+                self._assign_scheduled = True
+                asyncio.get_running_loop().call_soon(self._assign_more)
+            self._guarded("clock", lambda: self._put(self.keys.clock, encode(self.clock())), step=step)
             next_start = self.epoch + (step + 1) * dt
             await asyncio.sleep(max(0.0, next_start - time.time()))
+
+    def _mark_silent(self, step: int) -> None:
+        for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
+            self.log.warning("robot-silent", robot=robot, step=step,
+                             last_progress_step=self.fleet.robots[robot].last_progress_step)
+
+    def _guarded(self, what: str, call, **fields: Any) -> Any:
+        """Run ``call``; an exception (a bug) is counted and logged with its traceback, not raised.
+
+        The daemon must keep serving whatever one message or one phase does; the count
+        (``internal-error`` in the status) and the traceback in the log say that it happened.
+        """
+        try:
+            return call()
+        except Exception as exc:
+            self.fleet.reject_undecodable("internal-error")
+            self.log.error(f"{what}-failed", error=repr(exc), traceback=traceback.format_exc(), **fields)
+            return None
+
+    def _log_fleet_events(self) -> None:
+        """What the fleet noted for the log (robots stranded, implausible reports, claims...)."""
+        while self.fleet.newly_stranded:
+            robot = self.fleet.newly_stranded.pop()
+            self.log.warning("robot-stranded", robot=robot, step=self.step,
+                             detail="held where it may be; the robots planned through there were re-routed")
+        events, self.fleet.events = self.fleet.events, []
+        for event, fields in events:
+            self.log.warning(event, **fields)
 
     # -- incoming -----------------------------------------------------------------------
     def _on_batch(self, batch: list[Incoming]) -> None:
@@ -248,21 +295,29 @@ class Coordinator:
                     pass
 
     def _process(self, batch: list[Incoming]) -> None:
+        """Handle a batch: each message on its own, then plan and release, then one commit.
+
+        An exception in one message is counted and logged with its traceback; the others' messages
+        are kept, committed and published as usual.
+        """
         outbox: list[Message] = []
         for item in batch:
             try:
                 outbox += self._handle(item)
             except Exception as exc:  # never die of one message
                 self.fleet.reject_undecodable("internal-error")
-                self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc))
+                self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc),
+                               traceback=traceback.format_exc())
                 if item.query is not None:
-                    reply_error(item.query, f"internal error: {exc!r}".encode())
-        planned_any = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
-        if planned_any:
-            outbox += self._assign()
-        if any(item.kind == "progress" for item in batch):
-            outbox += self.fleet.extend_releases(self.step)  # robots that waited may go on now
+                    self._guarded("reply", lambda: reply_error(item.query, f"internal error: {exc!r}".encode()))
+            outbox += self.fleet.outbox
+            self.fleet.outbox = []
+        if any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox):
+            outbox += self._guarded("assign", self._assign) or []
+        if any(item.kind == "progress" for item in batch):  # robots that waited may go on now
+            outbox += self._guarded("release", lambda: self.fleet.extend_releases(self.step)) or []
         self._commit_and_publish(outbox)
+        self._log_fleet_events()
 
     def _assign(self) -> list[Message]:
         """Plan queued tasks for a slice of time; come back for the rest after publishing these."""
@@ -318,7 +373,7 @@ class Coordinator:
             self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
             return []
         return self.fleet.progress(msg.robot, msg.step, msg.node, msg.heading, msg.order_id, msg.plan_index,
-                                   released_index=msg.released_index)
+                                   released_index=msg.released_index, now=self.step)
 
     def _on_alive(self, item: Incoming) -> list[Message]:
         robot = self.keys.robot_of(item.key)
@@ -327,6 +382,9 @@ class Coordinator:
             alive = str(item.sample_kind).rsplit(".", 1)[-1] == "PUT"
             self.fleet.set_alive(robot, alive, self.step)
             self.log.info("robot-alive" if alive else "robot-lost", robot=robot)
+            if alive:
+                for waiting, msg, _ in self._awaiting_token.pop(robot, []):
+                    self._answer_announce(waiting, msg)
             record = self.fleet.robots.get(robot)
             if alive and record is not None and record.task is not None and record.plan:
                 # Back after a reconnect (its own, or our restart): it may have missed its plan or
@@ -351,13 +409,34 @@ class Coordinator:
             answer = protocol.AnnounceReply(robot=robot or "", ok=False, reason=str(err))
             reply(item.query, item.key, encode(answer))
             return []
+        if msg.robot not in self.fleet.tokens:
+            # the token is declared just before the announce, but may reach us just after it
+            waiting = self._awaiting_token.setdefault(msg.robot, [])
+            if len(waiting) < 4:
+                waiting.append((item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S))
+                return []
+        self._answer_announce(item, msg)
+        return []
+
+    def _answer_announce(self, item: Incoming, msg: protocol.Announce) -> None:
         answer = self.fleet.announce(msg.robot, msg.node, msg.heading, self.step)
         answer.epoch, answer.step_seconds, answer.step = self.epoch, self.settings.step_seconds, self.step
-        self._save()
+        self._commit_and_publish(self.fleet.outbox)  # a task it was executing is queued again
+        self.fleet.outbox = []
         reply(item.query, item.key, encode(answer))
         self.log.info("robot-announced" if answer.ok else "announce-refused", robot=msg.robot, node=msg.node,
                       reason=answer.reason)
-        return []
+
+    def _expire_announces(self) -> None:
+        """Refuse the announces whose robot's liveliness token did not come in time (phantoms)."""
+        now = time.monotonic()
+        for robot in list(self._awaiting_token):
+            waiting = self._awaiting_token[robot]
+            for entry in [e for e in waiting if e[2] <= now]:
+                waiting.remove(entry)
+                self._answer_announce(entry[0], entry[1])  # no token: the fleet refuses it, with the reason
+            if not waiting:
+                del self._awaiting_token[robot]
 
     def _on_timeline(self, item: Incoming) -> list[Message]:
         since = max(0, self.step - self.settings.history_steps)
@@ -441,7 +520,11 @@ def add_arguments(parser) -> None:
                        help="join an existing Zenoh network as a client instead; repeatable")
     parser.add_argument("--step-seconds", type=float, default=1.0, help="length of one time step (default 1 s)")
     parser.add_argument("--data", metavar="DIR", help="keep tasks, plans and robots in DIR/coordinator.sqlite; "
-                        "after a crash the daemon resumes from it")
+                        "after a crash the daemon resumes from it, and refuses to start (exit 2) on state "
+                        "it cannot read in full (docs/formats.md)")
+    parser.add_argument("--reset-state", action="store_true",
+                        help="start afresh: move the state files in --data DIR into DIR/aside-<time>/ "
+                             "(nothing is deleted), e.g. after the coordinator refused damaged state")
     parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) to start from (deploy/ has examples)")
     parser.add_argument("--lead-steps", type=int, default=2,
                         help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
@@ -467,23 +550,35 @@ def run_from_args(args) -> int:
     from coordinator.mapfiles import load_map
     from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
 
-    if args.step_seconds <= 0:
-        raise ValueError("--step-seconds must be positive")
+    if not (args.step_seconds > 0 and math.isfinite(args.step_seconds)):
+        raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")
+    for option, value, least in (("--lead-steps", args.lead_steps, 0), ("--progress-timeout", args.progress_timeout, 1),
+                                 ("--strand-after", args.strand_after, 0), ("--replan-delay", args.replan_delay, 0),
+                                 ("--retry-backoff", args.retry_backoff, 1)):
+        if not (value >= least and math.isfinite(value)):
+            raise UsageError(f"{option} must be at least {least}, got {value}")
+    if args.reset_state and not args.data:
+        raise UsageError("--reset-state needs --data DIR: the folder whose state to move aside")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     keys = Keys(args.fleet)
-    if args.connect:
-        config = session_config(mode="client", connect=args.connect, config_file=args.config)
-    else:
-        # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
-        # default is only for running without one
-        listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
-        config = session_config(mode="router", listen=listen, config_file=args.config)
+    try:
+        if args.connect:
+            config = session_config(mode="client", connect=args.connect, config_file=args.config)
+        else:
+            # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
+            # default is only for running without one
+            listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
+            config = session_config(mode="router", listen=listen, config_file=args.config)
+    except zenoh.ZError as exc:  # an unreadable --config file, an endpoint that is no endpoint
+        given = [f"--config {args.config}"] if args.config else []
+        given += [f"--{opt} {e}" for opt in ("listen", "connect") for e in getattr(args, opt) or []]
+        raise UsageError(f"{' '.join(given) or 'Zenoh configuration'}: {zenoh_reason(exc)}") from None
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
                               retry_backoff_steps=args.retry_backoff)
     log = EventLog(args.log_level, component="coordinator")
-    coordinator = Coordinator(graph, keys, config, settings, log)
+    coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:
         asyncio.run(coordinator.run())
         return 0

@@ -86,11 +86,15 @@ class StepTicker:
     The clock comes from the announce replies and then from ``chronofleet/<fleet>/clock`` (kept in
     a one-slot ring and read once a step).  If the coordinator's epoch or step length changes
     (it restarted without its store and forgot the fleet), every robot announces itself again
-    where it stands.  Steps the timer could not handle in time (the process was starved) are
-    still ticked, in order, so tracks stay dense; only the newest is published.
+    where it stands.  A step or two the timer could not handle in time (the process was starved
+    for a moment) are still ticked, in order, so tracks stay dense; only the newest is published.
+    After a longer gap (the process was stopped, SIGSTOP) the missed steps are not replayed: the
+    robot stood still meanwhile, and driving them all at once on resuming would move it along
+    its plan in no time at all, with its moves dated to steps at which it did not move.  It is
+    simply late, and the release protocol copes with late robots.
     """
 
-    MAX_CATCH_UP = 100
+    MAX_CATCH_UP = 2
 
     def __init__(self, session: zenoh.Session, keys: Keys, log: EventLog | None = None):
         self.session = session
@@ -146,17 +150,26 @@ class StepTicker:
 
     # -- running ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool] = lambda: False,
-            on_step: Callable[[int], None] | None = None) -> None:
-        """Tick until ``should_stop()`` (checked every step) or :meth:`close`; blocks the caller."""
+            on_step: Callable[[int], None] | None = None,
+            before_step: Callable[[int | None], None] | None = None) -> None:
+        """Tick until ``should_stop()`` (checked every step) or :meth:`close`; blocks the caller.
+
+        ``on_step(s)`` runs after the robots handled step ``s``; ``before_step(s)`` runs before
+        they read their drivers for it (for every step ticked, caught-up ones included), and
+        ``before_step(None)`` before they read them to announce again: the moments a simulator
+        records where its robots are before they are reported (robot_client/swarm_state.py).
+        """
         while not should_stop() and not self._wake.is_set():
             if self._poll_clock():
+                if before_step is not None:
+                    before_step(None)
                 self._reannounce_all()
             current = self.current_step()
             if current is None:
                 self._wake.wait(0.05)
                 continue
             if self.last_step is None or current > self.last_step:
-                self._tick_steps(current)
+                self._tick_steps(current, before_step)
                 if on_step is not None:
                     on_step(current)
             assert self.epoch is not None and self.step_seconds is not None
@@ -170,14 +183,17 @@ class StepTicker:
             next_start = self.epoch + (current + 1) * self.step_seconds
             self._wake.wait(max(0.0, next_start - time.time()) + 0.001)
 
-    def _tick_steps(self, current: int) -> None:
-        first = current if self.last_step is None else max(self.last_step + 1, current - self.MAX_CATCH_UP)
+    def _tick_steps(self, current: int, before_step: Callable[[int | None], None] | None = None) -> None:
+        behind = current - self.last_step - 1 if self.last_step is not None else 0
+        first = current if self.last_step is None or behind > self.MAX_CATCH_UP else self.last_step + 1
         if self.last_step is not None:
             self.stats.missed_steps += current - self.last_step - 1
         began = time.perf_counter()
         with self._lock:
             clients = list(self._clients.values())
             for step in range(first, current + 1):
+                if before_step is not None:
+                    before_step(step)
                 for client in clients:
                     client.tick(step, publish=step == current)
         busy = time.perf_counter() - began
@@ -284,6 +300,9 @@ class RobotClient:
         node, heading = self.driver.position()
         if is_edge_position(node):
             raise AnnounceError(f"robot {self.robot_id} is on lane {node}: it must announce on a node")
+        if self._token is None:
+            # the coordinator takes an announce only from a robot whose token is there (no phantoms)
+            self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))
         self.counters.announces += 1
         hello = Announce(robot=self.robot_id, node=node, heading=heading)
         replies = self.session.get(self.keys.robot(self.robot_id, "announce"), payload=encode(hello),
@@ -303,6 +322,7 @@ class RobotClient:
             # clock mean nothing now
             self.follower.restart()
         self.accepted = reply
+        self.follower.announced(reply.step)
         self.ticker.adopt(reply.epoch, reply.step_seconds)
         if self._token is None:
             self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))

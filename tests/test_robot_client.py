@@ -106,6 +106,20 @@ def test_a_plan_that_does_not_start_at_the_robot_is_refused_and_the_robot_stays(
     assert reports[-1].state == "arrived" and follower.track.path(3, 5) == ["0,0", "1,0", "1,0"]
 
 
+def test_a_plan_made_before_the_robots_announce_is_dropped():
+    """A restarted robot's old order is sent again the moment its token appears, before its
+    announce is answered; driven, it would take the robot where the coordinator no longer has
+    it reserved (the crash soak caught one doing so)."""
+    follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    follower.announced(12)
+    follower.offer(plan(["0,0", "1,0", "2,0"], start=10, order="old"))
+    reports = run(follower, range(12, 15))
+    assert all(r.order_id is None for r in reports) and follower.track.path(12, 14) == ["0,0"] * 3
+    assert follower.counters.plans_stale == 1
+    follower.offer(plan(["0,0", "1,0"], start=15, order="new"))
+    assert run(follower, range(15, 17))[-1].order_id == "new"
+
+
 def test_a_plan_following_on_from_the_current_one_starts_on_arrival():
     follower = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
     follower.offer(plan(["0,0", "1,0", "2,0"], start=0, order="a"))
@@ -289,7 +303,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
             second = RobotClient(session, keys, "b", SimulatedDriver(graph, node))
             with pytest.raises(AnnounceRefused) as refused:
                 second.start(timeout=5)
-            assert f"node {node} is held by robot a" in str(refused.value)
+            assert f"robot a reports that it stands on {node}" in str(refused.value)
             assert str(refused.value).startswith(f"robot b: announce at node {node} refused by the coordinator")
             # the same through the command line: exit code 2 and the reason, at once
             result = subprocess.run([sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL),
@@ -298,7 +312,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
                                     cwd=REPO, capture_output=True, text=True, timeout=60)
             assert result.returncode == 2, result.stdout + result.stderr
             assert f"chronofleet swarm: error: robot b0: announce at node {node} refused by the coordinator: " \
-                   f"node {node} is held by robot a" in result.stderr
+                   f"robot a reports that it stands on {node}" in result.stderr
             # the embedded robot kept reporting progress all along (its own ticker thread)
             wait_until(lambda: robots_of(session, fleet).get("a", {}).get("last_progress_step", -1) > accepted.step + 5,
                        5, "progress from the embedded robot")
