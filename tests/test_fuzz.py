@@ -72,28 +72,23 @@ def test_every_input_problem_is_an_ordinary_rejection(fuzzed):
     assert not fuzzed.accepted_hostile
 
 
-@pytest.mark.xfail(reason="issue 10: fixes being merged (fleet.py plausibility checks, per-message handling "
-                          "in daemon.py)", strict=False)
 def test_no_error_in_the_daemons_log(fuzzed):
     assert not fuzzed.tracebacks, fuzzed.tracebacks[:3]
     assert not [k for k in fuzzed.log_events if k.startswith("error ")], fuzzed.log_errors[:3]
 
 
-@pytest.mark.xfail(reason="issue 10: fixes being merged (fleet.py takes forged progress at face value)",
-                   strict=False)
 def test_zero_executed_conflicts(fuzzed):
     assert fuzzed.executed_conflicts == 0, fuzzed.conflicts[:5]
 
 
-@pytest.mark.xfail(reason="issue 10: fixes being merged (fleet.py finishes a task on a forged report)",
-                   strict=False)
 def test_zero_tasks_done_early(fuzzed):
     assert fuzzed.executed_conflicts is not None  # the recording was audited
     assert not fuzzed.done_early, fuzzed.done_early[:5]
     assert not fuzzed.done_by_robots_without_track
 
 
-@pytest.mark.xfail(reason="issue 10: fixes being merged (phantoms without a token, stale progress strands "
-                          "robots)", strict=False)
+@pytest.mark.xfail(reason="issue 10: a robot that announced with its token and never moves holds up the robots "
+                          "planned behind it for good, and keeps being given tasks that then fail (fleet.py)",
+                   strict=False)
 def test_every_valid_task_done(fuzzed):
     assert fuzzed.valid_done == fuzzed.valid_put, fuzzed.valid_not_done[:5]
