@@ -76,7 +76,7 @@ from typing import Any, Callable
 from coordinator.errors import UsageError
 from shared.fleet import Fleet, RobotRecord, TaskRecord
 from shared.graph import Graph
-from shared.protocol import TASK_STATES
+from shared.protocol import TASK_STATES, is_key_chunk
 
 DB_NAME = "coordinator.sqlite"
 WAL_NAME = DB_NAME + "-wal"
@@ -431,6 +431,8 @@ def check_record(cls: type, key: str, text: str, graph: Graph, source: Path) -> 
     for name, value in doc.items():
         if not checks[name](value):
             raise bad(f"field {name!r} must be {type_name(hints[name])}, got {value!r}")
+    if not is_key_chunk(doc["id"]):
+        raise bad(f"id {doc['id']!r} is not a valid id (ids become key chunks: no / * $ ? # @ or space)")
     if doc["id"] != key:
         raise bad(f"saved under id {key!r} but names itself {doc['id']!r}")
     if cls is TaskRecord and doc["state"] not in TASK_STATES:

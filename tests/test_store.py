@@ -283,6 +283,7 @@ def edit_record(folder: Path, table: str, key: str, change: Callable[[dict[str, 
     ("robots", "r1", lambda d: d["reservation"].update(path=["99,99"], first_step=0),
      ["robot 'r1'", "reservation: path[0] '99,99' is not a node or lane"]),
     ("robots", "r1", lambda d: d["reservation"].update(held=[["0,0"]]), ["robot 'r1'", "reservation: held must be"]),
+    ("robots", "r1", lambda d: d.update(id="r*"), ["robot 'r1'", "id 'r*' is not a valid id"]),
 ])
 def test_a_record_that_does_not_fit_is_refused_by_name(closed, table, key, change, fragments):
     folder, _ = closed
