@@ -219,7 +219,8 @@ class Fleet:
         park = self.table.parked_by_other(n, robot)
         if park is not None:
             other = self.robots.get(park[1])
-            if other is not None and other.available and not other.stranded and other.node == node:
+            if other is not None and other.alive and not other.silent and other.located and not other.stranded \
+                    and other.node == node:
                 self.counters.reject("node-contradiction")
                 return AnnounceReply(robot=robot, ok=False, reason=(
                     f"robot {other.id} reports that it stands on {node}; two robots cannot stand on one node: "

@@ -276,6 +276,7 @@ class SimRobot:
         if reply.ok and robot is None:
             self.node = node or self.node
             self.epoch = reply.epoch  # from now on it reports progress every step
+            self._report(time.time())  # its first report at once, paused or not, as a robot client's first tick
         return reply
 
     def resume(self) -> None:

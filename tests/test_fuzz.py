@@ -87,8 +87,5 @@ def test_zero_tasks_done_early(fuzzed):
     assert not fuzzed.done_by_robots_without_track
 
 
-@pytest.mark.xfail(reason="issue 10: a robot that announced with its token and never moves holds up the robots "
-                          "planned behind it for good, and keeps being given tasks that then fail (fleet.py)",
-                   strict=False)
 def test_every_valid_task_done(fuzzed):
     assert fuzzed.valid_done == fuzzed.valid_put, fuzzed.valid_not_done[:5]
