@@ -58,7 +58,7 @@ import zenoh
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
 from coordinator.mapfiles import load_map
-from coordinator.zenoh_io import session_config
+from connection import session_config
 from shared import protocol
 from shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, RobotPlan, TaskRequest, encode
 

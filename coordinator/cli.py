@@ -14,6 +14,7 @@ import importlib
 import sys
 from pathlib import Path
 
+from connection import Role, SessionError, add_connection_options
 from coordinator.errors import UsageError
 from coordinator.mapfiles import load_map, load_scen, load_tasks
 from coordinator.planfiles import read_plan_document, write_plan
@@ -27,8 +28,9 @@ from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError)
-"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError)."""
+INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError)
+"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError;
+a SessionError is a Zenoh session that could not be configured or opened)."""
 
 PLAIN_ERROR_COMMANDS = frozenset({"audit", "swarm", "dispatch", "watch", "render", "demo", "bench"})
 """Commands whose modules still report some bad input as a plain ValueError, FileNotFoundError or
@@ -118,7 +120,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
     """A plan, timeline or recorded run file; or, with --live, a running fleet."""
     from coordinator import live_audit
 
-    live_only = [opt for opt, value in (("--connect", args.connect), ("--duration", args.duration),
+    live_only = [opt for opt, value in (("--connect", args.connect), ("--config", args.config),
+                                        ("--zenoh-log", args.zenoh_log), ("--duration", args.duration),
                                         ("--record", args.record)) if value is not None]
     if args.live:
         if args.plan:
@@ -221,11 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
     live = a.add_argument_group("live audit (coordinator/live_audit.py)")
     live.add_argument("--live", action="store_true",
                       help="watch a running fleet, then audit its timeline and what the robots did")
-    live.add_argument("--connect", action="append", metavar="ENDPOINT",
-                      help="coordinator's Zenoh endpoint (default tcp/127.0.0.1:7447); repeatable")
     live.add_argument("--fleet", default="default", help="fleet name (default: default)")
     live.add_argument("--duration", type=float, metavar="SECONDS", help="how long to watch (required with --live)")
     live.add_argument("--record", metavar="FILE", help="write the run here (.json, or .msgpack)")
+    add_connection_options(a, Role.CLIENT)
     a.set_defaults(func=cmd_audit)
 
     # the commands whose options live in their own module: (name, module, help, description)

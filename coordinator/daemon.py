@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from coordinator.errors import UsageError, session_open_error, zenoh_reason
+from connection import ConnectionSettings, Role, add_connection_options, open_session
+from coordinator.errors import UsageError
 from coordinator.logs import EventLog
 from coordinator.store import Store
 from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
@@ -170,10 +171,7 @@ class Coordinator:
                 signal.signal(sig, handler)
 
     async def _serve(self, loop: asyncio.AbstractEventLoop) -> None:
-        try:
-            session = zenoh.open(self.config)
-        except zenoh.ZError as exc:  # the port is taken, no router at --connect, ...
-            raise session_open_error(self.config, exc) from None
+        session = open_session(self.config)  # SessionError: the port is taken, no router at --connect, ...
         bridge: LoopBridge | None = None
         k = self.keys
         try:
@@ -513,11 +511,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--eight-connected", action="store_true", help="grid maps: allow diagonal moves")
     parser.add_argument("--level", help="Open-RMF nav graphs: the level to serve")
     parser.add_argument("--fleet", default="default", help="fleet name: the key prefix is chronofleet/<fleet> (default: default)")
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument("--listen", action="append", metavar="ENDPOINT",
-                       help="run as the Zenoh router listening here (default tcp/127.0.0.1:7447); repeatable")
-    where.add_argument("--connect", action="append", metavar="ENDPOINT",
-                       help="join an existing Zenoh network as a client instead; repeatable")
     parser.add_argument("--step-seconds", type=float, default=1.0, help="length of one time step (default 1 s)")
     parser.add_argument("--data", metavar="DIR", help="keep tasks, plans and robots in DIR/coordinator.sqlite; "
                         "after a crash the daemon resumes from it, and refuses to start (exit 2) on state "
@@ -525,7 +518,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reset-state", action="store_true",
                         help="start afresh: move the state files in --data DIR into DIR/aside-<time>/ "
                              "(nothing is deleted), e.g. after the coordinator refused damaged state")
-    parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) to start from (deploy/ has examples)")
     parser.add_argument("--lead-steps", type=int, default=2,
                         help="steps between planning and a robot's first move, for the plan to reach it (default 2)")
     parser.add_argument("--progress-timeout", type=int, default=50, metavar="STEPS",
@@ -544,11 +536,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--profile", metavar="FILE",
                         help="profile the event loop (cProfile) and write the stats to FILE on exit, "
                              "for `python -m pstats FILE`")
+    add_connection_options(parser, Role.COORDINATOR)
 
 
 def run_from_args(args) -> int:
     from coordinator.mapfiles import load_map
-    from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
+    from connection.zenoh_log import enable_zenoh_log
 
     if not (args.step_seconds > 0 and math.isfinite(args.step_seconds)):
         raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")
@@ -561,18 +554,10 @@ def run_from_args(args) -> int:
         raise UsageError("--reset-state needs --data DIR: the folder whose state to move aside")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     keys = Keys(args.fleet)
-    try:
-        if args.connect:
-            config = session_config(mode="client", connect=args.connect, config_file=args.config)
-        else:
-            # a --config file names its own listen endpoints (deploy/coordinator.json5); the loopback
-            # default is only for running without one
-            listen = args.listen or (None if args.config else [DEFAULT_ENDPOINT])
-            config = session_config(mode="router", listen=listen, config_file=args.config)
-    except zenoh.ZError as exc:  # an unreadable --config file, an endpoint that is no endpoint
-        given = [f"--config {args.config}"] if args.config else []
-        given += [f"--{opt} {e}" for opt in ("listen", "connect") for e in getattr(args, opt) or []]
-        raise UsageError(f"{' '.join(given) or 'Zenoh configuration'}: {zenoh_reason(exc)}") from None
+    connection = ConnectionSettings.from_args(args, Role.COORDINATOR)
+    config = connection.config()  # a bad --config file or endpoint: one line now, before anything starts
+    if connection.zenoh_log is not None:
+        enable_zenoh_log(connection.zenoh_log)
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,

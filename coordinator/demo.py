@@ -28,7 +28,7 @@ import zenoh
 from coordinator.dispatcher import Dispatcher, random_tasks, summarize
 from coordinator.mapfiles import load_map
 from coordinator.planfiles import read_plan_document, write_plan
-from coordinator.zenoh_io import session_config
+from connection import session_config
 from shared.audit import audit_plan, format_report
 from shared.protocol import Keys
 

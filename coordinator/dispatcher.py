@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 import zenoh
 
-from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
+from connection import ConnectionSettings, Role, add_connection_options
 from shared import protocol
 from shared.audit import audit_plan, format_report
 from shared.graph import Graph
@@ -190,8 +190,7 @@ def summarize(watches: list[TaskWatch]) -> str:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help=f"coordinator's Zenoh endpoint (default {DEFAULT_ENDPOINT}); repeatable")
+    add_connection_options(parser, Role.CLIENT)
     parser.add_argument("--fleet", default="default", help="fleet name (default: default)")
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--scen", help="MovingAI .scen: row i sends robot <prefix>i to the row's goal (with --agents)")
@@ -208,8 +207,7 @@ def add_arguments(parser) -> None:
 
 def run_from_args(args) -> int:
     keys = Keys(args.fleet)
-    config = session_config(mode="client", connect=args.connect or [DEFAULT_ENDPOINT])
-    with zenoh.open(config) as session:
+    with ConnectionSettings.from_args(args, Role.CLIENT).open() as session:
         dispatcher = Dispatcher(session, keys)
         try:
             graph = dispatcher.map()

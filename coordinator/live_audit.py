@@ -31,9 +31,9 @@ from typing import Any, Callable, Iterator
 import msgpack
 import zenoh
 
+from connection import ConnectionSettings, Role, SessionError
 from coordinator.dispatcher import Dispatcher
 from coordinator.planfiles import is_msgpack
-from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
 from robot_client.follower import ExecutedTrack
 from shared import protocol
 from shared.audit import AuditReport, audit_plan, format_report
@@ -297,9 +297,10 @@ def _observation_lines(recorder: RunRecorder, spans: list[ExecutedSpan]) -> list
 def watch(args) -> int:
     """Watch for ``args.duration`` seconds (or until a signal), audit, record; the exit code."""
     keys = Keys(args.fleet)
-    endpoints = args.connect or [DEFAULT_ENDPOINT]
+    connection = ConnectionSettings.from_args(args, Role.CLIENT)
+    endpoints = connection.endpoints()
     recorder = RunRecorder(keys)
-    with zenoh.open(session_config(mode="client", connect=endpoints)) as session:
+    with connection.open() as session:
         helper = Dispatcher(session, keys)  # its query helpers; its own status watch stays empty
         try:
             map_doc = _query(helper, keys.map)  # first: no coordinator means exit 2 now, not later
@@ -338,6 +339,6 @@ def run_from_args(args) -> int:
         raise ValueError("--live needs --duration SECONDS > 0 (how long to watch the fleet)")
     try:
         return watch(args)
-    except (zenoh.ZError, CoordinatorError) as exc:
+    except (zenoh.ZError, CoordinatorError, SessionError) as exc:
         print(f"chronofleet audit: error: {exc}", file=sys.stderr)
         return 2

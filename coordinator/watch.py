@@ -12,13 +12,12 @@ import time
 from typing import Any
 
 from coordinator.dispatcher import Dispatcher
-from coordinator.zenoh_io import DEFAULT_ENDPOINT, session_config
+from connection import ConnectionSettings, Role, add_connection_options
 from shared.protocol import Keys
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help=f"coordinator's Zenoh endpoint (default {DEFAULT_ENDPOINT}); repeatable")
+    add_connection_options(parser, Role.CLIENT)
     parser.add_argument("--fleet", default="default", help="fleet name (default: default)")
     parser.add_argument("--duration", type=float, default=60.0, help="stop after this many seconds (default 60)")
     parser.add_argument("--interval", type=float, default=0.5, help="seconds between refreshes (default 0.5)")
@@ -52,13 +51,12 @@ def status_table(status: dict[str, Any], max_robots: int):
 
 
 def run_from_args(args) -> int:
-    import zenoh
     from rich.console import Console
     from rich.live import Live
 
     keys = Keys(args.fleet)
     console = Console()
-    with zenoh.open(session_config(mode="client", connect=args.connect or [DEFAULT_ENDPOINT])) as session:
+    with ConnectionSettings.from_args(args, Role.CLIENT).open() as session:
         reader = Dispatcher(session, keys)
         try:
             if args.once:

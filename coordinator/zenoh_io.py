@@ -1,12 +1,8 @@
-"""Zenoh plumbing shared by the daemon, robots and tools: session config and the asyncio bridge.
+"""The daemon's bridge from Zenoh's threads into its asyncio loop, and query replies.
 
-Facts this follows (../shared/notes/zenoh.md, measured on eclipse-zenoh 1.10):
+Sessions and their configs are :mod:`connection`'s (robots and tools open them the same way).
+Facts this follows (shared/notes/zenoh.md, measured on eclipse-zenoh 1.10):
 
-* A Python session can be the router itself (``mode: router`` + ``listen``), so the coordinator
-  needs nothing else installed; others join as clients (``connect``).
-* Shared memory is off: with it on, one router takes only ~350 same-host clients.
-* Multicast scouting is off and ``scouting/delay`` is 0 (a router then opens in ms, not 0.5 s),
-  so nothing leaves the endpoints we name.
 * Zenoh calls back on its own threads.  Callbacks here only append to a thread-safe queue; one
   bridge thread hands batches to the event loop with ``call_soon_threadsafe``.  A callback never
   blocks, so one slow consumer cannot stall the session.
@@ -15,36 +11,12 @@ Facts this follows (../shared/notes/zenoh.md, measured on eclipse-zenoh 1.10):
 from __future__ import annotations
 
 import asyncio
-import json
 import queue
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import zenoh
-
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-
-
-def session_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None,
-                   config_file: str | None = None, lease_ms: int | None = None) -> zenoh.Config:
-    """A Zenoh config for chronofleet: a file if given, then our safe defaults on top."""
-    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(connect))
-    if not config_file:
-        config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("scouting/delay", "0")
-        config.insert_json5("transport/shared_memory/enabled", "false")
-        if mode == "router":
-            config.insert_json5("transport/unicast/max_sessions", "2000")
-    if lease_ms is not None:
-        config.insert_json5("transport/link/tx/lease", str(lease_ms))
-    return config
-
 
 @dataclass
 class Incoming:

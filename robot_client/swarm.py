@@ -3,7 +3,8 @@
 The parent process never opens a Zenoh session.  It picks the robots' start nodes, starts
 ``--processes`` workers with the ``spawn`` start method (a forked child of a process with an
 open session hangs in ``zenoh.open``: shared/notes/zenoh.md), waits, and reports.  Each worker
-opens ONE client session, fetches the coordinator's map, announces all its robots at once and
+opens ONE client session (or, when ``--config`` is a pattern with ``{robot}``, one per robot,
+each with the identity its own file gives it under an access-control list), fetches the coordinator's map, announces all its robots at once and
 ticks them from its main thread with one :class:`~robot_client.client.StepTicker`, so a worker
 with 250 robots runs the Zenoh threads plus one of its own.
 
@@ -39,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Collection, Iterator, Mapping
 
+from connection import ConnectionSettings, Role, SessionError, add_connection_options
 from robot_client.client import AnnounceError
 from robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
 from robot_client.swarm_state import (StateError, StateLock, StoredState, lay_out, move_aside, read_state,
@@ -65,9 +67,8 @@ class WorkerSpec:
 
     index: int
     robots: list[RobotSpec]
-    connect: list[str]
+    connection: ConnectionSettings
     fleet: str
-    config_file: str | None
     seed: int
     announce_timeout: float
     parent_pid: int
@@ -150,7 +151,6 @@ def default_processes(count: int) -> int:
 def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     """Check the command line and lay out robots and workers (raises ValueError on bad input)."""
     from coordinator.mapfiles import load_map
-    from coordinator.zenoh_io import DEFAULT_ENDPOINT
     from shared.protocol import Keys, check_key_chunk
 
     Keys(args.fleet)
@@ -163,6 +163,8 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     if args.reset_state and not args.state:
         raise ValueError("--reset-state needs --state DIR (the folder to move aside)")
     ids = robot_ids(args.count, args.id_prefix)
+    connection = ConnectionSettings.from_args(args, Role.CLIENT)
+    endpoint = ", ".join(connection.for_robot(ids[0]).endpoints())  # a bad --config: one line, before any worker
     faults = {rid: Faults(delay_prob=args.delay_prob) for rid in ids}
     for option, names in (("--slow", args.slow), ("--hang", args.hang), ("--kill", [args.kill] if args.kill else [])):
         unknown = sorted(set(names or []) - set(ids))
@@ -183,8 +185,7 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     places = place_robots(graph, ids, args, stored.robots)
     robots = [RobotSpec(rid, places[rid].node, faults[rid], heading=places[rid].heading) for rid in ids]
     chunks = split(robots, min(processes, len(robots)))
-    workers = [WorkerSpec(index=i, robots=chunk, connect=args.connect or [DEFAULT_ENDPOINT], fleet=args.fleet,
-                          config_file=args.config, seed=args.seed, announce_timeout=args.announce_timeout,
+    workers = [WorkerSpec(index=i, robots=chunk, connection=connection, fleet=args.fleet, seed=args.seed, announce_timeout=args.announce_timeout,
                           parent_pid=os.getpid(), log_level=args.log_level, state_folder=args.state)
                for i, chunk in enumerate(chunks)]
     if lock is not None:
@@ -195,7 +196,7 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
                      + (f"; {len(stored.robots) - len(kept)} stored robot(s) not in this swarm stay parked"
                         if len(stored.robots) > len(kept) else ""))
     return SwarmPlan(map_name=graph.name, robots=robots, workers=workers,
-                     endpoint=", ".join(args.connect or [DEFAULT_ENDPOINT]), duration=args.duration,
+                     endpoint=endpoint, duration=args.duration,
                      record=Path(args.record) if args.record else None,
                      report=Path(args.report) if args.report else None, state_lock=lock, notes=notes)
 
@@ -327,17 +328,14 @@ def worker_main(spec: WorkerSpec, events, stop) -> None:
     signal.signal(signal.SIGTERM, lambda *_: terminate.set())
     try:
         _run_worker(spec, events, stop, terminate)
-    except (ConnectionError, AnnounceError, StateError) as exc:  # ours: the message says it all
+    except (SessionError, AnnounceError, StateError) as exc:  # ours: the message says it all
         events.put(("failed", spec.index, str(exc)))
     except Exception as exc:  # reported to the parent, which prints it and exits non-zero
         events.put(("failed", spec.index, f"{type(exc).__name__}: {exc}"))
 
 
 def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> None:
-    import zenoh
-
     from coordinator.logs import EventLog
-    from coordinator.zenoh_io import session_config
     from robot_client.client import RobotClient, StepTicker, announce_all, fetch_map
     from robot_client.driver import SimulatedDriver
     from robot_client.swarm_state import StateRecorder
@@ -353,19 +351,17 @@ def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> N
     def remaining() -> float:
         return max(0.1, deadline - time.monotonic())
 
-    config = session_config(mode="client", connect=spec.connect, config_file=spec.config_file)
-    if spec.config_file is None:  # wait for a coordinator that is still starting, as announces do
-        config.insert_json5("connect/timeout_ms", str(int(spec.announce_timeout * 1000)))
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(spec.connect)} within "
-                              f"{spec.announce_timeout:g} s (is the coordinator running there?): {exc}") from None
-    with session:
+    # one session for the worker, or (a {robot} pattern in --config) one per robot with its own
+    # identity; the first also carries the map query and the ticker's clock
+    with contextlib.ExitStack() as sessions:
+        robot_ids_here = [r.id for r in spec.robots] if spec.connection.per_robot else [spec.robots[0].id]
+        opened = {rid: sessions.enter_context(spec.connection.for_robot(rid).open(connect_timeout_s=remaining()))
+                  for rid in robot_ids_here}
+        session = opened[spec.robots[0].id]
         graph = fetch_map(session, keys, timeout=remaining())
         baseline = proc_status_kib("VmRSS")
         ticker = StepTicker(session, keys, log)
-        clients = [RobotClient(session, keys, r.id,
+        clients = [RobotClient(opened.get(r.id, session), keys, r.id,
                                SimulatedDriver(graph, r.start, heading=r.heading, faults=r.faults,
                                                seed=f"{spec.seed}:{r.id}"),
                                ticker=ticker, log=log) for r in spec.robots]
@@ -693,9 +689,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", required=True, help="the coordinator's map file (start nodes are picked on it)")
     parser.add_argument("--eight-connected", action="store_true", help="grid maps: diagonal moves (as the coordinator)")
     parser.add_argument("--level", help="Open-RMF nav graphs: the level")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="coordinator (Zenoh router) endpoint, default tcp/127.0.0.1:7447; repeatable")
-    parser.add_argument("--config", metavar="FILE", help="Zenoh config file (json5) for the robots' sessions")
+    add_connection_options(parser, Role.CLIENT, per_robot=True)
     parser.add_argument("--fleet", default="default", help="fleet name (key prefix chronofleet/<fleet>)")
     parser.add_argument("--starts", default="random", metavar="SCEN|random",
                         help="start nodes: 'random' distinct nodes (default) or the starts of a .scen file's first rows")

@@ -30,7 +30,7 @@ import pytest
 import zenoh
 
 from coordinator.mapfiles import load_map
-from coordinator.zenoh_io import session_config
+from connection import session_config
 from shared import protocol
 from shared.audit import audit_plan
 from shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,

@@ -25,7 +25,7 @@ import pytest
 import zenoh
 
 from coordinator.mapfiles import load_map
-from coordinator.zenoh_io import session_config
+from connection import session_config
 from robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
                           SimulatedDriver, fetch_map)
 from robot_client.swarm import choose_starts
