@@ -1,4 +1,4 @@
-"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, watch, render, demo, bench.
+"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, watch, render, deploy, router, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file, a data
@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from connection import Role, SessionError, add_connection_options
+from connection.deployment import DeploymentError, FleetDescriptionError
 from coordinator.errors import UsageError
 from coordinator.mapfiles import load_map, load_scen, load_tasks
 from coordinator.planfiles import read_plan_document, write_plan
@@ -28,7 +29,8 @@ from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError)
+INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError,
+                                             FleetDescriptionError, DeploymentError)
 """What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError;
 a SessionError is a Zenoh session that could not be configured or opened)."""
 
@@ -190,6 +192,13 @@ SHELL_COMMANDS = [
     ("render", "coordinator.render", "draw a plan, timeline or recorded run: a PNG still or a GIF",
      "Draw the map, the robots, their trails and goals: -o OUT.png for one step (default: the last, with "
      "whole routes), -o OUT.gif for an animation."),
+    ("deploy", "connection.deployment", "write Zenoh configs, certificates and access-control lists for a fleet",
+     "From a fleet description (YAML: fleet, auth mtls|password, coordinator endpoints, robots, dispatchers, "
+     "observers, routers) write one folder per host: its Zenoh config, its certificate or password, and each "
+     "router's default-deny access-control list. deploy/README.md walks through it."),
+    ("router", "connection.router", "run a plain Zenoh router (e.g. for the robots of another site)",
+     "A Zenoh router with nothing else: its robots connect to it and it connects to the coordinator's router, "
+     "with its own identity and access-control list (chronofleet deploy writes routers/<name>/router.json5)."),
     ("demo", "coordinator.demo", "run coordinator, robots and dispatcher together and audit the run",
      "Start the coordinator, a swarm of simulated robots and a dispatcher on a free loopback port, audit "
      "the plans and what the robots did, and draw the run. --offline only plans and audits."),
