@@ -6,7 +6,7 @@ A small YAML file::
     auth: mtls                      # mtls: a certificate per session; password: user/password
     coordinator:
       endpoints: [tls/192.168.10.5:7447]   # where it listens and everyone else connects
-    robots: {prefix: r, count: 20}  # or a list: [r0, r1, forklift-3]
+    robots: {prefix: r, count: 20}  # r00 .. r19, as `swarm --count 20` names them; or [r0, forklift-3]
     dispatchers: [wms]              # may put tasks and read their statuses
     observers: [ops]                # may only read (watch, audit --live)
     routers:                        # optional: a router per further site, with its own robots
@@ -31,7 +31,7 @@ from typing import Any
 
 import yaml
 
-from shared.protocol import ProtocolError, check_key_chunk
+from shared.protocol import ProtocolError, check_key_chunk, numbered_ids
 
 AUTH_MODES = ("mtls", "password")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,62}")
@@ -155,7 +155,7 @@ def _robots(where: str, value: Any) -> tuple[str, ...]:
     if isinstance(value, dict):
         if set(value) != {"prefix", "count"} or not isinstance(value["count"], int) or value["count"] < 0:
             raise FleetDescriptionError(f"{where}: a list of ids, or {{prefix: r, count: N}} for r0 .. rN-1")
-        value = [f"{value['prefix']}{i}" for i in range(value["count"])]
+        value = numbered_ids(str(value["prefix"]), value["count"])  # the ids `swarm --count N` gives
     ids = _names(where, value)
     for rid in ids:
         try:

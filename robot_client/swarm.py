@@ -92,8 +92,9 @@ class SwarmPlan:
 
 
 def robot_ids(count: int, prefix: str) -> list[str]:
-    width = len(str(max(0, count - 1)))
-    return [f"{prefix}{i:0{width}d}" for i in range(count)]
+    from shared.protocol import numbered_ids
+
+    return numbered_ids(prefix, count)
 
 
 def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[str] = ()) -> list[str]:

@@ -137,6 +137,14 @@ def check_key_chunk(value: Any, what: str) -> str:
     return value
 
 
+def numbered_ids(prefix: str, count: int) -> list[str]:
+    """The ids of ``count`` numbered robots: ``PREFIX0`` .. zero-padded to one width (``r00`` ..
+    ``r19`` for 20), so they sort as they count.  ``chronofleet swarm`` names its robots so, and
+    a fleet description's ``{prefix, count}`` gives the same ids."""
+    width = len(str(max(0, count - 1)))
+    return [f"{prefix}{i:0{width}d}" for i in range(count)]
+
+
 def is_key_chunk(value: Any) -> bool:
     try:
         check_key_chunk(value, "id")
