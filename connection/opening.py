@@ -3,7 +3,7 @@
 A refused session is the first thing a misconfigured robot meets, and Zenoh says little about
 it: whether nothing listens at the endpoint, the password is wrong or the certificate comes
 from another CA, the client gets the same ``Unable to connect to any of [...]``.  The listening
-side knows more and logs it (``--zenoh-log warn`` there, :mod:`connection.zenoh_log`).  So the
+side knows more and logs it (``--zenoh-log refusals`` there, :mod:`connection.zenoh_log`).  So the
 line :func:`open_session` raises is built from what the client can tell by itself:
 
 * whether anything accepts TCP connections at the endpoint at all (one plain connect, to that
@@ -80,7 +80,7 @@ def _client_failure(config: zenoh.Config, reason: str) -> SessionError:
     checks = "; ".join(what_to_check(config, answering))
     why = "" if generic else f" ({reason})"
     return SessionError(f"the Zenoh router at {', '.join(answering)} refused the session of {identity(config)}{why}: "
-                        f"{checks}; the router logs the reason when started with --zenoh-log warn")
+                        f"{checks}; the router logs the reason when started with --zenoh-log refusals")
 
 
 def identity(config: zenoh.Config) -> str:
@@ -133,12 +133,12 @@ def what_to_check(config: zenoh.Config, endpoints: list[str]) -> list[str]:
         certificate = config_value(config, tls + "connect_certificate")
         if not config_value(config, tls + "root_ca_certificate"):
             checks.append(f"no {tls}root_ca_certificate: give the fleet CA that issued the router's certificate")
-        if not certificate:
+        if not certificate and not user:
             checks.append(f"no client certificate ({tls}connect_certificate and connect_private_key): "
                           "a router with mutual TLS refuses the session")
-        elif config_value(config, tls + "enable_mtls") is not True:
+        elif certificate and config_value(config, tls + "enable_mtls") is not True:
             checks.append(f"{tls}enable_mtls is not true, so the client certificate is never presented")
-        else:
+        elif certificate:
             checks.append("check that the router trusts the CA that issued this certificate and that "
                           "the router's certificate names the endpoint's host")
     if not user and not config_value(config, tls + "connect_certificate"):

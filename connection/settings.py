@@ -151,6 +151,6 @@ def add_connection_options(parser: argparse.ArgumentParser, role: Role, *, per_r
     }[role]
     where.add_argument("--connect", action="append", metavar="ENDPOINT", help=connect_help)
     group.add_argument("--zenoh-log", metavar="LEVEL",
-                       help="print Zenoh's own log on stdout at LEVEL (error, warn, info, debug, trace) or a "
-                            "RUST_LOG filter: refused sessions show at warn, access-control denials with "
-                            "zenoh::net::routing::interceptor::access_control=trace (deploy/README.md)")
+                       help="print Zenoh's own log on stdout: 'refusals' (why sessions were refused), 'access' "
+                            "(that and every access-control decision), a level (error, warn, info, debug, trace) "
+                            "or a RUST_LOG filter (deploy/README.md, reading refusals)")

@@ -151,7 +151,7 @@ def test_a_wrong_password_is_refused_in_one_line_naming_the_endpoint_and_the_use
                 settings.open()
             line = str(caught.value)
             assert f"the Zenoh router at {endpoint} refused the session of user r1" in line
-            assert "check user r1's password" in line and "--zenoh-log warn" in line and "\n" not in line
+            assert "check user r1's password" in line and "--zenoh-log refusals" in line and "\n" not in line
         with pytest.raises(SessionError, match="refused the session of an anonymous client"):
             parse(Role.CLIENT, "--connect", endpoint).open()
 

@@ -156,7 +156,7 @@ def fleet(tmp_path_factory) -> Iterator[SecureFleet]:
         with open(zenoh_log, "w") as log:
             daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--fleet", FLEET, "--step-seconds", STEP,
                                           "--config", str(out / "coordinator" / "coordinator.json5"),
-                                          "--zenoh-log", "warn"),
+                                          "--zenoh-log", "refusals"),
                                       cwd=REPO, stdout=log, stderr=subprocess.DEVNULL)
         router = subprocess.Popen(cli("router", "--config", str(out / "routers" / "site-b" / "router.json5")),
                                   cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -231,8 +231,13 @@ def test_sessions_without_the_right_certificate_are_refused(fleet: SecureFleet, 
 def test_a_wrong_password_is_refused(tmp_path: Path):
     port = free_port()
     out = deploy(tmp_path / "password", "password", port, robots=["r00", "r01"])
-    with zenoh.open(zenoh.Config.from_file(str(out / "coordinator/coordinator.json5"))):
+    zenoh_log = tmp_path / "zenoh.log"
+    with open(zenoh_log, "w") as log:
+        router = subprocess.Popen(cli("router", "--config", str(out / "coordinator/coordinator.json5"),
+                                      "--zenoh-log", "refusals"), cwd=REPO, stdout=log, stderr=subprocess.DEVNULL)
+    try:
         robot = out / "robots/r00/robot.json5"
+        session(robot).close()  # the right password is let in (once the router is up)
         wrong = edited(robot, tmp_path / "wrong.json5",
                        lambda doc: doc["transport"]["auth"]["usrpwd"].update(password="not-it"))
         line = refused(wrong)
@@ -241,7 +246,9 @@ def test_a_wrong_password_is_refused(tmp_path: Path):
         other = edited(robot, tmp_path / "other.json5",
                        lambda doc: doc["transport"]["auth"]["usrpwd"].update(user="r01"))
         refused(other)  # r00's password does not open r01's account
-        session(robot).close()
+        wait_until(lambda: "Invalid password" in zenoh_log.read_text(), "the router's log to say why")
+    finally:
+        stop_process(router)
 
 
 def test_under_passwords_a_robot_is_pinned_to_its_own_keys_too(tmp_path: Path):
