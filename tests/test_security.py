@@ -251,17 +251,28 @@ def test_a_wrong_password_is_refused(tmp_path: Path):
         stop_process(router)
 
 
-def test_under_passwords_a_robot_is_pinned_to_its_own_keys_too(tmp_path: Path):
+def test_under_passwords_a_robot_is_pinned_to_its_own_keys_and_the_router_logs_the_denial(tmp_path: Path):
     out = deploy(tmp_path / "password", "password", free_port(), robots=["r00", "r01"])
-    with zenoh.open(zenoh.Config.from_file(str(out / "coordinator/coordinator.json5"))) as router:
-        seen = Collector()
-        router.declare_subscriber(KEYS.all_robots("progress"), seen)
-        with session(out / "robots/r00/robot.json5") as r00:
+    zenoh_log = tmp_path / "zenoh.log"
+    with open(zenoh_log, "w") as log:
+        router = subprocess.Popen(cli("router", "--config", str(out / "coordinator/coordinator.json5"),
+                                      "--zenoh-log", "access"), cwd=REPO, stdout=log, stderr=subprocess.DEVNULL)
+    try:
+        with session(out / "observers/ops/observer.json5") as observer, \
+                session(out / "robots/r00/robot.json5") as r00:
+            seen = Collector()
+            observer.declare_subscriber(KEYS.all_robots("progress"), seen)
+            time.sleep(0.3)  # the subscription reaches the router
             r00.put(KEYS.robot("r01", "progress"), b"forged by r00")
             r00.put(KEYS.robot("r00", "progress"), b"r00's own")
             wait_until(lambda: KEYS.robot("r00", "progress") in seen.keys(), "r00's own progress")
-            time.sleep(0.3)
         assert seen.keys() == {KEYS.robot("r00", "progress")}
+        denial = "Username(r00)+Transport(Tls)"
+        wait_until(lambda: any(denial in line and f"unauthorized to Put (ingress) on {KEYS.robot('r01', 'progress')}"
+                               in line for line in zenoh_log.read_text().splitlines()),
+                   "the router's log to show the denied put")
+    finally:
+        stop_process(router)
 
 
 # -- impersonation under the generated ACL --------------------------------------------------
