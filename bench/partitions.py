@@ -1,0 +1,493 @@
+"""Partitions of a secured fleet across network namespaces: a cut uplink, a router restart and a
+partial partition, with 0 executed conflicts and every task done or failed with a reason.
+
+``python -m bench.partitions`` (root, Linux: ``ip netns``) builds four network namespaces
+joined by veth pairs, which stand for four hosts::
+
+    coord  10.213.1.1 ---- 10.213.1.2  site  10.213.2.1 ---- 10.213.2.2  robots (group A)
+                                             10.213.3.1 ---- 10.213.3.2         (group B)
+
+and runs the fleet ``chronofleet deploy`` makes for them (mutual TLS, the generated access-control
+lists): the coordinator in ``coord``, the site router in ``site``, one swarm in ``robots`` whose
+robots of group A reach the site router over the first link and those of group B over the
+second, and, in ``coord``, a dispatcher that keeps tasks coming and polls the coordinator's
+status.  Traffic goes only between these namespaces.  On a schedule:
+
+1. the uplink (coord -- site) is cut for ``--cut`` seconds: every robot is cut off;
+2. the site router is killed and started again;
+3. group B's link is cut for ``--partition`` seconds, longer than ``--strand-after``, while group
+   A keeps driving: B's robots are lost mid-task, held where they may be, and A's are routed
+   around them.
+
+Afterwards it audits what the robots did (the swarm's recording, every robot at every step) and
+the coordinator's timeline, counts tasks by how they ended, and measures each robot's recovery:
+from the moment its link (or router) was back to the first status in which its progress is
+newer than at that moment.  ``--quick`` is the short schedule the test suite runs
+(tests/test_partitions.py).  Results: bench/results/partitions.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
+
+FLEET = "lab"
+MAP = MAPS_DIR / "warehouse-small.yaml"
+STEP_SECONDS = 0.2
+PORT = 7447
+
+
+def netns_unavailable() -> str | None:
+    """Why this machine cannot run the lab (not root, no ``ip``, namespaces refused), or None."""
+    if os.geteuid() != 0:
+        return "needs root (ip netns)"
+    if shutil.which("ip") is None:
+        return "needs the ip command (iproute2)"
+    probe = f"cfprobe{os.getpid()}"
+    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if made.returncode != 0:
+        return f"ip netns add refused: {made.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    return None
+
+
+# -- the namespaces -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Link:
+    """A veth pair between two namespaces, with an address on each end (a /24 of its own)."""
+
+    name: str
+    left: str
+    right: str
+    subnet: int
+
+    @property
+    def left_address(self) -> str:
+        return f"10.213.{self.subnet}.1"
+
+    @property
+    def right_address(self) -> str:
+        return f"10.213.{self.subnet}.2"
+
+
+class NetnsLab:
+    """Network namespaces joined by veth pairs; deleting a namespace removes its links too."""
+
+    def __init__(self, tag: str, names: list[str], links: list[tuple[str, str, str]]):
+        self.tag = tag
+        self.namespaces = {name: f"cf{tag}-{name}" for name in names}
+        self.links = {name: Link(name, left, right, subnet=i + 1) for i, (name, left, right) in enumerate(links)}
+        self.made: list[str] = []
+
+    def _ip(self, *args: str) -> None:
+        result = subprocess.run(["ip", *args], capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(f"ip {' '.join(args)}: {result.stderr.strip()}")
+
+    def _veth(self, link: Link, end: str) -> str:
+        return f"cf{self.tag}{link.name}{end}"[:15]
+
+    def __enter__(self) -> NetnsLab:
+        try:
+            for ns in self.namespaces.values():
+                self._ip("netns", "add", ns)
+                self.made.append(ns)
+                self._ip("-n", ns, "link", "set", "lo", "up")
+            for link in self.links.values():
+                a, b = self._veth(link, "l"), self._veth(link, "r")
+                left, right = self.namespaces[link.left], self.namespaces[link.right]
+                self._ip("link", "add", a, "netns", left, "type", "veth", "peer", "name", b, "netns", right)
+                self._ip("-n", left, "addr", "add", f"{link.left_address}/24", "dev", a)
+                self._ip("-n", right, "addr", "add", f"{link.right_address}/24", "dev", b)
+                self._ip("-n", left, "link", "set", a, "up")
+                self._ip("-n", right, "link", "set", b, "up")
+        except Exception:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for ns in reversed(self.made):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        self.made.clear()
+
+    def set_link(self, name: str, up: bool) -> None:
+        """Cut or restore a link: its left end down (the peer loses its carrier) or up."""
+        link = self.links[name]
+        self._ip("-n", self.namespaces[link.left], "link", "set", self._veth(link, "l"), "up" if up else "down")
+
+    def popen(self, namespace: str, argv: list[str], **kwargs: Any) -> subprocess.Popen:
+        return subprocess.Popen(["ip", "netns", "exec", self.namespaces[namespace], *argv], cwd=REPO_ROOT, **kwargs)
+
+
+# -- the schedule ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Schedule:
+    robots_a: int
+    robots_b: int
+    settle_s: float          # driving before the first event
+    cut_s: float             # the uplink cut
+    partition_s: float       # group B's cut, longer than strand_after_s
+    strand_after_s: float
+    gap_s: float             # driving between events, and after the last
+    open_tasks: int          # unfinished tasks the dispatcher keeps
+
+    @classmethod
+    def full(cls) -> Schedule:
+        return cls(robots_a=4, robots_b=4, settle_s=8, cut_s=8, partition_s=14, strand_after_s=5, gap_s=12,
+                   open_tasks=8)
+
+    @classmethod
+    def quick(cls) -> Schedule:
+        return cls(robots_a=3, robots_b=3, settle_s=2, cut_s=3, partition_s=4, strand_after_s=2, gap_s=4,
+                   open_tasks=6)
+
+
+@dataclass
+class Event:
+    name: str
+    robots: list[str]
+    began: float
+    restored: float = 0.0
+    recovery_s: dict[str, float | None] = field(default_factory=dict)
+
+
+# -- the dispatcher inside coord ------------------------------------------------------------
+
+def watch_fleet(args: argparse.Namespace) -> int:
+    """In the coordinator's namespace: keep ``--open`` tasks going, poll the status, write JSONL.
+
+    Lines: ``{"ready": t}`` once every robot announced, ``{"t", "robots"}`` about every 0.2 s,
+    and at SIGTERM ``{"tasks": {id: [state, reason]}, "timeline_ok": bool, "timeline_findings": n}``.
+    """
+    from bench.execution import LifelongFeeder
+    from connection import ConnectionSettings
+    from coordinator.dispatcher import Dispatcher
+    from shared import protocol
+    from shared.audit import audit_plan
+    from shared.protocol import Keys
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    keys = Keys(FLEET)
+    out = open(args.out, "w", buffering=1)
+    with ConnectionSettings(config_file=args.config).open(connect_timeout_s=30) as session:
+        dispatcher = Dispatcher(session, keys)
+        try:
+            dispatcher.wait_for_robots(args.robots, timeout=60)
+            graph = protocol.graph_from_document(dispatcher.query(keys.map))
+            out.write(json.dumps({"ready": time.time()}) + "\n")
+            feeder = LifelongFeeder(dispatcher, sorted(graph.nodes), args.open, max_tasks=10_000, seed=7,
+                                    prefix="lab-")
+            feeder.start()
+            while not stop.wait(0.2):
+                try:
+                    status = dispatcher.query(keys.status, timeout=1.0)
+                except (TimeoutError, RuntimeError):
+                    continue  # the coordinator is unreachable just now: that is a partition too
+                out.write(json.dumps({"t": time.time(), "step": status.get("step"), "robots": {
+                    rid: {k: r.get(k) for k in ("alive", "silent", "last_progress_step", "node")}
+                    for rid, r in status.get("robots", {}).items()}}) + "\n")
+            feeder.close()
+            dispatcher.wait(30)  # the open tasks end (done, or failed with a reason)
+            timeline = dispatcher.query_with_retries(keys.timeline)
+            report = audit_plan(graph, timeline)
+            out.write(json.dumps({"tasks": {t: [w.final or "unfinished", w.reason] for t, w in dispatcher.watches.items()},
+                                  "timeline_ok": report.ok, "timeline_findings": len(report.findings)}) + "\n")
+        finally:
+            dispatcher.close()
+    return 0
+
+
+# -- one run --------------------------------------------------------------------------------
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "coordinator.cli", *args]
+
+
+def _stop(proc: subprocess.Popen | None, timeout: float = 20.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def _edit_connect(config: Path, endpoint: str) -> None:
+    """Point a written client config at one endpoint (group A's or B's link to the site router)."""
+    lines = config.read_text().splitlines(keepends=True)
+    header = [line for line in lines if line.lstrip().startswith("//")]
+    doc = json.loads("".join(line for line in lines if not line.lstrip().startswith("//")))
+    doc["connect"]["endpoints"] = [endpoint]
+    config.write_text("".join(header) + json.dumps(doc, indent=2) + "\n")
+
+
+def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
+    """Build the lab, run the schedule, tear it down; the measured results."""
+    import yaml
+
+    from shared.audit import audit_plan
+    from shared.protocol import numbered_ids
+    from coordinator.mapfiles import load_map
+    from coordinator.planfiles import read_plan_document
+
+    robots = numbered_ids("r", schedule.robots_a + schedule.robots_b)
+    group_a, group_b = robots[:schedule.robots_a], robots[schedule.robots_a:]
+    lab = NetnsLab(str(os.getpid() % 100000), ["coord", "site", "robots"],
+                   [("u", "coord", "site"), ("a", "site", "robots"), ("b", "site", "robots")])
+    uplink, link_a, link_b = lab.links["u"], lab.links["a"], lab.links["b"]
+    description = {"fleet": FLEET, "auth": "mtls",
+                   "coordinator": {"endpoints": [f"tls/{uplink.left_address}:{PORT}"]},
+                   "robots": [], "dispatchers": ["wms"], "observers": ["ops"],
+                   "routers": [{"name": "site", "robots": robots,
+                                "endpoints": [f"tls/{link_a.left_address}:{PORT}", f"tls/{link_b.left_address}:{PORT}"]}]}
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "fleet.yaml").write_text(yaml.safe_dump(description))
+    out = workdir / "fleet-out"
+    shutil.rmtree(out, ignore_errors=True)
+    made = subprocess.run(_cli("deploy", str(workdir / "fleet.yaml"), "--out", str(out)), cwd=REPO_ROOT,
+                          capture_output=True, text=True)
+    if made.returncode != 0:
+        raise RuntimeError(made.stderr.strip())
+    for rid in group_a:
+        _edit_connect(out / "robots" / rid / "robot.json5", f"tls/{link_a.left_address}:{PORT}")
+    for rid in group_b:
+        _edit_connect(out / "robots" / rid / "robot.json5", f"tls/{link_b.left_address}:{PORT}")
+    record, watch_log = workdir / "run.json", workdir / "watch.jsonl"
+    record.unlink(missing_ok=True)
+    router_argv = _cli("router", "--config", str(out / "routers/site/router.json5"))
+    logs = {name: open(workdir / f"{name}.log", "w") for name in ("coordinator", "router", "swarm", "watch")}
+    daemon = router = swarm = watcher = None
+    events: list[Event] = []
+    with lab:
+        try:
+            daemon = lab.popen("coord", _cli("coordinator", "--map", str(MAP), "--fleet", FLEET,
+                                             "--step-seconds", str(STEP_SECONDS), "--progress-timeout", "10",
+                                             "--strand-after", str(schedule.strand_after_s),
+                                             "--config", str(out / "coordinator/coordinator.json5"),
+                                             "--zenoh-log", "refusals"),
+                               stdout=logs["coordinator"], stderr=subprocess.STDOUT)
+            router = lab.popen("site", router_argv, stdout=logs["router"], stderr=subprocess.STDOUT)
+            swarm = lab.popen("robots", _cli("swarm", "--count", str(len(robots)), "--map", str(MAP), "--fleet", FLEET,
+                                             "--config", str(out / "robots/{robot}/robot.json5"),
+                                             "--announce-timeout", "60", "--record", str(record)),
+                              stdout=logs["swarm"], stderr=subprocess.STDOUT)
+            watcher = lab.popen("coord", [sys.executable, "-m", "bench.partitions", "watch",
+                                          "--config", str(out / "dispatchers/wms/dispatcher.json5"),
+                                          "--robots", str(len(robots)), "--open", str(schedule.open_tasks),
+                                          "--out", str(watch_log)], stdout=logs["watch"], stderr=subprocess.STDOUT)
+            deadline = time.monotonic() + 90
+            while not (watch_log.exists() and '"ready"' in watch_log.read_text()):
+                if time.monotonic() > deadline or watcher.poll() is not None:
+                    raise RuntimeError(f"the fleet did not come up; see {workdir}/*.log")
+                time.sleep(0.2)
+            time.sleep(schedule.settle_s)
+
+            cut = Event("uplink cut (every robot)", robots, time.time())
+            lab.set_link("u", up=False)
+            time.sleep(schedule.cut_s)
+            lab.set_link("u", up=True)
+            cut.restored = time.time()
+            events.append(cut)
+            time.sleep(schedule.gap_s)
+
+            restart = Event("site router restart (every robot)", robots, time.time())
+            _stop(router)
+            router = lab.popen("site", router_argv, stdout=logs["router"], stderr=subprocess.STDOUT)
+            restart.restored = time.time()
+            events.append(restart)
+            time.sleep(schedule.gap_s)
+
+            partition = Event(f"partial partition (group B, {len(group_b)} of {len(robots)} robots)", group_b,
+                              time.time())
+            lab.set_link("b", up=False)
+            time.sleep(schedule.partition_s)
+            lab.set_link("b", up=True)
+            partition.restored = time.time()
+            events.append(partition)
+            time.sleep(schedule.gap_s)
+        finally:
+            _stop(watcher, timeout=60)
+            _stop(swarm)
+            _stop(router)
+            _stop(daemon)
+            for log in logs.values():
+                log.close()
+    lines = [json.loads(line) for line in watch_log.read_text().splitlines() if line.strip()]
+    snapshots = [line for line in lines if "robots" in line]
+    final = next((line for line in lines if "tasks" in line), None)
+    if final is None:
+        raise RuntimeError(f"the dispatcher wrote no final report; see {workdir}/watch.log")
+    for event in events:
+        event.recovery_s = {rid: _recovery(snapshots, rid, event.restored) for rid in event.robots}
+    graph = load_map(MAP)
+    executed = audit_plan(graph, read_plan_document(record)) if record.exists() else None
+    ends: dict[str, int] = {}
+    reasons: dict[str, int] = {}
+    for state, reason in final["tasks"].values():
+        ends[state] = ends.get(state, 0) + 1
+        if state != "done":
+            reasons[reason or "(no reason)"] = reasons.get(reason or "(no reason)", 0) + 1
+    return {"schedule": schedule, "robots": robots, "group_b": group_b, "events": events, "tasks": ends,
+            "reasons": reasons, "timeline_ok": final["timeline_ok"], "timeline_findings": final["timeline_findings"],
+            "executed_ok": executed.ok if executed else None,
+            "executed_findings": len(executed.findings) if executed else None,
+            "executed_conflicts": [str(f) for f in executed.findings][:10] if executed else [],
+            "stranded_seen": _stranded_while(snapshots, group_b, events[-1]),
+            "group_a_moves": _moves_while(snapshots, group_a, events[-1]),
+            "coordinator_events": _coordinator_events(workdir / "coordinator.log")}
+
+
+def _moves_while(snapshots: list[dict], robots: list[str], event: Event) -> int:
+    """Node changes of ``robots`` in the status polls during ``event``: that they kept driving."""
+    during = [s for s in snapshots if event.began < s["t"] < event.restored]
+    moves = 0
+    for rid in robots:
+        nodes = [s["robots"].get(rid, {}).get("node") for s in during]
+        moves += sum(1 for a, b in zip(nodes, nodes[1:]) if a != b and b is not None)
+    return moves
+
+
+def _coordinator_events(log: Path) -> dict[str, int]:
+    """How often the coordinator logged that robots were lost, stranded, back (its JSON lines)."""
+    counts: dict[str, int] = {}
+    for line in log.read_text().splitlines():
+        if line.startswith("{"):
+            event = json.loads(line).get("event", "")
+            if event.startswith("robot-") or event == "implausible-progress":
+                counts[event] = counts.get(event, 0) + 1
+    return counts
+
+
+def _recovery(snapshots: list[dict], robot: str, restored: float) -> float | None:
+    """Seconds from ``restored`` to the first status in which ``robot`` is alive and reports newer
+    progress than it had at ``restored``; None if it never did."""
+    before = [s for s in snapshots if s["t"] <= restored]
+    last = before[-1]["robots"].get(robot, {}).get("last_progress_step") if before else None
+    for s in snapshots:
+        if s["t"] <= restored:
+            continue
+        r = s["robots"].get(robot)
+        if r and r.get("alive") and r.get("last_progress_step") is not None and \
+                (last is None or r["last_progress_step"] > last):
+            return s["t"] - restored
+    return None
+
+
+def _stranded_while(snapshots: list[dict], robots: list[str], event: Event) -> int:
+    """How many of ``robots`` the coordinator showed as not alive during ``event`` (it noticed them)."""
+    during = [s for s in snapshots if event.began < s["t"] < event.restored]
+    return sum(1 for rid in robots if any(not s["robots"].get(rid, {}).get("alive", True) for s in during))
+
+
+# -- the report -----------------------------------------------------------------------------
+
+def render(result: dict[str, Any], args: argparse.Namespace, elapsed: float) -> str:
+    s: Schedule = result["schedule"]
+    rows = []
+    for event in result["events"]:
+        values = [v for v in event.recovery_s.values() if v is not None]
+        missing = [rid for rid, v in event.recovery_s.items() if v is None]
+        rows.append((event.name, f"{event.restored - event.began:.1f} s", len(event.robots),
+                     f"{min(values):.1f} / {statistics.median(values):.1f} / {max(values):.1f} s" if values else "-",
+                     ", ".join(missing) or "none"))
+    tasks = ", ".join(f"{n} {state}" for state, n in sorted(result["tasks"].items()))
+    reasons = "; ".join(f"{n}x {reason}" for reason, n in sorted(result["reasons"].items())) or "none"
+    machine = machine_description()
+    return "\n".join([
+        "# Partitions of a secured fleet across network namespaces",
+        "",
+        f"`python -m bench.partitions{' --quick' if args.quick else ''}` (bench/partitions.py): coordinator, site router "
+        f"and robots in separate network namespaces joined by veth pairs, mutual TLS and the access-control "
+        f"lists of `chronofleet deploy`; {len(result['robots'])} simulated robots behind the site router "
+        f"({s.robots_a} over link A, {s.robots_b} over link B), steps of {STEP_SECONDS} s, "
+        f"`--strand-after {s.strand_after_s:g}`, {s.open_tasks} tasks kept open. Run took {elapsed:.0f} s.",
+        "",
+        "## Recovery",
+        "",
+        "From the moment the link (or the router) was back to the first coordinator status in which the "
+        "robot is alive and reports newer progress (the status is polled every 0.2 s, so each figure is up "
+        "to 0.2 s late). A restarted router's own start (a Python process opening its session, about a "
+        "second) counts in its robots' recovery.",
+        "",
+        markdown_table(["event", "lasted", "robots", "recovery min / median / max", "never recovered"], rows),
+        "",
+        f"During the partial partition the coordinator showed {result['stranded_seen']} of the "
+        f"{len(result['group_b'])} cut-off robots as lost, while group A kept driving: its robots changed "
+        f"node {result['group_a_moves']} times in the status polls meanwhile.",
+        "",
+        "## Safety and tasks",
+        "",
+        markdown_table(["what", "result"], [
+            ("executed conflicts (audit of every robot's recorded position at every step)",
+             "-" if result["executed_findings"] is None else result["executed_findings"]),
+            ("timeline conflicts (audit of the coordinator's reservations)", result["timeline_findings"]),
+            ("tasks", tasks),
+            ("tasks not done, by reason", reasons),
+            ("the coordinator's robot events", ", ".join(f"{event} {n}" for event, n in
+                                                        sorted(result["coordinator_events"].items())) or "none"),
+        ]),
+        *([f"", "Executed findings: " + "; ".join(result["executed_conflicts"])] if result["executed_conflicts"] else []),
+        "",
+        "## Machine",
+        "",
+        markdown_table(["", ""], machine.items()),
+        "",
+    ])
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="the short schedule (3 s cut, 5 s partition, 6 robots)")
+    parser.add_argument("--workdir", default="/tmp/chronofleet-partitions", help="run folder (logs, configs, recording)")
+    parser.add_argument("--out", help=f"write the report here (default: {RESULTS_DIR / 'partitions.md'}; "
+                                      "--quick: print only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    why = netns_unavailable()
+    if why:
+        print(f"bench partitions: cannot run here: {why}", file=sys.stderr)
+        return 2
+    began = time.monotonic()
+    result = run_lab(Schedule.quick() if args.quick else Schedule.full(), Path(args.workdir))
+    text = render(result, args, time.monotonic() - began)
+    out = args.out or (None if args.quick else str(RESULTS_DIR / "partitions.md"))
+    if out:
+        Path(out).write_text(text)
+        print(f"report written to {out}")
+    print(text)
+    return 0 if result["executed_findings"] == 0 and result["timeline_ok"] else 1
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["watch"]:  # the dispatcher the lab runs inside the coordinator's namespace
+        parser = argparse.ArgumentParser(prog="bench.partitions watch")
+        parser.add_argument("--config", required=True)
+        parser.add_argument("--robots", type=int, required=True)
+        parser.add_argument("--open", type=int, required=True)
+        parser.add_argument("--out", required=True)
+        return watch_fleet(parser.parse_args(argv[1:]))
+    return run_command(argv, prog or "python -m bench.partitions", __doc__, add_arguments, run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
