@@ -85,7 +85,7 @@ from coordinator.dispatcher import Dispatcher
 from coordinator.live_audit import RunRecorder, run_document, write_run
 from coordinator.mapfiles import load_map
 from coordinator.planfiles import read_plan_document
-from coordinator.zenoh_io import session_config
+from connection import session_config
 from shared import protocol
 from shared.audit import CONFLICT_KINDS, MOVEMENT_KINDS, audit_plan, format_report
 from shared.graph import Graph
