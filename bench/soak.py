@@ -64,6 +64,7 @@ import json
 import os
 import random
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -1111,8 +1112,8 @@ def run(args: argparse.Namespace) -> int:
         quick = spec.quick
         files = args.files or args.out / f"{'soak-quick' if quick else 'soak'}-run"
         files.mkdir(parents=True, exist_ok=True)
-        for stale in list(files.glob("*.log")) + list(files.glob("swarm-*")) + list(files.glob("data/*")):
-            stale.unlink()
+        for stale in set(files.glob("*.log")) | set(files.glob("swarm-*")) | set(files.glob("data/*")):
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink(missing_ok=True)  # a swarm's --state is a folder
         print(f"soak: {spec.robots} robots, {spec.coordinator_kills} coordinator kills, {spec.swarm_kills} swarm "
               f"kills, {spec.pauses} pauses of {spec.pause_seconds:g} s; files in {files}", flush=True)
         Soak(spec, files).run()
