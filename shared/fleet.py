@@ -32,7 +32,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -286,14 +286,17 @@ class Fleet:
         Each such robot keeps what it was already released for and is planned again from there;
         the node is parked for the claimer, so the search avoids it.  One that cannot be routed
         now is held back by the release gate (:meth:`may_enter`) and tried again next step; the
-        claimer gets no order meanwhile (its plan would put the late robot first again).  A
-        robot still held back after ``strand_after_steps`` (boxed in behind the claimer) gives
-        its task back, so that the task is done by another robot or fails with the reason.
+        claimer gets no order meanwhile (its plan would put the late robot first again), except
+        to step aside for a late robot boxed in behind it (:meth:`_step_aside_for`).  A robot
+        still held back after ``strand_after_steps`` gives its task back, so that the task is
+        done by another robot or fails with the reason.  The claim ends when nobody is planned
+        through the node any more, or when the claimer has driven off it.
         """
         out: list[Message] = []
         for n, (claimer, since) in list(self._claims.items()):
-            if self.table.parked.get(n, (0, None))[1] != claimer:
-                del self._claims[n]  # the claimer has left (announced elsewhere): nothing to route off
+            holder = self.robots.get(claimer)
+            if holder is None or holder.node != self.compiled.node_ids[n]:
+                del self._claims[n]  # the claimer has driven off (or announced elsewhere)
                 continue
             pending = False
             for rid in self._planned_through(n, since, claimer):
@@ -302,6 +305,8 @@ class Fleet:
                     pending = True
                     continue
                 messages = self._route_off(r, n, claimer, step, epoch, step_seconds)
+                if messages is None and self._planned_through(n, since, claimer) == [r.id]:
+                    messages = self._step_aside_for(r, n, step, epoch, step_seconds)
                 if messages is None:
                     pending = True
                     if step - since >= self.strand_after_steps:
@@ -314,6 +319,53 @@ class Fleet:
             if not pending and not self._planned_through(n, since, claimer):
                 del self._claims[n]
         return out
+
+    def _step_aside_for(self, r: RobotRecord, n: int, step: int, epoch: float,
+                        step_seconds: float) -> list[Message] | None:
+        """The claimer of ``n`` moves aside and ``r``, the one late robot planned through ``n``,
+        goes on after it: all of it or nothing.
+
+        For a late robot boxed in behind the robot that claimed its way (a corridor): it cannot
+        be routed off, and the claimer must not move while it is planned through.  So, in one
+        go: ``r`` keeps what it was released for and lets the rest of its old plan go, the
+        claimer is sent to a free spot off ``r``'s way, and ``r`` is planned again from its
+        release, through ``n`` after the claimer has left it.  The claim (and the gate) stays
+        until the claimer has driven off ``n``.
+        """
+        claimer, since = self._claims[n]
+        c = self.robots.get(claimer)
+        if c is None or not c.idle or not c.available:
+            return None
+        saved_table = {x.id: self.table.snapshot(x.id) for x in (c, r)}
+        saved_records = {x.id: replace(x) for x in (c, r)}
+        index = self._node_frontier(r)
+        V = self.compiled.node_count
+        way = {p if p < V else int(self.compiled.edge_target[p - V]) for p in self._positions(r)[index:]}
+        aside = names = None
+        del self._claims[n]  # lets the claimer be planned; put back below either way
+        try:
+            self.table.truncate(r.id, r.plan_start + index)
+            spot = self._free_spot(n, step, avoid=way | {n})
+            if spot is not None:
+                aside = self._plan_robot(c, f"{ASIDE_PREFIX}{next(self._aside_ids)}", spot, step, epoch, step_seconds)
+            if aside is not None:
+                names = self._continue_plan(r, index, step)
+        except ReservationConflict:
+            names = None
+        self._claims[n] = (claimer, since)
+        if aside is None or names is None:
+            self._undo(saved_table)
+            for x in (c, r):
+                for f in fields(x):
+                    setattr(x, f.name, getattr(saved_records[x.id], f.name))
+            return None
+        r.plan = names
+        r.order_update += 1
+        self.dirty_robots.add(r.id)
+        self.counters.plans_sent += 1
+        self.counters.aside_moves += 1
+        return [aside, RobotPlan.from_path(r.id, r.task or "", r.order_update, r.plan_start, names, epoch,
+                                           step_seconds, released_index=r.released_index)]
 
     def _route_off(self, r: RobotRecord, n: int, claimer: str, step: int, epoch: float,
                    step_seconds: float) -> list[Message] | None:

@@ -565,3 +565,24 @@ def test_with_presence_required_a_robot_gets_a_task_only_once_it_reports():
     assert plans(fleet.tick(0, EPOCH, DT)) == [] and fleet.tasks["t1"].state == "accepted"
     fleet.progress("r1", 1, "0,0", None, None, now=1)
     assert [p.order_id for p in plans(fleet.tick(1, EPOCH, DT))] == ["t1"]
+
+
+def test_a_robot_that_announces_in_a_late_robots_corridor_steps_aside_for_it():
+    """The late robot cannot be routed off (one corridor), and the robot that claimed its way
+    must not move while it is planned through: so, in one go, the claimer goes to a side spot off
+    the late robot's way and the late robot is planned on through the node after it has left."""
+    rows = [[True] * 7, [False, False, False, True, False, False, False]]
+    fleet = Fleet(grid_from_passable(rows, name="corridor-with-a-bay"), lead_steps=4)
+    assert fleet.announce("mover", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t", goal="6,0", robot="mover"), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    assert fleet.announce("blocker", "3,0", None, 1).ok  # it was there after all
+    out = plans(fleet.tick(1, EPOCH, DT))
+    orders = {p.robot: p for p in out}
+    assert orders["blocker"].order_id.startswith(ASIDE_PREFIX) and orders["blocker"].path[-1] == "3,1"
+    assert orders["mover"].order_id == "t" and orders["mover"].order_update_id > plan.order_update_id
+    assert orders["mover"].path[-1] == "6,0" and "3,0" in orders["mover"].path
+    mover = fleet.robots["mover"]
+    assert all(mover.plan[i] not in ("3,0", "2,0->3,0") for i in range(mover.released_index + 1))
+    report = audit_plan(fleet.graph, fleet.timeline_document("corridor-with-a-bay", 1))
+    assert report.ok, [f.message for f in report.findings[:5]]
