@@ -24,11 +24,24 @@ the coordinator's timeline, counts tasks by how they ended, and measures each ro
 from the moment its link (or router) was back to the first status in which its progress is
 newer than at that moment.  ``--quick`` is the short schedule the test suite runs
 (tests/test_partitions.py).  Results: bench/results/partitions.md.
+
+The robots of each group run in a swarm process of their own, as robots on their own hosts
+would; ``--one-process`` puts both groups in one process (one Zenoh runtime for all their
+sessions), to tell a simulator's artefact from what the network does.
+
+An open finding (bench/results/partitions.md, partitions-one-process.md): while group B is cut
+off, the robots of group A, whose link is never cut, often send no progress that reaches the
+coordinator for about 10 s, and the coordinator strands them too; it happened in 9 of the last
+12 full runs, with a process per group as with one process.  The coordinator answers its status
+every 0.2 s throughout, so it is the progress path (the site router forwarding A's reports while
+B's sessions die, or the coordinator setting them aside), not a stalled daemon; not resolved.
+There is never an executed conflict, and every task still ends done.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -146,6 +159,7 @@ class Schedule:
     strand_after_s: float
     gap_s: float             # driving between events, and after the last
     open_tasks: int          # unfinished tasks the dispatcher keeps
+    one_process: bool = False  # both groups in one swarm process (else one process per group, as hosts)
 
     @classmethod
     def full(cls) -> Schedule:
@@ -273,7 +287,7 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
         _edit_connect(out / "robots" / rid / "robot.json5", f"tls/{link_b.left_address}:{PORT}")
     record, watch_log = workdir / "run.json", workdir / "watch.jsonl"
     record.unlink(missing_ok=True)
-    router_argv = _cli("router", "--config", str(out / "routers/site/router.json5"))
+    router_argv = _cli("router", "--config", str(out / "routers/site/router.json5"), "--zenoh-log", "refusals")
     logs = {name: open(workdir / f"{name}.log", "w") for name in ("coordinator", "router", "swarm", "watch")}
     daemon = router = swarm = watcher = None
     events: list[Event] = []
@@ -286,7 +300,9 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
                                              "--zenoh-log", "refusals"),
                                stdout=logs["coordinator"], stderr=subprocess.STDOUT)
             router = lab.popen("site", router_argv, stdout=logs["router"], stderr=subprocess.STDOUT)
-            swarm = lab.popen("robots", _cli("swarm", "--count", str(len(robots)), "--map", str(MAP), "--fleet", FLEET,
+            swarm = lab.popen("robots", _cli("swarm", "--count", str(len(robots)), "--map", str(MAP),
+                                             "--processes", "1" if schedule.one_process else "2",
+                                             "--fleet", FLEET,
                                              "--config", str(out / "robots/{robot}/robot.json5"),
                                              "--announce-timeout", "60", "--record", str(record)),
                               stdout=logs["swarm"], stderr=subprocess.STDOUT)
@@ -351,8 +367,10 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
             "executed_ok": executed.ok if executed else None,
             "executed_findings": len(executed.findings) if executed else None,
             "executed_conflicts": [str(f) for f in executed.findings][:10] if executed else [],
-            "stranded_seen": _stranded_while(snapshots, group_b, events[-1]),
+            "lost_seen": _logged_while(workdir / "coordinator.log", "robot-lost", group_b, events[-1]),
             "group_a_moves": _moves_while(snapshots, group_a, events[-1]),
+            "group_a_stall_s": _longest_stall(snapshots, group_a, events[-1]),
+            "group_a_stranded": _logged_while(workdir / "coordinator.log", "robot-stranded", group_a, events[-1]),
             "coordinator_events": _coordinator_events(workdir / "coordinator.log")}
 
 
@@ -392,34 +410,65 @@ def _recovery(snapshots: list[dict], robot: str, restored: float) -> float | Non
     return None
 
 
-def _stranded_while(snapshots: list[dict], robots: list[str], event: Event) -> int:
-    """How many of ``robots`` the coordinator showed as not alive during ``event`` (it noticed them)."""
-    during = [s for s in snapshots if event.began < s["t"] < event.restored]
-    return sum(1 for rid in robots if any(not s["robots"].get(rid, {}).get("alive", True) for s in during))
+def _logged_while(log: Path, name: str, robots: list[str], event: Event) -> int:
+    """How many of ``robots`` the coordinator logged event ``name`` for (``robot-lost``,
+    ``robot-stranded``) during ``event``."""
+    found = set()
+    for line in log.read_text().splitlines():
+        if line.startswith("{"):
+            entry = json.loads(line)
+            if entry.get("event") == name and event.began <= entry.get("ts", 0) <= event.restored:
+                found.add(entry.get("robot"))
+    return len(found & set(robots))
+
+
+def _longest_stall(snapshots: list[dict], robots: list[str], event: Event) -> float:
+    """The longest time during ``event`` that one of ``robots`` reported no newer progress."""
+    during = [s for s in snapshots if event.began <= s["t"] <= event.restored]
+    longest = 0.0
+    for rid in robots:
+        since, last = event.began, None
+        for s in during:
+            step = s["robots"].get(rid, {}).get("last_progress_step")
+            longest = max(longest, s["t"] - since)  # no newer progress from ``since`` until this poll
+            if step != last:
+                since, last = s["t"], step
+    return longest
 
 
 # -- the report -----------------------------------------------------------------------------
 
-def render(result: dict[str, Any], args: argparse.Namespace, elapsed: float) -> str:
-    s: Schedule = result["schedule"]
-    rows = []
-    for event in result["events"]:
-        values = [v for v in event.recovery_s.values() if v is not None]
-        missing = [rid for rid, v in event.recovery_s.items() if v is None]
-        rows.append((event.name, f"{event.restored - event.began:.1f} s", len(event.robots),
-                     f"{min(values):.1f} / {statistics.median(values):.1f} / {max(values):.1f} s" if values else "-",
-                     ", ".join(missing) or "none"))
-    tasks = ", ".join(f"{n} {state}" for state, n in sorted(result["tasks"].items()))
-    reasons = "; ".join(f"{n}x {reason}" for reason, n in sorted(result["reasons"].items())) or "none"
+def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: float) -> str:
+    s: Schedule = results[0]["schedule"]
+    recovery_rows, partition_rows, safety_rows = [], [], []
+    for run_no, result in enumerate(results, 1):
+        for event in result["events"]:
+            values = [v for v in event.recovery_s.values() if v is not None]
+            missing = [rid for rid, v in event.recovery_s.items() if v is None]
+            recovery_rows.append((run_no, event.name, f"{event.restored - event.began:.1f} s", len(event.robots),
+                                  f"{min(values):.1f} / {statistics.median(values):.1f} / {max(values):.1f} s"
+                                  if values else "-", ", ".join(missing) or "none"))
+        partition_rows.append((run_no, f"{result['lost_seen']} of {len(result['group_b'])}", result["group_a_moves"],
+                               f"{result['group_a_stall_s']:.1f} s", f"{result['group_a_stranded']} of {s.robots_a}"))
+        tasks = ", ".join(f"{n} {state}" for state, n in sorted(result["tasks"].items()))
+        reasons = "; ".join(f"{n}x {reason}" for reason, n in sorted(result["reasons"].items())) or "none"
+        safety_rows.append((run_no, "-" if result["executed_findings"] is None else result["executed_findings"],
+                            result["timeline_findings"], tasks, reasons,
+                            ", ".join(f"{e} {n}" for e, n in sorted(result["coordinator_events"].items())) or "none"))
+    findings = [f"run {i}: " + "; ".join(r["executed_conflicts"]) for i, r in enumerate(results, 1)
+                if r["executed_conflicts"]]
     machine = machine_description()
     return "\n".join([
         "# Partitions of a secured fleet across network namespaces",
         "",
-        f"`python -m bench.partitions{' --quick' if args.quick else ''}` (bench/partitions.py): coordinator, site router "
-        f"and robots in separate network namespaces joined by veth pairs, mutual TLS and the access-control "
-        f"lists of `chronofleet deploy`; {len(result['robots'])} simulated robots behind the site router "
-        f"({s.robots_a} over link A, {s.robots_b} over link B), steps of {STEP_SECONDS} s, "
-        f"`--strand-after {s.strand_after_s:g}`, {s.open_tasks} tasks kept open. Run took {elapsed:.0f} s.",
+        f"`python -m bench.partitions{' --quick' if args.quick else ''}{' --one-process' if args.one_process else ''}"
+        f"{f' --repeat {args.repeat}' if args.repeat > 1 else ''}` "
+        f"(bench/partitions.py): coordinator, site router and robots in separate network namespaces joined by veth "
+        f"pairs, mutual TLS and the access-control lists of `chronofleet deploy`; {s.robots_a + s.robots_b} simulated "
+        f"robots behind the site router ({s.robots_a} over link A, {s.robots_b} over link B, "
+        f"{'all in one swarm process' if s.one_process else 'each group in a swarm process of its own'}, one session "
+        f"per robot), steps of {STEP_SECONDS} s, `--strand-after {s.strand_after_s:g}`, "
+        f"{s.open_tasks} tasks kept open. {len(results)} run(s), {elapsed:.0f} s in all.",
         "",
         "## Recovery",
         "",
@@ -428,24 +477,27 @@ def render(result: dict[str, Any], args: argparse.Namespace, elapsed: float) -> 
         "to 0.2 s late). A restarted router's own start (a Python process opening its session, about a "
         "second) counts in its robots' recovery.",
         "",
-        markdown_table(["event", "lasted", "robots", "recovery min / median / max", "never recovered"], rows),
+        markdown_table(["run", "event", "lasted", "robots", "recovery min / median / max", "never recovered"],
+                       recovery_rows),
         "",
-        f"During the partial partition the coordinator showed {result['stranded_seen']} of the "
-        f"{len(result['group_b'])} cut-off robots as lost, while group A kept driving: its robots changed "
-        f"node {result['group_a_moves']} times in the status polls meanwhile.",
+        "## The partial partition",
+        "",
+        "Group B cut off for longer than `--strand-after`: how many of B the coordinator logged as lost, "
+        "and what group A (not cut off) did meanwhile: its node changes in the status polls, the longest "
+        "one of its robots went without newer progress at the coordinator, and how many of them the "
+        "coordinator stranded (held as if lost).",
+        "",
+        markdown_table(["run", "B logged lost", "A node changes", "A longest without progress", "A stranded"],
+                       partition_rows),
         "",
         "## Safety and tasks",
         "",
-        markdown_table(["what", "result"], [
-            ("executed conflicts (audit of every robot's recorded position at every step)",
-             "-" if result["executed_findings"] is None else result["executed_findings"]),
-            ("timeline conflicts (audit of the coordinator's reservations)", result["timeline_findings"]),
-            ("tasks", tasks),
-            ("tasks not done, by reason", reasons),
-            ("the coordinator's robot events", ", ".join(f"{event} {n}" for event, n in
-                                                        sorted(result["coordinator_events"].items())) or "none"),
-        ]),
-        *([f"", "Executed findings: " + "; ".join(result["executed_conflicts"])] if result["executed_conflicts"] else []),
+        "Executed conflicts: the audit of every robot's recorded position at every step (the swarm's "
+        "recording); timeline conflicts: the audit of the coordinator's reservations.",
+        "",
+        markdown_table(["run", "executed conflicts", "timeline conflicts", "tasks", "not done, by reason",
+                        "the coordinator's robot events"], safety_rows),
+        *(["", "Executed findings: " + " | ".join(findings)] if findings else []),
         "",
         "## Machine",
         "",
@@ -456,6 +508,9 @@ def render(result: dict[str, Any], args: argparse.Namespace, elapsed: float) -> 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="the short schedule (3 s cut, 5 s partition, 6 robots)")
+    parser.add_argument("--repeat", type=int, default=1, help="run the schedule this many times (default 1)")
+    parser.add_argument("--one-process", action="store_true",
+                        help="both groups' robots in one swarm process (default: a process per group, as on hosts)")
     parser.add_argument("--workdir", default="/tmp/chronofleet-partitions", help="run folder (logs, configs, recording)")
     parser.add_argument("--out", help=f"write the report here (default: {RESULTS_DIR / 'partitions.md'}; "
                                       "--quick: print only)")
@@ -467,14 +522,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench partitions: cannot run here: {why}", file=sys.stderr)
         return 2
     began = time.monotonic()
-    result = run_lab(Schedule.quick() if args.quick else Schedule.full(), Path(args.workdir))
-    text = render(result, args, time.monotonic() - began)
+    schedule = dataclasses.replace(Schedule.quick() if args.quick else Schedule.full(), one_process=args.one_process)
+    results = [run_lab(schedule, Path(args.workdir) / f"run-{i + 1}") for i in range(max(1, args.repeat))]
+    text = render(results, args, time.monotonic() - began)
     out = args.out or (None if args.quick else str(RESULTS_DIR / "partitions.md"))
     if out:
         Path(out).write_text(text)
         print(f"report written to {out}")
     print(text)
-    return 0 if result["executed_findings"] == 0 and result["timeline_ok"] else 1
+    return 0 if all(r["executed_findings"] == 0 and r["timeline_ok"] for r in results) else 1
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
