@@ -31,8 +31,8 @@ sessions), to tell a simulator's artefact from what the network does.
 
 An open finding (bench/results/partitions.md, partitions-one-process.md): while group B is cut
 off, the robots of group A, whose link is never cut, often send no progress that reaches the
-coordinator for about 10 s, and the coordinator strands them too; it happened in 9 of the last
-12 full runs, with a process per group as with one process.  The coordinator answers its status
+coordinator for about 10 s, and the coordinator strands them too; it happened in 9 of 15 full
+runs (all 6 of the last), with a process per group as with one process.  The coordinator answers its status
 every 0.2 s throughout, so it is the progress path (the site router forwarding A's reports while
 B's sessions die, or the coordinator setting them aside), not a stalled daemon; not resolved.
 There is never an executed conflict, and every task still ends done.
