@@ -76,7 +76,7 @@ from typing import Any, Callable
 from coordinator.errors import UsageError
 from shared.fleet import Fleet, RobotRecord, TaskRecord
 from shared.graph import Graph
-from shared.protocol import TASK_STATES
+from shared.protocol import TASK_STATES, is_key_chunk
 
 DB_NAME = "coordinator.sqlite"
 WAL_NAME = DB_NAME + "-wal"
@@ -431,6 +431,8 @@ def check_record(cls: type, key: str, text: str, graph: Graph, source: Path) -> 
     for name, value in doc.items():
         if not checks[name](value):
             raise bad(f"field {name!r} must be {type_name(hints[name])}, got {value!r}")
+    if not is_key_chunk(doc["id"]):
+        raise bad(f"id {doc['id']!r} is not a valid id (ids become key chunks: no / * $ ? # @ or space)")
     if doc["id"] != key:
         raise bad(f"saved under id {key!r} but names itself {doc['id']!r}")
     if cls is TaskRecord and doc["state"] not in TASK_STATES:
@@ -456,10 +458,14 @@ def _reservation_problem(res: Any, graph: Graph) -> str | None:
     """What is wrong with a robot's saved reservation (``Fleet.robot_document``), or None.
 
     ``{"first_step": int | null, "path": [node or "u->v", ...], "parked": [node, step] | null,
-    "held": [[node, step], ...]}``: what the reservation table held for the robot.
+    "held": [[node, step], ...], "claim": step | null}``: what the reservation table held for the
+    robot, and since when it claims its parking spot while others are still planned through it.
     """
-    if not isinstance(res, dict) or set(res) != {"first_step", "path", "parked", "held"}:
-        return "must have exactly first_step, path, parked and held"
+    if not isinstance(res, dict) or not {"first_step", "path", "parked", "held"} <= set(res) \
+            or not set(res) <= {"first_step", "path", "parked", "held", "claim"}:
+        return "must have first_step, path, parked and held (and claim), nothing else"
+    if res.get("claim") is not None and not (isinstance(res["claim"], int) and not isinstance(res["claim"], bool)):
+        return "claim must be a step or null"
 
     def step_ok(value: Any) -> bool:
         return isinstance(value, int) and not isinstance(value, bool) and value >= 0
