@@ -31,11 +31,15 @@ sessions), to tell a simulator's artefact from what the network does.
 
 An open finding (bench/results/partitions.md, partitions-one-process.md): while group B is cut
 off, the robots of group A, whose link is never cut, often send no progress that reaches the
-coordinator for about 10 s, and the coordinator strands them too; it happened in 9 of 15 full
-runs (all 6 of the last), with a process per group as with one process.  The coordinator answers its status
-every 0.2 s throughout, so it is the progress path (the site router forwarding A's reports while
-B's sessions die, or the coordinator setting them aside), not a stalled daemon; not resolved.
-There is never an executed conflict, and every task still ends done.
+coordinator for about 10 s, and the coordinator strands them too: in 9 of 15 full runs, with
+a process per group as with one process, and in 7 of 10 after main's presence changes were
+merged, among them 4 of the 6 in bench/results/.  The coordinator
+answers its status every 0.2 s throughout, and an observer's session on the coordinator's router
+does not receive A's progress either: the reports stop between A's sessions and the coordinator's
+router (the site router, or the uplink it shares with B's traffic), starting when B's sessions
+are declared lost.  More Zenoh tx threads on the routers (4) or closing a blocked link after 1 s
+instead of 5 did not change it.  Not resolved.  There is never an executed conflict, and every
+task still ends done.
 """
 
 from __future__ import annotations
@@ -186,21 +190,35 @@ class Event:
 def watch_fleet(args: argparse.Namespace) -> int:
     """In the coordinator's namespace: keep ``--open`` tasks going, poll the status, write JSONL.
 
-    Lines: ``{"ready": t}`` once every robot announced, ``{"t", "robots"}`` about every 0.2 s,
-    and at SIGTERM ``{"tasks": {id: [state, reason]}, "timeline_ok": bool, "timeline_findings": n}``.
+    Lines: ``{"ready": t}`` once every robot announced, ``{"t", "robots", "wire"}`` about every
+    0.2 s, and at SIGTERM ``{"tasks": {id: [state, reason]}, "timeline_ok": bool,
+    "timeline_findings": n}``.  ``wire`` is the newest progress step of each robot that an
+    observer's session beside the coordinator received: progress that reached the coordinator's
+    router, whether or not the coordinator took it.
     """
     from bench.execution import LifelongFeeder
     from connection import ConnectionSettings
     from coordinator.dispatcher import Dispatcher
     from shared import protocol
     from shared.audit import audit_plan
-    from shared.protocol import Keys
+    from shared.protocol import Keys, Progress
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     keys = Keys(FLEET)
     out = open(args.out, "w", buffering=1)
-    with ConnectionSettings(config_file=args.config).open(connect_timeout_s=30) as session:
+    wire: dict[str, int] = {}
+
+    def on_progress(sample) -> None:
+        try:
+            progress = protocol.decode(Progress, sample.payload.to_bytes())
+        except protocol.ProtocolError:
+            return
+        wire[progress.robot] = max(wire.get(progress.robot, -1), progress.step)
+
+    with ConnectionSettings(config_file=args.config).open(connect_timeout_s=30) as session, \
+            ConnectionSettings(config_file=args.observer_config).open(connect_timeout_s=30) as observer:
+        observer.declare_subscriber(keys.all_robots("progress"), on_progress)
         dispatcher = Dispatcher(session, keys)
         try:
             dispatcher.wait_for_robots(args.robots, timeout=60)
@@ -216,7 +234,7 @@ def watch_fleet(args: argparse.Namespace) -> int:
                     continue  # the coordinator is unreachable just now: that is a partition too
                 out.write(json.dumps({"t": time.time(), "step": status.get("step"), "robots": {
                     rid: {k: r.get(k) for k in ("alive", "silent", "last_progress_step", "node")}
-                    for rid, r in status.get("robots", {}).items()}}) + "\n")
+                    for rid, r in status.get("robots", {}).items()}, "wire": dict(wire)}) + "\n")
             feeder.close()
             dispatcher.wait(30)  # the open tasks end (done, or failed with a reason)
             timeline = dispatcher.query_with_retries(keys.timeline)
@@ -308,6 +326,7 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
                               stdout=logs["swarm"], stderr=subprocess.STDOUT)
             watcher = lab.popen("coord", [sys.executable, "-m", "bench.partitions", "watch",
                                           "--config", str(out / "dispatchers/wms/dispatcher.json5"),
+                                          "--observer-config", str(out / "observers/ops/observer.json5"),
                                           "--robots", str(len(robots)), "--open", str(schedule.open_tasks),
                                           "--out", str(watch_log)], stdout=logs["watch"], stderr=subprocess.STDOUT)
             deadline = time.monotonic() + 90
@@ -370,6 +389,7 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
             "lost_seen": _logged_while(workdir / "coordinator.log", "robot-lost", group_b, events[-1]),
             "group_a_moves": _moves_while(snapshots, group_a, events[-1]),
             "group_a_stall_s": _longest_stall(snapshots, group_a, events[-1]),
+            "group_a_wire_stall_s": _longest_stall(snapshots, group_a, events[-1], wire=True),
             "group_a_stranded": _logged_while(workdir / "coordinator.log", "robot-stranded", group_a, events[-1]),
             "coordinator_events": _coordinator_events(workdir / "coordinator.log")}
 
@@ -422,14 +442,15 @@ def _logged_while(log: Path, name: str, robots: list[str], event: Event) -> int:
     return len(found & set(robots))
 
 
-def _longest_stall(snapshots: list[dict], robots: list[str], event: Event) -> float:
-    """The longest time during ``event`` that one of ``robots`` reported no newer progress."""
+def _longest_stall(snapshots: list[dict], robots: list[str], event: Event, wire: bool = False) -> float:
+    """The longest time during ``event`` that one of ``robots`` reported no newer progress: at the
+    coordinator (its status), or with ``wire`` on the coordinator's router (the observer)."""
     during = [s for s in snapshots if event.began <= s["t"] <= event.restored]
     longest = 0.0
     for rid in robots:
         since, last = event.began, None
         for s in during:
-            step = s["robots"].get(rid, {}).get("last_progress_step")
+            step = s.get("wire", {}).get(rid) if wire else s["robots"].get(rid, {}).get("last_progress_step")
             longest = max(longest, s["t"] - since)  # no newer progress from ``since`` until this poll
             if step != last:
                 since, last = s["t"], step
@@ -449,7 +470,8 @@ def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: flo
                                   f"{min(values):.1f} / {statistics.median(values):.1f} / {max(values):.1f} s"
                                   if values else "-", ", ".join(missing) or "none"))
         partition_rows.append((run_no, f"{result['lost_seen']} of {len(result['group_b'])}", result["group_a_moves"],
-                               f"{result['group_a_stall_s']:.1f} s", f"{result['group_a_stranded']} of {s.robots_a}"))
+                               f"{result['group_a_stall_s']:.1f} s", f"{result['group_a_wire_stall_s']:.1f} s",
+                               f"{result['group_a_stranded']} of {s.robots_a}"))
         tasks = ", ".join(f"{n} {state}" for state, n in sorted(result["tasks"].items()))
         reasons = "; ".join(f"{n}x {reason}" for reason, n in sorted(result["reasons"].items())) or "none"
         safety_rows.append((run_no, "-" if result["executed_findings"] is None else result["executed_findings"],
@@ -484,11 +506,12 @@ def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: flo
         "",
         "Group B cut off for longer than `--strand-after`: how many of B the coordinator logged as lost, "
         "and what group A (not cut off) did meanwhile: its node changes in the status polls, the longest "
-        "one of its robots went without newer progress at the coordinator, and how many of them the "
+        "one of its robots went without newer progress at the coordinator (its status) and on the "
+        "coordinator's router (an observer's subscription beside it), and how many of them the "
         "coordinator stranded (held as if lost).",
         "",
-        markdown_table(["run", "B logged lost", "A node changes", "A longest without progress", "A stranded"],
-                       partition_rows),
+        markdown_table(["run", "B logged lost", "A node changes", "A longest without progress (coordinator)",
+                        "(on the router)", "A stranded"], partition_rows),
         "",
         "## Safety and tasks",
         "",
@@ -538,6 +561,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if argv[:1] == ["watch"]:  # the dispatcher the lab runs inside the coordinator's namespace
         parser = argparse.ArgumentParser(prog="bench.partitions watch")
         parser.add_argument("--config", required=True)
+        parser.add_argument("--observer-config", required=True)
         parser.add_argument("--robots", type=int, required=True)
         parser.add_argument("--open", type=int, required=True)
         parser.add_argument("--out", required=True)
