@@ -31,6 +31,8 @@ from shared.reservations import ReservationTable, TimedPath
 
 HYPOTHESIS = settings(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 CBS_TEST_OPTIONS = {"time_limit": 0.3}
+TEST_OPTIONS = {"cbs": CBS_TEST_OPTIONS, "lacam": {"time_limit": 1.0}}
+"""Limits for planners that would otherwise search long on the instances they cannot solve."""
 
 
 # -- building instances ---------------------------------------------------------------------
@@ -352,7 +354,7 @@ def random_instances(draw) -> Problem:
 
 
 PLANNER_CONFIGS = [
-    pytest.param(name, CBS_TEST_OPTIONS if name == "cbs" else {}, id=name) for name in PLANNERS
+    pytest.param(name, TEST_OPTIONS.get(name, {}), id=name) for name in PLANNERS
 ] + [pytest.param("whca", {"window": 3, "replan_every": 1}, id="whca-w3-k1"),
      pytest.param("whca", {"window": 4, "replan_every": 4}, id="whca-w4-k4")]
 

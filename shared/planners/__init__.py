@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Callable
 
 from shared.plan import Plan
-from shared.planners import cbs, prioritized, reservation_dijkstra, whca
+from shared.planners import cbs, lacam, prioritized, reservation_dijkstra, whca
 from shared.planners.problem import Agent, Problem, ProblemError
 
 Planner = Callable[..., Plan]
@@ -18,6 +18,7 @@ PLANNERS: dict[str, Planner] = {
     prioritized.NAME: prioritized.plan,
     cbs.NAME: cbs.plan,
     whca.NAME: whca.plan,
+    lacam.NAME: lacam.plan,
 }
 
 

@@ -1,0 +1,350 @@
+"""``lacam``: LaCAM*, a complete search over configurations with PIBT as its generator.
+
+Okumura, "LaCAM: Search-Based Algorithm for Quick Multi-Agent Pathfinding" (AAAI 2023) and
+"Improving LaCAM for Scalable Eventually Optimal Multi-Agent Pathfinding" (IJCAI 2023).
+
+Prioritized planners route robots one at a time and can box a robot in for good; this planner
+searches the joint moves of all robots at once, step by step, so it finds a plan wherever one
+exists.  A node of the search is a *configuration*: every robot's situation at one step
+(:mod:`shared.planners.joint_steps`).  Its successors are found lazily:
+
+* **Lazy constraints.**  Each configuration keeps a queue of *constraints*, partial choices
+  "robot i takes step s, robot j takes step s', ..." for the first robots in its priority order,
+  grown one robot deeper (every option of that robot) each time one is taken from the queue.
+* **PIBT as the generator.**  The constraint taken from the queue is handed to PIBT
+  (:mod:`shared.planners.pibt`), which places every other robot; if the result is new, it is
+  the next configuration searched (depth first).  So the first successor tried is plain PIBT's
+  step, which is usually good, and only where PIBT gets stuck does the search widen.
+* **Completeness.**  Once a configuration's queue reaches constraints that fix every robot, it
+  has produced every valid successor, so when nothing is left to search every reachable
+  configuration has been tried: "no solution" then means none exists.  Otherwise the planner
+  stops at its time limit and says so.
+* **LaCAM*: anytime refinement.**  After the first solution the search goes on until the time
+  limit (or ``refine_time``): configurations reached again are re-linked to the cheaper parent
+  and the saving is passed on to everything after them; configurations whose cost plus the
+  cost-to-go cannot beat the best solution are dropped.  If the search space is exhausted, the
+  solution is optimal for the search's objective (below).
+
+**The cost model.**  Steps are priced as in :mod:`shared.planners.joint_steps`: every move
+``wd * d + wp * P(turn)`` with the robot's heading, every stand ``w_wait``, except that a robot
+standing on its goal costs nothing to the search (LaCAM*'s "sum of loss"; the costs in the plan
+are recomputed exactly from the paths, where waiting on the goal before leaving it again is
+paid).  The heuristic is the sum of the robots' heading-aware costs-to-go.
+
+**What does not fit LaCAM cleanly, and how it is handled.**
+
+* *Headings.*  LaCAM's configurations are positions.  When turning is instant
+  (``rotation_steps = 0``) a robot's heading changes prices but never what it may do, so
+  configurations are compared by positions only (as in LaCAM; many fewer nodes), and the
+  heading a configuration carries is the one of the first path that reached it.  A cheaper
+  parent found later re-prices its successors with that stored heading, so LaCAM*'s costs are
+  then approximate (never the plan's validity: any path of valid steps is valid).  With
+  rotation time, headings and standing steps are part of the configuration and costs are exact.
+* *Long edges.*  A robot inside a lane cannot stop, so a configuration could have no valid
+  successor (the robot arrives at a node nobody can clear in time), and LaCAM would have to try
+  every combination of the others' moves to find that out.  So a robot on a long lane claims the
+  node at its end from the step after it sets off (:mod:`shared.planners.joint_steps`): "all
+  stand, those in lanes go on" is then always a valid step.  This is stricter than the
+  reservation rules, so on maps with long edges "no solution" means none in which robots keep
+  the ends of their lanes free; on maps without them (grids) it is exact.
+* *gap=1.*  A robot that has just left a long lane is remembered for one step, so that nobody
+  enters that lane right behind it; unit moves onto a node held the step before are not
+  generated.  Nothing is lost: the search is exact for the no-following rule.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections import deque
+from typing import Any
+
+from shared.plan import Plan
+from shared.planners.joint_steps import JointSteps, Step
+from shared.planners.pibt import PIBT, RobotGuide
+from shared.planners.problem import Problem
+from shared.planners.results import build_plan
+from shared.reservations import TimedPath
+from shared.search_space import INF
+
+NAME = "lacam"
+
+DEFAULT_TIME_LIMIT = 60.0
+DEFAULT_REFINE_TIME = 1.0
+"""Seconds of LaCAM* improvement after the first solution by default (None: until the time limit)."""
+RESTART_PROBABILITY = 0.1
+"""How often reaching a known configuration sends the search back to the start instead (as in
+LaCAM3): it keeps the depth-first search from spending all its time around one dead end."""
+RANDOM_PICK_PROBABILITY = 0.01
+"""While refining, how often a random configuration of the open list is searched next (LaCAM3)."""
+
+
+class Constraint:
+    """A node of a configuration's constraint tree: robot ``robot`` takes ``step``, after ``parent``'s."""
+
+    __slots__ = ("parent", "robot", "step", "depth")
+
+    def __init__(self, parent: "Constraint | None", robot: int, step: Step | None, depth: int):
+        self.parent = parent
+        self.robot = robot
+        self.step = step
+        self.depth = depth
+
+    def fixed(self) -> list[tuple[int, Step]]:
+        out = []
+        node: Constraint | None = self
+        while node is not None and node.step is not None:
+            out.append((node.robot, node.step))
+            node = node.parent
+        return out
+
+
+class Configuration:
+    """A node of the high-level search: every robot's situation at one step, and what it led to."""
+
+    __slots__ = ("codes", "positions", "parent", "successors", "g", "h", "priorities", "order", "tree", "done")
+
+    def __init__(self, codes: list[int], positions: tuple[int, ...], parent: "Configuration | None",
+                 g: float, h: float, priorities: list[float], order: list[int]):
+        self.codes = codes
+        self.positions = positions
+        self.parent = parent
+        self.successors: set[Configuration] = set()
+        """Configurations one joint step away (moves need not be reversible: lanes, one-way edges)."""
+        self.g = g
+        self.h = h
+        self.priorities = priorities
+        self.order = order
+        self.tree: deque[Constraint] = deque([Constraint(None, -1, None, 0)])
+        self.done = False
+        """Every robot on its goal."""
+
+    @property
+    def f(self) -> float:
+        return self.g + self.h
+
+
+def plan(
+    problem: Problem,
+    *,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
+    refine_time: float | None = DEFAULT_REFINE_TIME,
+    gap: int = 0,
+    seed: int = 0,
+    swap: bool = True,
+) -> Plan:
+    """Plan every robot of ``problem`` together (see the module docstring).
+
+    ``time_limit`` bounds the whole call (seconds; None: no limit, only for instances known to
+    be small); ``refine_time`` bounds the improvement after the first solution (None: until
+    the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
+    """
+    began = time.perf_counter()
+    search = LaCAM(problem, gap=gap, seed=seed, swap=swap)
+    outcome = search.run(began, time_limit, refine_time)
+    stats: dict[str, Any] = {
+        "planning_time_s": round(time.perf_counter() - began, 6),
+        "gap": gap,
+        "configurations": len(search.explored),
+        "iterations": search.iterations,
+        "first_solution_s": None if search.first_solution_s is None else round(search.first_solution_s, 6),
+        "outcome": outcome,
+    }
+    if outcome == "timed out":
+        stats["timed_out"] = True
+    if search.goal is None:
+        reason = search.failure_reason(outcome, time_limit)
+        failed = {a.id: search.robot_reasons.get(i, reason) for i, a in enumerate(problem.agents)}
+        return build_plan(problem, NAME, {}, failed, stats)
+    found = search.paths()
+    stats["search_cost"] = round(search.goal.g, 9)
+    return build_plan(problem, NAME, {problem.agents[i].id: pc for i, pc in enumerate(found)}, {}, stats)
+
+
+class LaCAM:
+    """One LaCAM* search over one problem (the state of :func:`plan`)."""
+
+    def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True):
+        self.problem = problem
+        space = problem.space
+        self.model = model = JointSteps(space, gap)
+        self.rng = random.Random(seed)
+        self.goals = [problem.goal_index(a) for a in problem.agents]
+        self.goal_positions = tuple(self.goals)
+        self.guides = [RobotGuide(model, goal, space.cost_to_go(goal), self.rng) for goal in self.goals]
+        self.pibt = PIBT(model, self.guides, swap=swap)
+        self.start_codes = [model.situation(space.heading_state(problem.start_index(a), a.heading))
+                            for a in problem.agents]
+        self.explored: dict[tuple[int, ...], Configuration] = {}
+        self.goal: Configuration | None = None
+        self.iterations = 0
+        self.first_solution_s: float | None = None
+        self.robot_reasons: dict[int, str] = {}
+        self._n = len(problem.agents)
+
+    # -- the search ------------------------------------------------------------------------
+    def run(self, began: float, time_limit: float | None, refine_time: float | None) -> str:
+        """Search until solved (and refined), exhausted or out of time; say which."""
+        deadline = math.inf if time_limit is None else began + time_limit
+        for i, code in enumerate(self.start_codes):
+            if self.guides[i].cost_to_go(code) == INF:
+                node_ids = self.problem.graph.compile().node_ids
+                self.robot_reasons[i] = f"its goal {node_ids[self.goals[i]]} cannot be reached from its start"
+        if self.robot_reasons:
+            return "unreachable"
+        start = self._new_configuration(self.start_codes, None, 0.0)
+        self.open = open_ = [start]
+        rng = self.rng
+        clock = time.perf_counter
+        while open_:
+            self.iterations += 1
+            now = clock()
+            if now > deadline:
+                return "timed out" if self.goal is None else "solved, refinement stopped at the time limit"
+            node = open_[-1]
+            if self.goal is not None and rng.random() < RANDOM_PICK_PROBABILITY:
+                node = open_[rng.randrange(len(open_))]
+            if node.done:
+                if self.goal is None or node.g < self.goal.g - 1e-9:
+                    if self.goal is None:
+                        self.first_solution_s = now - began
+                        if refine_time is not None:
+                            deadline = min(deadline, now + refine_time)
+                    self.goal = node
+                    if refine_time == 0:
+                        return "solved"
+                open_.pop()
+                continue
+            if self.goal is not None and node.f >= self.goal.f - 1e-9:
+                open_.pop()
+                continue
+            constraint = self._next_constraint(node)
+            if constraint is None:
+                open_.pop()
+                continue
+            steps = self.pibt.next_steps(node.codes, node.order, constraint.fixed())
+            if steps is None:
+                continue
+            codes = [s.situation for s in steps]
+            positions = tuple(s.position for s in steps)
+            known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
+            if known is not None:
+                self._relink(node, known)
+                open_.append(start if rng.random() < RESTART_PROBABILITY else known)
+            else:
+                open_.append(self._new_configuration(codes, node, node.g + self._step_cost(node, steps), positions))
+        return "exhausted" if self.goal is None else "solved, optimal for the search"
+
+    def _new_configuration(self, codes: list[int], parent: Configuration | None, g: float,
+                           positions: tuple[int, ...] | None = None) -> Configuration:
+        model, guides = self.model, self.guides
+        if positions is None:
+            positions = tuple(model.position(c) for c in codes)
+        costs = []
+        for guide, code in zip(guides, codes):
+            entry = guide._ordered.get(code) or guide.entry(code)
+            costs.append(entry[0])
+        if parent is None:
+            top = max(costs, default=0.0) + 1.0
+            priorities = [c / top for c in costs]
+        else:  # PIBT's dynamic priorities: up by one each step away from the goal
+            priorities = [p + 1.0 if c > 0 else p - math.floor(p) for p, c in zip(parent.priorities, costs)]
+        # robots inside a lane have no choice: place them first, then by priority
+        order = sorted(range(len(codes)), key=lambda i: (not model.is_inside(codes[i]), -priorities[i]))
+        node = Configuration(codes, positions, parent, g, sum(costs), priorities, order)
+        node.done = positions == self.goal_positions
+        if parent is not None:
+            parent.successors.add(node)
+        self.explored[tuple(codes) if model.exact_keys else positions] = node
+        return node
+
+    def _next_constraint(self, node: Configuration) -> Constraint | None:
+        """The next constraint of ``node``'s tree, after queuing its children (every option of the
+        next robot in order, shuffled)."""
+        if not node.tree:
+            return None
+        constraint = node.tree.popleft()
+        if constraint.depth < self._n:
+            i = node.order[constraint.depth]
+            options = list(self.model.steps(node.codes[i]))
+            self.rng.shuffle(options)
+            for step in options:
+                node.tree.append(Constraint(constraint, i, step, constraint.depth + 1))
+        return constraint
+
+    def _step_cost(self, node: Configuration, steps: list[Step]) -> float:
+        """Price of a joint step for the search: the robots' step costs, stands on the goal free."""
+        cost = 0.0
+        goals = self.goals
+        positions = node.positions
+        for i, step in enumerate(steps):
+            if step.lane == -1 and positions[i] == goals[i]:
+                continue
+            cost += step.cost
+        return cost
+
+    def _transition_cost(self, a: Configuration, b: Configuration) -> float:
+        steps = []
+        for i, code in enumerate(a.codes):
+            step = self.model.step_to(code, b.positions[i])
+            if step is None:  # cannot happen between linked configurations
+                return INF
+            steps.append(step)
+        return self._step_cost(a, steps)
+
+    def _relink(self, node: Configuration, known: Configuration) -> None:
+        """LaCAM*: ``node`` leads to ``known``; pass any saving on through the known links."""
+        node.successors.add(known)
+        queue = deque([node])
+        while queue:
+            here = queue.popleft()
+            for there in here.successors:
+                g = here.g + self._transition_cost(here, there)
+                if g < there.g - 1e-9:
+                    there.g = g
+                    there.parent = here
+                    queue.append(there)
+                    if self.goal is not None and there.f < self.goal.f - 1e-9:
+                        self.open.append(there)
+
+    # -- the result ------------------------------------------------------------------------
+    def configurations(self) -> list[Configuration]:
+        out = []
+        node = self.goal
+        while node is not None:
+            out.append(node)
+            node = node.parent
+        out.reverse()
+        return out
+
+    def paths(self) -> list[tuple[TimedPath, float]]:
+        """Every robot's timed path to the goal configuration and its exact cost."""
+        chain = self.configurations()
+        model = self.model
+        out = []
+        for i in range(self._n):
+            code = self.start_codes[i]
+            positions = [chain[0].positions[i]]
+            costs = [0.0]
+            for node in chain[1:]:
+                step = model.step_to(code, node.positions[i])
+                assert step is not None, "consecutive configurations are linked by valid steps"
+                positions.append(step.position)
+                costs.append(step.cost)
+                code = step.situation
+            last = len(positions) - 1
+            while last > 0 and positions[last - 1] == positions[last]:
+                last -= 1  # parked on the goal from here on
+            path = TimedPath(0, [model.path_position(p) for p in positions[: last + 1]])
+            out.append((path, sum(costs[1: last + 1])))
+        return out
+
+    def failure_reason(self, outcome: str, time_limit: float | None) -> str:
+        if outcome == "timed out":
+            return (f"time limit of {time_limit:g} s reached before LaCAM found a joint plan "
+                    f"({len(self.explored)} configurations searched)")
+        if outcome == "unreachable":
+            return "no joint plan exists: another robot's goal cannot be reached from its start"
+        return (f"no joint plan exists: LaCAM searched all {len(self.explored)} reachable "
+                "configurations without reaching the goals")

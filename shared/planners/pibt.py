@@ -1,0 +1,378 @@
+"""PIBT, Priority Inheritance with Backtracking (Okumura et al., AIJ 2022), as a configuration generator.
+
+Given where every robot is now, PIBT picks where every robot is at the next step, robot by
+robot in priority order.  Each robot tries its options best first (by the move's price plus its
+heading-aware cost-to-go, :meth:`~shared.search_space.SearchSpace.cost_to_go`): a robot that
+wants a node another robot stands on *lends it its priority*, and that robot must then find a
+place of its own first; if it cannot, the first robot tries its next option (backtracking).  A
+robot whose options are all taken stands still.  One call costs a few operations per robot, so
+PIBT alone runs fleets of thousands; it is not complete (it can go round in circles), which is
+what LaCAM's search on top of it is for (:mod:`shared.planners.lacam`).
+
+Options, what they hold and the safety rules come from :mod:`shared.planners.joint_steps`; the
+checks here are those rules applied as robots are placed, so every joint step returned is valid.
+LaCAM asks for configurations under *constraints*: some robots' next steps are fixed beforehand.
+
+**The swap rule** (the "swap" technique of Okumura's LaCAM3, AAMAS 2024).  Plain PIBT cannot
+solve two robots meeting head-on in a corridor: each pushes the other back.  Before a robot i
+tries its options, it checks whether the robot j on its preferred node is in that situation with
+it (walking down the corridor from j, i keeps getting closer to its goal while j would rather be
+where i is, and there is no side way to step into), and whether the swap can be done (behind i
+the corridor reaches a node with two free ways).  If so, i tries its options in reverse order,
+backing off towards that junction, and pulls j along behind it; at the junction they pass.  The
+rule only applies with ``gap=0``, since pulling means following.
+
+Three rules of this project's own, each measured on the MovingAI maps (bench/results/peers.md):
+
+* **Ties are broken at random on every call**, as in LaCAM3: with a fixed order two robots can
+  repeat the same dance for ever.
+* **A pushed robot steps aside.**  With turn penalties, a robot pushed down a corridor finds it
+  cheaper to run on ahead of its pusher than to turn into a side aisle (the turn is paid now, the
+  extra distance only later), and on the warehouse map trains of robots were pushed for dozens of
+  steps away from their goals.  So a pushed robot tries last the node its pusher wants next.
+* **With gap=1, pushing takes one step more.**  A robot may not enter a node another stood on the
+  step before, so priority inheritance as such never happens.  Instead a robot that wants such a
+  node stands still for a step and passes its priority to the robot there, which must leave; at
+  the following step the node is free.
+"""
+
+from __future__ import annotations
+
+import random
+import sys
+
+import numpy as np
+
+from shared.planners.joint_steps import NONE, JointSteps, Step
+from shared.search_space import INF
+
+NOBODY = -1
+TIE = 1e-6
+"""Options whose prices differ by less than this are equally good."""
+
+
+class RobotGuide:
+    """One robot's goal and cost-to-go, and its options from each situation in the order to try them."""
+
+    def __init__(self, model: JointSteps, goal: int, cost_to_go: np.ndarray, rng: random.Random):
+        self.model = model
+        self.goal = goal
+        self.h = cost_to_go
+        self.node_distance = cost_to_go[model.free_states]
+        """Cost-to-go of every node for a robot with no heading yet (the least over headings)."""
+        self.rng = rng
+        self._ordered: dict[int, tuple] = {}
+
+    def cost_to_go(self, code: int) -> float:
+        return self.entry(code)[0]
+
+    def options(self, code: int) -> tuple[Step, ...]:
+        """The options of situation ``code`` best first; options that are equally good come in a
+        new random order each time (PIBT breaks ties at random: a fixed order can make robots
+        repeat the same dance for ever)."""
+        entry = self._ordered.get(code) or self.entry(code)
+        ties = entry[2]
+        if not ties:
+            return entry[1]
+        options = list(entry[1])
+        rng = self.rng.random
+        for first, last in ties:
+            if last - first == 2:
+                if rng() < 0.5:
+                    options[first], options[first + 1] = options[first + 1], options[first]
+            else:
+                group = options[first:last]
+                self.rng.shuffle(group)
+                options[first:last] = group
+        return options
+
+    def entry(self, code: int) -> tuple[float, tuple[Step, ...], tuple[tuple[int, int], ...]]:
+        """``(cost-to-go, options best first, runs of equally good options)`` of situation ``code``."""
+        found = self._ordered.get(code)
+        if found is not None:
+            return found
+        model = self.model
+        keyed = []
+        for step in model.steps(code):
+            if not step.moves and step.node == self.goal:
+                key = 0.0  # parking on the goal is free and as good as it gets
+            else:
+                key = step.cost + self._situation_cost(step.situation, step.state)
+            keyed.append((key, step))
+        keyed.sort(key=lambda k: k[0])
+        ties = []
+        first = 0
+        for k in range(1, len(keyed) + 1):
+            if k == len(keyed) or keyed[k][0] > keyed[first][0] + TIE:
+                if k - first > 1:
+                    ties.append((first, k))
+                first = k
+        found = self._ordered[code] = (self._situation_cost(code, model.state(code)),
+                                       tuple(k[1] for k in keyed), tuple(ties))
+        return found
+
+    def _situation_cost(self, code: int, state: int) -> float:
+        h = float(self.h[state])
+        if h == INF or not self.model.tracks_standing or self.model.is_inside(code):
+            return h
+        # steps already stood count towards the rotation the best move may need
+        return max(0.0, h - self.model.wait_cost * self.model.decode(code)[1])
+
+
+class PIBT:
+    """The configuration generator: one :meth:`next_steps` call per step (see the module docstring)."""
+
+    def __init__(self, model: JointSteps, guides: list[RobotGuide], swap: bool = True, avoid_pusher: bool = True):
+        self.model = model
+        self.guides = guides
+        self.swap = swap and model.gap == 0
+        self.avoid_pusher = avoid_pusher
+        self.occupant_now = [NOBODY] * model.node_count
+        self.occupant_next = [NOBODY] * model.node_count
+        self.lane_now = [NOBODY] * model.lane_count
+        self.lane_next = [NOBODY] * model.lane_count
+        graph = model.space.graph
+        self.neighbours: list[list[int]] = [sorted({int(graph.edge_target[e]) for e in graph.out_edges[v]})
+                                            for v in range(model.node_count)]
+        self._held: dict[int, tuple[int, int]] = {}
+        self.codes: list[int] = []
+        self.next: list[Step | None] = []
+        self.broken = False
+        needed = 4 * len(guides) + 1000
+        if sys.getrecursionlimit() < needed:  # priority inheritance recurses along chains of robots
+            sys.setrecursionlimit(needed)
+
+    def held(self, code: int) -> tuple[int, int]:
+        """``(node, lane)`` a robot in ``code`` holds now (see JointSteps.occupied_node/held_lane)."""
+        found = self._held.get(code)
+        if found is None:
+            found = self._held[code] = (self.model.occupied_node(code), self.model.held_lane(code))
+        return found
+
+    # -- one joint step --------------------------------------------------------------------
+    def next_steps(self, codes: list[int], order: list[int],
+                   fixed: list[tuple[int, Step]] = ()) -> list[Step] | None:
+        """Every robot's next step from situations ``codes``, or None if none fits ``fixed``.
+
+        ``order`` is the priority order (highest first); ``fixed`` are (robot, step) pairs
+        decided beforehand.
+        """
+        self.codes = codes
+        self.next = nxt = [None] * len(codes)
+        self.broken = False
+        occupant_now, occupant_next = self.occupant_now, self.occupant_next
+        lane_now, lane_next = self.lane_now, self.lane_next
+        held = [self.held(c) for c in codes]
+        for i, (node, lane) in enumerate(held):
+            if node != NONE:
+                occupant_now[node] = i
+            if lane != NONE:
+                lane_now[lane] = i
+        ok = True
+        for i, step in fixed:
+            if not self._fits(i, step):
+                ok = False
+                break
+            self._take(i, step)
+        if ok:
+            for i in order:
+                if nxt[i] is None and not self._place(i):
+                    ok = False
+                    break
+            ok = ok and not self.broken
+        for i, (node, lane) in enumerate(held):
+            if node != NONE:
+                occupant_now[node] = NOBODY
+            if lane != NONE:
+                lane_now[lane] = NOBODY
+        for step in nxt:
+            if step is not None:
+                if step.node != NONE:
+                    occupant_next[step.node] = NOBODY
+                if step.lane != NONE:
+                    lane_next[step.lane] = NOBODY
+        return nxt if ok else None  # type: ignore[return-value]
+
+    def _fits(self, i: int, step: Step) -> bool:
+        """The rules of JointSteps.valid for one more robot, against those already placed."""
+        v = step.node
+        if v != NONE:
+            if self.occupant_next[v] != NOBODY:
+                return False
+            if step.entering and self.occupant_now[v] not in (NOBODY, i):
+                return False
+        lane = step.lane
+        if lane != NONE:
+            if self.lane_next[lane] != NOBODY:
+                return False
+            if step.departing and self.lane_now[lane] not in (NOBODY, i):
+                return False
+        return True
+
+    def _take(self, i: int, step: Step) -> None:
+        self.next[i] = step
+        if step.node != NONE:
+            self.occupant_next[step.node] = i
+        if step.lane != NONE:
+            self.lane_next[step.lane] = i
+
+    def _place(self, i: int, avoid: int = NONE) -> bool:
+        """Give robot i a next step (PIBT's recursive function); False if it had to stand still.
+
+        ``avoid`` is the node the robot that pushes i wants after i's: i tries it last, so a
+        pushed robot steps aside where it can instead of running ahead of its pusher.
+        """
+        occupant_now, occupant_next = self.occupant_now, self.occupant_next
+        lane_now, lane_next = self.lane_now, self.lane_next
+        nxt = self.next
+        options = self.guides[i].options(self.codes[i])
+        if avoid != NONE and self.avoid_pusher:
+            options = [o for o in options if o.node != avoid] + [o for o in options if o.node == avoid]
+        partner = NOBODY
+        if self.swap and len(options) > 1:
+            partner = self._swap_partner(i, options[0])
+            if partner != NOBODY:
+                options = options[::-1]
+        for k, step in enumerate(options):
+            v = step.node
+            j = NOBODY
+            if v != NONE:
+                if occupant_next[v] != NOBODY:
+                    continue
+                j = occupant_now[v]
+                if step.entering and j != NOBODY and j != i:
+                    # no following: i may not go to v at once, but it can ask j to make way and
+                    # wait for one step
+                    if self._make_way(i, j, v, step):
+                        return True
+                    continue
+            lane = step.lane
+            if lane != NONE:
+                if lane_next[lane] != NOBODY:
+                    continue
+                if step.departing and lane_now[lane] != NOBODY and lane_now[lane] != i:
+                    continue
+                lane_next[lane] = i
+            nxt[i] = step
+            if v != NONE:
+                occupant_next[v] = i
+            if j != NOBODY and j != i and nxt[j] is None and not self._place(j, self._wanted_after(i, step)):
+                # j could not get out of the way and keeps its node; try the next option
+                if lane != NONE:
+                    lane_next[lane] = NOBODY
+                nxt[i] = None
+                if self.broken:
+                    return False
+                continue
+            if partner != NOBODY and k == 0:
+                self._pull(partner, i)
+            return True
+        # nothing fits: stand still, or, inside a lane where that is impossible, give up
+        options = self.model.steps(self.codes[i])
+        stand = options[0]
+        if stand.moves:
+            self.broken = True
+            return False
+        nxt[i] = stand
+        occupant_next[stand.node] = i
+        return False
+
+    def _make_way(self, i: int, j: int, v: int, step: Step) -> bool:
+        """With gap=1: robot i wants node v, where j stands; push j away and let i stand still.
+
+        Priority inheritance one step delayed: j gets i's priority and must leave v now (v is
+        held for it meanwhile), so that i can enter v at the following step.  False (and nothing
+        changed but j's own placement, standing on v) if j cannot leave or i cannot stand.
+        """
+        if self.next[j] is not None:
+            return False
+        here = self.held(self.codes[i])[0]
+        stand = self.model.steps(self.codes[i])[0]
+        if stand.moves or self.occupant_next[here] != NOBODY:
+            return False
+        self.occupant_next[v] = i
+        self.next[i] = stand
+        self.occupant_next[here] = i
+        if self._place(j, self._wanted_after(i, step)):
+            self.occupant_next[v] = NOBODY
+            return True
+        # j stays on v (it has put itself there); i has not moved
+        self.next[i] = None
+        self.occupant_next[here] = NOBODY
+        return False
+
+    def _wanted_after(self, i: int, step: Step) -> int:
+        """The node robot i would like to go to after taking ``step``."""
+        if not self.avoid_pusher:
+            return NONE
+        return self.guides[i].options(step.situation)[0].node
+
+    # -- the swap rule ---------------------------------------------------------------------
+    def _swap_partner(self, i: int, best: Step) -> int:
+        """The robot i should pull behind it to swap with (see the module docstring), or NOBODY."""
+        if best.node == NONE or best.edge == NONE or self.model.space.graph.edge_tau[best.edge] != 1:
+            return NOBODY
+        here = self.held(self.codes[i])[0]
+        if here == NONE or self.model.is_inside(self.codes[i]):
+            return NOBODY
+        j = self.occupant_now[best.node]
+        if (j != NOBODY and j != i and self.next[j] is None and not self.model.is_inside(self.codes[j])
+                and self._swap_needed(i, j, here, best.node) and self._swap_possible(best.node, here)):
+            return j
+        # the same from one step ahead: a robot behind i that i would otherwise block
+        for u in self.neighbours[here]:
+            k = self.occupant_now[u]
+            if (k != NOBODY and u != best.node and not self.model.is_inside(self.codes[k])
+                    and self._swap_needed(k, i, here, best.node) and self._swap_possible(best.node, here)):
+                return k
+        return NOBODY
+
+    def _ways_on(self, node: int, came_from: int) -> list[int]:
+        """Neighbours of ``node`` other than ``came_from``, leaving out dead ends a robot has parked in."""
+        ways = []
+        for u in self.neighbours[node]:
+            if u == came_from:
+                continue
+            r = self.occupant_now[u]
+            if len(self.neighbours[u]) == 1 and r != NOBODY and self.guides[r].goal == u:
+                continue
+            ways.append(u)
+        return ways
+
+    def _swap_needed(self, pusher: int, puller: int, pusher_at: int, puller_at: int) -> bool:
+        """Walking on from ``puller_at`` away from ``pusher_at``, is there no room to let the pusher by?"""
+        d = self.guides[pusher].node_distance
+        behind, ahead = pusher_at, puller_at
+        while d[ahead] < d[behind]:
+            ways = self._ways_on(ahead, behind)
+            if len(ways) >= 2:
+                return False  # a junction: the puller can step aside there
+            if not ways:
+                break
+            behind, ahead = ahead, ways[0]
+        dp = self.guides[puller].node_distance
+        return bool(dp[behind] < dp[ahead] and (d[behind] == 0 or d[ahead] < d[behind]))
+
+    def _swap_possible(self, pusher_at: int, puller_at: int) -> bool:
+        """Pulling back from ``puller_at``, away from ``pusher_at``: is there a junction to swap at?"""
+        behind, ahead = pusher_at, puller_at
+        while ahead != pusher_at:
+            ways = self._ways_on(ahead, behind)
+            if len(ways) >= 2:
+                return True
+            if not ways:
+                return False
+            behind, ahead = ahead, ways[0]
+        return False
+
+    def _pull(self, partner: int, i: int) -> None:
+        """Move ``partner`` onto the node i has just left, if it is still free."""
+        if self.next[partner] is not None:
+            return
+        here = self.held(self.codes[i])[0]
+        if self.occupant_next[here] != NOBODY:
+            return
+        step = self.model.step_to(self.codes[partner], here)
+        if step is not None and step.edge != NONE and self.model.space.graph.edge_tau[step.edge] == 1 \
+                and self._fits(partner, step):
+            self._take(partner, step)
