@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from shared.audit import audit_plan, format_report
 from shared.costs import CostModel
 from shared.graph import Graph, grid_node_id
-from shared.planners import PLANNERS, Agent, Problem, lacam
+from shared.planners import PLANNERS, Agent, Problem, lacam, reservation_dijkstra
 from shared.planners.joint_steps import JointSteps
 from shared.planners.lacam import LaCAM
 from tests.test_baselines import _largest_component, grid, joint_optimum, recomputed_cost
@@ -224,7 +224,7 @@ def test_every_joint_step_of_the_search_is_valid(instance):
 
 
 @st.composite
-def small_instances(draw) -> tuple[Problem, int]:
+def small_instances(draw, long_lanes: bool = True) -> tuple[Problem, int]:
     """2-12 robots on a random grid of 3-8 cells a side (~20 % blocked, a robot for every three
     cells at most), some long lanes, sometimes rotation time."""
     seed = draw(st.integers(0, 2**32 - 1))
@@ -236,7 +236,7 @@ def small_instances(draw) -> tuple[Problem, int]:
     assume(len(cells) >= 6)
     k = rng.randint(2, min(12, len(cells) // 3))
     long_edges = {(grid_node_id(x, y), grid_node_id(x + 1, y)): 2.0
-                  for x, y in cells if (x + 1, y) in cells and rng.random() < 0.15}
+                  for x, y in cells if long_lanes and (x + 1, y) in cells and rng.random() < 0.15}
     g = grid(["".join("." if (x, y) in cells else "@" for x in range(w)) for y in range(h)], long_edges,
              name=f"small-{seed}")
     ids = [grid_node_id(x, y) for x, y in cells]
@@ -280,16 +280,31 @@ def constrained_joint_steps(draw):
 @settings(deadline=None, max_examples=80, suppress_health_check=[HealthCheck.too_slow])
 def test_pibt_under_constraints_returns_only_valid_joint_steps(case):
     search, node, fixed = case
+    # with no constraints there is always a next configuration: "all stand, those in lanes go on"
+    free = search.pibt.next_steps(node.codes, node.order)
+    assert free is not None and search.model.valid(node.codes, free) == ""
     steps = search.pibt.next_steps(node.codes, node.order, fixed)
-    if steps is None:
-        event("no configuration fits the constraints")
-        return
+    assume(steps is not None)  # the constraints may contradict each other
     assert search.model.valid(node.codes, steps) == ""
     for i, step in fixed:
         assert steps[i] == step
     # the generator leaves its work arrays clean for the next call
     assert set(search.pibt.occupant_now) == {-1} and set(search.pibt.occupant_next) == {-1}
     assert set(search.pibt.lane_now) == {-1} and set(search.pibt.lane_next) == {-1}
+
+
+@given(small_instances(long_lanes=False))
+@settings(deadline=None, max_examples=30, suppress_health_check=[HealthCheck.too_slow])
+def test_lacam_solves_whatever_the_papers_method_solves(instance):
+    """A plan from reservation-dijkstra proves the instance solvable; lacam must find one too.
+
+    (Grids without long lanes: with them lacam's lane-end claims may rule out such a plan.)"""
+    prob, gap = instance
+    sequential = reservation_dijkstra.plan(prob, gap=gap, completion=False)
+    assume(not sequential.unplanned)
+    plan = lacam.plan(prob, time_limit=20, refine_time=0, gap=gap)
+    assert not plan.unplanned, plan.stats
+    assert_plan_is_sound(prob, plan, gap)
 
 
 # -- cases worth naming ---------------------------------------------------------------------

@@ -278,28 +278,63 @@ class PIBT:
         return False
 
     def _make_way(self, i: int, j: int, v: int, step: Step) -> bool:
-        """With gap=1: robot i wants node v, where j stands; push j away and let i stand still.
+        """With gap=1: robot i wants node v, where j stands; i stands still and asks j to leave.
 
-        Priority inheritance one step delayed: j gets i's priority and must leave v now (v is
-        held for it meanwhile), so that i can enter v at the following step.  False (and nothing
-        changed but j's own placement, standing on v) if j cannot leave or i cannot stand.
+        Priority inheritance one step delayed: j gets i's priority and must make way now, so
+        that i can enter v at a following step.  False (nothing placed) if i cannot stand or j
+        can do nothing about it.
         """
         if self.next[j] is not None:
             return False
-        here = self.held(self.codes[i])[0]
         stand = self.model.steps(self.codes[i])[0]
-        if stand.moves or self.occupant_next[here] != NOBODY:
+        if stand.moves or self.occupant_next[stand.node] != NOBODY:
             return False
-        self.occupant_next[v] = i
-        self.next[i] = stand
-        self.occupant_next[here] = i
-        if self._place(j, self._wanted_after(i, step)):
-            self.occupant_next[v] = NOBODY
+        self._take(i, stand)
+        if self._vacate(j, self._wanted_after(i, step)):
             return True
-        # j stays on v (it has put itself there); i has not moved
-        self.next[i] = None
-        self.occupant_next[here] = NOBODY
+        self._untake(i, stand)
         return False
+
+    def _vacate(self, j: int, avoid: int) -> bool:
+        """With gap=1: robot j is asked to leave its node.  It moves to a node nobody holds, or,
+        if the node it would go to is taken, stands and passes the request on to the robot there
+        (a queue in a corridor clears from its head, one robot a step).  False if it can do
+        neither; it then stands still."""
+        occupant_now, occupant_next = self.occupant_now, self.occupant_next
+        lane_now, lane_next = self.lane_now, self.lane_next
+        stand, *moves = self.model.steps(self.codes[j])
+        if stand.moves:  # inside a lane: it goes on whatever is asked
+            return self._place(j)
+        options = [o for o in self.guides[j].options(self.codes[j]) if o.moves]
+        if avoid != NONE and self.avoid_pusher:
+            options = [o for o in options if o.node != avoid] + [o for o in options if o.node == avoid]
+        for step in options:
+            v = step.node
+            if occupant_next[v] != NOBODY or lane_next[step.lane] != NOBODY:
+                continue
+            if lane_now[step.lane] != NOBODY and lane_now[step.lane] != j:
+                continue
+            k = occupant_now[v]
+            if k != NOBODY and k != j:
+                if not step.entering or self.next[k] is not None or occupant_next[stand.node] != NOBODY:
+                    continue
+                self._take(j, stand)
+                if self._vacate(k, self._wanted_after(j, step)):
+                    return True
+                self._untake(j, stand)
+                continue
+            self._take(j, step)
+            return True
+        if occupant_next[stand.node] == NOBODY:
+            self._take(j, stand)
+        return False
+
+    def _untake(self, i: int, step: Step) -> None:
+        self.next[i] = None
+        if step.node != NONE and self.occupant_next[step.node] == i:
+            self.occupant_next[step.node] = NOBODY
+        if step.lane != NONE and self.lane_next[step.lane] == i:
+            self.lane_next[step.lane] = NOBODY
 
     def _wanted_after(self, i: int, step: Step) -> int:
         """The node robot i would like to go to after taking ``step``."""
