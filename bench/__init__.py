@@ -158,9 +158,13 @@ def plan_timed_out(plan: Plan) -> bool:
                for word in ("time limit", "timed out", "timeout"))
 
 
-def run_planner(name: str, problem: Problem, *, time_limit: float | None = None) -> PlannerRun:
-    """Plan ``problem`` with planner ``name``; an exception becomes ``error``, never a crash."""
-    options = planner_options(name, time_limit=time_limit)
+def run_planner(name: str, problem: Problem, *, time_limit: float | None = None, **extra: Any) -> PlannerRun:
+    """Plan ``problem`` with planner ``name``; an exception becomes ``error``, never a crash.
+
+    ``extra`` options go to the planners whose signature takes them (``completion=False``: the
+    paper's method without its completion by lacam).
+    """
+    options = planner_options(name, time_limit=time_limit, **extra)
     planner = get_planner(name)
     prepare(problem)
     forget_heuristics(problem)
@@ -172,13 +176,13 @@ def run_planner(name: str, problem: Problem, *, time_limit: float | None = None)
     return PlannerRun(name, plan, time.perf_counter() - began)
 
 
-def peak_memory_mb(name: str, problem: Problem, *, time_limit: float | None = None) -> float | None:
+def peak_memory_mb(name: str, problem: Problem, *, time_limit: float | None = None, **extra: Any) -> float | None:
     """Peak of traced allocations (MB) during a second, traced call of the planner.
 
     Returns None if that call raised.  If tracing is already on (``python -X tracemalloc``),
     it is left on and only its peak is reset.
     """
-    options = planner_options(name, time_limit=time_limit)
+    options = planner_options(name, time_limit=time_limit, **extra)
     planner = get_planner(name)
     prepare(problem)
     forget_heuristics(problem)

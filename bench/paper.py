@@ -13,6 +13,8 @@ Protocol (defaults reproduce Table 2):
   planners the optimality ratio is reported there too;
 * a time limit per planner call of 300 s, as the paper gives CBS (``--cbs-time-limit``), passed
   as ``time_limit=`` to every planner whose signature accepts one;
+* the paper's method as the paper describes it, without its completion by ``lacam``
+  (``completion=False``);
 * a give-up rule (``--give-up N``, default 3) that keeps the full protocol finite: once a planner
   has timed out on N seeds of one (map, weights, k), it is not run on the remaining seeds of that k
   nor on any larger k of that map and weights.  Those runs are written as *skipped* rows and count
@@ -77,6 +79,9 @@ FAIRNESS_K = 25
 
 GIVE_UP = 3
 """Time-outs of one planner at one (map, weights, k) after which it is not run there or at larger k."""
+
+PROTOCOL_OPTIONS = {"completion": False}
+"""The paper's method as the paper describes it: no completion of what it cannot plan by lacam."""
 
 QUICK = {"seeds": 2, "robot_counts": (5, 10, 25), "time_limit": 10.0, "memory_seeds": 1, "memory_max_time": 0.1,
          "give_up": 2}
@@ -444,10 +449,10 @@ def run_instance(config: Config, store: RunStore, graph: Graph, inst: Instance,
             on_row(row)
             continue
         on_start(planner)
-        run = run_planner(planner, problem, time_limit=config.time_limit)
+        run = run_planner(planner, problem, time_limit=config.time_limit, **PROTOCOL_OPTIONS)
         memory = None
         if trace and run.plan is not None and run.wall_time_s <= config.memory_max_time:
-            memory = peak_memory_mb(planner, problem, time_limit=config.time_limit)
+            memory = peak_memory_mb(planner, problem, time_limit=config.time_limit, **PROTOCOL_OPTIONS)
         row = measure(key, problem, run, store.reference_soc(key), memory)
         store.append(row)
         on_row(row)

@@ -94,15 +94,67 @@ def summary_line(plan: Plan) -> str:
             f"planning time {stats.get('planning_time_s', 0.0):.3f} s")
 
 
+DEFAULT_TIME_LIMIT = 60.0
+"""Seconds any planner may take (``plan --time-limit``), the same default for all of them."""
+
+
+def planner_options_from(args: argparse.Namespace) -> dict:
+    """The planner's keyword options from ``plan``'s command line, refusing those it does not take."""
+    import inspect
+
+    accepted = set(inspect.signature(get_planner(args.planner)).parameters)
+    if args.time_limit <= 0:
+        raise UsageError(f"--time-limit must be a positive number of seconds, got {args.time_limit:g}")
+    options: dict = {"time_limit": args.time_limit}
+    wanted = [("--no-completion", "completion", False if args.no_completion else None),
+              ("--refine", "refine_time", args.refine),
+              ("--gap", "gap", args.gap)]
+    for flag, name, value in wanted:
+        if value is None:
+            continue
+        if name not in accepted:
+            takers = sorted(n for n, f in PLANNERS.items() if name in inspect.signature(f).parameters)
+            raise UsageError(f"{flag} does not apply to planner {args.planner} (only to {', '.join(takers)})")
+        options[name] = value
+    if args.refine is not None and args.refine < 0:
+        raise UsageError(f"--refine must be >= 0 seconds, got {args.refine:g}")
+    return options
+
+
+NAMED_PER_REASON = 10
+"""Robots named on a line of :func:`unplanned_lines` before "and N more"."""
+
+
+def unplanned_lines(plan: Plan) -> list[str]:
+    """One line per reason a robot was left unplanned, naming the first robots it applies to.
+
+    A planner that fails as a whole (a time limit) gives every robot the same reason: a line per
+    robot would bury the one fact under a thousand copies of it.
+    """
+    by_reason: dict[str, list] = {}
+    for u in plan.unplanned:
+        by_reason.setdefault(u.reason, []).append(u)
+    lines = []
+    for reason, robots in by_reason.items():
+        if len(robots) == 1:
+            u = robots[0]
+            lines.append(f"  unplanned robot {u.id} ({u.start} -> {u.goal}): {reason}")
+            continue
+        named = ", ".join(u.id for u in robots[:NAMED_PER_REASON])
+        more = f" and {len(robots) - NAMED_PER_REASON} more" if len(robots) > NAMED_PER_REASON else ""
+        lines.append(f"  {len(robots)} unplanned robots ({named}{more}): {reason}")
+    return lines
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     graph = load_map_from(args)
     agents = agents_from(args, graph)
     problem = Problem(graph, agents, cost_model_from(args))
     planner = get_planner(args.planner)
-    plan = planner(problem)
+    plan = planner(problem, **planner_options_from(args))
     print(summary_line(plan))
-    for u in plan.unplanned:
-        print(f"  unplanned robot {u.id} ({u.start} -> {u.goal}): {u.reason}")
+    for line in unplanned_lines(plan):
+        print(line)
     if args.out:
         try:
             written = write_plan(plan, args.out)
@@ -207,6 +259,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed for --random (default 0)")
     p.add_argument("--min-distance", type=int, default=15, help="--random: minimum start-goal hops (default 15)")
     p.add_argument("--planner", default=DEFAULT_PLANNER, choices=sorted(PLANNERS), help="planner (default %(default)s)")
+    p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, metavar="SECONDS",
+                   help="the longest any planner may take (default %(default)g s); robots it has not planned "
+                        "by then are reported as unplanned")
+    p.add_argument("--no-completion", action="store_true",
+                   help="reservation-dijkstra: the paper's method alone, without handing the robots it cannot "
+                        "plan to lacam (docs/planning.md)")
+    p.add_argument("--refine", type=float, metavar="SECONDS",
+                   help="lacam: keep improving the first solution this long (default 1 s; it stops earlier at "
+                        "--time-limit)")
+    p.add_argument("--gap", type=int, choices=(0, 1),
+                   help="reservation-dijkstra, lacam: 1 forbids following (no robot enters a node or lane "
+                        "another held the step before), for execution with releases (default 0)")
     add_cost_options(p)
     p.add_argument("--out", help="write the plan here (.json, or .msgpack)")
     p.set_defaults(func=cmd_plan)

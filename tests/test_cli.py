@@ -205,3 +205,61 @@ def test_an_internal_error_is_not_taken_for_bad_input(monkeypatch):
     monkeypatch.setattr(cli, "cmd_plan", bug)
     with pytest.raises(ValueError, match="a bug"):
         cli.main(["plan", "--map", "x.yaml", "--random", "1"])
+
+
+def pocket_files(tmp_path: Path) -> tuple[Path, Path]:
+    """tests/test_reservation_dijkstra.pocket_problem as files: no robot order plans both."""
+    grid_map = tmp_path / "pocket.map"
+    grid_map.write_text("type octile\nheight 2\nwidth 4\nmap\n....\n.@.@\n")
+    tasks = tmp_path / "tasks.json"
+    tasks.write_text(json.dumps([{"id": "0", "start": "2,1", "goal": "0,0"}, {"id": "1", "start": "1,0", "goal": "2,0"}]))
+    return grid_map, tasks
+
+
+def test_plan_completes_what_the_papers_method_leaves_unless_told_not_to(tmp_path):
+    grid_map, tasks = pocket_files(tmp_path)
+    out = tmp_path / "plan.json"
+    full = chronofleet("plan", "--map", str(grid_map), "--tasks", str(tasks), "--out", str(out))
+    assert full.returncode == 0, full.stdout + full.stderr
+    assert "solved 2/2 robots" in full.stdout
+    assert chronofleet("audit", str(out), "--map", str(grid_map)).returncode == 0
+    paper = chronofleet("plan", "--map", str(grid_map), "--tasks", str(tasks), "--no-completion")
+    assert paper.returncode == 3
+    assert "solved 1/2 robots" in paper.stdout and "unplanned robot" in paper.stdout
+
+
+def test_plan_with_lacam_and_its_options(tmp_path):
+    grid_map, tasks = pocket_files(tmp_path)
+    out = tmp_path / "plan.json"
+    result = chronofleet("plan", "--map", str(grid_map), "--tasks", str(tasks), "--planner", "lacam",
+                         "--refine", "0", "--gap", "1", "--time-limit", "20", "--out", str(out))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert json.loads(out.read_text())["stats"]["gap"] == 1
+    assert chronofleet("audit", str(out), "--map", str(grid_map)).returncode == 0
+
+
+def test_robots_failing_for_one_reason_are_one_line(tmp_path):
+    """Swapping the ends of a corridor has no joint plan: lacam says so once, for both robots."""
+    line = tmp_path / "line.map"
+    line.write_text("type octile\nheight 1\nwidth 3\nmap\n...\n")
+    tasks = tmp_path / "tasks.json"
+    tasks.write_text(json.dumps([{"id": "a", "start": "0,0", "goal": "2,0"}, {"id": "b", "start": "2,0", "goal": "0,0"}]))
+    result = chronofleet("plan", "--map", str(line), "--tasks", str(tasks), "--planner", "lacam")
+    assert result.returncode == 3
+    lines = [x for x in result.stdout.splitlines() if "unplanned" in x]
+    assert len(lines) == 1 and lines[0].startswith("  2 unplanned robots (a, b): no joint plan exists")
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--planner", "cbs", "--refine", "2"], "--refine does not apply to planner cbs (only to lacam)"),
+    (["--planner", "whca", "--no-completion"], "--no-completion does not apply to planner whca"),
+    (["--planner", "prioritized", "--gap", "1"], "--gap does not apply to planner prioritized"),
+    (["--time-limit", "0"], "--time-limit must be a positive number of seconds"),
+    (["--planner", "lacam", "--refine", "-1"], "--refine must be >= 0 seconds"),
+])
+def test_plan_options_that_do_not_apply_are_one_line_and_exit_2(tmp_path, options, message):
+    grid_map, tasks = pocket_files(tmp_path)
+    result = chronofleet("plan", "--map", str(grid_map), "--tasks", str(tasks), *options)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [f"chronofleet plan: error: {result.stderr.split('error: ', 1)[1].strip()}"]
+    assert message in result.stderr

@@ -133,3 +133,58 @@ def test_bad_problems_are_refused_with_a_clear_reason(agents, message):
     graph = grid_from_passable([[True, True, True]])
     with pytest.raises(ProblemError, match=message):
         Problem(graph, agents)
+
+
+# -- keeping every robot it can, then completing -------------------------------------------
+def pocket_problem() -> Problem:
+    """No order of prioritized planning solves it; a joint plan does.
+
+    Robot 0 waits in the pocket 2,1 below the corridor and must get to 0,0; robot 1 stands at 1,0
+    and must get to 2,0, the pocket's exit.  Planned first, robot 1 parks on the exit and shuts
+    robot 0 in; planned second, it has nowhere to let robot 0 by in time.  Jointly, robot 1 steps
+    out to 3,0, robot 0 leaves the pocket, and robot 1 comes back.
+    """
+    graph = grid_from_passable([[True, True, True, True], [True, False, True, False]])
+    return Problem(graph, [Agent("0", "2,1", "0,0"), Agent("1", "1,0", "2,0")])
+
+
+def test_the_papers_method_alone_leaves_a_robot_unplanned():
+    plan = reservation_dijkstra.plan(pocket_problem(), completion=False)
+    assert len(plan.unplanned) == 1 and "completed_by" not in plan.stats
+    assert audit_plan(pocket_problem().graph, plan.to_dict()).ok
+
+
+@pytest.mark.parametrize("gap", [0, 1])
+def test_the_completion_plans_every_robot_with_lacam(gap):
+    problem = pocket_problem()
+    plan = reservation_dijkstra.plan(problem, gap=gap)
+    assert not plan.unplanned
+    assert plan.planner == "reservation-dijkstra" and plan.stats["completed_by"] == "lacam"
+    assert plan.stats["best_attempt_planned"] == 1
+    assert audit_plan(problem.graph, plan.to_dict()).ok
+    if gap:
+        assert not following_moves(plan.to_dict())
+
+
+def test_a_completion_that_finds_nothing_leaves_the_repaired_plan():
+    """Swapping the ends of a corridor is impossible: lacam proves it and says so."""
+    graph = grid_from_passable([[True, True, True]])
+    problem = Problem(graph, [Agent("a", "0,0", "2,0"), Agent("b", "2,0", "0,0")])
+    plan = reservation_dijkstra.plan(problem)
+    assert not plan.robots  # with one robot on its start, the other cannot reach its goal either
+    assert all("lacam could not complete the plan either (exhausted)" in u.reason for u in plan.unplanned)
+    assert plan.stats["completion"]["outcome"] == "exhausted"
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def test_the_repair_replans_only_the_robots_in_the_way():
+    """Robots far from the robot that stays on its start keep the paths of the best attempt."""
+    rows = [[True] * 4 + [False] + [True] * 6, [True, False, True, False, False] + [True] * 6]
+    graph = grid_from_passable(rows)
+    far = [Agent("far1", "6,0", "10,1"), Agent("far2", "10,0", "6,1")]
+    problem = Problem(graph, [*pocket_problem().agents, *far])
+    plan = reservation_dijkstra.plan(problem, completion=False)
+    assert {u.id for u in plan.unplanned} == {"0"} or {u.id for u in plan.unplanned} == {"1"}
+    assert plan.stats["repaired"] <= 1  # only the robot whose path ran into the parked start
+    assert {r.id for r in plan.robots} >= {"far1", "far2"}
+    assert audit_plan(graph, plan.to_dict()).ok

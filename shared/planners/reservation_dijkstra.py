@@ -8,10 +8,17 @@ reserves it.  The paper leaves open what happens when a robot finds no free path
 1. **Retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
    ``max_retries`` times, keeping the best attempt.
-2. **Robots that are left stay put, and the rest plan around them.**  The robots that still fail
-   are parked on their starts from step 0, and every other robot is planned again around them.
-   Anyone who now fails joins them, until nobody new fails.  The result is conflict-free by
-   construction: unplanned robots stand still on reserved nodes.
+2. **Robots that are left stay put, and only the robots they are in the way of plan again.**
+   The robots that still fail are parked on their starts from step 0.  Every path of the best
+   attempt that runs into one of those starts is dropped and that robot alone is planned again
+   around the others; anyone who now fails joins the parked robots, until nobody new fails.  The
+   result is conflict-free by construction: unplanned robots stand still on reserved nodes.  Only
+   the robots in the way are re-planned, so the rest of the best attempt is kept.
+3. **Completion** (``completion=True``, the default).  Prioritized planning is incomplete: at high
+   density a robot held on its start blocks others, and no order plans them all.  If robots are
+   still unplanned, the whole instance goes to ``lacam`` (:mod:`shared.planners.lacam`), which
+   plans all robots jointly and is complete; its plan is taken if it plans everyone in the time
+   left.  ``completion=False`` keeps the paper's method alone (``bench paper``).
 
 Each unplanned robot is reported with the reason its last search gave, and, as the paper's
 fallback would have done, how many reservations its free-map optimal path would violate: a
@@ -24,15 +31,19 @@ import time
 from typing import Any
 
 from shared.plan import Plan
+from shared.planners import lacam
 from shared.planners.problem import Agent, Problem
 from shared.planners.results import build_plan
 from shared.planners.safe_interval_search import plan_robot
 from shared.planners.sequential import Pass, plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
-from shared.reservations import ReservationTable
+from shared.reservations import ReservationConflict, ReservationTable
 from shared.search_space import SearchSpace
 
 NAME = "reservation-dijkstra"
+
+DEFAULT_TIME_LIMIT = 60.0
+TIME_LIMIT_REASON = "time limit reached before this robot was planned"
 
 
 def plan(
@@ -40,15 +51,19 @@ def plan(
     *,
     max_retries: int = 10,
     expansion_budget: int = DEFAULT_EXPANSION_BUDGET,
-    time_limit: float | None = None,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
     gap: int = 0,
+    completion: bool = True,
 ) -> Plan:
     """Plan every robot of ``problem``; see the module docstring for the recovery rules.
 
     ``gap=1`` forbids following (see :class:`~shared.reservations.ReservationTable`), which the
-    coordinator uses so that plans stay safe when robots run late.
+    coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
+    None) bounds the whole call: robots not planned by then are unplanned, and the completion
+    gets what is left of it.
     """
     began = time.perf_counter()
+    deadline = None if time_limit is None else began + time_limit
     space = problem.space
     order = list(range(len(problem.agents)))
     best: Pass | None = None
@@ -56,42 +71,94 @@ def plan(
     expansions = 0
     while True:
         attempts += 1
-        attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap)
+        attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
+                                deadline=deadline, failure_prefix="")
         expansions += attempt.expansions
         if best is None or attempt.better_than(best):
             best = attempt
         if not attempt.failed or attempts > max_retries:
             break
-        if time_limit is not None and time.perf_counter() - began > time_limit:
+        if deadline is not None and time.perf_counter() > deadline:
             break
         failed_first = [i for i in order if i in attempt.failed]
         order = failed_first + [i for i in order if i not in attempt.failed]
+    best_count = len(best.found)
     final = best
-    if final.failed:
-        # keep the robots that cannot be planned on their starts and plan the rest around them
-        stuck = set(final.failed)
-        while True:
-            attempt = plan_in_order(problem, space, final.order, stuck, plan_robot, expansion_budget, gap)
-            expansions += attempt.expansions
-            attempts += 1
-            newly = set(attempt.failed) - stuck
-            attempt.failed = {**{i: final.failed.get(i, "") for i in stuck}, **attempt.failed}
-            if not newly:
-                final = attempt
-                break
-            stuck |= newly
-            final = attempt
-        for i in final.failed:
-            final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
+    repaired = 0
+    if best.failed:
+        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, deadline)
+        expansions += more
     stats: dict[str, Any] = {
-        "planning_time_s": round(time.perf_counter() - began, 6),
         "gap": gap,
         "attempts": attempts,
         "expansions": expansions,
+        "best_attempt_planned": best_count,
+        "repaired": repaired,
     }
+    if final.failed and completion:
+        left = None if deadline is None else max(0.0, deadline - time.perf_counter())
+        completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap)
+        stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
+        if not completed.unplanned:
+            completed.planner = NAME
+            completed.stats = {**completed.stats, **stats, "completed_by": lacam.NAME,
+                               "planning_time_s": round(time.perf_counter() - began, 6)}
+            return completed
+        note = f"; lacam could not complete the plan either ({completed.stats['outcome']})"
+        for i in final.failed:
+            final.failed[i] += note
+    for i in final.failed:
+        final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
+    stats["planning_time_s"] = round(time.perf_counter() - began, 6)
+    if any(reason.startswith(TIME_LIMIT_REASON) for reason in final.failed.values()):
+        stats["timed_out"] = True
     found = {problem.agents[i].id: pc for i, pc in final.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
     return build_plan(problem, NAME, found, failed, stats)
+
+
+def _repair(problem: Problem, space: SearchSpace, best: Pass, budget: int, gap: int,
+            deadline: float | None) -> tuple[Pass, int, int]:
+    """Step 2 of the module docstring: park the failed robots, re-plan only those in their way.
+
+    Returns the emittable pass, how many robots were re-planned, and the expansions spent.
+    """
+    found = dict(best.found)
+    failed = dict(best.failed)
+    replanned = expansions = 0
+    while True:
+        table = ReservationTable(space.graph, gap=gap)
+        for i in failed:
+            table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
+        in_the_way = []
+        for i in best.order:
+            if i in found:
+                try:
+                    table.reserve(problem.agents[i].id, found[i][0])
+                except ReservationConflict:
+                    in_the_way.append(i)
+                    del found[i]
+        newly: dict[int, str] = {}
+        for i in in_the_way:
+            agent = problem.agents[i]
+            if deadline is not None and time.perf_counter() > deadline:
+                newly[i] = TIME_LIMIT_REASON
+                continue
+            result = plan_robot(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
+                                start_heading=agent.heading, expansion_budget=budget)
+            expansions += result.expansions
+            replanned += 1
+            if result.ok:
+                table.reserve(agent.id, result.path)
+                found[i] = (result.path, result.cost)
+            else:
+                newly[i] = "blocked by robots that could not be planned and stay on their starts: " + result.reason
+        if not newly:
+            final = Pass(best.order, table, found, failed)
+            return final, replanned, expansions
+        for i in newly:
+            found.pop(i, None)
+        failed.update(newly)
 
 
 def _fallback_diagnostic(problem: Problem, space: SearchSpace, table: ReservationTable, agent: Agent) -> str:
