@@ -49,6 +49,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from shared.search_space import SearchSpace
 
@@ -115,6 +117,7 @@ class JointSteps:
         self._arrival_span = self.lane_count + 1 if self.tracks_arrival_lane else 1
         self._node_codes = self.state_count * self._standing_span * self._arrival_span
         self._steps: dict[int, tuple[Step, ...]] = {}
+        self._reverse_steps: csr_matrix | None = None
 
     # -- situations -----------------------------------------------------------------------
     @property
@@ -139,6 +142,20 @@ class JointSteps:
 
     def is_inside(self, code: int) -> bool:
         return code >= self._node_codes
+
+    def inside_place(self, code: int) -> tuple[int, int]:
+        """``(edge, progress)`` of a robot inside a lane."""
+        i = code - self._node_codes
+        return self.inside_edge[i], self.inside_progress[i]
+
+    def steps_to_go(self, goal: int) -> np.ndarray:
+        """Least steps from every node to ``goal`` (a lane counts its tau; inf if unreachable)."""
+        if self._reverse_steps is None:
+            graph = self.space.graph
+            V = graph.node_count
+            self._reverse_steps = csr_matrix((graph.edge_tau.astype(np.float64), (graph.edge_target, graph.edge_source)),
+                                             shape=(V, V))
+        return dijkstra(self._reverse_steps, directed=True, indices=goal)
 
     def decode(self, code: int) -> tuple[int, int, int]:
         """``(state, standing, arrival_lane)`` of a node situation."""

@@ -29,7 +29,9 @@ exists.  A node of the search is a *configuration*: every robot's situation at o
 ``wd * d + wp * P(turn)`` with the robot's heading, every stand ``w_wait``, except that a robot
 standing on its goal costs nothing to the search (LaCAM*'s "sum of loss"; the costs in the plan
 are recomputed exactly from the paths, where waiting on the goal before leaving it again is
-paid).  The heuristic is the sum of the robots' heading-aware costs-to-go.
+paid).  The bound on what is still to pay is the robots' steps to go times the cheapest step
+(admissible; with ``order="cost"``, the sum of their heading-aware costs-to-go, which costs a
+Dijkstra over every (node, heading) state per robot).
 
 **What does not fit LaCAM cleanly, and how it is handled.**
 
@@ -133,15 +135,17 @@ def plan(
     gap: int = 0,
     seed: int = 0,
     swap: bool = True,
+    order: str = "steps",
 ) -> Plan:
     """Plan every robot of ``problem`` together (see the module docstring).
 
     ``time_limit`` bounds the whole call (seconds; None: no limit, only for instances known to
     be small); ``refine_time`` bounds the improvement after the first solution (None: until
     the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
+    ``order`` is how PIBT ranks a robot's options (:data:`shared.planners.pibt.ORDERS`).
     """
     began = time.perf_counter()
-    search = LaCAM(problem, gap=gap, seed=seed, swap=swap)
+    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order)
     outcome = search.run(began, time_limit, refine_time)
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
@@ -165,14 +169,18 @@ def plan(
 class LaCAM:
     """One LaCAM* search over one problem (the state of :func:`plan`)."""
 
-    def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True):
+    def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps"):
         self.problem = problem
         space = problem.space
         self.model = model = JointSteps(space, gap)
         self.rng = random.Random(seed)
         self.goals = [problem.goal_index(a) for a in problem.agents]
         self.goal_positions = tuple(self.goals)
-        self.guides = [RobotGuide(model, goal, space.cost_to_go(goal), self.rng) for goal in self.goals]
+        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.rng, order) for goal in self.goals]
+        self.exact_bound = order == "cost"
+        """Whether configurations are bounded by the heading-aware cost-to-go (else by the steps
+        to go times the cheapest step, a weaker bound that costs no Dijkstra over the states)."""
+        self.min_step_cost = space.min_step_cost
         self.pibt = PIBT(model, self.guides, swap=swap)
         self.start_codes = [model.situation(space.heading_state(problem.start_index(a), a.heading))
                             for a in problem.agents]
@@ -188,7 +196,7 @@ class LaCAM:
         """Search until solved (and refined), exhausted or out of time; say which."""
         deadline = math.inf if time_limit is None else began + time_limit
         for i, code in enumerate(self.start_codes):
-            if self.guides[i].cost_to_go(code) == INF:
+            if self.guides[i].steps_left(code) == INF:
                 node_ids = self.problem.graph.compile().node_ids
                 self.robot_reasons[i] = f"its goal {node_ids[self.goals[i]]} cannot be reached from its start"
         if self.robot_reasons:
@@ -241,18 +249,20 @@ class LaCAM:
         model, guides = self.model, self.guides
         if positions is None:
             positions = tuple(model.position(c) for c in codes)
-        costs = []
-        for guide, code in zip(guides, codes):
-            entry = guide._ordered.get(code) or guide.entry(code)
-            costs.append(entry[0])
+        if self.exact_bound:
+            h = sum(guide.cost_to_go(code) for guide, code in zip(guides, codes))
+        else:
+            h = self.min_step_cost * sum(guide.steps_left(code) for guide, code in zip(guides, codes))
         if parent is None:
-            top = max(costs, default=0.0) + 1.0
-            priorities = [c / top for c in costs]
+            steps = [guide.steps_left(code) for guide, code in zip(guides, codes)]
+            top = max(steps, default=0.0) + 1.0
+            priorities = [c / top for c in steps]
         else:  # PIBT's dynamic priorities: up by one each step away from the goal
-            priorities = [p + 1.0 if c > 0 else p - math.floor(p) for p, c in zip(parent.priorities, costs)]
+            priorities = [p - math.floor(p) if at == goal else p + 1.0
+                          for p, at, goal in zip(parent.priorities, positions, self.goals)]
         # robots inside a lane have no choice: place them first, then by priority
         order = sorted(range(len(codes)), key=lambda i: (not model.is_inside(codes[i]), -priorities[i]))
-        node = Configuration(codes, positions, parent, g, sum(costs), priorities, order)
+        node = Configuration(codes, positions, parent, g, h, priorities, order)
         node.done = positions == self.goal_positions
         if parent is not None:
             parent.successors.add(node)

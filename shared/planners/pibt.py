@@ -1,10 +1,9 @@
 """PIBT, Priority Inheritance with Backtracking (Okumura et al., AIJ 2022), as a configuration generator.
 
 Given where every robot is now, PIBT picks where every robot is at the next step, robot by
-robot in priority order.  Each robot tries its options best first (by the move's price plus its
-heading-aware cost-to-go, :meth:`~shared.search_space.SearchSpace.cost_to_go`): a robot that
-wants a node another robot stands on *lends it its priority*, and that robot must then find a
-place of its own first; if it cannot, the first robot tries its next option (backtracking).  A
+robot in priority order.  Each robot tries its options best first (:class:`RobotGuide`): a robot
+that wants a node another robot stands on *lends it its priority*, and that robot must then find
+a place of its own first; if it cannot, the first robot tries its next option (backtracking).  A
 robot whose options are all taken stands still.  One call costs a few operations per robot, so
 PIBT alone runs fleets of thousands; it is not complete (it can go round in circles), which is
 what LaCAM's search on top of it is for (:mod:`shared.planners.lacam`).
@@ -22,18 +21,18 @@ the corridor reaches a node with two free ways).  If so, i tries its options in 
 backing off towards that junction, and pulls j along behind it; at the junction they pass.  The
 rule only applies with ``gap=0``, since pulling means following.
 
-Three rules of this project's own, each measured on the MovingAI maps (bench/results/peers.md):
+What this project adds, each measured on the MovingAI maps (docs/planning.md, "lacam"):
 
-* **Ties are broken at random on every call**, as in LaCAM3: with a fixed order two robots can
-  repeat the same dance for ever.
-* **A pushed robot steps aside.**  With turn penalties, a robot pushed down a corridor finds it
-  cheaper to run on ahead of its pusher than to turn into a side aisle (the turn is paid now, the
-  extra distance only later), and on the warehouse map trains of robots were pushed for dozens of
-  steps away from their goals.  So a pushed robot tries last the node its pusher wants next.
+* **Options are ranked by the steps still to go, ties at random on every call** (as LaCAM3 does),
+  not by their price with turn penalties.  Ranked by price, every robot takes the same
+  fewest-turn aisles and a robot pushed down a corridor runs on ahead of its pusher rather than
+  turn into a side aisle: on the warehouse map with 600 robots LaCAM then searched 34,000
+  configurations without a plan, against 361 and 2 s ranked by steps.  The price still decides
+  LaCAM*'s costs and every plan's cost; ``order="cost"`` ranks by it.
 * **With gap=1, pushing takes one step more.**  A robot may not enter a node another stood on the
   step before, so priority inheritance as such never happens.  Instead a robot that wants such a
-  node stands still for a step and passes its priority to the robot there, which must leave; at
-  the following step the node is free.
+  node stands still for a step and passes its priority to the robot there, which must leave (or,
+  if it is blocked itself, stand and pass the request on); at a following step the node is free.
 """
 
 from __future__ import annotations
@@ -48,33 +47,83 @@ from shared.search_space import INF
 
 NOBODY = -1
 TIE = 1e-6
-"""Options whose prices differ by less than this are equally good."""
+"""Options whose keys differ by less than this are equally good."""
+
+
+ORDERS = ("steps", "cost")
+"""How a robot ranks its options: by the steps still to go from where each one leads (PIBT's
+rule; ties at random) or by the move's price plus the heading-aware cost-to-go."""
 
 
 class RobotGuide:
-    """One robot's goal and cost-to-go, and its options from each situation in the order to try them."""
+    """One robot's goal and distances to it, and its options from each situation in the order to try them.
 
-    def __init__(self, model: JointSteps, goal: int, cost_to_go: np.ndarray, rng: random.Random):
+    Two distances are kept: ``steps_to_go`` (node -> least steps to the goal, lanes counting
+    their tau) ranks options and drives the swap rule; the heading-aware ``cost_to_go`` of the
+    search space (state -> least composite cost) is worked out only when asked for, by LaCAM*'s
+    refinement or by the ``"cost"`` order: it is a Dijkstra over all (node, heading) states,
+    seven times the work of the steps, and measured, ranking options by it makes PIBT send every
+    robot down the same fewest-turn aisles (docs/planning.md, "lacam").
+    """
+
+    def __init__(self, model: JointSteps, goal: int, steps_to_go: np.ndarray, rng: random.Random,
+                 order: str = "steps"):
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
         self.model = model
         self.goal = goal
-        self.h = cost_to_go
-        self.node_distance = cost_to_go[model.free_states]
-        """Cost-to-go of every node for a robot with no heading yet (the least over headings)."""
+        self.steps_to_go = steps_to_go
+        self.node_distance = steps_to_go
+        """What the swap rule compares: how far each node is from the goal."""
         self.rng = rng
+        self.order = order
+        self._h: np.ndarray | None = None
         self._ordered: dict[int, tuple] = {}
+        self._costs: dict[int, float] = {}
+        self._steps_left: dict[int, float] = {}
+
+    @property
+    def h(self) -> np.ndarray:
+        """The heading-aware cost-to-go of every state (computed on first use)."""
+        if self._h is None:
+            self._h = self.model.space.cost_to_go(self.goal)
+        return self._h
+
+    def steps_left(self, code: int) -> float:
+        """Least steps from situation ``code`` to the goal."""
+        found = self._steps_left.get(code)
+        if found is None:
+            model = self.model
+            if model.is_inside(code):
+                e, p = model.inside_place(code)
+                graph = model.space.graph
+                found = float(graph.edge_tau[e] - p + self.steps_to_go[graph.edge_target[e]])
+            else:
+                found = float(self.steps_to_go[model.space.state_node[code % model.state_count]])
+            self._steps_left[code] = found
+        return found
 
     def cost_to_go(self, code: int) -> float:
-        return self.entry(code)[0]
+        """Least composite cost from situation ``code`` to the goal (steps already stood count
+        towards a rotation the best move may need)."""
+        found = self._costs.get(code)
+        if found is None:
+            model = self.model
+            h = float(self.h[model.state(code)])
+            if h != INF and model.tracks_standing and not model.is_inside(code):
+                h = max(0.0, h - model.wait_cost * model.decode(code)[1])
+            found = self._costs[code] = h
+        return found
 
-    def options(self, code: int) -> tuple[Step, ...]:
+    def options(self, code: int) -> list[Step] | tuple[Step, ...]:
         """The options of situation ``code`` best first; options that are equally good come in a
         new random order each time (PIBT breaks ties at random: a fixed order can make robots
         repeat the same dance for ever)."""
         entry = self._ordered.get(code) or self.entry(code)
-        ties = entry[2]
+        ties = entry[1]
         if not ties:
-            return entry[1]
-        options = list(entry[1])
+            return entry[0]
+        options = list(entry[0])
         rng = self.rng.random
         for first, last in ties:
             if last - first == 2:
@@ -86,18 +135,19 @@ class RobotGuide:
                 options[first:last] = group
         return options
 
-    def entry(self, code: int) -> tuple[float, tuple[Step, ...], tuple[tuple[int, int], ...]]:
-        """``(cost-to-go, options best first, runs of equally good options)`` of situation ``code``."""
+    def entry(self, code: int) -> tuple[tuple[Step, ...], tuple[tuple[int, int], ...]]:
+        """``(options best first, runs of equally good options)`` of situation ``code``."""
         found = self._ordered.get(code)
         if found is not None:
             return found
-        model = self.model
         keyed = []
-        for step in model.steps(code):
+        for step in self.model.steps(code):
             if not step.moves and step.node == self.goal:
-                key = 0.0  # parking on the goal is free and as good as it gets
+                key = 0.0  # parking on the goal is as good as it gets
+            elif self.order == "steps":
+                key = self.steps_left(step.situation)
             else:
-                key = step.cost + self._situation_cost(step.situation, step.state)
+                key = step.cost + self.cost_to_go(step.situation)
             keyed.append((key, step))
         keyed.sort(key=lambda k: k[0])
         ties = []
@@ -107,26 +157,17 @@ class RobotGuide:
                 if k - first > 1:
                     ties.append((first, k))
                 first = k
-        found = self._ordered[code] = (self._situation_cost(code, model.state(code)),
-                                       tuple(k[1] for k in keyed), tuple(ties))
+        found = self._ordered[code] = (tuple(k[1] for k in keyed), tuple(ties))
         return found
-
-    def _situation_cost(self, code: int, state: int) -> float:
-        h = float(self.h[state])
-        if h == INF or not self.model.tracks_standing or self.model.is_inside(code):
-            return h
-        # steps already stood count towards the rotation the best move may need
-        return max(0.0, h - self.model.wait_cost * self.model.decode(code)[1])
 
 
 class PIBT:
     """The configuration generator: one :meth:`next_steps` call per step (see the module docstring)."""
 
-    def __init__(self, model: JointSteps, guides: list[RobotGuide], swap: bool = True, avoid_pusher: bool = True):
+    def __init__(self, model: JointSteps, guides: list[RobotGuide], swap: bool = True):
         self.model = model
         self.guides = guides
         self.swap = swap and model.gap == 0
-        self.avoid_pusher = avoid_pusher
         self.occupant_now = [NOBODY] * model.node_count
         self.occupant_next = [NOBODY] * model.node_count
         self.lane_now = [NOBODY] * model.lane_count
@@ -216,18 +257,12 @@ class PIBT:
         if step.lane != NONE:
             self.lane_next[step.lane] = i
 
-    def _place(self, i: int, avoid: int = NONE) -> bool:
-        """Give robot i a next step (PIBT's recursive function); False if it had to stand still.
-
-        ``avoid`` is the node the robot that pushes i wants after i's: i tries it last, so a
-        pushed robot steps aside where it can instead of running ahead of its pusher.
-        """
+    def _place(self, i: int) -> bool:
+        """Give robot i a next step (PIBT's recursive function); False if it had to stand still."""
         occupant_now, occupant_next = self.occupant_now, self.occupant_next
         lane_now, lane_next = self.lane_now, self.lane_next
         nxt = self.next
         options = self.guides[i].options(self.codes[i])
-        if avoid != NONE and self.avoid_pusher:
-            options = [o for o in options if o.node != avoid] + [o for o in options if o.node == avoid]
         partner = NOBODY
         if self.swap and len(options) > 1:
             partner = self._swap_partner(i, options[0])
@@ -256,7 +291,7 @@ class PIBT:
             nxt[i] = step
             if v != NONE:
                 occupant_next[v] = i
-            if j != NOBODY and j != i and nxt[j] is None and not self._place(j, self._wanted_after(i, step)):
+            if j != NOBODY and j != i and nxt[j] is None and not self._place(j):
                 # j could not get out of the way and keeps its node; try the next option
                 if lane != NONE:
                     lane_next[lane] = NOBODY
@@ -290,12 +325,12 @@ class PIBT:
         if stand.moves or self.occupant_next[stand.node] != NOBODY:
             return False
         self._take(i, stand)
-        if self._vacate(j, self._wanted_after(i, step)):
+        if self._vacate(j):
             return True
         self._untake(i, stand)
         return False
 
-    def _vacate(self, j: int, avoid: int) -> bool:
+    def _vacate(self, j: int) -> bool:
         """With gap=1: robot j is asked to leave its node.  It moves to a node nobody holds, or,
         if the node it would go to is taken, stands and passes the request on to the robot there
         (a queue in a corridor clears from its head, one robot a step).  False if it can do
@@ -306,8 +341,6 @@ class PIBT:
         if stand.moves:  # inside a lane: it goes on whatever is asked
             return self._place(j)
         options = [o for o in self.guides[j].options(self.codes[j]) if o.moves]
-        if avoid != NONE and self.avoid_pusher:
-            options = [o for o in options if o.node != avoid] + [o for o in options if o.node == avoid]
         for step in options:
             v = step.node
             if occupant_next[v] != NOBODY or lane_next[step.lane] != NOBODY:
@@ -319,7 +352,7 @@ class PIBT:
                 if not step.entering or self.next[k] is not None or occupant_next[stand.node] != NOBODY:
                     continue
                 self._take(j, stand)
-                if self._vacate(k, self._wanted_after(j, step)):
+                if self._vacate(k):
                     return True
                 self._untake(j, stand)
                 continue
@@ -335,12 +368,6 @@ class PIBT:
             self.occupant_next[step.node] = NOBODY
         if step.lane != NONE and self.lane_next[step.lane] == i:
             self.lane_next[step.lane] = NOBODY
-
-    def _wanted_after(self, i: int, step: Step) -> int:
-        """The node robot i would like to go to after taking ``step``."""
-        if not self.avoid_pusher:
-            return NONE
-        return self.guides[i].options(step.situation)[0].node
 
     # -- the swap rule ---------------------------------------------------------------------
     def _swap_partner(self, i: int, best: Step) -> int:

@@ -43,6 +43,9 @@ from shared.search_space import SearchSpace
 NAME = "reservation-dijkstra"
 
 DEFAULT_TIME_LIMIT = 60.0
+SEQUENTIAL_SHARE = 0.5
+"""With completion, the share of the time limit the paper's method may use before handing over:
+at high density its retries would otherwise use it all and leave lacam nothing."""
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
 
 
@@ -59,11 +62,12 @@ def plan(
 
     ``gap=1`` forbids following (see :class:`~shared.reservations.ReservationTable`), which the
     coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
-    None) bounds the whole call: robots not planned by then are unplanned, and the completion
-    gets what is left of it.
+    None) bounds the whole call: robots not planned by then are unplanned.  With completion the
+    paper's method stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
+    own_deadline = deadline if deadline is None or not completion else began + SEQUENTIAL_SHARE * time_limit
     space = problem.space
     order = list(range(len(problem.agents)))
     best: Pass | None = None
@@ -72,13 +76,13 @@ def plan(
     while True:
         attempts += 1
         attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
-                                deadline=deadline, failure_prefix="")
+                                deadline=own_deadline, failure_prefix="")
         expansions += attempt.expansions
         if best is None or attempt.better_than(best):
             best = attempt
         if not attempt.failed or attempts > max_retries:
             break
-        if deadline is not None and time.perf_counter() > deadline:
+        if own_deadline is not None and time.perf_counter() > own_deadline:
             break
         failed_first = [i for i in order if i in attempt.failed]
         order = failed_first + [i for i in order if i not in attempt.failed]
@@ -86,7 +90,7 @@ def plan(
     final = best
     repaired = 0
     if best.failed:
-        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, deadline)
+        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, own_deadline)
         expansions += more
     stats: dict[str, Any] = {
         "gap": gap,
