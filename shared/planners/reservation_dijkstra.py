@@ -7,8 +7,12 @@ reserves it.  The paper leaves open what happens when a robot finds no free path
 
 1. **Retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
-   ``max_retries`` times, keeping the best attempt.
-2. **Robots that are left stay put, and only the robots they are in the way of plan again.**
+   ``max_retries`` times, keeping the best attempt.  With completion, the retries stop as soon as
+   one plans no more robots than the best attempt before it: at densities where robots remain,
+   further retries measured noisy (room-32-32-4 with 150 robots: 136, 142, 138, 148, 148, 145,
+   149, ... robots in 7 s), while lacam plans them all in 0.1 s.
+2. **Robots that are left stay put, and only the robots they are in the way of plan again**
+   (without completion, or when the completion fails).
    The robots that still fail are parked on their starts from step 0.  Every path of the best
    attempt that runs into one of those starts is dropped and that robot alone is planned again
    around the others; anyone who now fails joins the parked robots, until nobody new fails.  The
@@ -44,6 +48,8 @@ NAME = "reservation-dijkstra"
 
 DEFAULT_TIME_LIMIT = 60.0
 SEQUENTIAL_SHARE = 0.5
+REPAIR_RESERVE = 0.25
+"""The most of the time limit kept back from lacam for the repair, should lacam fail."""
 """With completion, the share of the time limit the paper's method may use before handing over:
 at high density its retries would otherwise use it all and leave lacam nothing."""
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
@@ -78,39 +84,41 @@ def plan(
         attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
                                 deadline=own_deadline, failure_prefix="")
         expansions += attempt.expansions
+        improved = best is None or len(attempt.found) > len(best.found)
         if best is None or attempt.better_than(best):
             best = attempt
         if not attempt.failed or attempts > max_retries:
             break
+        if completion and not improved:
+            break  # the retries have stopped paying: lacam will do better than more of them
         if own_deadline is not None and time.perf_counter() > own_deadline:
             break
         failed_first = [i for i in order if i in attempt.failed]
         order = failed_first + [i for i in order if i not in attempt.failed]
     best_count = len(best.found)
-    final = best
-    repaired = 0
-    if best.failed:
-        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, own_deadline)
-        expansions += more
-    stats: dict[str, Any] = {
-        "gap": gap,
-        "attempts": attempts,
-        "expansions": expansions,
-        "best_attempt_planned": best_count,
-        "repaired": repaired,
-    }
-    if final.failed and completion:
-        left = None if deadline is None else max(0.0, deadline - time.perf_counter())
+    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count}
+    note = ""
+    if best.failed and completion:
+        # lacam first: if it plans everyone the repair is not needed; keep some time for it
+        now = time.perf_counter()
+        left = None if deadline is None else max(0.0, deadline - now - min(REPAIR_RESERVE * time_limit,
+                                                                             2.0 * (now - began) / attempts))
         completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap)
         stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
         if not completed.unplanned:
             completed.planner = NAME
-            completed.stats = {**completed.stats, **stats, "completed_by": lacam.NAME,
+            completed.stats = {**completed.stats, **stats, "expansions": expansions, "completed_by": lacam.NAME,
                                "planning_time_s": round(time.perf_counter() - began, 6)}
             return completed
         note = f"; lacam could not complete the plan either ({completed.stats['outcome']})"
+    final = best
+    repaired = 0
+    if best.failed:
+        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, deadline)
+        expansions += more
         for i in final.failed:
             final.failed[i] += note
+    stats.update(expansions=expansions, repaired=repaired)
     for i in final.failed:
         final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
     stats["planning_time_s"] = round(time.perf_counter() - began, 6)
