@@ -29,6 +29,8 @@ from shared.graph import Graph, grid_node_id
 from shared.planners import PLANNERS, Agent, Problem, lacam, reservation_dijkstra
 from shared.planners.joint_steps import JointSteps
 from shared.planners.lacam import LaCAM
+from shared.planners.retiming import RetimingError, retime
+from shared.reservations import ReservationTable, TimedPath
 from tests.test_baselines import _largest_component, grid, joint_optimum, recomputed_cost
 from tests.test_reservation_dijkstra import following_moves
 
@@ -364,3 +366,38 @@ def test_refinement_never_makes_the_solution_worse():
 
 def test_lacam_is_registered():
     assert PLANNERS["lacam"] is lacam.plan
+
+
+# -- stretching plans so that nobody follows -------------------------------------------------
+def test_a_queue_that_follows_is_stretched_so_that_nobody_does():
+    """Three robots drive down a corridor nose to tail (gap=0); stretched, each waits its turn."""
+    g = grid(["......"])
+    c = g.compile()
+    n = c.node_index
+    # robots on 4,0 3,0 2,0 each move one cell right at step 0: 4->5, 3->4, 2->3, following
+    paths = [TimedPath(0, [n["4,0"], n["5,0"]]), TimedPath(0, [n["3,0"], n["4,0"]]), TimedPath(0, [n["2,0"], n["3,0"]])]
+    stretched = retime(c, paths)
+    assert [p.positions[-1] for p in stretched] == [p.positions[-1] for p in paths]
+    assert [len(p.positions) for p in stretched] == [2, 3, 4]  # each a step after the one ahead
+    table = ReservationTable(c, gap=1)
+    for i, p in enumerate(stretched):
+        table.reserve(str(i), p)
+
+
+def test_a_ring_cannot_be_stretched():
+    g = grid(["..", ".."])
+    c = g.compile()
+    n = c.node_index
+    ring = ["0,0", "1,0", "1,1", "0,1"]
+    paths = [TimedPath(0, [n[ring[k]], n[ring[(k + 1) % 4]]]) for k in range(4)]
+    with pytest.raises(RetimingError, match="ring"):
+        retime(c, paths)
+
+
+@given(small_instances())
+@settings(deadline=None, max_examples=30, suppress_health_check=[HealthCheck.too_slow])
+def test_the_cost_order_and_gap_1_plans_are_sound(instance):
+    prob, _ = instance
+    plan = lacam.plan(prob, time_limit=2, refine_time=0.2, gap=1, order="cost")
+    event(plan.stats["outcome"])
+    assert_plan_is_sound(prob, plan, 1)

@@ -9,10 +9,9 @@ table and the audit accept.
 
 A robot's *situation* at a step, coded as one integer (:meth:`JointSteps.situation`), is
 
-* on a node: its search-space state (node and heading), how many steps it has stood there
+* on a node: its search-space state (node and heading), and how many steps it has stood there
   since it arrived (only when turning takes time, ``rotation_steps > 0``: a move that needs r
-  steps of rotation may start once it has stood r steps), and, with ``gap=1`` on maps with long
-  lanes, the long lane it arrived by at this very step (nobody may enter that lane now);
+  steps of rotation may start once it has stood r steps);
 * inside a lane of an edge that takes tau > 1 steps, ``p`` steps after leaving (1 <= p < tau):
   it cannot stop there, its only next step is further along the lane.
 
@@ -23,13 +22,15 @@ out-edge, or go on along the lane.  It records what the robot holds during and a
   node at the lane's end, from the step after it sets off until it arrives;
 * ``lane``: the lane it holds during the step (-1 when standing): one robot per lane per step
   rules out swaps, on unit and long edges alike;
-* ``entering``: with ``gap=1``, a unit move onto a node, which must have been free at this step
-  too (no following);
-* ``departing``: it sets off onto ``lane`` now, so nobody else may be inside that lane now
-  (nor, with ``gap=1``, have just left it).
+* ``departing``: it sets off onto ``lane`` now, so nobody else may be inside that lane now.
+
+These are the reservation rules with ``gap=0``: a robot may follow another onto the node it
+leaves.  With ``rings=False`` robots may still follow each other in a chain, but not in a closed
+ring where each one moves onto the node the next one leaves; such plans can be stretched in time
+into ``gap=1`` plans where nobody follows anybody (:mod:`shared.planners.retiming`).
 
 **Claims are this model's one restriction of the reservation rules.**  The table only asks that
-nobody else holds the end node at the arrival step (and, with ``gap=1``, the step before).
+nobody else holds the end node at the arrival step.
 Claiming it for the whole traversal is stricter, and it is what makes configuration search work
 with lanes a robot cannot stop on: without it a robot could set off towards a node that turns out
 to be blocked when it gets there, a configuration with no valid successor at all, and LaCAM would
@@ -69,7 +70,6 @@ class Step:
     """Its search-space state at the next step (inside a lane: the state it will arrive in)."""
     node: int
     lane: int
-    entering: bool
     departing: bool
     cost: float
     """What the step adds to the robot's cost (a stand on its goal is priced by the planner)."""
@@ -82,13 +82,12 @@ class Step:
 
 
 class JointSteps:
-    """The step model of one search space with one ``gap`` (see the module docstring)."""
+    """The step model of one search space (see the module docstring)."""
 
-    def __init__(self, space: SearchSpace, gap: int = 0):
-        if gap not in (0, 1):
-            raise ValueError("gap must be 0 (the paper's rules) or 1 (no following)")
+    def __init__(self, space: SearchSpace, rings: bool = True):
         self.space = space
-        self.gap = gap
+        self.rings = rings
+        """Whether robots may move in a closed ring, each onto the node the next one leaves."""
         graph = space.graph
         self.node_count = V = graph.node_count
         self.state_count = space.state_count
@@ -107,15 +106,13 @@ class JointSteps:
         self.has_long_lanes = bool(self.inside_edge)
         self.max_rotation = max((m.rotation for moves in space.moves for m in moves), default=0)
         self.tracks_standing = self.max_rotation > 0
-        self.tracks_arrival_lane = gap == 1 and self.has_long_lanes
         self.lane_count = max(graph.lane_count, 1)
         self.free_states = np.array([space.state(v) for v in range(V)], dtype=np.int64)
         """The state of every node with no heading (a robot before its first move)."""
         self.position_count = V + len(self.inside_edge)
         # situation codes: node situations first, then places inside lanes
         self._standing_span = self.max_rotation + 1
-        self._arrival_span = self.lane_count + 1 if self.tracks_arrival_lane else 1
-        self._node_codes = self.state_count * self._standing_span * self._arrival_span
+        self._node_codes = self.state_count * self._standing_span
         self._steps: dict[int, tuple[Step, ...]] = {}
         self._reverse_steps: csr_matrix | None = None
 
@@ -124,17 +121,16 @@ class JointSteps:
     def exact_keys(self) -> bool:
         """True if a configuration search must tell situations apart by more than the position.
 
-        With instant turns and no arrival lanes to remember, what a robot may do next depends
-        only on where it is, so configurations that differ only in headings are the same node
-        of the search (headings still price the moves).  Otherwise the whole situation counts.
+        With instant turns, what a robot may do next depends only on where it is, so
+        configurations that differ only in headings are the same node of the search (headings
+        still price the moves).  With rotation time the whole situation counts.
         """
-        return self.tracks_standing or self.tracks_arrival_lane
+        return self.tracks_standing
 
-    def situation(self, state: int, standing: int = 0, arrival_lane: int = NONE) -> int:
-        """The code of a robot on a node in ``state``, stood ``standing`` steps, arrived by ``arrival_lane``."""
+    def situation(self, state: int, standing: int = 0) -> int:
+        """The code of a robot on a node in ``state`` that has stood there ``standing`` steps."""
         standing = min(standing, self.max_rotation) if self.tracks_standing else 0
-        arrived = arrival_lane + 1 if self.tracks_arrival_lane else 0
-        return state + self.state_count * (standing + self._standing_span * arrived)
+        return state + self.state_count * standing
 
     def inside(self, edge: int, progress: int) -> int:
         """The code of a robot ``progress`` steps into ``edge`` (1 <= progress < tau)."""
@@ -157,11 +153,9 @@ class JointSteps:
                                              shape=(V, V))
         return dijkstra(self._reverse_steps, directed=True, indices=goal)
 
-    def decode(self, code: int) -> tuple[int, int, int]:
-        """``(state, standing, arrival_lane)`` of a node situation."""
-        state = code % self.state_count
-        rest = code // self.state_count
-        return state, rest % self._standing_span, rest // self._standing_span - 1
+    def decode(self, code: int) -> tuple[int, int]:
+        """``(state, standing)`` of a node situation."""
+        return code % self.state_count, code // self.state_count
 
     def position(self, code: int) -> int:
         """Node index, or ``V + i`` for the i-th place inside a lane."""
@@ -184,12 +178,9 @@ class JointSteps:
         return int(self.space.graph.edge_target[self.inside_edge[code - self._node_codes]])
 
     def held_lane(self, code: int) -> int:
-        """The lane nobody else may set off onto at this step: the one the robot is inside, or
-        (gap=1) the long lane it has just left."""
+        """The lane the robot is inside (nobody else may set off onto it), or -1."""
         if code >= self._node_codes:
             return int(self.space.graph.edge_lane[self.inside_edge[code - self._node_codes]])
-        if self.tracks_arrival_lane:
-            return self.decode(code)[2]
         return NONE
 
     def path_position(self, position: int) -> int:
@@ -215,29 +206,26 @@ class JointSteps:
             lane = int(graph.edge_lane[e])
             if p + 1 < tau:
                 nxt = self.inside(e, p + 1)
-                yield Step(nxt, self.position(nxt), self.state(code), self.occupied_node(nxt), lane,
-                           False, False, 0.0, e)
+                yield Step(nxt, self.position(nxt), self.state(code), self.occupied_node(nxt), lane, False, 0.0, e)
             else:
                 arrive = self.state(code)
-                nxt = self.situation(arrive, 0, lane)
-                yield Step(nxt, int(graph.edge_target[e]), arrive, int(graph.edge_target[e]), lane,
-                           False, False, 0.0, e)
+                yield Step(self.situation(arrive), int(graph.edge_target[e]), arrive, int(graph.edge_target[e]), lane,
+                           False, 0.0, e)
             return
-        state, standing, _ = self.decode(code)
+        state, standing = self.decode(code)
         node = space.state_node[state]
         stand = self.situation(state, standing + 1)
-        yield Step(stand, node, state, node, NONE, False, False, self.wait_cost)
+        yield Step(stand, node, state, node, NONE, False, self.wait_cost)
         for m in space.moves[state]:
             if m.rotation > standing:
                 continue  # it has not turned far enough yet: standing longer gets it there
             cost = m.cost - self.wait_cost * m.rotation  # the rotation steps were paid as stands
             if m.tau == 1:
                 nxt = self.situation(m.next_state, 0)
-                yield Step(nxt, m.target, m.next_state, m.target, m.lane, self.gap == 1, True, cost, m.edge)
+                yield Step(nxt, m.target, m.next_state, m.target, m.lane, True, cost, m.edge)
             else:
                 nxt = self.inside(m.edge, 1)
-                yield Step(nxt, self.position(nxt), m.next_state, self.occupied_node(nxt), m.lane,
-                           False, True, cost, m.edge)
+                yield Step(nxt, self.position(nxt), m.next_state, self.occupied_node(nxt), m.lane, True, cost, m.edge)
 
     def step_to(self, code: int, position: int) -> Step | None:
         """The option of a robot in ``code`` that puts it on ``position`` at the next step."""
@@ -252,15 +240,13 @@ class JointSteps:
 
         The readable statement of the rules (the planners check the same incrementally):
         distinct nodes held at the next step, one robot per lane during the step, nobody setting
-        off onto a lane another is inside of (or, with gap=1, has just left), and with gap=1 no
-        unit move onto a node another robot holds at this step.
+        off onto a lane another is inside of, and, with ``rings=False``, no closed ring of robots
+        each moving onto the node the next one leaves.
         """
         holder_now: dict[int, int] = {}
         lane_now: dict[int, int] = {}
         for i, code in enumerate(before):
-            node = self.occupied_node(code)
-            if node != NONE:
-                holder_now[node] = i
+            holder_now[self.occupied_node(code)] = i
             lane = self.held_lane(code)
             if lane != NONE:
                 lane_now[lane] = i
@@ -269,16 +255,27 @@ class JointSteps:
         for i, step in enumerate(steps):
             if step not in self.steps(before[i]):
                 return f"robot {i}: not an option from its situation"
-            if step.node != NONE:
-                if step.node in holder_next:
-                    return f"robots {holder_next[step.node]} and {i} on node {step.node}"
-                holder_next[step.node] = i
-                if step.entering and holder_now.get(step.node, i) != i:
-                    return f"robot {i} follows robot {holder_now[step.node]} onto node {step.node}"
+            if step.node in holder_next:
+                return f"robots {holder_next[step.node]} and {i} on node {step.node}"
+            holder_next[step.node] = i
             if step.lane != NONE:
                 if step.lane in lane_next:
                     return f"robots {lane_next[step.lane]} and {i} on lane {step.lane}"
                 lane_next[step.lane] = i
                 if step.departing and lane_now.get(step.lane, i) != i:
                     return f"robot {i} sets off onto lane {step.lane} held by robot {lane_now[step.lane]}"
+        if not self.rings:
+            # who follows whom: i moves onto the node j holds now and leaves
+            follows = {}
+            for i, step in enumerate(steps):
+                j = holder_now.get(step.node, i)
+                if j != i and steps[j].node != step.node:
+                    follows[i] = j
+            for i in follows:
+                seen, j = {i}, follows[i]
+                while j in follows:
+                    j = follows[j]
+                    if j in seen:
+                        return f"robots {sorted(seen)} move in a closed ring"
+                    seen.add(j)
         return ""

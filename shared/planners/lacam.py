@@ -49,9 +49,14 @@ Dijkstra over every (node, heading) state per robot).
   stand, those in lanes go on" is then always a valid step.  This is stricter than the
   reservation rules, so on maps with long edges "no solution" means none in which robots keep
   the ends of their lanes free; on maps without them (grids) it is exact.
-* *gap=1.*  A robot that has just left a long lane is remembered for one step, so that nobody
-  enters that lane right behind it; unit moves onto a node held the step before are not
-  generated.  Nothing is lost: the search is exact for the no-following rule.
+* *gap=1.*  Searching with the no-following rule directly is weak: a queue in a corridor moves
+  one robot a step, and two robots meeting head-on cannot back off together (the swap rule pulls
+  one behind the other, which is following).  On warehouse-10-20-10-2-1 such a search found no
+  plan for 200 robots in 60 s.  So the search uses the ``gap=0`` rules without closed rings of
+  robots following each other, and the plan found is stretched in time so that nobody follows
+  (:mod:`shared.planners.retiming`: same routes, same order on every node and lane, moves
+  delayed).  Every ``gap=1`` plan is such a plan already, so nothing is lost: "no solution"
+  still means none exists (with the lane-end claims above).
 """
 
 from __future__ import annotations
@@ -67,7 +72,8 @@ from shared.planners.joint_steps import JointSteps, Step
 from shared.planners.pibt import PIBT, RobotGuide
 from shared.planners.problem import Problem
 from shared.planners.results import build_plan
-from shared.reservations import TimedPath
+from shared.planners.retiming import retime
+from shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from shared.search_space import INF
 
 NAME = "lacam"
@@ -172,7 +178,10 @@ class LaCAM:
     def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps"):
         self.problem = problem
         space = problem.space
-        self.model = model = JointSteps(space, gap)
+        if gap not in (0, 1):
+            raise ValueError("gap must be 0 (the paper's rules) or 1 (no following)")
+        self.gap = gap
+        self.model = model = JointSteps(space, rings=gap == 0)
         self.rng = random.Random(seed)
         self.goals = [problem.goal_index(a) for a in problem.agents]
         self.goal_positions = tuple(self.goals)
@@ -329,26 +338,50 @@ class LaCAM:
         return out
 
     def paths(self) -> list[tuple[TimedPath, float]]:
-        """Every robot's timed path to the goal configuration and its exact cost."""
+        """Every robot's timed path to the goal configuration and its exact cost.
+
+        With ``gap=1`` the ring-free ``gap=0`` plan found is stretched in time so that nobody
+        follows anybody (:mod:`shared.planners.retiming`), then checked against a ``gap=1``
+        reservation table, which refuses anything unsafe.
+        """
         chain = self.configurations()
         model = self.model
-        out = []
+        paths = []
         for i in range(self._n):
-            code = self.start_codes[i]
-            positions = [chain[0].positions[i]]
-            costs = [0.0]
-            for node in chain[1:]:
-                step = model.step_to(code, node.positions[i])
-                assert step is not None, "consecutive configurations are linked by valid steps"
-                positions.append(step.position)
-                costs.append(step.cost)
-                code = step.situation
+            positions = [node.positions[i] for node in chain]
             last = len(positions) - 1
             while last > 0 and positions[last - 1] == positions[last]:
                 last -= 1  # parked on the goal from here on
-            path = TimedPath(0, [model.path_position(p) for p in positions[: last + 1]])
-            out.append((path, sum(costs[1: last + 1])))
-        return out
+            paths.append(TimedPath(0, [model.path_position(p) for p in positions[: last + 1]]))
+        if self.gap:
+            graph = self.problem.graph.compile()
+            paths = retime(graph, paths)
+            table = ReservationTable(graph, gap=1)
+            for agent, path in zip(self.problem.agents, paths):
+                try:
+                    table.reserve(agent.id, path)
+                except ReservationConflict as exc:  # a bug, never a plan to drive
+                    raise RuntimeError(f"lacam's gap=1 plan failed its own check: {exc}") from None
+        return [(path, self._cost_of(code, path)) for code, path in zip(self.start_codes, paths)]
+
+    def _cost_of(self, code: int, path: TimedPath) -> float:
+        """The composite cost of a path, replayed step by step from situation ``code``."""
+        model = self.model
+        V = model.node_count
+        cost = 0.0
+        for p in path.positions[1:]:
+            if p < V:
+                target = p
+            elif model.is_inside(code):
+                e, progress = model.inside_place(code)
+                target = model.position(model.inside(e, progress + 1))
+            else:
+                target = model.position(model.inside(p - V, 1))
+            step = model.step_to(code, target)
+            assert step is not None, "plans are made of valid steps"
+            cost += step.cost
+            code = step.situation
+        return cost
 
     def failure_reason(self, outcome: str, time_limit: float | None) -> str:
         if outcome == "timed out":

@@ -18,8 +18,7 @@ tries its options, it checks whether the robot j on its preferred node is in tha
 it (walking down the corridor from j, i keeps getting closer to its goal while j would rather be
 where i is, and there is no side way to step into), and whether the swap can be done (behind i
 the corridor reaches a node with two free ways).  If so, i tries its options in reverse order,
-backing off towards that junction, and pulls j along behind it; at the junction they pass.  The
-rule only applies with ``gap=0``, since pulling means following.
+backing off towards that junction, and pulls j along behind it; at the junction they pass.
 
 What this project adds, each measured on the MovingAI maps (docs/planning.md, "lacam"):
 
@@ -29,10 +28,9 @@ What this project adds, each measured on the MovingAI maps (docs/planning.md, "l
   turn into a side aisle: on the warehouse map with 600 robots LaCAM then searched 34,000
   configurations without a plan, against 361 and 2 s ranked by steps.  The price still decides
   LaCAM*'s costs and every plan's cost; ``order="cost"`` ranks by it.
-* **With gap=1, pushing takes one step more.**  A robot may not enter a node another stood on the
-  step before, so priority inheritance as such never happens.  Instead a robot that wants such a
-  node stands still for a step and passes its priority to the robot there, which must leave (or,
-  if it is blocked itself, stand and pass the request on); at a following step the node is free.
+* **Rings can be ruled out** (``JointSteps(rings=False)``): a robot then does not move onto the
+  node a robot leaves if that closes a ring of robots each following the next, so that the plan
+  can be stretched in time into one where nobody follows anybody (``gap=1``).
 """
 
 from __future__ import annotations
@@ -167,7 +165,7 @@ class PIBT:
     def __init__(self, model: JointSteps, guides: list[RobotGuide], swap: bool = True):
         self.model = model
         self.guides = guides
-        self.swap = swap and model.gap == 0
+        self.swap = swap
         self.occupant_now = [NOBODY] * model.node_count
         self.occupant_next = [NOBODY] * model.node_count
         self.lane_now = [NOBODY] * model.lane_count
@@ -237,11 +235,10 @@ class PIBT:
     def _fits(self, i: int, step: Step) -> bool:
         """The rules of JointSteps.valid for one more robot, against those already placed."""
         v = step.node
-        if v != NONE:
-            if self.occupant_next[v] != NOBODY:
-                return False
-            if step.entering and self.occupant_now[v] not in (NOBODY, i):
-                return False
+        if self.occupant_next[v] != NOBODY:
+            return False
+        if not self.model.rings and self._closes_ring(i, v):
+            return False
         lane = step.lane
         if lane != NONE:
             if self.lane_next[lane] != NOBODY:
@@ -263,6 +260,7 @@ class PIBT:
         lane_now, lane_next = self.lane_now, self.lane_next
         nxt = self.next
         options = self.guides[i].options(self.codes[i])
+        rings = self.model.rings
         partner = NOBODY
         if self.swap and len(options) > 1:
             partner = self._swap_partner(i, options[0])
@@ -275,11 +273,7 @@ class PIBT:
                 if occupant_next[v] != NOBODY:
                     continue
                 j = occupant_now[v]
-                if step.entering and j != NOBODY and j != i:
-                    # no following: i may not go to v at once, but it can ask j to make way and
-                    # wait for one step
-                    if self._make_way(i, j, v, step):
-                        return True
+                if not rings and j != NOBODY and j != i and nxt[j] is not None and self._closes_ring(i, v):
                     continue
             lane = step.lane
             if lane != NONE:
@@ -312,62 +306,27 @@ class PIBT:
         occupant_next[stand.node] = i
         return False
 
-    def _make_way(self, i: int, j: int, v: int, step: Step) -> bool:
-        """With gap=1: robot i wants node v, where j stands; i stands still and asks j to leave.
+    def _closes_ring(self, i: int, v: int) -> bool:
+        """Would robot i moving onto node v close a ring of robots each following the next?
 
-        Priority inheritance one step delayed: j gets i's priority and must make way now, so
-        that i can enter v at a following step.  False (nothing placed) if i cannot stand or j
-        can do nothing about it.
+        Walk the chain of those already placed: the robot on v leaves for some node, the robot
+        there leaves for another, ...; a ring closes if the chain comes back to i.
         """
-        if self.next[j] is not None:
-            return False
-        stand = self.model.steps(self.codes[i])[0]
-        if stand.moves or self.occupant_next[stand.node] != NOBODY:
-            return False
-        self._take(i, stand)
-        if self._vacate(j):
-            return True
-        self._untake(i, stand)
-        return False
-
-    def _vacate(self, j: int) -> bool:
-        """With gap=1: robot j is asked to leave its node.  It moves to a node nobody holds, or,
-        if the node it would go to is taken, stands and passes the request on to the robot there
-        (a queue in a corridor clears from its head, one robot a step).  False if it can do
-        neither; it then stands still."""
-        occupant_now, occupant_next = self.occupant_now, self.occupant_next
-        lane_now, lane_next = self.lane_now, self.lane_next
-        stand, *moves = self.model.steps(self.codes[j])
-        if stand.moves:  # inside a lane: it goes on whatever is asked
-            return self._place(j)
-        options = [o for o in self.guides[j].options(self.codes[j]) if o.moves]
-        for step in options:
+        occupant_now, nxt = self.occupant_now, self.next
+        j = occupant_now[v]
+        if j == i:
+            return False  # standing still
+        for _ in range(len(nxt)):
+            if j == NOBODY:
+                return False
+            if j == i:
+                return True
+            step = nxt[j]
+            if step is None or step.node == v:
+                return False  # not placed yet, or keeping its node: the chain ends here
             v = step.node
-            if occupant_next[v] != NOBODY or lane_next[step.lane] != NOBODY:
-                continue
-            if lane_now[step.lane] != NOBODY and lane_now[step.lane] != j:
-                continue
-            k = occupant_now[v]
-            if k != NOBODY and k != j:
-                if not step.entering or self.next[k] is not None or occupant_next[stand.node] != NOBODY:
-                    continue
-                self._take(j, stand)
-                if self._vacate(k):
-                    return True
-                self._untake(j, stand)
-                continue
-            self._take(j, step)
-            return True
-        if occupant_next[stand.node] == NOBODY:
-            self._take(j, stand)
+            j = occupant_now[v]
         return False
-
-    def _untake(self, i: int, step: Step) -> None:
-        self.next[i] = None
-        if step.node != NONE and self.occupant_next[step.node] == i:
-            self.occupant_next[step.node] = NOBODY
-        if step.lane != NONE and self.lane_next[step.lane] == i:
-            self.lane_next[step.lane] = NOBODY
 
     # -- the swap rule ---------------------------------------------------------------------
     def _swap_partner(self, i: int, best: Step) -> int:
