@@ -38,8 +38,11 @@ answers its status every 0.2 s throughout, and an observer's session on the coor
 does not receive A's progress either: the reports stop between A's sessions and the coordinator's
 router (the site router, or the uplink it shares with B's traffic), starting when B's sessions
 are declared lost.  More Zenoh tx threads on the routers (4) or closing a blocked link after 1 s
-instead of 5 did not change it.  Not resolved.  There is never an executed conflict, and every
-task still ends done.
+instead of 5 did not change it.  Not resolved.  There is never an executed conflict.  In about
+one quick run in four the coordinator's own timeline then holds a conflict (a robot planned
+along no lane, onto a node another robot holds: the run folder keeps ``timeline.json``), and
+some tasks stay active after the last was put: both are the coordinator's, open as well
+(tests/test_partitions.py expects them to fail until they are fixed).
 """
 
 from __future__ import annotations
@@ -239,8 +242,10 @@ def watch_fleet(args: argparse.Namespace) -> int:
             dispatcher.wait(30)  # the open tasks end (done, or failed with a reason)
             timeline = dispatcher.query_with_retries(keys.timeline)
             report = audit_plan(graph, timeline)
+            Path(args.out).with_name("timeline.json").write_text(json.dumps(timeline))
             out.write(json.dumps({"tasks": {t: [w.final or "unfinished", w.reason] for t, w in dispatcher.watches.items()},
-                                  "timeline_ok": report.ok, "timeline_findings": len(report.findings)}) + "\n")
+                                  "timeline_ok": report.ok, "timeline_findings": len(report.findings),
+                                  "timeline_conflicts": [f.message for f in report.findings][:10]}) + "\n")
         finally:
             dispatcher.close()
     return 0
@@ -385,7 +390,8 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
             "reasons": reasons, "timeline_ok": final["timeline_ok"], "timeline_findings": final["timeline_findings"],
             "executed_ok": executed.ok if executed else None,
             "executed_findings": len(executed.findings) if executed else None,
-            "executed_conflicts": [str(f) for f in executed.findings][:10] if executed else [],
+            "executed_conflicts": [f.message for f in executed.findings][:10] if executed else [],
+            "timeline_conflicts": final.get("timeline_conflicts", []),
             "lost_seen": _logged_while(workdir / "coordinator.log", "robot-lost", group_b, events[-1]),
             "group_a_moves": _moves_while(snapshots, group_a, events[-1]),
             "group_a_stall_s": _longest_stall(snapshots, group_a, events[-1]),
@@ -479,6 +485,8 @@ def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: flo
                             ", ".join(f"{e} {n}" for e, n in sorted(result["coordinator_events"].items())) or "none"))
     findings = [f"run {i}: " + "; ".join(r["executed_conflicts"]) for i, r in enumerate(results, 1)
                 if r["executed_conflicts"]]
+    timeline_findings = [f"run {i}: " + "; ".join(r["timeline_conflicts"]) for i, r in enumerate(results, 1)
+                         if r["timeline_conflicts"]]
     machine = machine_description()
     return "\n".join([
         "# Partitions of a secured fleet across network namespaces",
@@ -521,6 +529,8 @@ def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: flo
         markdown_table(["run", "executed conflicts", "timeline conflicts", "tasks", "not done, by reason",
                         "the coordinator's robot events"], safety_rows),
         *(["", "Executed findings: " + " | ".join(findings)] if findings else []),
+        *(["", "Timeline findings (the timeline is in the run folder, timeline.json): " + " | ".join(timeline_findings)]
+          if timeline_findings else []),
         "",
         "## Machine",
         "",
