@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
+from coordinator.demo import stop_process
 
 FLEET = "lab"
 MAP = MAPS_DIR / "warehouse-small.yaml"
@@ -257,17 +258,6 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "coordinator.cli", *args]
 
 
-def _stop(proc: subprocess.Popen | None, timeout: float = 20.0) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
 def _edit_connect(config: Path, endpoint: str) -> None:
     """Point a written client config at one endpoint (group A's or B's link to the site router)."""
     lines = config.read_text().splitlines(keepends=True)
@@ -350,7 +340,7 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
             time.sleep(schedule.gap_s)
 
             restart = Event("site router restart (every robot)", robots, time.time())
-            _stop(router)
+            stop_process(router, timeout=20.0)
             router = lab.popen("site", router_argv, stdout=logs["router"], stderr=subprocess.STDOUT)
             restart.restored = time.time()
             events.append(restart)
@@ -365,10 +355,10 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
             events.append(partition)
             time.sleep(schedule.gap_s)
         finally:
-            _stop(watcher, timeout=60)
-            _stop(swarm)
-            _stop(router)
-            _stop(daemon)
+            stop_process(watcher, timeout=60)
+            stop_process(swarm, timeout=20.0)
+            stop_process(router, timeout=20.0)
+            stop_process(daemon, timeout=20.0)
             for log in logs.values():
                 log.close()
     lines = [json.loads(line) for line in watch_log.read_text().splitlines() if line.strip()]
