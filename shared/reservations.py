@@ -23,8 +23,12 @@ step from its first step: a node index ``n`` (``0 <= n < V``) or ``V + e`` for "
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from shared.compiled import CompiledGraph
+
+if TYPE_CHECKING:
+    from shared.reservation_index import ReservationIndex
 
 
 class ReservationConflict(RuntimeError):
@@ -63,6 +67,21 @@ class ReservationTable:
         self._held_nodes: dict[str, set[int]] = {}
         self.node_steps: dict[int, dict[int, str]] = {}
         self.lane_steps: dict[int, dict[int, str]] = {}
+        self._index: ReservationIndex | None = None  # the same node-steps and lane-steps as arrays, once asked for
+
+    def index(self) -> ReservationIndex:
+        """This table's node-steps and lane-steps as sorted arrays (:mod:`shared.reservation_index`).
+
+        Built from the dicts on first call, then kept up to date by every change that goes through
+        this class (:meth:`reserve`, :meth:`release`, :meth:`forget_before`, :meth:`put_back`, ...);
+        code that writes into the dicts directly must not ask for it.  Only the compiled search
+        asks, so a table searched by the readable one never pays for it.
+        """
+        if self._index is None:
+            from shared.reservation_index import ReservationIndex
+
+            self._index = ReservationIndex.from_table(self)
+        return self._index
 
     # -- queries --------------------------------------------------------------------------
     def node_free(self, node: int, step: int, robot: str) -> bool:
@@ -187,11 +206,15 @@ class ReservationTable:
                 self.lane_holder[t * L + idx] = robot
                 self.lane_steps.setdefault(idx, {})[t] = robot
         self._paths[robot] = path
+        if self._index is not None:
+            self._index.add(robot, path.first_step, path.positions)
 
     def release(self, robot: str) -> None:
         """Drop every reservation of ``robot``, its parking spot included."""
         path = self._paths.pop(robot, None)
         if path is not None:
+            if self._index is not None:
+                self._index.remove(robot, path.first_step, path.positions)
             V, L = self._nodes_n, self.lane_count
             for kind, idx, t in self.occupancy(path):
                 if kind == "node":
@@ -318,6 +341,8 @@ class ReservationTable:
                 continue
             keep_from = min(step - path.first_step, len(path.positions) - 1)
             past = TimedPath(path.first_step, path.positions[: keep_from + 1])
+            if self._index is not None:
+                self._index.remove(robot, past.first_step, past.positions, before=step)
             for kind, idx, t in self.occupancy(past):
                 if t >= step:
                     continue

@@ -78,6 +78,7 @@ class SearchSpace:
         self._cost_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
         self._excess_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
         self._cache_size = heuristic_cache
+        self._move_arrays: MoveArrays | None = None
 
     # -- states ---------------------------------------------------------------------------
     @property
@@ -138,6 +139,12 @@ class SearchSpace:
         for e in range(g.edge_count):
             best = min(best, self.cost_model.wd * float(g.edge_distance[e]) / int(g.edge_tau[e]))
         return best
+
+    def move_arrays(self) -> "MoveArrays":
+        """The states and moves as flat arrays, for compiled searches (built once, then cached)."""
+        if self._move_arrays is None:
+            self._move_arrays = MoveArrays.of(self)
+        return self._move_arrays
 
     # -- heuristic ------------------------------------------------------------------------
     def _reverse_matrix(self, weight) -> csr_matrix:
@@ -211,3 +218,57 @@ class SearchSpace:
     def free_path_cost(self, start_state: int, goal: int) -> float:
         """A robot's own unconstrained optimum: what it would pay alone on the map."""
         return float(self.cost_to_go(goal)[start_state])
+
+
+@dataclass(frozen=True)
+class MoveArrays:
+    """A :class:`SearchSpace` as integer and float arrays, in the same order as its objects.
+
+    The moves of state ``s`` are ``ptr[s] .. ptr[s+1]-1`` (CSR), in the order of ``space.moves[s]``,
+    so a compiled search that walks them meets the moves, and breaks ties, as the readable one
+    does.  The states of node ``n`` are ``node_first_state[n] .. + node_state_count[n] - 1``
+    (states are numbered node by node).
+    """
+
+    ptr: np.ndarray
+    next_state: np.ndarray
+    target: np.ndarray
+    edge: np.ndarray
+    lane: np.ndarray
+    tau: np.ndarray
+    rotation: np.ndarray
+    cost: np.ndarray
+    state_node: np.ndarray
+    node_first_state: np.ndarray
+    node_state_count: np.ndarray
+    zeros: np.ndarray
+    """One zero per state: the excess bound where a search needs none."""
+
+    @classmethod
+    def of(cls, space: SearchSpace) -> "MoveArrays":
+        zeros = np.zeros(space.state_count, dtype=np.float64)
+        zeros.setflags(write=False)  # read-only like the cost-to-go tables, so one compiled variant serves
+        moves = [m for ms in space.moves for m in ms]
+        ptr = np.zeros(space.state_count + 1, dtype=np.int64)
+        ptr[1:] = np.cumsum([len(ms) for ms in space.moves])
+        first = np.array([ids[0] for ids in space.states_at], dtype=np.int64)
+        if any(ids != list(range(ids[0], ids[0] + len(ids))) for ids in space.states_at):
+            raise ValueError("the states of a node must be numbered one after another")
+
+        def column(name: str, dtype) -> np.ndarray:
+            return np.array([getattr(m, name) for m in moves], dtype=dtype)
+
+        return cls(
+            ptr=ptr,
+            next_state=column("next_state", np.int64),
+            target=column("target", np.int64),
+            edge=column("edge", np.int64),
+            lane=column("lane", np.int64),
+            tau=column("tau", np.int64),
+            rotation=column("rotation", np.int64),
+            cost=column("cost", np.float64),
+            state_node=np.array(space.state_node, dtype=np.int64),
+            node_first_state=first,
+            node_state_count=np.array([len(ids) for ids in space.states_at], dtype=np.int64),
+            zeros=zeros,
+        )

@@ -1,7 +1,7 @@
 """The single-robot searches against reservations: optimal, conflict-free, and in agreement.
 
 A brute-force dynamic programme over (state, step) is the ground truth; the time-expanded A*
-(the readable model) and the safe-interval search (the fast one) must both match its cost.
+(the readable model), the safe-interval search and its compiled twin must all match its cost.
 """
 
 from __future__ import annotations
@@ -15,11 +15,14 @@ from hypothesis import strategies as st
 
 from shared.costs import CostModel
 from shared.graph import Graph, grid_from_passable
-from shared.planners import safe_interval_search, space_time_search
+from shared.planners import compiled_search, safe_interval_search, space_time_search
 from shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from tests.strategies import maps
 
-SEARCHES = {"time-expanded": space_time_search.plan_robot, "safe-interval": safe_interval_search.plan_robot}
+SEARCHES = {"time-expanded": space_time_search.plan_robot, "safe-interval": safe_interval_search.plan_robot,
+            "compiled safe-interval": compiled_search.plan_robot}
+SAFE_INTERVAL_SEARCHES = (safe_interval_search.plan_robot, compiled_search.plan_robot)
+"""The searches that take ``dwell``: the readable one and the compiled one."""
 
 
 def brute_force_cost(space, table, robot, start, goal, horizon, dwell: int = 0):
@@ -140,22 +143,22 @@ def test_a_paced_robot_stands_before_every_move_at_the_least_cost(graph: Graph, 
         return
     horizon = 24
     expected = brute_force_cost(space, table, "me", start, goal, horizon, dwell=dwell)
-    result = safe_interval_search.plan_robot(space, table, "me", start, goal, horizon=horizon,
-                                             expansion_budget=10**6, dwell=dwell)
-    if expected == math.inf:
-        assert not result.ok and result.reason
-        return
-    assert result.ok, f"failed ({result.reason}) but brute force found cost {expected}"
-    assert result.cost == pytest.approx(expected, abs=1e-9)
-    check_path_is_free(space, table, result.path, start, goal, result.cost)
-    positions, stood = result.path.positions, 0
-    for here, there in zip(positions, positions[1:]):
-        if here == there:
-            stood += here < V  # standing on a node (not the steps along a long edge)
+    for search in SAFE_INTERVAL_SEARCHES:
+        result = search(space, table, "me", start, goal, horizon=horizon, expansion_budget=10**6, dwell=dwell)
+        if expected == math.inf:
+            assert not result.ok and result.reason
             continue
-        if here < V:  # leaving a node
-            assert stood >= dwell, f"moved on after standing {stood} < {dwell} steps: {positions}"
-        stood = 0
+        assert result.ok, f"failed ({result.reason}) but brute force found cost {expected}"
+        assert result.cost == pytest.approx(expected, abs=1e-9)
+        check_path_is_free(space, table, result.path, start, goal, result.cost)
+        positions, stood = result.path.positions, 0
+        for here, there in zip(positions, positions[1:]):
+            if here == there:
+                stood += here < V  # standing on a node (not the steps along a long edge)
+                continue
+            if here < V:  # leaving a node
+                assert stood >= dwell, f"moved on after standing {stood} < {dwell} steps: {positions}"
+            stood = 0
 
 
 def test_a_paced_robot_fills_a_late_goal_with_free_dwell_steps_rather_than_paid_waits():
@@ -182,16 +185,18 @@ def test_a_paced_robot_fills_a_late_goal_with_free_dwell_steps_rather_than_paid_
     horizon = 24
     expected = brute_force_cost(space, table, "me", idx["a"], idx["g"], horizon, dwell=1)
     assert expected == pytest.approx(0.6)
-    result = safe_interval_search.plan_robot(space, table, "me", idx["a"], idx["g"], horizon=horizon, dwell=1)
-    assert result.ok and result.cost == pytest.approx(expected)
-    assert [compiled.node_ids[p] for p in result.path.positions] == ["a", "a", "b", "b", "a", "a", "g"]
-    check_path_is_free(space, table, result.path, idx["a"], idx["g"], result.cost)
+    for search in SAFE_INTERVAL_SEARCHES:
+        result = search(space, table, "me", idx["a"], idx["g"], horizon=horizon, dwell=1)
+        assert result.ok and result.cost == pytest.approx(expected)
+        assert [compiled.node_ids[p] for p in result.path.positions] == ["a", "a", "b", "b", "a", "a", "g"]
+        check_path_is_free(space, table, result.path, idx["a"], idx["g"], result.cost)
 
 
 def test_dwell_is_at_least_zero():
     space = grid_from_passable(np.ones((1, 3), dtype=bool)).compile().search_space(CostModel())
-    with pytest.raises(ValueError, match="dwell"):
-        safe_interval_search.plan_robot(space, ReservationTable(space.graph), "me", 0, 2, dwell=-1)
+    for search in SAFE_INTERVAL_SEARCHES:
+        with pytest.raises(ValueError, match="dwell"):
+            search(space, ReservationTable(space.graph), "me", 0, 2, dwell=-1)
 
 
 def check_path_is_free(space, table, path: TimedPath, start: int, goal: int, cost: float):

@@ -2,7 +2,9 @@
 
 Algorithm 3 of the paper plans the robots one after another; each robot takes the least-cost
 timed path that is free in the table (:func:`~shared.planners.space_time_search.plan_robot`) and
-reserves it.  The paper leaves open what happens when a robot finds no free path; its
+reserves it.  The search that finds it is the safe-interval search, compiled
+(:mod:`shared.planners.compiled_search`; ``CHRONOFLEET_SEARCH=readable`` runs the readable one,
+with the same result).  The paper leaves open what happens when a robot finds no free path; its
 "least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
 
 1. **Retries that change the order.**  If some robots failed, start again with the failed
@@ -38,8 +40,8 @@ from shared.plan import Plan
 from shared.planners import lacam
 from shared.planners.problem import Agent, Problem
 from shared.planners.results import build_plan
-from shared.planners.safe_interval_search import plan_robot
-from shared.planners.sequential import Pass, plan_in_order
+from shared.planners.compiled_search import default_search
+from shared.planners.sequential import Pass, Search, plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
 from shared.reservations import ReservationConflict, ReservationTable
 from shared.search_space import SearchSpace
@@ -75,6 +77,7 @@ def plan(
     deadline = None if time_limit is None else began + time_limit
     own_deadline = deadline if deadline is None or not completion else began + SEQUENTIAL_SHARE * time_limit
     space = problem.space
+    plan_robot = default_search()
     order = list(range(len(problem.agents)))
     best: Pass | None = None
     attempts = 0
@@ -114,7 +117,7 @@ def plan(
     final = best
     repaired = 0
     if best.failed:
-        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, deadline)
+        final, repaired, more = _repair(problem, space, best, plan_robot, expansion_budget, gap, deadline)
         expansions += more
         for i in final.failed:
             final.failed[i] += note
@@ -129,7 +132,7 @@ def plan(
     return build_plan(problem, NAME, found, failed, stats)
 
 
-def _repair(problem: Problem, space: SearchSpace, best: Pass, budget: int, gap: int,
+def _repair(problem: Problem, space: SearchSpace, best: Pass, plan_robot: Search, budget: int, gap: int,
             deadline: float | None) -> tuple[Pass, int, int]:
     """Step 2 of the module docstring: park the failed robots, re-plan only those in their way.
 
