@@ -67,6 +67,7 @@ class ReservationTable:
         self._held_nodes: dict[str, set[int]] = {}
         self.node_steps: dict[int, dict[int, str]] = {}
         self.lane_steps: dict[int, dict[int, str]] = {}
+        self._last_step: int | None = -1  # see last_step; None: to be found again
         self._index: ReservationIndex | None = None  # the same node-steps and lane-steps as arrays, once asked for
 
     def index(self) -> ReservationIndex:
@@ -138,8 +139,14 @@ class ReservationTable:
 
     @property
     def last_step(self) -> int:
-        """The last step any moving reservation covers (-1 for an empty table)."""
-        return max((p.last_step for p in self._paths.values()), default=-1)
+        """The last step any moving reservation covers (-1 for an empty table).
+
+        Every search asks for it (its default horizon), so it is kept: raised as paths are
+        written, found again only after a path was dropped or cut.
+        """
+        if self._last_step is None:
+            self._last_step = max((p.last_step for p in self._paths.values()), default=-1)
+        return self._last_step
 
     # -- changes --------------------------------------------------------------------------
     def occupancy(self, path: TimedPath):
@@ -206,6 +213,8 @@ class ReservationTable:
                 self.lane_holder[t * L + idx] = robot
                 self.lane_steps.setdefault(idx, {})[t] = robot
         self._paths[robot] = path
+        if self._last_step is not None:
+            self._last_step = max(self._last_step, path.last_step)
         if self._index is not None:
             self._index.add(robot, path.first_step, path.positions)
 
@@ -213,6 +222,7 @@ class ReservationTable:
         """Drop every reservation of ``robot``, its parking spot included."""
         path = self._paths.pop(robot, None)
         if path is not None:
+            self._last_step = None
             if self._index is not None:
                 self._index.remove(robot, path.first_step, path.positions)
             V, L = self._nodes_n, self.lane_count
@@ -356,6 +366,7 @@ class ReservationTable:
                     self.lane_steps.get(idx, {}).pop(t, None)
                     dropped += 1
             self._paths[robot] = TimedPath(path.first_step + keep_from, path.positions[keep_from:])
+            self._last_step = None
         return dropped
 
     def park(self, robot: str, node: int, from_step: int) -> None:

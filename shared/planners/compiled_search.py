@@ -130,7 +130,7 @@ class _Workspace:
     """
 
     def __init__(self, node_count: int):
-        cap = 1024
+        cap = 1 << 14  # enough for most searches on a warehouse map; grown when not
         self.lock = threading.Lock()
         self.buffers = [
             np.full((3, node_count), -1, dtype=np.int64),  # per node: interval offset, count, arrival base
@@ -167,30 +167,14 @@ def _workspace(space: SearchSpace) -> _Workspace:
 
 
 def _rebuild(arrays, V: int, eid: int, entries: np.ndarray) -> TimedPath:
-    """Positions per step from the chain of search entries ending at ``eid`` (as the readable one)."""
-    e_state, e_arrive, e_parent, e_move, e_depart = entries[0], entries[1], entries[2], entries[3], entries[4]
-    chain = []
-    while eid != -1:
-        chain.append(eid)
-        eid = int(e_parent[eid])
-    chain.reverse()
-    first = chain[0]
-    positions = [int(arrays.state_node[e_state[first]])]
-    t = int(e_arrive[first])
-    for eid in chain[1:]:
-        k = int(e_move[eid])
-        depart = int(e_depart[eid])
-        here = positions[-1]
-        positions.extend([here] * (depart - t))
-        positions.extend([V + int(arrays.edge[k])] * (int(arrays.tau[k]) - 1))
-        positions.append(int(arrays.target[k]))
-        t = int(e_arrive[eid])
-    return TimedPath(int(e_arrive[first]), positions)
+    """The found path, from the chain of search entries ending at ``eid``."""
+    first_step, positions = _positions(eid, entries, arrays.state_node, arrays.edge, arrays.tau, arrays.target, V)
+    return TimedPath(int(first_step), positions.tolist())
 
 
 # -- the compiled search ------------------------------------------------------------------------
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _first_at_or_after(steps, o, c, t):
     """Index (from ``o``) of the first of ``steps[o:o+c]`` that is ``>= t``."""
     lo = 0
@@ -204,7 +188,7 @@ def _first_at_or_after(steps, o, c, t):
     return lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _first_end_at_or_after(intervals, o, c, t):
     """Index (from ``o``) of the first interval of ``intervals[:, o:o+c]`` that ends at ``>= t``."""
     lo = 0
@@ -218,7 +202,7 @@ def _first_end_at_or_after(intervals, o, c, t):
     return lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _lane_held_by_other(l_off, l_cnt, l_steps, l_holders, lane, x, robot):
     o = l_off[lane]
     c = l_cnt[lane]
@@ -226,7 +210,7 @@ def _lane_held_by_other(l_off, l_cnt, l_steps, l_holders, lane, x, robot):
     return i < c and l_steps[o + i] == x and l_holders[o + i] != robot
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _first_free_departure(l_off, l_cnt, l_steps, l_holders, lane, depart, latest, tau, gap, robot):
     """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1 (-1 if none)."""
     d = depart
@@ -242,7 +226,7 @@ def _first_free_departure(l_off, l_cnt, l_steps, l_holders, lane, depart, latest
     return -1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _heap_less(keys, he, i, j):
     """The readable heap's order on ``(f, -g, entry id)``."""
     if keys[0, i] != keys[0, j]:
@@ -252,14 +236,14 @@ def _heap_less(keys, he, i, j):
     return he[i] < he[j]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _heap_swap(keys, he, i, j):
     keys[0, i], keys[0, j] = keys[0, j], keys[0, i]
     keys[1, i], keys[1, j] = keys[1, j], keys[1, i]
     he[i], he[j] = he[j], he[i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _sift_up(keys, he, i):
     while i > 0:
         parent = (i - 1) // 2
@@ -270,7 +254,7 @@ def _sift_up(keys, he, i):
             break
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _sift_down(keys, he, size):
     i = 0
     while True:
@@ -288,7 +272,7 @@ def _sift_down(keys, he, size):
             break
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _bound(h_goal, excess, goal_from, step_cost, state, t):
     """``SearchSetup.bound``: the cost-to-go, raised to the steps the goal is still held for."""
     h = h_goal[state]
@@ -299,7 +283,7 @@ def _bound(h_goal, excess, goal_from, step_cost, state, t):
     return h
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", _nrt=False)
 def _open_node(n, n_off, n_cnt, n_steps, n_holders, park_from, robot, gap, node_state_count,
                per_node, opened, n_opened, intervals, iv_used, closed_head, closed_used):
     """Node ``n``'s safe intervals (``SafeIntervals.of``) and room for their arrival lists.
@@ -339,6 +323,42 @@ def _open_node(n, n_off, n_cnt, n_steps, n_holders, park_from, robot, gap, node_
 
 
 @njit(cache=True)
+def _positions(eid, entries, state_node, m_edge, m_tau, m_target, V):
+    """(first step, positions per step) along the entries' parent chain ending at ``eid``.
+
+    The readable search's ``_rebuild``: wait on a node until the departure, then ``V + edge``
+    for the steps inside a long edge, then the target.
+    """
+    length = 0
+    e = eid
+    while entries[2, e] != -1:
+        e = entries[2, e]
+    first = e
+    first_step = entries[1, first]
+    length = entries[1, eid] - first_step + 1
+    positions = np.empty(length, dtype=np.int64)
+    # walk back from the end, filling each move's steps right to left
+    e = eid
+    i = length - 1
+    while e != first:
+        k = entries[3, e]
+        depart = entries[4, e]
+        parent = entries[2, e]
+        positions[i] = m_target[k]
+        i -= 1
+        for _ in range(m_tau[k] - 1):
+            positions[i] = V + m_edge[k]
+            i -= 1
+        here = state_node[entries[0, parent]]
+        for _ in range(depart - entries[1, parent]):
+            positions[i] = here
+            i -= 1
+        e = parent
+    positions[0] = state_node[entries[0, first]]
+    return first_step, positions
+
+
+@njit(cache=True, _nrt=False)
 def _search(ptr, m_next, m_target, m_lane, m_tau, m_rot, m_cost,
             state_node, node_first_state, node_state_count,
             h_goal, excess, goal_from, step_cost,
@@ -490,5 +510,6 @@ def _search(ptr, m_next, m_target, m_lane, m_tau, m_rot, m_cost,
     # leave the workspace clean for the next search
     for i in range(n_opened):
         per_node[0, opened[i]] = -1
-    closed_head[:min(closed_used, len(closed_head))] = -1
+    for i in range(min(closed_used, len(closed_head))):
+        closed_head[i] = -1
     return status, cost, expansions, last
