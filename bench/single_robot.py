@@ -9,8 +9,9 @@ checked to be.
 
 Measured per pass: the time spent inside the search calls, the time spent reserving (for the
 compiled search this includes keeping the table's sorted arrays up to date, which it needs), and
-per robot the ratio readable / compiled.  The heuristic tables are computed before timing, for
-both alike: they are the map's, not the search's.  ``--repeats`` passes per search; medians are
+per robot the ratio readable / compiled.  The heuristic tables (one backward Dijkstra per goal,
+cached) are computed before timing, for both alike, and reported on their own: they are the
+same for both searches and, once the search is compiled, most of a first pass's time.  ``--repeats`` passes per search; medians are
 reported.  The first-call compile time of the compiled search, and its load time from numba's
 on-disk cache, are measured in fresh subprocesses with an empty cache directory.
 
@@ -103,7 +104,8 @@ def first_call_seconds() -> tuple[tuple[float, float], tuple[float, float]]:
     return runs[0], runs[1]
 
 
-def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile_s, cached_s, command: str) -> str:
+def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile_s, cached_s, heuristics_s: float,
+           command: str) -> str:
     def median_total(name: str, attr: str) -> float:
         return statistics.median(sum(getattr(p, attr)) for p in passes[name])
 
@@ -119,6 +121,8 @@ def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile
     speedup_total = median_total("readable", "search_s") / median_total("compiled", "search_s")
     with_upkeep = ((median_total("readable", "search_s") + median_total("readable", "reserve_s"))
                    / (median_total("compiled", "search_s") + median_total("compiled", "reserve_s")))
+    with_tables = ((median_total("readable", "search_s") + heuristics_s)
+                   / (median_total("compiled", "search_s") + heuristics_s))
     same = all(abs(a - b) < 1e-9 if a is not None and b is not None else a is b
                for a, b in zip(slow[0].costs, fast[0].costs))
     return "\n".join([
@@ -139,6 +143,9 @@ def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile
         "",
         f"- **speed-up of the search, whole pass: {speedup_total:.1f}x**; "
         f"with reserving (the compiled search's table upkeep included): {with_upkeep:.1f}x",
+        f"- the heuristic tables of the {args.agents} goals (cost-to-go and excess, SciPy's Dijkstra, the same for "
+        f"both searches, computed once per goal and cached): {heuristics_s:.3f} s; search and tables together: "
+        f"{with_tables:.1f}x",
         f"- per robot (readable / compiled): median {statistics.median(per_robot):.1f}x, "
         f"min {min(per_robot):.1f}x, max {max(per_robot):.1f}x",
         f"- same cost for every robot: {'yes' if same else 'NO'}",
@@ -172,9 +179,11 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"no such file: {path}")
     problem = scen_problem(load_map(map_path), scen_path, args.agents, CostModel(wd=args.wd, wp=args.wp))
     space = problem.space
+    began = time.perf_counter()
     for agent in problem.agents:  # the map's heuristic tables, for both searches alike
         space.cost_to_go(problem.goal_index(agent))
         space.excess_to_go(problem.goal_index(agent))
+    heuristics_s = time.perf_counter() - began
     compile_s, cached_s = first_call_seconds()
     compiled_search.plan_robot(space, ReservationTable(space.graph), "warm-up", 0, 0)  # load from the cache
     passes: dict[str, list[PassTimes]] = {name: [] for name in SEARCHES}
@@ -185,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"pass {r + 1} {name}: {p.planned}/{len(p.costs)} planned, SOC {p.sum_of_costs:.4f}, "
                   f"search {sum(p.search_s):.3f} s, reserve {sum(p.reserve_s):.3f} s", flush=True)
     command = "python -m bench.single_robot " + " ".join(sys.argv[1:])
-    text = report(args, passes, compile_s, cached_s, command.strip())
+    text = report(args, passes, compile_s, cached_s, heuristics_s, command.strip())
     out = Path(args.out) if args.out else RESULTS_DIR
     out.mkdir(parents=True, exist_ok=True)
     (out / "single_robot.md").write_text(text)
