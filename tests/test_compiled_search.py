@@ -154,13 +154,13 @@ def test_one_pass_of_robots_has_the_same_sum_of_costs_either_way(seed: int, robo
 
 
 def test_the_planners_search_is_chosen_by_the_environment(monkeypatch):
-    monkeypatch.delenv(compiled_search.SEARCH_ENV, raising=False)
-    assert compiled_search.default_search() is compiled_search.plan_robot
-    monkeypatch.setenv(compiled_search.SEARCH_ENV, "readable")
-    assert compiled_search.default_search() is safe_interval_search.plan_robot
-    monkeypatch.setenv(compiled_search.SEARCH_ENV, "fast")
+    monkeypatch.delenv(safe_interval_search.SEARCH_ENV, raising=False)
+    assert safe_interval_search.default_search() is compiled_search.plan_robot
+    monkeypatch.setenv(safe_interval_search.SEARCH_ENV, "readable")
+    assert safe_interval_search.default_search() is safe_interval_search.plan_robot
+    monkeypatch.setenv(safe_interval_search.SEARCH_ENV, "fast")
     with pytest.raises(ValueError, match="CHRONOFLEET_SEARCH must be 'compiled' or 'readable', got 'fast'"):
-        compiled_search.default_search()
+        safe_interval_search.default_search()
 
 
 def test_reservation_dijkstra_plans_the_same_either_way(monkeypatch):
@@ -170,7 +170,7 @@ def test_reservation_dijkstra_plans_the_same_either_way(monkeypatch):
     agents = [Agent(f"a{i}", ids[i], ids[-1 - 2 * i]) for i in range(6)]
     plans = {}
     for choice in ("readable", "compiled"):
-        monkeypatch.setenv(compiled_search.SEARCH_ENV, choice)
+        monkeypatch.setenv(safe_interval_search.SEARCH_ENV, choice)
         plans[choice] = reservation_dijkstra.plan(Problem(graph, agents, CostModel()), completion=False)
     assert not plans["compiled"].unplanned
     def paths(plan):

@@ -18,12 +18,12 @@ planning in the readable search's Python dicts, closures and tuples):
 The search runs under numba's ``@njit(cache=True)``: compiled to machine code on the first call
 (a few seconds) and cached on disk next to this file, so later processes load it in well under a
 second.  Set ``CHRONOFLEET_SEARCH=readable`` to make the planners use the readable search instead
-(:func:`default_search`), e.g. to check a result against the model.
+(:func:`shared.planners.safe_interval_search.default_search`), e.g. to check a result against
+the model.
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import weakref
 
@@ -31,25 +31,11 @@ import numpy as np
 from numba import njit
 
 from shared.planners.safe_interval_search import FOREVER, least_step_cost_at_pace
-from shared.planners.safe_interval_search import plan_robot as readable_plan_robot
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
-SEARCH_ENV = "CHRONOFLEET_SEARCH"
-"""Environment variable that picks the planners' single-robot search: ``compiled`` or ``readable``."""
-
 FOUND, BUDGET_EXHAUSTED, NO_PATH, OUT_OF_ROOM = 0, 1, 2, 3
-
-
-def default_search():
-    """The single-robot search the planners use: compiled, unless ``CHRONOFLEET_SEARCH=readable``."""
-    choice = os.environ.get(SEARCH_ENV, "compiled").strip().lower()
-    if choice == "readable":
-        return readable_plan_robot
-    if choice in ("", "compiled"):
-        return plan_robot
-    raise ValueError(f"{SEARCH_ENV} must be 'compiled' or 'readable', got {choice!r}")
 
 
 def numba_version() -> str:

@@ -40,7 +40,7 @@ from shared.plan import Plan
 from shared.planners import lacam
 from shared.planners.problem import Agent, Problem
 from shared.planners.results import build_plan
-from shared.planners.compiled_search import default_search
+from shared.planners.safe_interval_search import default_search
 from shared.planners.sequential import Pass, Search, plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
 from shared.reservations import ReservationConflict, ReservationTable

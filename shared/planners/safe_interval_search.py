@@ -36,14 +36,39 @@ free dwell steps and extra moves instead of paid waits.
 from __future__ import annotations
 
 import heapq
+import os
 from bisect import bisect_left
 
+from shared.planners.problem import ProblemError
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
 FOREVER = 1 << 60
 """End step of a safe interval that never closes."""
+
+SEARCH_ENV = "CHRONOFLEET_SEARCH"
+"""Environment variable that picks the planners' safe-interval search: ``compiled`` or ``readable``."""
+
+
+class SearchChoiceError(ProblemError):
+    """``CHRONOFLEET_SEARCH`` names no search (a ProblemError, so the CLI reports it in one line)."""
+
+
+def default_search():
+    """The safe-interval search the planners use: this one compiled
+    (:mod:`shared.planners.compiled_search`), unless ``CHRONOFLEET_SEARCH=readable`` asks for
+    this readable one.  Both return the same paths; the compiled one is imported only here, so
+    that numba is loaded only by code that plans.
+    """
+    choice = os.environ.get(SEARCH_ENV, "compiled").strip().lower()
+    if choice == "readable":
+        return plan_robot
+    if choice in ("", "compiled"):
+        from shared.planners import compiled_search
+
+        return compiled_search.plan_robot
+    raise SearchChoiceError(f"{SEARCH_ENV} must be 'compiled' or 'readable', got {choice!r}")
 
 
 class SafeIntervals:
