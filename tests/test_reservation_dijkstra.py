@@ -188,3 +188,50 @@ def test_the_repair_replans_only_the_robots_in_the_way():
     assert plan.stats["repaired"] <= 1  # only the robot whose path ran into the parked start
     assert {r.id for r in plan.robots} >= {"far1", "far2"}
     assert audit_plan(graph, plan.to_dict()).ok
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), k=st.integers(4, 10), gap=st.sampled_from([0, 1]))
+def test_a_retry_that_keeps_paths_still_gives_every_robot_a_least_cost_path(seed: int, k: int, gap: int):
+    """Retries re-plan only what changed: a robot that keeps its path from the attempt before
+    still holds a least-cost path against the robots planned before it (as a fresh search
+    finds), and robots that keep their paths are counted."""
+    from shared.planners.safe_interval_search import plan_robot
+    from shared.planners.sequential import plan_in_order
+    from shared.reservations import ReservationTable
+
+    rng = np.random.default_rng(seed)
+    graph = grid_from_passable((rng.random((5, 7)) > 0.25).tolist())
+    problem = random_problem(graph, seed, k, CostModel())
+    if problem is None:
+        return
+    space = problem.space
+    first = plan_in_order(problem, space, list(range(k)), set(), plan_robot, 20_000, gap)
+    if not first.failed:
+        return
+    order = [i for i in first.order if i in first.failed] + [i for i in first.order if i not in first.failed]
+    retry = plan_in_order(problem, space, order, set(), plan_robot, 20_000, gap, previous=first)
+    kept = [i for i in retry.found if i in first.found and retry.found[i][0] is first.found[i][0]]
+    assert retry.reused == len(kept)
+    table = ReservationTable(space.graph, gap=gap)
+    for i in order:
+        agent = problem.agents[i]
+        fresh = plan_robot(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
+                           start_heading=agent.heading, expansion_budget=20_000)
+        if i in retry.found:
+            assert fresh.ok and retry.found[i][1] == pytest.approx(fresh.cost, abs=1e-9)
+            table.reserve(agent.id, retry.found[i][0])
+        else:
+            assert not fresh.ok
+
+
+def test_retries_keep_the_paths_that_did_not_change():
+    """A 5 x 7 grid with 9 robots where the first order fails some: the retries keep paths."""
+    rng = np.random.default_rng(11)
+    graph = grid_from_passable((rng.random((5, 7)) > 0.25).tolist())
+    nodes = list(graph.nodes)
+    picks = rng.permutation(len(nodes))[:18]
+    agents = [Agent(str(i), nodes[picks[2 * i]], nodes[picks[2 * i + 1]]) for i in range(9)]
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel()), completion=False, max_retries=3)
+    assert plan.stats["attempts"] > 1 and plan.stats["retries_kept_paths"] > 0
+    assert audit_plan(graph, plan.to_dict()).ok

@@ -9,7 +9,9 @@ with the same result).  The paper leaves open what happens when a robot finds no
 
 1. **Retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
-   ``max_retries`` times, keeping the best attempt.  With completion, the retries stop as soon as
+   ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
+   other robots keep their paths from the attempt before, in order, for as long as those are
+   still free and so still least-cost (:func:`~shared.planners.sequential.plan_in_order`).  With completion, the retries stop as soon as
    one plans no more robots than the best attempt before it: at densities where robots remain,
    further retries measured noisy (room-32-32-4 with 150 robots: 136, 142, 138, 148, 148, 145,
    149, ... robots in 7 s), while lacam plans them all in 0.1 s.
@@ -80,13 +82,15 @@ def plan(
     plan_robot = default_search()
     order = list(range(len(problem.agents)))
     best: Pass | None = None
+    attempt: Pass | None = None
     attempts = 0
-    expansions = 0
+    expansions = reused = 0
     while True:
         attempts += 1
         attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
-                                deadline=own_deadline, failure_prefix="")
+                                deadline=own_deadline, failure_prefix="", previous=attempt)
         expansions += attempt.expansions
+        reused += attempt.reused
         improved = best is None or len(attempt.found) > len(best.found)
         if best is None or attempt.better_than(best):
             best = attempt
@@ -99,7 +103,8 @@ def plan(
         failed_first = [i for i in order if i in attempt.failed]
         order = failed_first + [i for i in order if i not in attempt.failed]
     best_count = len(best.found)
-    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count}
+    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count,
+                             "retries_kept_paths": reused}
     note = ""
     if best.failed and completion:
         # lacam first: if it plans everyone the repair is not needed; keep some time for it

@@ -15,7 +15,7 @@ from typing import Callable
 
 from shared.planners.problem import Problem
 from shared.planners.space_time_search import SearchResult
-from shared.reservations import ReservationTable, TimedPath
+from shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from shared.search_space import SearchSpace
 
 Search = Callable[..., SearchResult]
@@ -31,6 +31,8 @@ class Pass:
     found: dict[int, tuple[TimedPath, float]] = field(default_factory=dict)
     failed: dict[int, str] = field(default_factory=dict)
     expansions: int = 0
+    reused: int = 0
+    """Robots that kept their path from the pass before (see :func:`plan_in_order`)."""
 
     def better_than(self, other: "Pass") -> bool:
         """More robots planned, then a lower sum of costs."""
@@ -41,17 +43,29 @@ class Pass:
 
 def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int], search: Search,
                   budget: int, gap: int = 0, deadline: float | None = None,
-                  failure_prefix: str = "") -> Pass:
+                  failure_prefix: str = "", previous: Pass | None = None) -> Pass:
     """Plan every robot of ``order`` not in ``stuck``, in turn, around the stuck ones.
 
     ``deadline`` (a ``time.perf_counter()`` value) ends the pass early: the robots not planned
     by then fail with that reason.
+
+    ``previous`` is the pass before, when this one only moves robots that failed there to the
+    front (the other robots in their previous order): then a robot keeps its previous path
+    instead of searching again while that is still sure to be a least-cost one.  It is as long
+    as every robot planned before it in this pass either failed in ``previous`` (its path only
+    adds reservations) or kept its previous path: the table then holds everything it held for
+    this robot last time and more, so the robot's optimum cannot be cheaper than its previous
+    path, and if that path is still free it is an optimum.  From the first robot whose path
+    changes on, everyone searches again.
     """
     table = ReservationTable(space.graph, gap=gap)
     result = Pass(order, table)
     for i in order:
         if i in stuck:
             table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
+    superset = previous is not None and not stuck
+    previous_rank = {r: k for k, r in enumerate(previous.order)} if previous is not None else {}
+    last_rank = -1
     for i in order:
         if i in stuck:
             continue
@@ -59,6 +73,19 @@ def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck:
             result.failed[i] = "time limit reached before this robot was planned"
             continue
         agent = problem.agents[i]
+        if superset and previous is not None and i in previous.found:
+            if previous_rank[i] < last_rank:  # robots that planned before it last time are not all here
+                superset = False
+        if superset and previous is not None and i in previous.found:
+            last_rank = previous_rank[i]
+            path, cost = previous.found[i]
+            try:
+                table.reserve(agent.id, path)
+                result.found[i] = (path, cost)
+                result.reused += 1
+                continue
+            except ReservationConflict:
+                superset = False  # this robot's path changes, so the table after it is no superset
         found = search(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
                        start_heading=agent.heading, expansion_budget=budget)
         result.expansions += found.expansions
