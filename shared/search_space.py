@@ -254,19 +254,17 @@ class MoveArrays:
         first = np.array([ids[0] for ids in space.states_at], dtype=np.int64)
         if any(ids != list(range(ids[0], ids[0] + len(ids))) for ids in space.states_at):
             raise ValueError("the states of a node must be numbered one after another")
-
-        def column(name: str, dtype) -> np.ndarray:
-            return np.array([getattr(m, name) for m in moves], dtype=dtype)
-
+        ints = np.array([(m.next_state, m.target, m.edge, m.lane, m.tau, m.rotation) for m in moves],
+                        dtype=np.int64).reshape(-1, 6).T.copy()
         return cls(
             ptr=ptr,
-            next_state=column("next_state", np.int64),
-            target=column("target", np.int64),
-            edge=column("edge", np.int64),
-            lane=column("lane", np.int64),
-            tau=column("tau", np.int64),
-            rotation=column("rotation", np.int64),
-            cost=column("cost", np.float64),
+            next_state=ints[0],
+            target=ints[1],
+            edge=ints[2],
+            lane=ints[3],
+            tau=ints[4],
+            rotation=ints[5],
+            cost=np.array([m.cost for m in moves], dtype=np.float64),
             state_node=np.array(space.state_node, dtype=np.int64),
             node_first_state=first,
             node_state_count=np.array([len(ids) for ids in space.states_at], dtype=np.int64),
