@@ -132,6 +132,8 @@ def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile
         "",
         machine_markdown(),
         f"- **numba**: {compiled_search.numba_version()}",
+        f"- **load average** (1, 5, 15 min) at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} "
+        "(the machine is shared: the ratio moves with the load, the readable search suffering more)",
         "",
         f"Instance: MovingAI {args.map} with the first {args.agents} robots of random scen {args.scen}; "
         f"cost model wd={args.wd:g}, wp={args.wp:g}, gap={args.gap}.  One pass of reservation-dijkstra "
