@@ -1,0 +1,228 @@
+"""Planning one robot against the table: a new order, a plan continued, a robot moved aside.
+
+Every plan the fleet sends is made here, with the single-robot search of the paper's method
+(:func:`shared.planners.safe_interval_search.plan_robot`) against everything else in the
+reservation table, and reserved at once:
+
+* :meth:`RobotPlanner.plan_idle_robot` plans an idle robot from where it is parked, ``lead_steps``
+  after now (time for the plan to reach it); a busy robot is never planned this way, since
+  replacing an order it may already be driving would free reservations it still needs.
+* :meth:`RobotPlanner.continue_plan` keeps a busy robot's plan up to a node it has reached or
+  been released to and plans the rest again (an update of the same order): what the fault
+  policy and the claims use to route robots around a robot that stands in their way.
+* :meth:`RobotPlanner.move_aside` and :meth:`RobotPlanner.clear_route` send idle robots that
+  stand on a goal or a route to the nearest free node (:meth:`RobotPlanner.free_spot`).
+
+A robot known to be slow is planned at its pace (:meth:`RobotPlanner.dwell_of`).  Which robot
+takes which task is :mod:`shared.fleet.assignment`'s question, not this module's.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Set as AbstractSet
+
+from shared.fleet.history import History
+from shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
+from shared.fleet.release_gate import ReleaseGate
+from shared.fleet.state import FleetState
+from shared.planners.safe_interval_search import plan_robot
+from shared.protocol import Message, RobotPlan
+from shared.reservations import ReservationConflict, TimedPath
+from shared.search_space import INF
+
+TableSnapshot = tuple[TimedPath | None, tuple[int, int] | None, list[tuple[int, int]]]
+"""What :meth:`ReservationTable.snapshot` returns for one robot, and ``put_back`` takes."""
+
+
+class RobotPlanner:
+    """Plans single robots against the reservation table and reserves what it plans."""
+
+    def __init__(self, state: FleetState, history: History, gate: ReleaseGate):
+        self.state = state
+        self.history = history
+        self.gate = gate
+
+    def dwell_of(self, record: RobotRecord) -> int:
+        """Steps to stand before each move when planning ``record``: 0 for a robot that keeps up,
+        about ``1 / pace - 1`` for one that is known to be slow (only with re-timing on)."""
+        if self.state.replan_delay_steps <= 0 or record.pace >= SLOW_PACE:
+            return 0
+        return min(MAX_DWELL, round(1.0 / max(record.pace, 1e-3)) - 1)
+
+    def plan_idle_robot(self, robot: RobotRecord, order_id: str, goal: int, step: int, epoch: float,
+                        step_seconds: float) -> RobotPlan | None:
+        """Plan idle ``robot`` from its parked node to ``goal``; reserve and return the plan message.
+
+        Only an idle robot is ever planned: replacing an order the robot may already be driving
+        (or may not have received yet) would free reservations it still needs.
+        """
+        if not robot.idle:
+            self.state.last_failure = f"robot {robot.id} already has order {robot.task}"
+            return None
+        if self.state.claiming(robot.id):
+            # a late robot is still planned through where it stands: the claim (and the release
+            # gate it sets) must stay until that robot is routed off, so it stays put meanwhile
+            self.state.last_failure = f"robot {robot.id} stands where another robot is still planned to pass"
+            return None
+        parked = self.state.table.parked_node_of(robot.id)  # where an idle robot stands
+        here = parked if parked is not None else self.state.index(robot.plan[-1] if robot.plan else robot.node)
+        depart = step + self.state.lead_steps
+        saved = self.state.table.snapshot(robot.id)
+        self.state.table.release(robot.id)
+        result = plan_robot(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
+                            start_heading=robot.heading, expansion_budget=self.state.expansion_budget,
+                            dwell=self.dwell_of(robot))
+        if result.path is None:  # the search failed (not result.ok)
+            self.state.last_failure = result.reason
+            self.state.table.put_back(robot.id, *saved)
+            return None
+        path = TimedPath(step, [here] * self.state.lead_steps + result.path.positions)
+        try:
+            self.state.table.reserve(robot.id, path)
+        except ReservationConflict as exc:
+            # the search starts at ``depart``; the steps before it, standing on ``here``, are only
+            # checked here.  In a consistent table an idle robot's spot is its own: say so loudly
+            self.state.table.put_back(robot.id, *saved)
+            self.state.last_failure = f"the reservation of the plan failed: {exc}"
+            self.state.counters.reject("plan-reservation-failed")
+            self.state.events.append(("plan-reservation-failed", {"robot": robot.id, "detail": str(exc)}))
+            return None
+        names = [self.state.table.position_name(p) for p in path.positions]
+        self.history.remember(robot, step)
+        robot.task, robot.plan, robot.plan_start = order_id, names, step
+        robot.order_update += 1
+        robot.progress_index, robot.released_index = 0, -1
+        robot.released_index = self.gate.release_limit(robot, step)
+        robot.heading = self._final_heading(names, robot.heading)
+        self.state.counters.plans_sent += 1
+        self.state.dirty_robots.add(robot.id)
+        return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds,
+                                   released_index=robot.released_index)
+
+    def _final_heading(self, names: list[str], heading: float | None) -> float | None:
+        """The exit angle of the last lane in ``names`` (the heading the robot will park with)."""
+        for a, b in zip(reversed(names[:-1]), reversed(names[1:])):
+            if a != b:
+                return self.state.graph.edge(a.split("->")[0], b.split("->")[-1]).exit_angle
+        return heading
+
+    def node_frontier(self, r: RobotRecord) -> int:
+        """The first index of ``r``'s plan, from what it has reached or been released for, that is
+        on a node.
+
+        A new plan can only start on a node.  A robot released onto a lane drives on to its end
+        whatever happens, so its plan is kept up to there (those steps are reserved for it).
+        """
+        index = max(r.released_index, r.progress_index)
+        positions, V = self.state.positions(r), self.state.compiled.node_count
+        while positions[index] >= V:
+            index += 1  # a plan never ends on a lane
+        return index
+
+    def continue_plan(self, r: RobotRecord, index: int, step: int, goal: int | None = None) -> list[str] | None:
+        """Keep ``r``'s plan up to ``index``, wait there as needed, plan again to its goal (or to
+        ``goal``); reserve it.
+
+        Returns the new plan's positions (from the same first step as the old plan, so the indices
+        the robot has reached and been released for stay the same), or None.
+        """
+        kept = self.state.table.path_of(r.id)
+        assert kept is not None
+        here, since = self.state.positions(r)[index], r.plan_start + index
+        depart = max(since, step + self.state.lead_steps)
+        waited = TimedPath(kept.first_step, kept.positions + [here] * (depart - since))
+        self.state.table.release(r.id)
+        self.state.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
+        goal = self.state.index(r.plan[-1]) if goal is None else goal
+        result = plan_robot(self.state.space, self.state.table, r.id, here, goal, start_step=depart,
+                            expansion_budget=self.state.expansion_budget, dwell=self.dwell_of(r))
+        if result.path is None:  # the search failed (not result.ok)
+            self.state.last_failure = result.reason
+            return None
+        self.state.table.release(r.id)
+        self.state.table.reserve(r.id, TimedPath(kept.first_step, waited.positions + result.path.positions[1:]))
+        tail = [self.state.table.position_name(p) for p in [here] * (depart - since) + result.path.positions[1:]]
+        return r.plan[: index + 1] + tail
+
+    def undo(self, saved: dict[str, TableSnapshot]) -> None:
+        """Put every touched robot's reservations back exactly as they were (``table.snapshot``)."""
+        for rid in saved:
+            self.state.table.release(rid)
+        for rid, snapshot in saved.items():
+            self.state.table.put_back(rid, *snapshot)
+
+    def free_spot(self, start: int, step: int, avoid: AbstractSet[int]) -> int | None:
+        """Nearest node (in hops) where a robot could park from now on without bothering anyone."""
+        goals = {self.state.index(self.state.tasks[t].goal) for t in self.state.queue}
+        seen = {start}
+        frontier = deque([start])
+        while frontier:
+            n = frontier.popleft()
+            if n != start and n not in avoid and n not in goals and self.state.table.parked.get(n) is None \
+                    and self.state.table.last_step_held_by_others(n, "") < step + self.state.lead_steps:
+                return n
+            for e in self.state.compiled.out_edges[n]:
+                v = int(self.state.compiled.edge_target[e])
+                if v not in seen:
+                    seen.add(v)
+                    frontier.append(v)
+        return None
+
+    def move_aside(self, robot: RobotRecord, step: int, epoch: float, step_seconds: float,
+                   avoid: AbstractSet[int], keep: AbstractSet[str], depth: int = 0) -> list[Message] | None:
+        """Send idle ``robot`` to the nearest free spot outside ``avoid``.
+
+        ``keep`` are robots that must not be moved on the way (the one being planned): a robot
+        gets at most one new order per planning round, so no order ever replaces another one
+        that the robot may not have received yet.
+        """
+        if not robot.available:
+            return None
+        spot = self.free_spot(self.state.index(robot.node), step, avoid)
+        if spot is None:
+            return None
+        order = f"{ASIDE_PREFIX}{next(self.state.aside_ids)}"
+        plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds)
+        out: list[Message] = []
+        if plan is None and depth + 1 < MAX_ASIDE_DEPTH:
+            # boxed in by other idle robots (a row of parked robots in an aisle): they go first
+            out = self.clear_route(robot, spot, step, epoch, step_seconds, avoid=avoid, keep=keep,
+                                   depth=depth + 1)
+            plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds) if out else None
+        if plan is None:
+            return out or None
+        self.state.counters.aside_moves += 1
+        return out + [plan]
+
+    def clear_route(self, robot: RobotRecord, goal: int, step: int, epoch: float, step_seconds: float,
+                    avoid: AbstractSet[int] = frozenset(), keep: AbstractSet[str] = frozenset(),
+                    depth: int = 0) -> list[Message]:
+        """Move aside the idle robots parked on ``robot``'s free-map route to ``goal``."""
+        route = self._free_route(robot, goal)
+        keep_clear = set(avoid) | route | {self.state.index(robot.node)}
+        keep = set(keep) | {robot.id}
+        out: list[Message] = []
+        for other in list(self.state.robots.values()):
+            if other.id not in keep and other.idle and other.available and self.state.index(other.node) in route:
+                moved = self.move_aside(other, step, epoch, step_seconds, avoid=keep_clear, keep=keep, depth=depth)
+                if moved:
+                    out += moved
+        return out
+
+    def _free_route(self, robot: RobotRecord, goal: int) -> set[int]:
+        """The nodes of ``robot``'s cheapest route to ``goal`` on the empty map."""
+        space = self.state.space
+        h = space.cost_to_go(goal)
+        at = space.heading_state(self.state.index(robot.node), robot.heading)
+        route = {space.state_node[at]}
+        for _ in range(self.state.compiled.node_count):
+            node = space.state_node[at]
+            if node == goal or not space.moves[at]:
+                break
+            move = min(space.moves[at], key=lambda m: m.cost + h[m.next_state])
+            if h[move.next_state] == INF:
+                break
+            at = move.next_state
+            route.add(move.target)
+        return route

@@ -1,0 +1,170 @@
+"""Progress reports: which to believe, what they say about a robot's pace, and the end of a plan.
+
+A robot reports where it is after every step it drives.  A report is checked before it
+changes anything (:meth:`ProgressReports._implausible`): old news is ignored, and a report that
+cannot be true (from the future, off the plan, beyond the release, faster than one entry per
+step) is counted and, repeated, makes the robot count as silent.  A believed report advances the
+robot along its plan (which is what releases the robots that wait for it), measures its pace
+(the share of its chances to move that it took, which planning uses for slow robots), and at
+the plan's end finishes the task; a stranded robot that is back is settled by the fault policy.
+"""
+
+from __future__ import annotations
+
+from shared.fleet.faults import FaultPolicy
+from shared.fleet.records import FUTURE_STEPS, IMPLAUSIBLE_LIMIT, PACE_SMOOTHING, STALE_STEPS, RobotRecord
+from shared.fleet.state import FleetState
+from shared.fleet.tasks import TaskQueue
+from shared.protocol import Message
+
+
+class ProgressReports:
+    """Checks and applies the robots' progress reports."""
+
+    def __init__(self, state: FleetState, task_queue: TaskQueue, faults: FaultPolicy):
+        self.state = state
+        self.task_queue = task_queue
+        self.faults = faults
+
+    def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
+                 plan_index: int | None = None, released_index: int | None = None, *,
+                 now: int | None = None) -> list[Message]:
+        """A robot reports where it is; finish its task when it has reached its plan's end.
+
+        ``plan_index`` (the index of its plan it has reached) is what releases the robots that
+        wait for it; robots that do not send it are taken to be where the plan says if they are
+        there.  ``released_index`` (the release the robot knew of when it drove) measures its
+        pace; without it, it is not measured.  ``now`` is the coordinator's step.
+
+        A report is checked before it changes anything (:meth:`_implausible`): one that cannot
+        be true is counted (``implausible-progress``), noted in :attr:`FleetState.events`, and
+        otherwise ignored; a robot that sends nothing else is taken for silent.
+        """
+        record = self.state.robots.get(robot)
+        if record is None:
+            self.state.counters.reject("unknown-robot")
+            return []
+        if node not in self.state.graph:
+            self.state.counters.reject("unknown-node")
+            return []
+        counting = record.task is not None and order_id == record.task and bool(record.plan)
+        if counting and plan_index is None:
+            plan_index = self._index_of_uncounted(record, step, node)
+        if now is not None and step < now - STALE_STEPS or step < record.last_progress_step \
+                or counting and plan_index is not None and plan_index < record.progress_index:
+            # old news (a late message, a replay, or what we heard first was a lie): nothing to learn
+            self.state.counters.reject("stale-progress")
+            return []
+        why = self._implausible(record, step, node, plan_index if counting else None, now)
+        if why is not None:
+            self.state.counters.reject("implausible-progress")
+            if step > record.implausible_step:  # per step: a flood of lies between two true reports is one
+                record.implausible += 1
+                record.implausible_step = step
+            self.state.events.append(("implausible-progress", {"robot": robot, "step": step, "reason": why}))
+            if record.implausible >= IMPLAUSIBLE_LIMIT and not record.silent:
+                record.silent = True  # what it says cannot be trusted: like a robot that says nothing
+                self.state.dirty_robots.add(robot)
+                self.state.events.append(("robot-implausible", {"robot": robot, "reports": record.implausible}))
+            return []
+        record.implausible = 0
+        record.reporting = True
+        record.last_progress_step = step
+        record.silent = False
+        record.node = node
+        if heading is not None:
+            record.heading = heading
+        self.state.dirty_robots.add(robot)
+        out: list[Message] = []
+        task = self.state.tasks.get(record.task) if record.task else None
+        if task is not None and task.state == "planned" and order_id == task.id and task.assigned == robot:
+            task.state = "active"
+            out.append(self.task_queue.status(task))
+        if counting:
+            assert plan_index is not None
+            before = record.progress_index
+            record.progress_index = max(record.progress_index, plan_index)
+            if released_index is not None:
+                self._observe_pace(record, before, step, released_index)
+            if record.stranded:
+                if record.progress_index >= record.released_index:
+                    out += self.faults.settle(record, step)  # back, and done with what it was released for
+            elif record.progress_index == len(record.plan) - 1 and node == record.plan[-1]:
+                out += self._finish(record)
+        return out
+
+    def _index_of_uncounted(self, record: RobotRecord, step: int, node: str) -> int:
+        """For a robot that does not send its plan index: the plan's index for ``step`` if it is
+        there, else the index it had reached (it is late)."""
+        last = len(record.plan) - 1
+        due = min(max(step - record.plan_start, 0), last, max(record.released_index, record.progress_index))
+        return due if self._node_at(record, due) == node else record.progress_index
+
+    def _node_at(self, record: RobotRecord, index: int) -> str:
+        """The node a robot at ``plan[index]`` reports: the node, or the lane's first node on a lane."""
+        return record.plan[index].split("->")[0]
+
+    def _implausible(self, record: RobotRecord, step: int, node: str, plan_index: int | None,
+                     now: int | None) -> str | None:
+        """Why a progress report cannot be true, or None.
+
+        * Its step is at most :data:`FUTURE_STEPS` ahead of the coordinator's clock.
+        * Counting its current order: the index is on the plan, never beyond what it was released
+          for, advanced by at most one entry per step since its last report (the leading waits
+          of a plan, which a robot that starts late skips, aside), and the reported node is the
+          plan's at that index (a lane's first node while on the lane).
+        * Otherwise (no order, another order, no index) it stands where the coordinator has it.
+        """
+        if now is not None and step > now + FUTURE_STEPS:
+            return f"step {step} is ahead of the coordinator's step {now}"
+        if plan_index is None:
+            expected = self._node_at(record, record.progress_index) if record.plan else record.node
+            if node != expected:
+                return f"it reports {node} but stands on {expected} as far as its orders go"
+            return None
+        last = len(record.plan) - 1
+        if not 0 <= plan_index <= last:
+            return f"plan index {plan_index} is not on its plan of {last + 1} entries"
+        if record.released_index >= 0 and plan_index > record.released_index:
+            return f"plan index {plan_index} is beyond its release ({record.released_index})"
+        start = record.progress_index
+        if start == 0:
+            while start < last and record.plan[start + 1] == record.plan[0]:
+                start += 1  # the leading waits: a plan that reaches a robot late starts after them
+        elapsed = step - record.last_progress_step if record.last_progress_step >= 0 else last
+        if plan_index - start > max(elapsed, 0):
+            return (f"plan index {plan_index} is {plan_index - record.progress_index} entries on from "
+                    f"{record.progress_index} in {max(elapsed, 0)} steps")
+        expected = self._node_at(record, plan_index)
+        if node != expected:
+            return f"it reports {node} but plan index {plan_index} is at {expected}"
+        return None
+
+    def _observe_pace(self, record: RobotRecord, before: int, step: int, released: int) -> None:
+        """Count whether the robot took its chance to move at ``step``: it knew it was released
+        (``released``, from its own report) past ``before``, that move was due, and it is a move
+        (standing still in a plan tests nothing).
+
+        Robots report after they drive a step, so a robot that keeps up counts 1 for every move
+        and a robot that stalls counts 0 for every step it stays put instead.  The robot's own
+        release matters: the coordinator may have released more since, which the robot could not
+        have known when it drove.
+        """
+        if step <= record.pace_step or before + 1 >= len(record.plan):
+            return
+        positions = self.state.positions(record)
+        if min(released, record.released_index) > before and record.plan_start + before + 1 <= step \
+                and positions[before + 1] != positions[before]:
+            record.pace_step = step
+            record.pace += PACE_SMOOTHING * ((record.progress_index > before) - record.pace)
+
+    def _finish(self, record: RobotRecord) -> list[Message]:
+        """``record`` has reached its plan's end: its task is done and it is idle again."""
+        out: list[Message] = []
+        task = self.state.tasks.get(record.task or "")
+        if task is not None and task.assigned == record.id and task.state in ("planned", "active"):
+            task.state = "done"
+            self.state.counters.tasks_done += 1
+            out.append(self.task_queue.status(task))
+        record.task = None
+        return out

@@ -1,0 +1,107 @@
+"""The records the fleet keeps, and the numbers that tune its rules.
+
+Everything the coordinator knows of a robot (:class:`RobotRecord`) and of a task
+(:class:`TaskRecord`) is a plain dataclass: the store saves them with ``dataclasses.asdict`` and
+rebuilds them with ``RobotRecord(**doc)``, so a field added here is saved and restored as it is.
+The constants are the fleet's tuning, in one place, each with the reason for its value.
+Nothing here knows the reservation table: this module is the bottom of the package.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+ASIDE_PREFIX = "aside-"
+"""Order ids of the internal move-aside orders."""
+
+PACE_SMOOTHING = 0.1
+"""Weight of the newest chance in a robot's pace (a moving average over about ten chances)."""
+SLOW_PACE = 0.7
+"""A robot that takes fewer than this share of its chances to move is planned at its pace."""
+MAX_DWELL = 8
+"""At most this many steps of standing are planned before each move of a slow robot."""
+FUTURE_STEPS = 2
+"""A progress report may name a step at most this far ahead of the coordinator's clock (clocks
+drift a little; a report from further ahead is a lie)."""
+STALE_STEPS = 30
+"""A progress report for a step this far behind the coordinator's clock is old news: ignored."""
+IMPLAUSIBLE_LIMIT = 5
+"""This many implausible progress reports in a row and the robot is taken for silent (given no
+task, and stranded like a lost robot if it was driving)."""
+MAX_ASIDE_DEPTH = 3
+"""How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
+
+
+@dataclass
+class RobotRecord:
+    """What the coordinator knows of one robot."""
+
+    id: str
+    node: str
+    heading: float | None = None
+    task: str | None = None          # task (or move-aside order) it is executing
+    order_update: int = 0
+    plan_start: int = 0
+    plan: list[str] = field(default_factory=list)
+    alive: bool = True
+    last_progress_step: int = -1
+    progress_index: int = 0          # index of ``plan`` the robot has reached
+    released_index: int = -1         # index of ``plan`` it may drive up to
+    silent: bool = False             # executing, but no progress for longer than the timeout
+    stranded: bool = False           # lost mid-plan: held where it may be, others routed around
+    lost_since: int = -1             # step its token vanished (-1: it is there)
+    pace: float = 1.0                # share of its chances to move that it took (moving average)
+    pace_step: int = -1              # last step that counted for ``pace``
+    implausible: int = 0             # steps in a row with only implausible progress reports
+    implausible_step: int = -1       # the last step an implausible report counted for
+    located: bool = True             # False: another robot stands where it was last known; it must announce
+    reporting: bool = True           # it has reported progress since it announced
+
+    @property
+    def available(self) -> bool:
+        """May be given a task: its token is there, it answers (it has since it announced), and we
+        know where it is."""
+        return self.alive and not self.silent and self.located and self.reporting
+
+    @property
+    def idle(self) -> bool:
+        return self.task is None
+
+    @property
+    def arrival_step(self) -> int:
+        return self.plan_start + len(self.plan) - 1 if self.plan else -1
+
+
+@dataclass
+class TaskRecord:
+    """One task and where it is in its life: accepted -> planned -> active -> done (or failed)."""
+
+    id: str
+    goal: str
+    robot: str | None
+    priority: int
+    state: str
+    reason: str = ""
+    assigned: str | None = None
+    accepted_step: int = 0
+    planned_arrival: int | None = None
+    attempts: int = 0
+    sequence: int = 0
+    last_attempt_step: int = -1      # a task that could not be planned is tried again next step
+    next_attempt_step: int = 0       # ... or later, after repeated failures (Fleet.retry_backoff_steps)
+    waiting_for: str | None = None   # a busy robot that will park on the goal and must leave it first
+
+
+@dataclass
+class FleetCounters:
+    """Counts for the status queryable."""
+
+    rejected: dict[str, int] = field(default_factory=dict)
+    tasks_done: int = 0
+    plans_sent: int = 0
+    aside_moves: int = 0
+    stranded: int = 0
+    retimed: int = 0
+
+    def reject(self, reason_code: str) -> None:
+        self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1

@@ -1,0 +1,79 @@
+"""The release gate: how far along its plan each robot may drive now.
+
+Plans are made with no following (``gap=1``), which is only safe if robots keep to their
+steps.  Real robots are late, so a plan is not handed over whole: it is released step by step,
+and a robot may drive on to a node or lane once every robot planned there earlier has driven
+past it (Hönig et al.'s action dependencies, RA-L 2019; docs/planning.md).  A late robot then
+holds up exactly the robots that would meet it, and nobody collides.  The gate is also what
+keeps every robot out of a node that a robot claimed (said it stands on) until the robots
+planned through it are routed off.  Its question is :meth:`ReleaseGate.may_enter`; its phase of
+a tick is :meth:`ReleaseGate.extend_releases`, the last one.
+"""
+
+from __future__ import annotations
+
+from shared.fleet.records import RobotRecord
+from shared.fleet.state import FleetState
+from shared.protocol import Message, Release
+
+
+class ReleaseGate:
+    """Releases plans as far as the robots ahead allow."""
+
+    def __init__(self, state: FleetState):
+        self.state = state
+
+    def may_enter(self, record: RobotRecord, index: int) -> bool:
+        """True if ``record`` may drive on to ``plan[index]`` now.
+
+        It may once every other robot planned to hold the node (or lane) it enters at an earlier
+        step has driven past that step (Hönig et al.'s action dependencies, RA-L 2019).
+        """
+        positions = self.state.positions(record)
+        prev, here = positions[index - 1], positions[index]
+        if here == prev:
+            return True  # waiting or turning in place needs nothing new
+        V = self.state.compiled.node_count
+        step = record.plan_start + index
+        bound = here if here < V else int(self.state.compiled.edge_target[here - V])
+        claim = self.state.claims.get(bound)
+        if claim is not None and claim[0] != record.id:
+            return False  # a robot said it stands there, after this plan was made: never drive into it
+        needs: list[tuple[dict[int, str] | None, int]] = []
+        if here < V:
+            needs.append((self.state.table.node_steps.get(here), step))
+        if prev < V:  # setting off along a lane: it is held from the departure step
+            edge = here - V if here >= V else self.state.compiled.edge_index[(prev, here)]
+            needs.append((self.state.table.lane_steps.get(int(self.state.compiled.edge_lane[edge])), step - 1))
+        for holders, until in needs:
+            for t, other in (holders or {}).items():
+                if other != record.id and t < until and self.state.progress_step(other) <= t:
+                    return False
+        return True
+
+    def extend_releases(self, step: int) -> list[Message]:
+        """Release more of every plan as far as its dependencies allow; one message per change.
+
+        Nothing beyond ``step + lead_steps`` is released: plans made from now on only use steps
+        after that, and a robot must also wait for them if they come first.
+        """
+        out: list[Message] = []
+        for record in self.state.robots.values():
+            if record.task is None or not record.plan or record.stranded:
+                continue  # a stranded robot is released no further: the others were routed around it
+            before = record.released_index
+            index = self.release_limit(record, step)
+            if index > before:
+                record.released_index = index
+                self.state.dirty_robots.add(record.id)
+                out.append(Release(robot=record.id, order_id=record.task, order_update_id=record.order_update,
+                                   released_index=index))
+        return out
+
+    def release_limit(self, record: RobotRecord, step: int) -> int:
+        """The furthest index of ``record``'s plan it may be released to at ``step``."""
+        index = max(record.released_index, 0)
+        limit = min(len(record.plan) - 1, step + self.state.lead_steps - record.plan_start)
+        while index < limit and self.may_enter(record, index + 1):
+            index += 1
+        return index
