@@ -9,7 +9,7 @@ The package
 :class:`Fleet` is a facade: the whole public API, and nothing else.  What a fleet knows lives in
 one :class:`~shared.fleet.state.FleetState` (the reservation table, robots, tasks, claims), and
 each module below is one component that reads and writes it for one purpose (rmf_traffic's cut
-of one database and components around it).  Imports point one way, down this list:
+of one database and components around it).  Each module imports only those above it here:
 
 ===================  ==========================================================================
 module               answers
