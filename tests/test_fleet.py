@@ -11,9 +11,9 @@ import numpy as np
 from bench.fleet_sim import simulate
 from coordinator.mapfiles import load_map
 from shared.audit import audit_plan
-from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
+from shared.fleet import ASIDE_PREFIX, RESEND_STEPS, SLOW_PACE, Fleet
 from shared.graph import Graph, grid_from_passable
-from shared.protocol import RobotPlan, TaskRequest, TaskStatus
+from shared.protocol import Release, RobotPlan, TaskRequest, TaskStatus
 
 MAPS = Path(__file__).resolve().parent.parent / "maps"
 EPOCH, DT = 1000.0, 1.0
@@ -525,7 +525,7 @@ def test_one_phase_that_raises_does_not_stop_the_others():
     """The daemon runs the tick's phases one by one; they are named, so its log says which failed."""
     fleet, _ = _lone_trip()
     names = [name for name, _ in fleet.tick_phases(1, EPOCH, DT)]
-    assert names == ["forget", "strand", "claims", "retime", "assign", "release"]
+    assert names == ["forget", "strand", "claims", "retime", "deadlocks", "assign", "release"]
 
 
 def test_a_lost_robot_that_cannot_be_stranded_still_gives_its_task_back():
@@ -586,3 +586,62 @@ def test_a_robot_that_announces_in_a_late_robots_corridor_steps_aside_for_it():
     assert all(mover.plan[i] not in ("3,0", "2,0->3,0") for i in range(mover.released_index + 1))
     report = audit_plan(fleet.graph, fleet.timeline_document("corridor-with-a-bay", 1))
     assert report.ok, [f.message for f in report.findings[:5]]
+
+
+def _punctual_reports(fleet: Fleet, step: int, robots: str) -> None:
+    """Every robot reports one more entry of its plan if it is released and due (else where it is)."""
+    for rid in robots:
+        r = fleet.robots[rid]
+        if r.task is None:
+            fleet.progress(rid, step, r.node, None, None, now=step)
+            continue
+        i = min(r.released_index, r.progress_index + 1, max(0, step - r.plan_start))
+        fleet.progress(rid, step, r.plan[i].split("->")[0], None, r.task, plan_index=i, now=step)
+
+
+def test_robots_boxed_in_behind_a_robot_that_announced_among_them_are_planned_again_together():
+    """A corridor with one side pocket: robots a and b are planned along it, then c announces on
+    it, between them and their goals.  Neither can be routed around c, and c may not move while
+    they are planned through it: a deadlock.  The group is planned again from where each stands:
+    c into the pocket first, then b and a after it."""
+    corridor = grid_from_passable([[c == "." for c in row] for row in ["........", "####.###"]])
+    fleet = Fleet(corridor, lead_steps=2)
+    assert fleet.announce("a", "0,0", None, 0).ok and fleet.announce("b", "1,0", None, 0).ok
+    fleet.submit(TaskRequest(id="tb", goal="7,0", robot="b"), 0)
+    fleet.submit(TaskRequest(id="ta", goal="6,0", robot="a"), 0)
+    assert {p.robot for p in plans(fleet.tick(0, EPOCH, DT))} == {"a", "b"}
+    assert fleet.announce("c", "3,0", None, 1).ok
+    regrouped = []
+    for step in range(1, 30):
+        out = fleet.tick(step, EPOCH, DT)
+        regrouped += [(p.robot, p.path[-1]) for p in plans(out)]
+        for rid in "ab":  # nobody is released onto c's node while c stands there
+            r = fleet.robots[rid]
+            if fleet.robots["c"].node == "3,0":
+                assert "3,0" not in r.plan[: r.released_index + 1], (step, rid, r.plan)
+        _punctual_reports(fleet, step, "abc")
+    assert sorted(regrouped) == [("a", "6,0"), ("b", "7,0"), ("c", "4,1")]
+    assert fleet.counters.deadlocks_broken == 1
+    assert {t.id: t.state for t in fleet.tasks.values()} == {"ta": "done", "tb": "done"}
+
+
+def test_a_robot_that_missed_its_release_is_sent_its_order_and_release_again():
+    """A coordinator killed between commit and publish, or a robot paused while a release was
+    sent: the robot waits at its old release.  Its reports say so, and after ``RESEND_STEPS``
+    of them its order and release are sent again (not at once: a release may be on its way)."""
+    fleet, plan = _lone_trip()
+    robot = fleet.robots["r1"]
+    sent_again = []
+    for step in range(8):
+        fleet.tick(step, EPOCH, DT)
+        known = min(plan.released_index, robot.released_index)  # what it heard: the plan's first release
+        index = min(known, max(0, step - plan.start_step))
+        out = fleet.progress("r1", step, plan.path[index].split("->")[0], None, "t1", plan_index=index,
+                             released_index=known, now=step)
+        sent_again += [(step, type(m).__name__, m.released_index) for m in out if isinstance(m, (RobotPlan, Release))]
+    assert robot.released_index > plan.released_index
+    first = [s for s, kind, _ in sent_again if kind == "RobotPlan"]
+    assert first and first[0] >= plan.released_index + RESEND_STEPS - 1
+    assert {kind for _, kind, _ in sent_again} == {"RobotPlan", "Release"}
+    assert len(first) <= 1 + (7 - first[0]) // RESEND_STEPS  # at most every RESEND_STEPS
+    assert fleet.counters.resent == len(first)

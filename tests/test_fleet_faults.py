@@ -10,7 +10,8 @@ the code real robots run.
 
 The judge is what the robots physically did: their positions step by step go through the
 independent audit (:func:`shared.audit.audit_plan`, ``planner: executed``); a task is done only
-when the robot it was given to stands on its goal; and nothing is done twice.
+when the robot it was given to stands on its goal; nothing is done twice; and once the faults are
+over, every accepted task gets done (no deadlock, no lost message, no task given up).
 """
 
 from __future__ import annotations
@@ -204,6 +205,20 @@ class FaultyFleet:
                 self.deliver(step, out)
             self._inject_robot_faults(step)
 
+    def calm(self, start: int, steps: int) -> None:
+        """The faults are over: every robot's software runs again (hung ones resume when their
+        hang ends), nobody lies, no new tasks; the fleet goes on for ``steps`` steps."""
+        for step in range(start, start + steps):
+            for robot in self.robots.values():
+                robot.track.append(robot.driver.position()[0])
+            for robot in self.robots.values():
+                self.robot_step(robot, step)
+            self.deliver(step, self.fleet.tick(step, EPOCH, DT))
+
+    def unfinished(self) -> dict[str, str]:
+        """Accepted tasks that are not done, with their state (a failed task says why)."""
+        return {t.id: f"{t.state} {t.reason}".strip() for t in self.fleet.tasks.values() if t.state != "done"}
+
     def _inject_robot_faults(self, step: int) -> None:
         rng = self.rng
         for robot in self.robots.values():
@@ -227,11 +242,18 @@ class FaultyFleet:
 SimRobot.hung_since = -1  # type: ignore[attr-defined]  (set when a hang is injected)
 
 
+CALM_STEPS = 200
+"""Steps without faults after the faulty ones: enough for 6 robots to finish the ~60 tasks of a
+run (a deadlock, a lost message or a task given up would leave some undone)."""
+
+
 @settings(max_examples=int(os.environ.get("CHRONOFLEET_FAULT_EXAMPLES", "40")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10**6))
-def test_faults_never_make_robots_collide_and_lies_finish_nothing(seed: int):
+def test_faults_never_make_robots_collide_lies_finish_nothing_and_every_task_gets_done(seed: int):
     run = FaultyFleet(seed)
     run.run(steps=120)
+    run.calm(120, CALM_STEPS)
+    assert run.unfinished() == {}, "accepted tasks left undone after the faults were over"
     report = audit_plan(run.graph, run.trajectories())
     assert report.ok, [f.message for f in report.findings[:5]]
     assert run.done_early == []

@@ -26,14 +26,15 @@ module               answers
 ``presence``         Where does a robot say it stands, is it there at all, and who must be
                      routed off a node it claimed?
 ``faults``           What happens when a robot is lost, silent or slow mid-plan?
+``deadlocks``        Which robots wait for each other for ever, and how are they planned again?
 ``progress``         Which progress reports are true, how fast is the robot, is its task done?
 ``assignment``       Which idle robot takes which queued task?
 ``restore``          What is saved of a robot, and how is a fleet rebuilt after a restart?
 ===================  ==========================================================================
 
 A tick (:meth:`Fleet.tick_phases`) runs, in order: ``forget`` (history), ``strand`` (faults),
-``claims`` (presence), ``retime`` (faults), ``assign`` (assignment), ``release`` (release
-gate).  Between ticks the daemon hands over messages as they arrive: announces and liveliness
+``claims`` (presence), ``retime`` (faults), ``deadlocks`` (deadlocks), ``assign`` (assignment),
+``release`` (release gate).  Between ticks the daemon hands over messages as they arrive: announces and liveliness
 (presence), progress (progress), tasks (tasks).
 
 Rules
@@ -66,13 +67,15 @@ from typing import Any, Callable
 from shared.compiled import CompiledGraph
 from shared.costs import CostModel
 from shared.fleet.assignment import Assignment
+from shared.fleet.deadlocks import DeadlockBreaker
 from shared.fleet.faults import FaultPolicy
 from shared.fleet.history import History
 from shared.fleet.planning import RobotPlanner
 from shared.fleet.presence import Presence
 from shared.fleet.progress import ProgressReports
-from shared.fleet.records import (ASIDE_PREFIX, FUTURE_STEPS, IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH, MAX_DWELL,
-                                  PACE_SMOOTHING, SLOW_PACE, STALE_STEPS, FleetCounters, RobotRecord, TaskRecord)
+from shared.fleet.records import (ASIDE_PREFIX, DEADLOCK_STEPS, FUTURE_STEPS, IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH,
+                                  MAX_DWELL, PACE_SMOOTHING, RESEND_STEPS, SLOW_PACE, STALE_STEPS, FleetCounters,
+                                  RobotRecord, TaskRecord)
 from shared.fleet.release_gate import ReleaseGate
 from shared.fleet.restore import Restore
 from shared.fleet.state import FleetState
@@ -83,8 +86,8 @@ from shared.reservations import ReservationTable
 from shared.search_space import SearchSpace
 
 __all__ = [
-    "ASIDE_PREFIX", "FUTURE_STEPS", "IMPLAUSIBLE_LIMIT", "MAX_ASIDE_DEPTH", "MAX_DWELL", "PACE_SMOOTHING",
-    "SLOW_PACE", "STALE_STEPS", "Fleet", "FleetCounters", "FleetState", "RobotRecord", "TaskRecord",
+    "ASIDE_PREFIX", "DEADLOCK_STEPS", "FUTURE_STEPS", "IMPLAUSIBLE_LIMIT", "MAX_ASIDE_DEPTH", "MAX_DWELL",
+    "PACE_SMOOTHING", "RESEND_STEPS", "SLOW_PACE", "STALE_STEPS", "Fleet", "FleetCounters", "FleetState", "RobotRecord", "TaskRecord",
 ]
 
 
@@ -108,6 +111,7 @@ class Fleet:
         self.faults = FaultPolicy(state, self.task_queue, self.history, self.planner, self.presence)
         self.progress_reports = ProgressReports(state, self.task_queue, self.faults)
         self.assignment = Assignment(state, self.task_queue, self.planner)
+        self.deadlocks = DeadlockBreaker(state, self.task_queue, self.planner, self.gate)
         self.restorer = Restore(state, self.task_queue, self.history, self.presence)
 
     # -- robots -------------------------------------------------------------------------
@@ -167,11 +171,13 @@ class Fleet:
     def tick_phases(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                     budget_s: float | None = None) -> list[tuple[str, Callable[[], list[Message]]]]:
         """The phases of a tick, in order, as (name, call) pairs."""
+        self.state.clock = (epoch, step_seconds)  # for what is sent between ticks (orders sent again)
         return [
             ("forget", lambda: self.forget_past(step)),
             ("strand", lambda: self.strand_lost_robots(step, epoch, step_seconds)),
             ("claims", lambda: self.route_off_claims(step, epoch, step_seconds)),
             ("retime", lambda: self.retime_late_robots(step, epoch, step_seconds)),
+            ("deadlocks", lambda: self.break_deadlocks(step, epoch, step_seconds)),
             ("assign", lambda: self.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)),
             ("release", lambda: self.extend_releases(step)),
         ]
@@ -191,6 +197,10 @@ class Fleet:
     def retime_late_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
         """Re-plan around slow, late robots (:meth:`FaultPolicy.retime_late_robots`)."""
         return self.faults.retime_late_robots(step, epoch, step_seconds)
+
+    def break_deadlocks(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
+        """Plan again groups of robots that wait for each other (:meth:`DeadlockBreaker.break_deadlocks`)."""
+        return self.deadlocks.break_deadlocks(step, epoch, step_seconds)
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:

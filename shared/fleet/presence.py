@@ -247,6 +247,7 @@ class Presence:
             for x in (c, r):
                 for f in fields(x):
                     setattr(x, f.name, getattr(saved_records[x.id], f.name))
+                self.state.position_cache.pop(x.id, None)  # it may hold the plan of the try, under the same key
             return None
         r.plan = names
         r.order_update += 1

@@ -7,15 +7,18 @@ step) is counted and, repeated, makes the robot count as silent.  A believed rep
 robot along its plan (which is what releases the robots that wait for it), measures its pace
 (the share of its chances to move that it took, which planning uses for slow robots), and at
 the plan's end finishes the task; a stranded robot that is back is settled by the fault policy.
+A report also says which order the robot drives and how much of it it knows is released: a robot
+that missed a message is sent its order and release again (:meth:`ProgressReports.send_again_if_missed`).
 """
 
 from __future__ import annotations
 
 from shared.fleet.faults import FaultPolicy
-from shared.fleet.records import FUTURE_STEPS, IMPLAUSIBLE_LIMIT, PACE_SMOOTHING, STALE_STEPS, RobotRecord
+from shared.fleet.records import (FUTURE_STEPS, IMPLAUSIBLE_LIMIT, PACE_SMOOTHING, RESEND_STEPS, STALE_STEPS,
+                                  RobotRecord)
 from shared.fleet.state import FleetState
 from shared.fleet.tasks import TaskQueue
-from shared.protocol import Message
+from shared.protocol import Message, Release, RobotPlan
 
 
 class ProgressReports:
@@ -25,6 +28,8 @@ class ProgressReports:
         self.state = state
         self.task_queue = task_queue
         self.faults = faults
+        self._behind_since: dict[str, int] = {}  # robot -> first report of a run that shows a missed message
+        self._resent_at: dict[str, int] = {}
 
     def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
                  plan_index: int | None = None, released_index: int | None = None, *,
@@ -75,7 +80,7 @@ class ProgressReports:
         if heading is not None:
             record.heading = heading
         self.state.dirty_robots.add(robot)
-        out: list[Message] = []
+        out: list[Message] = self.send_again_if_missed(record, step, order_id, released_index)
         task = self.state.tasks.get(record.task) if record.task else None
         if task is not None and task.state == "planned" and order_id == task.id and task.assigned == robot:
             task.state = "active"
@@ -92,6 +97,37 @@ class ProgressReports:
             elif record.progress_index == len(record.plan) - 1 and node == record.plan[-1]:
                 out += self._finish(record)
         return out
+
+    def send_again_if_missed(self, record: RobotRecord, step: int, order_id: str | None,
+                             released_index: int | None) -> list[Message]:
+        """Send ``record``'s order and release again if its reports say it missed them.
+
+        Messages to a robot can be lost: the coordinator may be killed between committing a
+        change and publishing it, or the robot may be paused while it was sent.  The robot
+        would then wait for ever at its old release (safe, but its task is never done).  Its
+        reports say which order it drives and how much of it it knows is released, so a
+        difference that lasts ``RESEND_STEPS`` reports is a lost message, not one on its way.
+        (An older order update is replaced by the one sent again: an update keeps everything
+        the robot may have driven.)
+        """
+        clock = self.state.clock
+        behind = clock is not None and record.task is not None and bool(record.plan) and not record.stranded and (
+            order_id != record.task or released_index is not None and released_index < record.released_index)
+        if not behind or clock is None or record.task is None:
+            self._behind_since.pop(record.id, None)
+            return []
+        since = self._behind_since.setdefault(record.id, step)
+        if step - since < RESEND_STEPS or step - self._resent_at.get(record.id, -RESEND_STEPS) < RESEND_STEPS:
+            return []
+        self._resent_at[record.id] = step
+        self.state.counters.resent += 1
+        self.state.events.append(("order-sent-again", {"robot": record.id, "order": record.task,
+                                                       "released_index": record.released_index, "step": step}))
+        epoch, step_seconds = clock
+        return [RobotPlan.from_path(record.id, record.task, record.order_update, record.plan_start, record.plan,
+                                    epoch, step_seconds, released_index=record.released_index),
+                Release(robot=record.id, order_id=record.task, order_update_id=record.order_update,
+                        released_index=record.released_index)]
 
     def _index_of_uncounted(self, record: RobotRecord, step: int, node: str) -> int:
         """For a robot that does not send its plan index: the plan's index for ``step`` if it is

@@ -25,6 +25,15 @@ FUTURE_STEPS = 2
 drift a little; a report from further ahead is a lie)."""
 STALE_STEPS = 30
 """A progress report for a step this far behind the coordinator's clock is old news: ignored."""
+RESEND_STEPS = 3
+"""A robot that reports for this many steps an older order, or less of its order released, than
+the coordinator sent has missed a message: its order and release are sent again (at most this
+often)."""
+DEADLOCK_STEPS = 5
+"""A robot held at the release gate this many steps by robots that cannot move either (each held
+at the gate too, or standing on a node it claimed) is in a deadlock: the group is planned again."""
+DEADLOCK_RETRY_STEPS = 5
+"""A group that could not be planned again is tried again this many steps later."""
 IMPLAUSIBLE_LIMIT = 5
 """This many implausible progress reports in a row and the robot is taken for silent (given no
 task, and stranded like a lost robot if it was driving)."""
@@ -102,6 +111,8 @@ class FleetCounters:
     aside_moves: int = 0
     stranded: int = 0
     retimed: int = 0
+    deadlocks_broken: int = 0
+    resent: int = 0
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1

@@ -12,6 +12,8 @@ a tick is :meth:`ReleaseGate.extend_releases`, the last one.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 from shared.fleet.records import RobotRecord
 from shared.fleet.state import FleetState
 from shared.protocol import Message, Release
@@ -29,16 +31,26 @@ class ReleaseGate:
         It may once every other robot planned to hold the node (or lane) it enters at an earlier
         step has driven past that step (Hönig et al.'s action dependencies, RA-L 2019).
         """
+        return next(self._waits_for(record, index), None) is None
+
+    def waits_for(self, record: RobotRecord, index: int) -> set[str]:
+        """The robots ``record`` waits for before it may drive on to ``plan[index]`` (none: it may)."""
+        return set(self._waits_for(record, index))
+
+    def _waits_for(self, record: RobotRecord, index: int) -> Iterator[str]:
+        """Yield each robot that keeps ``record`` from ``plan[index]``: one planned to hold the node
+        or lane at an earlier step that has not driven past it yet, or one that claimed the node.
+        (A generator: :meth:`may_enter` stops at the first.)"""
         positions = self.state.positions(record)
         prev, here = positions[index - 1], positions[index]
         if here == prev:
-            return True  # waiting or turning in place needs nothing new
+            return  # waiting or turning in place needs nothing new
         V = self.state.compiled.node_count
         step = record.plan_start + index
         bound = here if here < V else int(self.state.compiled.edge_target[here - V])
         claim = self.state.claims.get(bound)
         if claim is not None and claim[0] != record.id:
-            return False  # a robot said it stands there, after this plan was made: never drive into it
+            yield claim[0]  # a robot said it stands there, after this plan was made: never drive into it
         needs: list[tuple[dict[int, str] | None, int]] = []
         if here < V:
             needs.append((self.state.table.node_steps.get(here), step))
@@ -48,8 +60,7 @@ class ReleaseGate:
         for holders, until in needs:
             for t, other in (holders or {}).items():
                 if other != record.id and t < until and self.state.progress_step(other) <= t:
-                    return False
-        return True
+                    yield other
 
     def extend_releases(self, step: int) -> list[Message]:
         """Release more of every plan as far as its dependencies allow; one message per change.

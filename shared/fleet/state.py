@@ -71,6 +71,8 @@ class FleetState:
         self.tokens: set[str] = set()  # robots whose liveliness token is present now
         # node -> (robot, step): the robot said it stands there, others are not yet routed off it
         self.claims: dict[int, tuple[str, int]] = {}
+        # (epoch, step seconds) of the last tick: the clock of messages sent between ticks
+        self.clock: tuple[float, float] | None = None
 
     def index(self, node: str) -> int:
         """A node id as the table's node index."""
