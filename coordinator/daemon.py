@@ -353,7 +353,8 @@ class Coordinator:
         status = out[0]
         if status.state == "accepted":
             self.latency.received[task.id] = received
-            self.log.info("task-accepted", task=task.id, goal=task.goal, robot=task.robot, priority=task.priority)
+            self.log.info("task-accepted", task=task.id, goal=task.goal or None, goals=task.goals, robot=task.robot,
+                          priority=task.priority)
         else:
             self.log.warning("task-rejected", task=task.id, reason=status.reason)
         return out

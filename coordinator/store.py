@@ -97,7 +97,7 @@ META_TYPES: dict[str, type] = {"epoch": float, "map": str, "step_seconds": float
 
 NODE_FIELDS: dict[type, tuple[str, ...]] = {RobotRecord: ("node",), TaskRecord: ("goal",)}
 """Record fields that name a node of the map."""
-PATH_FIELDS: dict[type, tuple[str, ...]] = {RobotRecord: ("plan",), TaskRecord: ()}
+PATH_FIELDS: dict[type, tuple[str, ...]] = {RobotRecord: ("plan",), TaskRecord: ("goals",)}
 """Record fields that list plan entries: node ids, or lanes written ``"u->v"``."""
 RECORD_KINDS: dict[type, str] = {RobotRecord: "robot", TaskRecord: "task"}
 
@@ -443,7 +443,7 @@ def check_record(cls: type, key: str, text: str, graph: Graph, source: Path) -> 
     for name in node_fields:
         if name in doc and doc[name] not in graph:
             raise bad(f"{name} {doc[name]!r} is not a node of map {graph.name!r}{changed}")
-    for name in PATH_FIELDS[cls]:
+    for name in () if cls is TaskRecord and doc["state"] == "rejected" else PATH_FIELDS[cls]:
         for i, entry in enumerate(doc.get(name, [])):
             u, lane, v = entry.partition("->")
             if not (graph.has_edge(u, v) if lane else entry in graph):

@@ -250,15 +250,27 @@ class Message:
 
 @dataclass
 class TaskRequest(Message):
-    """Put on ``tasks``: send a robot (given, or the nearest idle one) to ``goal``."""
+    """Put on ``tasks``: send a robot (given, or the nearest idle one) to ``goal``, or through the
+    errands ``goals`` in order (a pick, then a drop: a League of Robot Runners task).
+
+    A task names ``goal`` or ``goals``, not both.  A task of several goals is done when its robot
+    reaches the last; once its first errand is done it belongs to the robot that did it (LoRR's
+    rule: the load is on that robot), as if it had named it.
+    """
 
     KIND: ClassVar[str] = "task"
     ID_FIELDS: ClassVar[dict[str, str]] = {"id": "task id", "robot": "robot id"}
     BOUNDS: ClassVar[dict[str, Bounds]] = {"priority": PRIORITIES}
     id: str
-    goal: str
+    goal: str = ""
     robot: str | None = None
     priority: int = 0
+    goals: list[str] | None = None
+
+    @property
+    def errands(self) -> list[str]:
+        """The goals in the order the robot must reach them (one for a single-goal task)."""
+        return list(self.goals) if self.goals else [self.goal]
 
 
 @dataclass
@@ -272,8 +284,10 @@ class TaskStatus(Message):
     state: str
     reason: str = ""
     robot: str | None = None
-    goal: str | None = None
+    goal: str | None = None                 # where the robot is sent now (the current errand's goal)
     planned_arrival_step: int | None = None
+    errand: int | None = None               # tasks of several goals: the index of the current one ...
+    errands: int | None = None              # ... of this many (null for a single-goal task)
 
 
 @dataclass
@@ -717,9 +731,31 @@ def decode_task(payload: bytes, limit: int = MAX_PAYLOAD_BYTES) -> TaskRequest:
     """A task request (msgpack or JSON); its ids are checked as key chunks by :func:`decode`."""
     task = decode(TaskRequest, payload, allow_json=True, limit=limit)
     assert isinstance(task, TaskRequest)
+    if task.goals is not None:
+        if task.goal:
+            raise ProtocolError("wrong-type", "a task names goal or goals, not both")
+        if not task.goals or len(task.goals) > MAX_ERRANDS:
+            raise ProtocolError("out-of-range", f"TaskRequest.goals must list 1..{MAX_ERRANDS} node ids, "
+                                                f"got {len(task.goals)}")
+        if not all(task.goals):
+            raise ProtocolError("wrong-type", "TaskRequest.goals must be non-empty node ids")
+        return task
     if not task.goal:
-        raise ProtocolError("wrong-type", "TaskRequest.goal must be a non-empty node id")
+        raise ProtocolError("missing-field" if "goal" not in _task_fields(payload) else "wrong-type",
+                            "TaskRequest needs a non-empty goal (a node id) or goals (a list of node ids)")
     return task
+
+
+MAX_ERRANDS = 64
+"""The most goals one task may list."""
+
+
+def _task_fields(payload: bytes) -> set[str]:
+    """The field names of a task payload that decoded (for the wording of an error)."""
+    try:
+        return set(decode_document(payload, allow_json=True, limits=TaskRequest.LIMITS))
+    except ProtocolError:
+        return set()
 
 
 def task_id_of(payload: bytes) -> str | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -645,3 +646,49 @@ def test_a_robot_that_missed_its_release_is_sent_its_order_and_release_again():
     assert {kind for _, kind, _ in sent_again} == {"RobotPlan", "Release"}
     assert len(first) <= 1 + (7 - first[0]) // RESEND_STEPS  # at most every RESEND_STEPS
     assert fleet.counters.resent == len(first)
+
+
+def test_a_task_of_several_goals_takes_its_robot_through_them_in_order():
+    """A LoRR task: errands in order, done at the last; from its first errand on it is its robot's."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok and fleet.announce("r2", "9,9", None, 0).ok
+    out = fleet.submit(TaskRequest(id="t", goals=["5,0", "0,3", "9,0"]), 0)
+    assert [(m.state, m.goal, m.errand, m.errands) for m in out if isinstance(m, TaskStatus)] == [
+        ("accepted", "5,0", 0, 3)]
+    seen, step, reached = [], 0, []
+    for _ in range(3):
+        (plan,) = plans(fleet.tick(step, EPOCH, DT))
+        assert plan.robot == "r1"  # the nearest robot, and then the one that did the first errand
+        reached.append(plan.path[-1])
+        for i, position in enumerate(plan.path):
+            step = plan.start_step + i
+            if i:
+                fleet.tick(step, EPOCH, DT)
+            out = fleet.progress("r1", step, position.split("->")[0], None, plan.order_id, plan_index=i, now=step)
+            seen += [(m.state, m.errand, m.goal) for m in out if isinstance(m, TaskStatus)]
+        step += 1
+    assert reached == ["5,0", "0,3", "9,0"]
+    # each errand: active when the robot sets off (after its planned status), and on arrival the
+    # next errand's goal (still active: the robot has the task), then done at the last goal
+    assert seen == [("active", 0, "5,0"), ("active", 1, "0,3"), ("active", 1, "0,3"), ("active", 2, "9,0"),
+                    ("active", 2, "9,0"), ("done", 2, "9,0")]
+    assert fleet.tasks["t"].robot == "r1" and fleet.counters.tasks_done == 1 and fleet.counters.errands_done == 3
+
+
+def test_a_restart_between_two_errands_queues_the_task_for_the_robot_that_has_it():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t", goals=["3,0", "6,0"]), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    for i, position in enumerate(plan.path):
+        if i:
+            fleet.tick(i, EPOCH, DT)
+        fleet.progress("r1", i, position.split("->")[0], None, "t", plan_index=i, now=i)
+    assert fleet.tasks["t"].errand == 1 and fleet.queue == ["t"]
+    robots = [fleet.robot_document(r) for r in fleet.robots]
+    tasks = [asdict(t) for t in fleet.tasks.values()]
+    again = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    again.restore(robots, tasks, len(plan.path))
+    assert again.queue == ["t"]
+    (second,) = plans(again.tick(len(plan.path), EPOCH, DT))
+    assert (second.robot, second.path[0], second.path[-1]) == ("r1", "3,0", "6,0")

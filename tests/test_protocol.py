@@ -470,3 +470,16 @@ def test_documents_have_the_same_guards_with_wider_limits():
     with pytest.raises(ProtocolError) as info:
         decode_document(msgpack.packb({"n": 2**64 - 1}), limit=1 << 30)
     assert info.value.code == "out-of-range"
+
+
+def test_a_task_names_a_goal_or_a_list_of_goals_and_says_which_is_missing():
+    task = decode_task(b'{"id": "t", "goals": ["3,4", "17,2"]}')
+    assert task.errands == ["3,4", "17,2"] and task.goal == ""
+    assert decode_task(b'{"id": "t", "goal": "3,4"}').errands == ["3,4"]
+    both = task_error(b'{"id": "t", "goal": "1,1", "goals": ["3,4"]}')
+    assert both.code == "wrong-type" and "not both" in both.detail
+    assert task_error(b'{"id": "t", "goals": []}').code == "out-of-range"
+    assert task_error(b'{"id": "t", "goals": ["3,4", ""]}').code == "wrong-type"
+    missing = task_error(b'{"id": "t"}')
+    assert missing.code == "missing-field" and "goal" in missing.detail and "goals" in missing.detail
+    assert task_error(b'{"id": "t", "goals": "3,4"}').code == "wrong-type"

@@ -45,7 +45,9 @@ class Assignment:
         began = time.perf_counter()
         self.state.more_to_assign = False
         self.state.queue.sort(key=lambda t: (-self.state.tasks[t].priority, self.state.tasks[t].sequence))
-        idle = [r for r in self.state.robots.values() if r.idle and r.available and not self.state.claiming(r.id)]
+        named = {self.state.tasks[t].robot for t in self.state.queue}  # kept for the tasks that name them
+        idle = [r for r in self.state.robots.values()
+                if r.idle and r.available and not self.state.claiming(r.id) and r.id not in named]
         for task_id in list(self.state.queue):
             if budget_s is not None and time.perf_counter() - began > budget_s:
                 self.state.more_to_assign = True

@@ -195,12 +195,23 @@ class ProgressReports:
             record.pace += PACE_SMOOTHING * ((record.progress_index > before) - record.pace)
 
     def _finish(self, record: RobotRecord) -> list[Message]:
-        """``record`` has reached its plan's end: its task is done and it is idle again."""
+        """``record`` has reached its plan's end: it is idle again, and its task is done, or, if
+        errands are left, queued for the next one with ``record`` (it belongs to it from now on)."""
         out: list[Message] = []
         task = self.state.tasks.get(record.task or "")
         if task is not None and task.assigned == record.id and task.state in ("planned", "active"):
-            task.state = "done"
-            self.state.counters.tasks_done += 1
+            if task.errand + 1 < task.errands:
+                task.errand += 1
+                task.goal = task.goals[task.errand]
+                task.robot = record.id  # LoRR's rule: after its first errand a task stays with its robot
+                task.state, task.planned_arrival, task.attempts = "active", None, 0
+                task.last_attempt_step, task.next_attempt_step = -1, 0
+                self.state.counters.errands_done += 1
+                self.state.queue.append(task.id)
+            else:
+                task.state = "done"
+                self.state.counters.tasks_done += 1
+                self.state.counters.errands_done += 1
             out.append(self.task_queue.status(task))
         record.task = None
         return out

@@ -99,6 +99,12 @@ class TaskRecord:
     last_attempt_step: int = -1      # a task that could not be planned is tried again next step
     next_attempt_step: int = 0       # ... or later, after repeated failures (Fleet.retry_backoff_steps)
     waiting_for: str | None = None   # a busy robot that will park on the goal and must leave it first
+    goals: list[str] = field(default_factory=list)  # every errand's goal, in order ([] : just ``goal``)
+    errand: int = 0                  # index in ``goals`` of the errand under way (``goal`` is its goal)
+
+    @property
+    def errands(self) -> int:
+        return max(1, len(self.goals))
 
 
 @dataclass
@@ -107,6 +113,7 @@ class FleetCounters:
 
     rejected: dict[str, int] = field(default_factory=dict)
     tasks_done: int = 0
+    errands_done: int = 0            # every goal reached for a task (a single-goal task's one included)
     plans_sent: int = 0
     aside_moves: int = 0
     stranded: int = 0

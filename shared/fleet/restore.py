@@ -92,8 +92,11 @@ class Restore:
                 self.state.table.free_node(n)
             self.presence.place(record, n, step)
         self.history.forget_past(step)  # as every tick does: never a late robot's past, others wait on it
-        self.state.queue = [t.id for t in sorted(self.state.tasks.values(), key=lambda t: t.sequence)
-                            if t.state == "accepted"]
+        def waiting(t: TaskRecord) -> bool:  # queued: not given to a robot yet, or between two errands
+            holder = self.state.robots.get(t.assigned or "")
+            return t.state == "accepted" or (t.errand > 0 and t.state in ("planned", "active")
+                                             and (holder is None or holder.task != t.id))
+        self.state.queue = [t.id for t in sorted(self.state.tasks.values(), key=lambda t: t.sequence) if waiting(t)]
         self.state.sequence = itertools.count(max((t.sequence for t in self.state.tasks.values()), default=0) + 1)
         aside = [int(r.task[len(ASIDE_PREFIX):]) for r in self.state.robots.values()
                  if r.task and r.task.startswith(ASIDE_PREFIX)]

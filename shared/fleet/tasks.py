@@ -32,8 +32,10 @@ class TaskQueue:
     def status(self, task: TaskRecord) -> TaskStatus:
         """The status message of ``task`` as it is now (and a note for the store to save it)."""
         self.state.dirty_tasks.add(task.id)
+        several = len(task.goals) > 1
         return TaskStatus(task_id=task.id, state=task.state, reason=task.reason, robot=task.assigned,
-                          goal=task.goal, planned_arrival_step=task.planned_arrival)
+                          goal=task.goal, planned_arrival_step=task.planned_arrival,
+                          errand=task.errand if several else None, errands=len(task.goals) if several else None)
 
     def check_task(self, task: TaskRequest) -> tuple[str, str] | None:
         """Why ``task`` cannot be accepted, as (reason code, sentence), or None if it can."""
@@ -41,16 +43,22 @@ class TaskQueue:
             return "duplicate-id", f"task id {task.id!r} was already used (state {self.state.tasks[task.id].state})"
         if task.id.startswith(ASIDE_PREFIX):
             return "bad-id", f"task ids starting with {ASIDE_PREFIX!r} are reserved for the coordinator"
-        if task.goal not in self.state.graph:
-            return "unknown-node", f"goal {task.goal!r} is not a node of map {self.state.graph.name!r}"
+        errands = task.errands
+        for i, goal_id in enumerate(errands):
+            if goal_id not in self.state.graph:
+                which = f"goal {i + 1} of {len(errands)}" if len(errands) > 1 else "goal"
+                return "unknown-node", f"{which} {goal_id!r} is not a node of map {self.state.graph.name!r}"
         if task.robot is not None and task.robot not in self.state.robots:
             return "unknown-robot", f"robot {task.robot!r} has not announced itself to this coordinator"
-        goal = self.state.index(task.goal)
+        goal = self.state.index(errands[0])
         candidates = [self.state.robots[task.robot]] if task.robot else list(self.state.robots.values())
         if candidates and not any(self._reachable(self.state.index(r.plan[-1] if r.plan else r.node), goal)
                                   for r in candidates):
             who = f"robot {task.robot}" if task.robot else "any robot"
-            return "unreachable", f"goal {task.goal} cannot be reached from where {who} is"
+            return "unreachable", f"goal {errands[0]} cannot be reached from where {who} is"
+        for before, after in zip(errands, errands[1:]):
+            if not self._reachable(self.state.index(before), self.state.index(after)):
+                return "unreachable", f"goal {after} cannot be reached from the goal before it, {before}"
         return None
 
     def _reachable(self, source: int, goal: int) -> bool:
@@ -67,14 +75,15 @@ class TaskQueue:
         if problem is not None:
             code, reason = problem
             self.state.counters.reject(code)
+            first = task.errands[0]
             if code == "duplicate-id":  # do not overwrite the real task's record
-                return [TaskStatus(task_id=task.id, state="rejected", reason=reason, goal=task.goal)]
-            record = TaskRecord(task.id, task.goal, task.robot, task.priority, "rejected", reason,
-                                accepted_step=step)
+                return [TaskStatus(task_id=task.id, state="rejected", reason=reason, goal=first)]
+            record = TaskRecord(task.id, first, task.robot, task.priority, "rejected", reason,
+                                accepted_step=step, goals=list(task.goals or []))
             self.state.tasks[task.id] = record
             return [self.status(record)]
-        record = TaskRecord(task.id, task.goal, task.robot, task.priority, "accepted",
-                            accepted_step=step, sequence=next(self.state.sequence))
+        record = TaskRecord(task.id, task.errands[0], task.robot, task.priority, "accepted",
+                            accepted_step=step, sequence=next(self.state.sequence), goals=list(task.goals or []))
         self.state.tasks[task.id] = record
         self.state.queue.append(task.id)
         return [self.status(record)]
