@@ -130,7 +130,8 @@ class Assignment:
             if aside is None:
                 return None
             out += aside
-        plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds)
+        plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
+                                            check_walls=task.attempts > 0)
         if plan is None:
             moved = self.planner.clear_route(robot, goal, step, epoch, step_seconds, keep={robot.id})
             out += moved

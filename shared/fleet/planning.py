@@ -51,11 +51,13 @@ class RobotPlanner:
         return min(MAX_DWELL, round(1.0 / max(record.pace, 1e-3)) - 1)
 
     def plan_idle_robot(self, robot: RobotRecord, order_id: str, goal: int, step: int, epoch: float,
-                        step_seconds: float) -> RobotPlan | None:
+                        step_seconds: float, *, check_walls: bool = False) -> RobotPlan | None:
         """Plan idle ``robot`` from its parked node to ``goal``; reserve and return the plan message.
 
         Only an idle robot is ever planned: replacing an order the robot may already be driving
-        (or may not have received yet) would free reservations it still needs.
+        (or may not have received yet) would free reservations it still needs.  With
+        ``check_walls`` (a task that failed before) a search that must fail is not run:
+        :meth:`walled_off` first.
         """
         if not robot.idle:
             self.state.last_failure = f"robot {robot.id} already has order {robot.task}"
@@ -68,6 +70,11 @@ class RobotPlanner:
         parked = self.state.table.parked_node_of(robot.id)  # where an idle robot stands
         here = parked if parked is not None else self.state.index(robot.plan[-1] if robot.plan else robot.node)
         depart = step + self.state.lead_steps
+        if check_walls and self.walled_off(robot.id, here, goal, depart):
+            self.state.counters.searches_skipped += 1
+            self.state.last_failure = (f"every way to {self.state.compiled.node_ids[goal]} is walled off by "
+                                       f"robots parked on it")
+            return None
         saved = self.state.table.snapshot(robot.id)
         self.state.table.release(robot.id)
         result = plan_robot(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
@@ -99,6 +106,32 @@ class RobotPlanner:
         self.state.dirty_robots.add(robot.id)
         return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds,
                                    released_index=robot.released_index)
+
+    def walled_off(self, robot: str, start: int, goal: int, depart: int) -> bool:
+        """True if every way from ``start`` to ``goal`` runs through a node parked (or held) by
+        another robot since ``depart`` or before: then the timed search must fail.
+
+        A failed search is the most expensive one (it runs to its expansion budget), and in a
+        busy fleet most failures are of this kind: the goal, or the robot, is boxed in by parked
+        robots, until one of them gets an order.  A breadth-first walk over the map says so in a
+        fraction of the search's time.  (A node parked only from a later step is passable before
+        it, so it is not a wall.)
+        """
+        graph, parked = self.state.compiled, self.state.table.parked
+        seen, frontier = {start}, deque([start])
+        while frontier:
+            n = frontier.popleft()
+            if n == goal:
+                return False
+            for e in graph.out_edges[n]:
+                v = int(graph.edge_target[e])
+                if v in seen:
+                    continue
+                seen.add(v)
+                park = parked.get(v)
+                if park is None or park[1] == robot or park[0] > depart:
+                    frontier.append(v)
+        return True
 
     def _final_heading(self, names: list[str], heading: float | None) -> float | None:
         """The exit angle of the last lane in ``names`` (the heading the robot will park with)."""

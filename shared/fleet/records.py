@@ -120,6 +120,7 @@ class FleetCounters:
     retimed: int = 0
     deadlocks_broken: int = 0
     resent: int = 0
+    searches_skipped: int = 0         # searches not run: the goal was walled off by parked robots
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1
