@@ -57,8 +57,8 @@ import numpy as np
 import zenoh
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from coordinator.mapfiles import load_map
 from connection import session_config
+from files.maps import load_map
 from shared import protocol
 from shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, RobotPlan, TaskRequest, encode
 

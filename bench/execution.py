@@ -50,8 +50,8 @@ import numpy as np
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
 from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
-from coordinator.mapfiles import load_map
-from coordinator.planfiles import read_plan_document
+from files.maps import load_map
+from files.plans import read_plan_document
 from shared.audit import CONFLICT_KINDS, audit_plan, format_report
 from shared.protocol import Keys, TaskRequest
 

@@ -69,8 +69,8 @@ from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdow
 from bench.execution import LifelongFeeder
 from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
-from coordinator.mapfiles import load_map
-from coordinator.planfiles import read_plan_document
+from files.maps import load_map
+from files.plans import read_plan_document
 from shared import protocol
 from shared.audit import CONFLICT_KINDS, audit_plan, format_report
 from shared.graph import Graph

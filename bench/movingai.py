@@ -60,7 +60,7 @@ class MovingAIRow:
 
 def scen_problem(graph: Graph, scen: Path, k: int, cost_model: CostModel) -> Problem:
     """The k-agent instance of a scen file: its first k rows, checked against the map."""
-    from coordinator.mapfiles import load_scen
+    from files.maps import load_scen
     from shared.mapformats import check_scen_on_graph
 
     rows = load_scen(scen, k)
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     """Plan every k with every planner; write CSV and markdown, print the table."""
     from rich.console import Console
 
-    from coordinator.mapfiles import load_map
+    from files.maps import load_map
 
     began = time.perf_counter()
     console = Console(stderr=True)

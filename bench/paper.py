@@ -464,7 +464,7 @@ def run_protocol(config: Config, *, show_progress: bool = True) -> list[RunRow]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
-    from coordinator.mapfiles import load_map
+    from files.maps import load_map
 
     store = RunStore(config.csv_path, fresh=config.fresh)
     paths = [resolve_map(m) for m in config.maps]

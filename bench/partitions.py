@@ -271,10 +271,10 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
     """Build the lab, run the schedule, tear it down; the measured results."""
     import yaml
 
+    from files.maps import load_map
+    from files.plans import read_plan_document
     from shared.audit import audit_plan
     from shared.protocol import numbered_ids
-    from coordinator.mapfiles import load_map
-    from coordinator.planfiles import read_plan_document
 
     robots = numbered_ids("r", schedule.robots_a + schedule.robots_b)
     group_a, group_b = robots[:schedule.robots_a], robots[schedule.robots_a:]

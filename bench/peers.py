@@ -422,8 +422,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     began = time.perf_counter()
-    from coordinator.mapfiles import load_map
     from bench.movingai import scen_problem
+    from files.maps import load_map
 
     shared = find_shared(args.shared)
     names = [n.strip() for n in args.planners.split(",") if n.strip()]

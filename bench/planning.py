@@ -307,7 +307,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from coordinator.mapfiles import load_map
+    from files.maps import load_map
 
     began = time.perf_counter()
     planners = parse_planner_list(args.planners)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
 from bench.fleet_sim import simulate
-from coordinator.mapfiles import load_map
+from files.maps import load_map
 from shared.audit import audit_plan
 from shared.fleet import Fleet
 

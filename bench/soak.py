@@ -80,12 +80,12 @@ import zenoh
 
 from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table
 from bench.execution import LifelongFeeder
+from files.maps import load_map
+from files.plans import read_plan_document
 from robot_client.swarm import robot_ids
 from coordinator.demo import free_port, open_when_ready
 from coordinator.dispatcher import Dispatcher
 from coordinator.live_audit import RunRecorder, run_document, write_run
-from coordinator.mapfiles import load_map
-from coordinator.planfiles import read_plan_document
 from connection import session_config
 from shared import protocol
 from shared.audit import CONFLICT_KINDS, MOVEMENT_KINDS, audit_plan, format_report

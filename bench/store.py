@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, parse_int_list, run_command
-from coordinator.mapfiles import load_map
 from coordinator.store import GENERATION_NAME, GenerationFile, Store
+from files.maps import load_map
 from shared.fleet import Fleet, TaskRecord
 
 MAP = MAPS_DIR / "warehouse-large.yaml"

@@ -17,8 +17,8 @@ from pathlib import Path
 from connection import Role, SessionError, add_connection_options
 from connection.deployment import DeploymentError, FleetDescriptionError
 from coordinator.errors import UsageError
-from coordinator.mapfiles import load_map, load_scen, load_tasks
-from coordinator.planfiles import read_plan_document, write_plan
+from files.maps import load_map, load_scen, load_tasks
+from files.plans import read_plan_document, write_plan
 from shared.audit import audit_plan, format_report
 from shared.costs import CostModel, TurnPenalty
 from shared.graph import Graph

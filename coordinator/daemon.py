@@ -29,9 +29,9 @@ import zenoh
 
 from connection import ConnectionSettings, Role, add_connection_options, open_session
 from coordinator.errors import UsageError
-from coordinator.logs import EventLog
 from coordinator.store import Store
 from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
+from files.logs import EventLog
 from shared import protocol
 from shared.fleet import Fleet
 from shared.graph import Graph
@@ -541,8 +541,8 @@ def add_arguments(parser) -> None:
 
 
 def run_from_args(args) -> int:
-    from coordinator.mapfiles import load_map
     from connection.zenoh_log import enable_zenoh_log
+    from files.maps import load_map
 
     if not (args.step_seconds > 0 and math.isfinite(args.step_seconds)):
         raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")

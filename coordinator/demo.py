@@ -26,9 +26,9 @@ import numpy as np
 import zenoh
 
 from coordinator.dispatcher import Dispatcher, random_tasks, summarize
-from coordinator.mapfiles import load_map
-from coordinator.planfiles import read_plan_document, write_plan
 from connection import session_config
+from files.maps import load_map
+from files.plans import read_plan_document, write_plan
 from shared.audit import audit_plan, format_report
 from shared.protocol import Keys
 

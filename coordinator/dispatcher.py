@@ -65,7 +65,7 @@ def tasks_from_file(path: str | Path) -> list[TaskRequest]:
 
 def tasks_from_scen(path: str | Path, agents: int, robot_prefix: str) -> list[TaskRequest]:
     """Row i of a MovingAI scen becomes task ``scen-i``: robot ``<prefix>i`` to the row's goal."""
-    from coordinator.mapfiles import load_scen
+    from files.maps import load_scen
 
     return [TaskRequest(id=f"scen-{i}", goal=row.goal, robot=f"{robot_prefix}{i}")
             for i, row in enumerate(load_scen(path, agents))]

@@ -33,10 +33,10 @@ import zenoh
 
 from connection import ConnectionSettings, Role, SessionError
 from coordinator.dispatcher import Dispatcher
-from coordinator.planfiles import is_msgpack
-from robot_client.follower import ExecutedTrack
+from files.plans import is_msgpack
 from shared import protocol
 from shared.audit import AuditReport, audit_plan, format_report
+from shared.executed_track import ExecutedTrack
 from shared.graph import Graph
 from shared.plan import Plan, RobotPlan as PlannedPath, is_edge_position
 from shared.protocol import Keys, Progress, RobotPlan, TaskStatus

@@ -538,8 +538,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace) -> int:
     """``chronofleet render``: bad input is a ValueError, which the CLI reports with exit code 2."""
     from coordinator.live_audit import RUN_FORMAT
-    from coordinator.mapfiles import load_map
-    from coordinator.planfiles import read_plan_document
+    from files.maps import load_map
+    from files.plans import read_plan_document
 
     out = Path(args.out)
     kind = out.suffix.lower()

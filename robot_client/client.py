@@ -34,7 +34,7 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
-from coordinator.logs import EventLog
+from files.logs import EventLog
 from robot_client.driver import Driver
 from robot_client.follower import PlanFollower
 from shared import protocol

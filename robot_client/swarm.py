@@ -100,7 +100,7 @@ def robot_ids(count: int, prefix: str) -> list[str]:
 def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[str] = ()) -> list[str]:
     """Distinct start nodes: random ones (seeded) off the nodes in ``avoid``, or the starts of a
     .scen file's first rows."""
-    from coordinator.mapfiles import load_scen
+    from files.maps import load_scen
     from shared.mapformats import check_scen_on_graph
 
     if count < 1:
@@ -151,7 +151,7 @@ def default_processes(count: int) -> int:
 
 def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     """Check the command line and lay out robots and workers (raises ValueError on bad input)."""
-    from coordinator.mapfiles import load_map
+    from files.maps import load_map
     from shared.protocol import Keys, check_key_chunk
 
     Keys(args.fleet)
@@ -336,7 +336,7 @@ def worker_main(spec: WorkerSpec, events, stop) -> None:
 
 
 def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> None:
-    from coordinator.logs import EventLog
+    from files.logs import EventLog
     from robot_client.client import RobotClient, StepTicker, announce_all, fetch_map
     from robot_client.driver import SimulatedDriver
     from robot_client.swarm_state import StateRecorder
@@ -655,8 +655,8 @@ def resource_line(r: dict[str, Any]) -> str:
 
 def write_record(plan: SwarmPlan, results: list[WorkerResult]) -> int:
     """The executed tracks as a plan document (docs/formats.md) on one common step range."""
-    from coordinator.planfiles import write_plan
-    from robot_client.follower import ExecutedTrack
+    from files.plans import write_plan
+    from shared.executed_track import ExecutedTrack
     from shared.plan import Plan, RobotPlan, Unplanned
 
     tracks: dict[str, ExecutedTrack] = {}

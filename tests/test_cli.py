@@ -14,8 +14,8 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from coordinator.mapfiles import load_map
 from coordinator.store import Store
+from files.maps import load_map
 from tests.test_daemon import free_endpoint
 
 REPO = Path(__file__).resolve().parent.parent

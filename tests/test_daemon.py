@@ -29,8 +29,8 @@ import msgpack
 import pytest
 import zenoh
 
-from coordinator.mapfiles import load_map
 from connection import session_config
+from files.maps import load_map
 from shared import protocol
 from shared.audit import audit_plan
 from shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,

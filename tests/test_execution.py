@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from coordinator.demo import free_port, open_when_ready, stop_process
-from coordinator.mapfiles import load_map
+from files.maps import load_map
 from shared.audit import audit_plan
 
 REPO = Path(__file__).resolve().parent.parent

@@ -9,7 +9,7 @@ import pytest
 import numpy as np
 
 from bench.fleet_sim import simulate
-from coordinator.mapfiles import load_map
+from files.maps import load_map
 from shared.audit import audit_plan
 from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
 from shared.graph import Graph, grid_from_passable

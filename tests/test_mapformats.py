@@ -1,4 +1,4 @@
-"""Tests for shared/mapformats and coordinator/mapfiles.py: reading maps, scenarios and tasks.
+"""Tests for shared/mapformats and files/maps.py: reading maps, scenarios and tasks.
 
 Real benchmark files (tests/data, maps/) check that the parsers agree with counts derived
 independently from the raw text; small inline documents check every error path, which must name
@@ -19,7 +19,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the repo root, for `shared` and `coordinator`
 
-from coordinator.mapfiles import TaskSpec, load_map, load_scen, load_tasks, parse_tasks  # noqa: E402
+from files.maps import TaskSpec, load_map, load_scen, load_tasks, parse_tasks  # noqa: E402
 from shared.graph import Graph  # noqa: E402
 from shared.mapformats import (  # noqa: E402
     MapFormatError,
@@ -544,7 +544,7 @@ def test_copied_scen_fits_copied_map() -> None:
     check_scen_on_graph(agents, graph, "warehouse-10-20-10-2-1-random-1.scen")
 
 
-# -- coordinator/mapfiles.py ----------------------------------------------------------------------
+# -- files/maps.py ----------------------------------------------------------------------
 
 
 def test_load_map_names_graph_after_file(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ import pytest
 
 from bench import peers
 from bench.movingai import scen_problem
-from coordinator.mapfiles import load_map
+from files.maps import load_map
 from shared.costs import CostModel
 
 REPO = Path(__file__).resolve().parent.parent

@@ -12,9 +12,9 @@ import pytest
 from PIL import Image
 
 from coordinator.cli import main
-from coordinator.mapfiles import load_map
-from coordinator.planfiles import write_plan
 from coordinator.render import build_scene, frame_steps, path_points, render_run_png
+from files.maps import load_map
+from files.plans import write_plan
 from shared.graph import Graph
 from shared.instances import random_agents
 from shared.plan import Plan, RobotPlan

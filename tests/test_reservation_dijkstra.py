@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.mapfiles import load_map, load_scen
+from files.maps import load_map, load_scen
 from shared.audit import audit_plan
 from shared.costs import CostModel
 from shared.graph import Graph, grid_from_passable

@@ -24,8 +24,8 @@ import msgpack
 import pytest
 import zenoh
 
-from coordinator.mapfiles import load_map
 from connection import session_config
+from files.maps import load_map
 from robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
                           SimulatedDriver, fetch_map)
 from robot_client.swarm import choose_starts

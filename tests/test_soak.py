@@ -17,7 +17,7 @@ from pathlib import Path
 
 from bench.soak import (SoakRecorder, SoakSpec, fault_schedule, merged_tracks, sat_where_it_reappeared,
                         task_outcomes, audit_executed, initial_starts, write_scen)
-from coordinator.mapfiles import load_map, load_scen
+from files.maps import load_map, load_scen
 from shared.protocol import Keys, Progress
 
 REPO = Path(__file__).resolve().parent.parent

@@ -25,9 +25,9 @@ from typing import Any, Callable
 
 import pytest
 
-from coordinator.mapfiles import load_map
 from coordinator.store import (DB_NAME, GENERATION_NAME, SHM_NAME, WAL_NAME, DamagedState, GenerationFile,
                                StateMismatch, Store, StoreError, check_record, conforms)
+from files.maps import load_map
 from shared.fleet import RobotRecord, TaskRecord
 from tests.test_daemon import Client, Daemon, free_endpoint, wait_until
 
@@ -41,8 +41,8 @@ TASKS = 12
 
 WRITER = """
 import os, sys
-from coordinator.mapfiles import load_map
 from coordinator.store import Store
+from files.maps import load_map
 from shared.fleet import Fleet
 from shared.protocol import TaskRequest
 

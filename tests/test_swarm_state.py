@@ -24,7 +24,7 @@ import pytest
 
 import robot_client.swarm_state as swarm_state
 from coordinator.demo import free_port, open_when_ready, stop_process
-from coordinator.mapfiles import load_map
+from files.maps import load_map
 from robot_client import PlanFollower, SimulatedDriver
 from robot_client.driver import StoppingPoint
 from robot_client.swarm import choose_starts, place_robots
