@@ -188,3 +188,42 @@ def test_every_tool_reaches_the_coordinator_its_config_file_names(tmp_path):
     finally:
         stop_process(swarm)
         stop_process(daemon)
+
+
+# -- one definition of the options -----------------------------------------------------------
+
+ZENOH_COMMANDS = {"coordinator": (Role.COORDINATOR, False), "router": (Role.ROUTER, False),
+                  "swarm": (Role.CLIENT, True), "dispatch": (Role.CLIENT, False), "watch": (Role.CLIENT, False),
+                  "audit": (Role.CLIENT, False)}
+"""The commands that join a Zenoh network someone else runs (the demo starts its own, on loopback),
+with their role and whether they host robots (a ``{robot}`` pattern in ``--config``)."""
+
+
+def test_every_command_that_talks_zenoh_takes_the_same_connection_options():
+    from coordinator.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for name, (role, per_robot) in ZENOH_COMMANDS.items():
+        parser = argparse.ArgumentParser()
+        add_connection_options(parser, role, per_robot=per_robot)
+        reference = {a.dest: a.help for a in parser._actions if a.dest != "help"}
+        assert {"config", "connect", "zenoh_log"} <= set(reference), role
+        options = {a.dest: a.help for a in commands[name]._actions}
+        assert {dest: options.get(dest) for dest in reference} == reference, name
+
+
+def test_no_module_defines_a_connection_option_of_its_own():
+    """``--config``, ``--connect``, ``--listen`` and ``--zenoh-log`` are added only by
+    :func:`connection.add_connection_options`, so they mean the same in every command."""
+    import ast
+
+    defined = []
+    for package in ("coordinator", "robot_client", "connection", "files"):
+        for path in sorted((REPO / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) \
+                        and node.func.attr == "add_argument" and node.args \
+                        and isinstance(node.args[0], ast.Constant) \
+                        and node.args[0].value in ("--config", "--connect", "--listen", "--zenoh-log"):
+                    defined.append(f"{path.relative_to(REPO)}:{node.lineno} {node.args[0].value}")
+    assert defined and all(d.startswith("connection/settings.py:") for d in defined), defined
