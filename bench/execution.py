@@ -36,7 +36,6 @@ import argparse
 import json
 import os
 import random
-import subprocess
 import sys
 import tempfile
 import threading
@@ -48,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from coordinator.demo import free_port, open_when_ready, stop_process
+from coordinator.local_fleet import LocalFleet, stop_process
 from coordinator.dispatcher import Dispatcher
 from files.maps import load_map
 from files.plans import read_plan_document
@@ -202,10 +201,6 @@ class LifelongFeeder:
 
 # -- one run ---------------------------------------------------------------------------------
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
-
-
 def _status(dispatcher: Dispatcher, keys: Keys, rtts: list[float]) -> dict[str, Any]:
     """The daemon's status document, timing the round trip (how responsive its loop is)."""
     began = time.perf_counter()
@@ -235,99 +230,94 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
     began_wall = time.monotonic()
     graph = load_map(spec.map)
     nodes = list(graph.nodes)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(FLEET)
     out = workdir / spec.name
     out.mkdir(parents=True, exist_ok=True)
     record, report, log_path, swarm_log = out / "run.json", out / "swarm.json", out / "coordinator.log", out / "swarm.log"
     settle_s = 60.0 + spec.robots / 20  # spawn + announce allowance, grows with the fleet
     window_s = spec.steps * spec.step_seconds
-    daemon_cmd = _cli("coordinator", "--map", str(spec.map), "--listen", endpoint, "--fleet", FLEET,
-                      "--step-seconds", str(spec.step_seconds), "--log-level", daemon_log_level)
+    fleet = LocalFleet(spec.map, out, fleet=FLEET, step_seconds=spec.step_seconds)
+    daemon_args = ("--log-level", daemon_log_level) + tuple(daemon_args)
     if profile:  # where the daemon's event loop spends its time: python -m pstats <workdir>/<run>/coordinator.prof
-        daemon_cmd += ["--profile", str(out / "coordinator.prof")]
-    daemon_cmd += list(daemon_args)
-    swarm_cmd = _cli("swarm", "--count", str(spec.robots), "--map", str(spec.map), "--connect", endpoint,
-                     "--fleet", FLEET, "--processes", str(spec.processes), "--delay-prob", str(spec.delay_prob),
-                     "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + 60)),
-                     "--announce-timeout", str(round(settle_s)),
-                     "--record", str(record), "--report", str(report))
-    result.commands = [" ".join(daemon_cmd[1:]), " ".join(swarm_cmd[1:])]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+        daemon_args += ("--profile", str(out / "coordinator.prof"))
+    swarm_args = ("--processes", str(spec.processes), "--delay-prob", str(spec.delay_prob),
+                  "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + 60)),
+                  "--announce-timeout", str(round(settle_s)), "--record", str(record), "--report", str(report))
+    result.commands = [" ".join(fleet.coordinator_command(*daemon_args)[3:]),
+                       " ".join(fleet.swarm_command(spec.robots, *swarm_args)[3:])]
     daemon = swarm = None
     feeder = None
     timeline: dict[str, Any] | None = None
-    with open(log_path, "w") as dlog, open(swarm_log, "w") as slog:
-        try:
-            daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=dlog, env=env)
-            swarm = subprocess.Popen(swarm_cmd, stdout=slog, stderr=subprocess.STDOUT, env=env)
-            with open_when_ready(endpoint, timeout=30.0) as session:
-                dispatcher = Dispatcher(session, keys)
-                try:
-                    t_announce = time.monotonic()
-                    result.announced = dispatcher.wait_for_robots(spec.robots, timeout=settle_s)
-                    result.announce_seconds = time.monotonic() - t_announce
-                    if result.announced < spec.robots:
-                        raise RuntimeError(f"only {result.announced} of {spec.robots} robots announced "
-                                           f"within {settle_s:.0f} s")
-                    feeder = LifelongFeeder(dispatcher, nodes, target=spec.robots,
-                                            max_tasks=spec.robots * 2 + spec.steps * spec.robots // 10,
-                                            seed=spec.seed, prefix=f"{spec.name}-")
-                    status = _status(dispatcher, keys, result.status_rtt_ms)
-                    start_step, t0 = status["step"], time.perf_counter()
-                    cpu0 = proc_cpu_seconds(daemon.pid)
-                    feeder.start()
-                    end_step = start_step + spec.steps
-                    deadline = time.perf_counter() + window_s * 3 + 60  # a bound even if the clock misbehaves
-                    step = start_step
-                    while step < end_step and time.perf_counter() < deadline:
-                        time.sleep(min(1.0, max(0.05, (end_step - step) * spec.step_seconds)))
-                        try:
-                            step = _status(dispatcher, keys, result.status_rtt_ms)["step"]
-                        except (TimeoutError, RuntimeError) as exc:
-                            result.error = f"status query failed during the window: {exc}"
-                    t1 = time.perf_counter()
+    try:
+        daemon = fleet.start_coordinator(*daemon_args, log=log_path.name)
+        swarm = fleet.start_swarm(spec.robots, *swarm_args, log=swarm_log.name)
+        with fleet.session(timeout=30.0) as session:
+            dispatcher = Dispatcher(session, keys)
+            try:
+                t_announce = time.monotonic()
+                result.announced = dispatcher.wait_for_robots(spec.robots, timeout=settle_s)
+                result.announce_seconds = time.monotonic() - t_announce
+                if result.announced < spec.robots:
+                    raise RuntimeError(f"only {result.announced} of {spec.robots} robots announced "
+                                       f"within {settle_s:.0f} s")
+                feeder = LifelongFeeder(dispatcher, nodes, target=spec.robots,
+                                        max_tasks=spec.robots * 2 + spec.steps * spec.robots // 10,
+                                        seed=spec.seed, prefix=f"{spec.name}-")
+                status = _status(dispatcher, keys, result.status_rtt_ms)
+                start_step, t0 = status["step"], time.perf_counter()
+                cpu0 = proc_cpu_seconds(daemon.pid)
+                feeder.start()
+                end_step = start_step + spec.steps
+                deadline = time.perf_counter() + window_s * 3 + 60  # a bound even if the clock misbehaves
+                step = start_step
+                while step < end_step and time.perf_counter() < deadline:
+                    time.sleep(min(1.0, max(0.05, (end_step - step) * spec.step_seconds)))
+                    try:
+                        step = _status(dispatcher, keys, result.status_rtt_ms)["step"]
+                    except (TimeoutError, RuntimeError) as exc:
+                        result.error = f"status query failed during the window: {exc}"
+                t1 = time.perf_counter()
+                feeder.close()
+                cpu1 = proc_cpu_seconds(daemon.pid)
+                result.window_steps, result.window_seconds = step - start_step, t1 - t0
+                if cpu0 is not None and cpu1 is not None:
+                    result.daemon_cpu_window_s = cpu1 - cpu0
+                watches = list(dispatcher.watches.values())
+                done_at = [w.seen["done"] for w in watches if "done" in w.seen]
+                result.done_in_window = sum(1 for t in done_at if t0 <= t <= t1)
+                result.tasks_put = len(watches)
+                for w in watches:
+                    state = w.final or "unfinished"
+                    result.finals[state] = result.finals.get(state, 0) + 1
+                unfinished = [w for w in watches if not w.final]
+                result.unfinished_at_end = len(unfinished)
+                if unfinished:
+                    result.oldest_unfinished_s = round(t1 - min(w.put_at for w in unfinished), 1)
+                lat = [w.seen["done"] - w.put_at for w in watches if "done" in w.seen]
+                if lat:
+                    p50, p99 = np.percentile(lat, [50, 99])
+                    result.done_latency_s = {"p50": round(float(p50), 2), "p99": round(float(p99), 2),
+                                             "max": round(max(lat), 2)}
+                result.failure_reasons = sorted({w.reason for w in watches if w.final in ("failed", "rejected")})[:5]
+                result.status_end = _status(dispatcher, keys, result.status_rtt_ms)
+                timeline = dispatcher.query(keys.timeline, timeout=30.0)
+            finally:
+                if feeder is not None:
                     feeder.close()
-                    cpu1 = proc_cpu_seconds(daemon.pid)
-                    result.window_steps, result.window_seconds = step - start_step, t1 - t0
-                    if cpu0 is not None and cpu1 is not None:
-                        result.daemon_cpu_window_s = cpu1 - cpu0
-                    watches = list(dispatcher.watches.values())
-                    done_at = [w.seen["done"] for w in watches if "done" in w.seen]
-                    result.done_in_window = sum(1 for t in done_at if t0 <= t <= t1)
-                    result.tasks_put = len(watches)
-                    for w in watches:
-                        state = w.final or "unfinished"
-                        result.finals[state] = result.finals.get(state, 0) + 1
-                    unfinished = [w for w in watches if not w.final]
-                    result.unfinished_at_end = len(unfinished)
-                    if unfinished:
-                        result.oldest_unfinished_s = round(t1 - min(w.put_at for w in unfinished), 1)
-                    lat = [w.seen["done"] - w.put_at for w in watches if "done" in w.seen]
-                    if lat:
-                        p50, p99 = np.percentile(lat, [50, 99])
-                        result.done_latency_s = {"p50": round(float(p50), 2), "p99": round(float(p99), 2),
-                                                 "max": round(max(lat), 2)}
-                    result.failure_reasons = sorted({w.reason for w in watches if w.final in ("failed", "rejected")})[:5]
-                    result.status_end = _status(dispatcher, keys, result.status_rtt_ms)
-                    timeline = dispatcher.query(keys.timeline, timeout=30.0)
-                finally:
-                    if feeder is not None:
-                        feeder.close()
-                    dispatcher.close()
-            stop_process(swarm, timeout=90.0)  # on SIGTERM it collects the tracks and writes the recording
-            result.swarm_exit = swarm.returncode
+                dispatcher.close()
+        stop_process(swarm, timeout=90.0)  # on SIGTERM it collects the tracks and writes the recording
+        result.swarm_exit = swarm.returncode
+        result.daemon_cpu_total_s = proc_cpu_seconds(daemon.pid)
+        result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
+    except Exception as exc:  # a failed run is a result to report; the others still run
+        result.error = (result.error + "; " if result.error else "") + f"{type(exc).__name__}: {exc}"
+    finally:
+        stop_process(swarm, timeout=90.0)
+        if daemon is not None and result.daemon_hwm_mib is None:
             result.daemon_cpu_total_s = proc_cpu_seconds(daemon.pid)
             result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
-        except Exception as exc:  # a failed run is a result to report; the others still run
-            result.error = (result.error + "; " if result.error else "") + f"{type(exc).__name__}: {exc}"
-        finally:
-            stop_process(swarm, timeout=90.0)
-            if daemon is not None and result.daemon_hwm_mib is None:
-                result.daemon_cpu_total_s = proc_cpu_seconds(daemon.pid)
-                result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
-            stop_process(daemon)
-            result.daemon_exit = None if daemon is None else daemon.returncode
+        stop_process(daemon)
+        result.daemon_exit = None if daemon is None else daemon.returncode
     if timeline is not None:
         tl = audit_plan(graph, timeline)
         result.timeline_conflicts = sum(tl.count(k) for k in CONFLICT_KINDS)

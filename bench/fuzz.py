@@ -47,9 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import random
-import subprocess
 import sys
 import tempfile
 import threading
@@ -65,9 +63,9 @@ import zenoh
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
+from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, run_command
 from bench.execution import LifelongFeeder
-from coordinator.demo import free_port, open_when_ready, stop_process
+from coordinator.local_fleet import LocalFleet, stop_process
 from coordinator.dispatcher import Dispatcher
 from files.maps import load_map
 from files.plans import read_plan_document
@@ -760,10 +758,6 @@ class FuzzResult:
         return bool(self.verdicts) and all(self.verdicts.values()) and not self.error
 
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
-
-
 def run(settings: FuzzSettings) -> FuzzResult:
     """Start daemon and swarm, fuzz while tasks flow, drain, stop, audit; every number measured."""
     began = time.monotonic()
@@ -798,78 +792,72 @@ def _run(settings: FuzzSettings, workdir: Path, result: FuzzResult) -> None:
     robots = result.robot_ids = robot_ids(settings.robots, "r")
     phantoms = phantom_nodes(graph, settings.phantoms, set(starts), rng)
     goals = [n for n in graph.nodes if n not in phantoms]
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(FLEET)
     record, report = workdir / "executed.json", workdir / "swarm.json"
     daemon_log, swarm_log = workdir / "coordinator.log", workdir / "swarm.log"
-    map_arg = os.path.relpath(settings.map, REPO_ROOT)  # both processes run from the repository root
-    daemon_cmd = _cli("coordinator", "--map", map_arg, "--listen", endpoint, "--fleet", FLEET,
-                      "--step-seconds", str(settings.step_seconds), "--progress-timeout", "25", "--strand-after", "5",
-                      "--log-level", "info")
-    swarm_cmd = _cli("swarm", "--count", str(settings.robots), "--map", map_arg, "--connect", endpoint,
-                     "--fleet", FLEET, "--seed", str(settings.seed), "--duration", "3600", "--announce-timeout", "60",
-                     "--record", str(record), "--report", str(report))
-    result.commands = [" ".join(daemon_cmd[1:]), " ".join(swarm_cmd[1:])]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    fleet = LocalFleet(settings.map, workdir, fleet=FLEET, step_seconds=settings.step_seconds)
+    daemon_args = ("--progress-timeout", "25", "--strand-after", "5", "--log-level", "info")
+    swarm_args = ("--seed", str(settings.seed), "--duration", "3600", "--announce-timeout", "60",
+                  "--record", str(record), "--report", str(report))
+    result.commands = [" ".join(fleet.coordinator_command(*daemon_args)[3:]),
+                       " ".join(fleet.swarm_command(settings.robots, *swarm_args)[3:])]
     daemon = swarm = None
     hostile: HostileClient | None = None
     ledger = plans = dispatcher = None
     feeder = None
     clock: Clock | None = None
-    with open(daemon_log, "w") as dlog, open(swarm_log, "w") as slog:
-        try:
-            # from the repository root, so that `-m` runs this checkout's code whoever calls us
-            daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=dlog, env=env, cwd=REPO_ROOT)
-            swarm = subprocess.Popen(swarm_cmd, stdout=slog, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT)
-            with open_when_ready(endpoint, timeout=30.0) as session:
+    try:
+        daemon = fleet.start_coordinator(*daemon_args, log=daemon_log.name)
+        swarm = fleet.start_swarm(settings.robots, *swarm_args, log=swarm_log.name)
+        with fleet.session(timeout=30.0) as session:
+            try:
+                ledger, plans = StatusLedger(session, keys), FleetWatch(session, keys)
+                dispatcher = Dispatcher(session, keys)
+                result.announced = dispatcher.wait_for_robots(settings.robots, timeout=90.0)
+                if result.announced < settings.robots:
+                    raise RuntimeError(f"only {result.announced} of {settings.robots} robots announced in 90 s")
+                c = protocol.decode(protocol.Clock, _query_bytes(session, keys.clock))
+                clock = Clock(c.epoch, c.step_seconds)
+                feeder = LifelongFeeder(dispatcher, goals, target=settings.robots,
+                                        max_tasks=settings.robots + settings.messages, seed=settings.seed,
+                                        prefix="ok-")
+                feeder.start()
+                time.sleep(2 * settings.step_seconds)
+                hostile = HostileClient(session, keys, graph, rng, clock, plans, dispatcher, robots, phantoms,
+                                        categories=settings.categories, kinds=settings.kinds)
+                t0 = time.monotonic()
+                hostile.run(settings.messages, settings.rate)
+                result.hostile_seconds = round(time.monotonic() - t0, 1)
+                feeder.close()
+                _drain(dispatcher, ledger, settings.drain_seconds)
+                result.queries_unanswered_at_end = hostile.wait_for_replies(10.0)
                 try:
-                    ledger, plans = StatusLedger(session, keys), FleetWatch(session, keys)
-                    dispatcher = Dispatcher(session, keys)
-                    result.announced = dispatcher.wait_for_robots(settings.robots, timeout=90.0)
-                    if result.announced < settings.robots:
-                        raise RuntimeError(f"only {result.announced} of {settings.robots} robots announced in 90 s")
-                    c = protocol.decode(protocol.Clock, _query_bytes(session, keys.clock))
-                    clock = Clock(c.epoch, c.step_seconds)
-                    feeder = LifelongFeeder(dispatcher, goals, target=settings.robots,
-                                            max_tasks=settings.robots + settings.messages, seed=settings.seed,
-                                            prefix="ok-")
-                    feeder.start()
-                    time.sleep(2 * settings.step_seconds)
-                    hostile = HostileClient(session, keys, graph, rng, clock, plans, dispatcher, robots, phantoms,
-                                            categories=settings.categories, kinds=settings.kinds)
-                    t0 = time.monotonic()
-                    hostile.run(settings.messages, settings.rate)
-                    result.hostile_seconds = round(time.monotonic() - t0, 1)
+                    result.status_end = dispatcher.query_with_retries(keys.status, timeout=10.0)
+                    result.daemon_alive = daemon.poll() is None
+                except (TimeoutError, RuntimeError) as exc:
+                    result.error = f"status query at the end failed: {exc}"
+                try:
+                    timeline = dispatcher.query(keys.timeline, timeout=10.0)
+                    tl = audit_plan(graph, timeline)
+                    result.timeline_conflicts = sum(tl.count(k) for k in CONFLICT_KINDS)
+                except (TimeoutError, RuntimeError) as exc:
+                    result.error = (result.error + "; " if result.error else "") + f"timeline: {exc}"
+                _collect_observations(result, hostile, ledger, plans, dispatcher)
+            finally:
+                if feeder is not None:
                     feeder.close()
-                    _drain(dispatcher, ledger, settings.drain_seconds)
-                    result.queries_unanswered_at_end = hostile.wait_for_replies(10.0)
-                    try:
-                        result.status_end = dispatcher.query_with_retries(keys.status, timeout=10.0)
-                        result.daemon_alive = daemon.poll() is None
-                    except (TimeoutError, RuntimeError) as exc:
-                        result.error = f"status query at the end failed: {exc}"
-                    try:
-                        timeline = dispatcher.query(keys.timeline, timeout=10.0)
-                        tl = audit_plan(graph, timeline)
-                        result.timeline_conflicts = sum(tl.count(k) for k in CONFLICT_KINDS)
-                    except (TimeoutError, RuntimeError) as exc:
-                        result.error = (result.error + "; " if result.error else "") + f"timeline: {exc}"
-                    _collect_observations(result, hostile, ledger, plans, dispatcher)
-                finally:
-                    if feeder is not None:
-                        feeder.close()
-                    if hostile is not None:
-                        for token in hostile.tokens.values():
-                            token.undeclare()
-                    for part in (ledger, plans, dispatcher):
-                        if part is not None:
-                            part.close()
-            stop_process(swarm, timeout=90.0)  # SIGTERM: it collects the tracks and writes the recording
-            result.swarm_exit = swarm.returncode
-        finally:
-            stop_process(swarm, timeout=90.0)
-            stop_process(daemon)
-            result.daemon_exit = None if daemon is None else daemon.returncode
+                if hostile is not None:
+                    for token in hostile.tokens.values():
+                        token.undeclare()
+                for part in (ledger, plans, dispatcher):
+                    if part is not None:
+                        part.close()
+        stop_process(swarm, timeout=90.0)  # SIGTERM: it collects the tracks and writes the recording
+        result.swarm_exit = swarm.returncode
+    finally:
+        stop_process(swarm, timeout=90.0)
+        stop_process(daemon)
+        result.daemon_exit = None if daemon is None else daemon.returncode
     result.swarm_tail = swarm_log.read_text(errors="replace")[-2000:]
     if report.exists():
         result.swarm = json.loads(report.read_text())

@@ -63,7 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
-from coordinator.demo import stop_process
+from coordinator.local_fleet import stop_process
 
 FLEET = "lab"
 MAP = MAPS_DIR / "warehouse-small.yaml"

@@ -83,7 +83,7 @@ from bench.execution import LifelongFeeder
 from files.maps import load_map
 from files.plans import read_plan_document
 from robot_client.swarm import robot_ids
-from coordinator.demo import free_port, open_when_ready
+from coordinator.local_fleet import free_port, open_when_ready
 from coordinator.dispatcher import Dispatcher
 from coordinator.live_audit import RunRecorder, run_document, write_run
 from connection import session_config

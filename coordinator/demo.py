@@ -14,31 +14,21 @@ recorded positions, step by step), prints a summary table and draws a picture of
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from coordinator.dispatcher import Dispatcher, random_tasks, summarize
-from connection import session_config
+from coordinator.local_fleet import LocalFleet
+# for a short transition: branches written before coordinator/local_fleet.py import these from here
+from coordinator.local_fleet import free_port, open_when_ready, stop_process  # noqa: F401
 from files.maps import load_map
 from files.plans import read_plan_document, write_plan
 from shared.audit import audit_plan, format_report
 from shared.protocol import Keys
 
 REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def add_arguments(parser) -> None:
@@ -86,59 +76,22 @@ def run_offline(args) -> int:
 
 # -- live: daemon, swarm, dispatcher --------------------------------------------------------
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
-
-
-def open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
-    """A client session, once the daemon (still importing) listens on ``endpoint``.
-
-    Used by the demo, the benchmarks and the end-to-end tests, which all start daemons.
-    """
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return zenoh.open(session_config(mode="client", connect=[endpoint]))
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
-
-def stop_process(proc: subprocess.Popen | None, timeout: float = 15.0) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
 def run_live(args) -> int:
     graph = load_map(args.map)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("demo")
     record, swarm_report = out / "run.json", out / "swarm.json"
     for stale in (record, swarm_report):
         stale.unlink(missing_ok=True)
-    print(f"chronofleet demo: coordinator on {endpoint}, {args.robots} robots and {args.tasks} tasks on "
-          f"{graph.name} ({len(graph)} nodes), steps of {args.step_seconds} s, robots stall with p={args.delay_prob}")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    daemon_log = open(out / "coordinator.log", "w")
-    daemon = swarm = None
-    try:
-        daemon = subprocess.Popen(_cli("coordinator", "--map", args.map, "--listen", endpoint, "--fleet", keys.fleet,
-                                       "--step-seconds", str(args.step_seconds)), stderr=daemon_log, env=env)
-        swarm = subprocess.Popen(_cli("swarm", "--count", str(args.robots), "--map", args.map, "--connect", endpoint,
-                                      "--fleet", keys.fleet, "--delay-prob", str(args.delay_prob),
-                                      "--seed", str(args.seed), "--duration", str(args.timeout + 30),
-                                      "--record", str(record), "--report", str(swarm_report)),
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        with open_when_ready(endpoint, timeout=20.0) as session:
+    with LocalFleet(args.map, out, fleet=keys.fleet, step_seconds=args.step_seconds) as fleet:
+        print(f"chronofleet demo: coordinator on {fleet.endpoint}, {args.robots} robots and {args.tasks} tasks on "
+              f"{graph.name} ({len(graph)} nodes), steps of {args.step_seconds} s, robots stall with p={args.delay_prob}")
+        fleet.start_coordinator()
+        swarm = fleet.start_swarm(args.robots, "--delay-prob", str(args.delay_prob), "--seed", str(args.seed),
+                                  "--duration", str(args.timeout + 30), "--record", str(record),
+                                  "--report", str(swarm_report), log="swarm.log")
+        with fleet.session(timeout=20.0) as session:
             dispatcher = Dispatcher(session, keys)
             try:
                 announced = dispatcher.wait_for_robots(args.robots, timeout=30.0)
@@ -152,12 +105,8 @@ def run_live(args) -> int:
                 status = dispatcher.query(keys.status)
             finally:
                 dispatcher.close()
-        stop_process(swarm)  # it writes the recording as it stops
-        swarm_out = swarm.stdout.read() if swarm.stdout else ""
-    finally:
-        stop_process(swarm)
-        stop_process(daemon)
-        daemon_log.close()
+        fleet.stop_swarms()  # each writes its recording as it stops
+        swarm_out = fleet.log(swarm)
     timeline_report = audit_plan(graph, timeline)
     (out / "timeline.json").write_text(json.dumps(timeline))
     executed = read_plan_document(record) if record.exists() else None
@@ -169,7 +118,7 @@ def run_live(args) -> int:
     if run_report is None:
         print("the swarm wrote no recording; its output was:\n" + swarm_out[-2000:])
     ok = finished and timeline_report.ok and run_report is not None and run_report.ok
-    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/run.png")
+    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/swarm.log, {out}/run.png")
     return 0 if ok else 1
 
 

@@ -23,7 +23,7 @@ import zenoh
 from connection import DEFAULT_ENDPOINT, ConnectionSettings, Role, SessionError, add_connection_options, session_config
 from connection.config import config_value, endpoints_of
 from connection.zenoh_log import check_zenoh_log_spec
-from coordinator.demo import open_when_ready, stop_process
+from coordinator.local_fleet import open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
 from shared.protocol import Keys
 

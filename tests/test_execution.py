@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-from coordinator.demo import free_port, open_when_ready, stop_process
+from coordinator.local_fleet import LocalFleet, chronofleet_command as cli
 from files.maps import load_map
 from shared.audit import audit_plan
 
@@ -20,23 +19,15 @@ REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
 
 
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
-
-
 def test_delayed_robots_execute_without_conflicts(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, report = tmp_path / "executed.json", tmp_path / "swarm.json"
-    daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--listen", endpoint, "--step-seconds", "0.1",
-                                  "--log-level", "warning"), cwd=REPO, stderr=subprocess.PIPE, text=True)
-    swarm = None
-    try:
-        time.sleep(1.0)
-        swarm = subprocess.Popen(cli("swarm", "--count", "16", "--map", str(MAP), "--connect", endpoint,
-                                     "--duration", "18", "--delay-prob", "0.25", "--seed", "5",
-                                     "--record", str(record), "--report", str(report)),
-                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with LocalFleet(MAP, tmp_path, step_seconds=0.1) as fleet:
+        fleet.start_coordinator("--log-level", "warning")
+        fleet.session().close()  # it answers
+        swarm = fleet.start_swarm(16, "--duration", "18", "--delay-prob", "0.25", "--seed", "5",
+                                  "--record", str(record), "--report", str(report))
         time.sleep(3.0)
+        endpoint = fleet.endpoint
         watch = subprocess.run(cli("watch", "--connect", endpoint, "--once"), cwd=REPO, capture_output=True,
                                text=True, timeout=30)
         assert watch.returncode == 0 and "r0" in watch.stdout and "step" in watch.stdout, watch.stdout + watch.stderr
@@ -44,11 +35,7 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
                                       "--rate", "8", "--timeout", "12", "--quiet"),
                                   cwd=REPO, capture_output=True, text=True, timeout=60)
         assert "timeline audit: OK" in dispatch.stdout, dispatch.stdout + dispatch.stderr
-        out, _ = swarm.communicate(timeout=60)
-        assert swarm.returncode == 0, out
-    finally:
-        for proc in (swarm, daemon):
-            stop_process(proc, timeout=10)
+        assert swarm.wait(timeout=60) == 0, fleet.log(swarm)
     numbers = json.loads(report.read_text())
     assert numbers["counters"]["arrivals"] >= 10, numbers   # the fleet kept working
     assert numbers["counters"]["stalls"] > 20, numbers      # and the faults really happened
@@ -65,20 +52,14 @@ def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
     from shared.instances import hop_distances
     from shared.protocol import Keys, TaskRequest
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     record = tmp_path / "executed.json"
     graph = load_map(MAP)
-    daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--listen", endpoint, "--step-seconds", "0.1",
-                                  "--progress-timeout", "10", "--strand-after", "1.5"),
-                              cwd=REPO, stderr=subprocess.PIPE, text=True)
-    swarm = None
-    try:
-        swarm = subprocess.Popen(cli("swarm", "--count", "6", "--map", str(MAP), "--connect", endpoint,
-                                     "--duration", "20", "--seed", "2", "--hang", "r0", "--hang-after", "2.5",
-                                     "--record", str(record)),
-                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        keys = Keys("default")
-        with open_when_ready(endpoint, timeout=20.0) as session:
+    keys = Keys("default")
+    with LocalFleet(MAP, tmp_path, fleet=keys.fleet, step_seconds=0.1) as fleet:
+        daemon = fleet.start_coordinator("--progress-timeout", "10", "--strand-after", "1.5")
+        swarm = fleet.start_swarm(6, "--duration", "20", "--seed", "2", "--hang", "r0", "--hang-after", "2.5",
+                                  "--record", str(record))
+        with fleet.session() as session:
             dispatcher = Dispatcher(session, keys)
             try:
                 assert dispatcher.wait_for_robots(6, timeout=20.0) == 6
@@ -91,11 +72,9 @@ def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
                 watches = dispatcher.watches
             finally:
                 dispatcher.close()
-        out, _ = swarm.communicate(timeout=60)
-    finally:
-        for proc in (swarm, daemon):
-            stop_process(proc, timeout=10)
-    log = daemon.stderr.read()
+        swarm.wait(timeout=60)
+        fleet.stop()
+        log = fleet.log(daemon)
     assert '"robot-stranded"' in log and '"robot": "r0"' in log, log[-2000:]
     assert watches["hung-task"].final == "failed" and "lost" in watches["hung-task"].reason
     assert sum(1 for w in watches.values() if w.final == "done") >= 8

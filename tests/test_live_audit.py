@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 
-from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
 from coordinator.live_audit import RunRecorder
+from coordinator.local_fleet import LocalFleet, chronofleet_command as cli, free_port, stop_process
 from shared.audit import audit_plan
 from shared.graph import Graph
 from shared.protocol import Keys, Progress
@@ -26,18 +25,10 @@ MAP = REPO / "maps" / "warehouse-small.yaml"
 RUN_SECTIONS = ("format", "version", "fleet", "map", "plans", "task_statuses", "executed", "timeline")
 
 
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
-
-
-def stop(proc: subprocess.Popen | None) -> None:
-    stop_process(proc, timeout=10)
-
-
-def wait_for_robots(endpoint: str, count: int, timeout: float) -> int:
+def wait_for_robots(fleet: LocalFleet, count: int, timeout: float) -> int:
     """Robots the coordinator knows, once it answers (the daemon may still be starting)."""
-    with open_when_ready(endpoint, timeout=timeout) as session:
-        helper = Dispatcher(session, Keys())
+    with fleet.session(timeout=timeout) as session:
+        helper = Dispatcher(session, fleet.keys)
         try:
             return helper.wait_for_robots(count, timeout)
         finally:
@@ -53,28 +44,25 @@ def plant_vertex_conflict(run: dict) -> tuple[str, str]:
 
 
 def test_live_audit_of_a_running_fleet_and_of_its_recording(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     record = tmp_path / "run.json"
-    daemon = swarm = audit = None
-    try:
-        daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--listen", endpoint, "--step-seconds", "0.1",
-                                      "--log-level", "warning"), cwd=REPO, stderr=subprocess.DEVNULL)
-        swarm = subprocess.Popen(cli("swarm", "--count", "6", "--map", str(MAP), "--connect", endpoint,
-                                     "--duration", "15"), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        assert wait_for_robots(endpoint, 6, timeout=20.0) == 6
-        audit = subprocess.Popen(cli("audit", "--live", "--connect", endpoint, "--duration", "10",
-                                     "--record", str(record)),
-                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        time.sleep(1.5)  # let it subscribe before the first task
-        dispatch = subprocess.run(cli("dispatch", "--connect", endpoint, "--random", "10", "--rate", "5",
-                                      "--timeout", "10", "--quiet"),
-                                  cwd=REPO, capture_output=True, text=True, timeout=30)
-        assert dispatch.returncode == 0, dispatch.stdout + dispatch.stderr
-        out, _ = audit.communicate(timeout=30)
-        assert audit.returncode == 0, out
-    finally:
-        for proc in (audit, swarm, daemon):
-            stop(proc)
+    audit = None
+    with LocalFleet(MAP, tmp_path, step_seconds=0.1) as fleet:
+        try:
+            fleet.start_coordinator("--log-level", "warning")
+            fleet.start_swarm(6, "--duration", "15")
+            assert wait_for_robots(fleet, 6, timeout=20.0) == 6
+            audit = subprocess.Popen(cli("audit", "--live", "--connect", fleet.endpoint, "--duration", "10",
+                                         "--record", str(record)),
+                                     cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            time.sleep(1.5)  # let it subscribe before the first task
+            dispatch = subprocess.run(cli("dispatch", "--connect", fleet.endpoint, "--random", "10", "--rate", "5",
+                                          "--timeout", "10", "--quiet"),
+                                      cwd=REPO, capture_output=True, text=True, timeout=30)
+            assert dispatch.returncode == 0, dispatch.stdout + dispatch.stderr
+            out, _ = audit.communicate(timeout=30)
+            assert audit.returncode == 0, out
+        finally:
+            stop_process(audit, timeout=10)
     assert "executed audit: OK -- 6 planned robot(s)" in out, out
     assert "timeline audit: OK" in out, out
 

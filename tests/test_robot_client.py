@@ -11,8 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import random
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,7 +22,7 @@ import msgpack
 import pytest
 import zenoh
 
-from connection import session_config
+from coordinator.local_fleet import LocalFleet, stop_process
 from files.maps import load_map
 from robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
                           SimulatedDriver, fetch_map)
@@ -156,12 +154,6 @@ def test_the_track_is_run_length_encoded_and_expands_to_every_step():
 
 # -- real processes -------------------------------------------------------------------------
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.1) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -172,22 +164,6 @@ def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def stop_process(proc: subprocess.Popen, grace: float = 10.0) -> int | None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.returncode
-
-
-def cli(*args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *args], cwd=REPO,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT)
-
-
 def query(session: zenoh.Session, key: str, timeout: float = 2.0) -> dict | None:
     for reply in session.get(key, timeout=timeout):
         if reply.ok is not None:
@@ -196,30 +172,18 @@ def query(session: zenoh.Session, key: str, timeout: float = 2.0) -> dict | None
 
 
 @contextlib.contextmanager
-def coordinator(tmp_path: Path, fleet: str) -> Iterator[tuple[str, zenoh.Session]]:
+def coordinator(tmp_path: Path, fleet: str) -> Iterator[tuple[LocalFleet, zenoh.Session]]:
     """A daemon on a free port and a client session to it, both closed at the end."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # four steps (0.4 s) between planning and a robot's first move, not the default two: a loaded
-    # test machine must not make plans arrive late, which the no-fault audit would rightly flag
-    proc = cli("coordinator", "--map", str(SMALL), "--listen", endpoint, "--fleet", fleet,
-               "--step-seconds", str(STEP), "--lead-steps", "4", log=tmp_path / f"coordinator-{fleet}.log")
-    session = None
-    try:
-        config = session_config(mode="client", connect=[endpoint])
-        config.insert_json5("connect/timeout_ms", "20000")  # the daemon may still be importing
-        session = zenoh.open(config)
-        wait_until(lambda: proc.poll() is not None or query(session, Keys(fleet).status, 0.5), 20, "the coordinator")
-        assert proc.poll() is None, (tmp_path / f"coordinator-{fleet}.log").read_text()
-        yield endpoint, session
-    finally:
-        if session is not None:
-            session.close()
-        stop_process(proc)
+    with LocalFleet(SMALL, tmp_path, fleet=fleet, step_seconds=STEP) as local:
+        # four steps (0.4 s) between planning and a robot's first move, not the default two: a loaded
+        # test machine must not make plans arrive late, which the no-fault audit would rightly flag
+        local.start_coordinator("--lead-steps", "4", log=f"coordinator-{fleet}.log")
+        with local.session(timeout=20) as session:
+            yield local, session
 
 
-def swarm(endpoint: str, fleet: str, log: Path, *args: str) -> subprocess.Popen:
-    return cli("swarm", "--map", str(SMALL), "--connect", endpoint, "--fleet", fleet, "--announce-timeout", "10",
-               *args, log=log)
+def swarm(local: LocalFleet, count: int, *args: str) -> subprocess.Popen:
+    return local.start_swarm(count, "--announce-timeout", "10", *args, log="swarm.log")
 
 
 def robots_of(session: zenoh.Session, fleet: str) -> dict[str, dict]:
@@ -253,9 +217,9 @@ def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(t
     keys = Keys(fleet)
     graph = load_map(SMALL)
     record, report = tmp_path / "executed.json", tmp_path / "report.json"
-    with coordinator(tmp_path, fleet) as (endpoint, session):
+    with coordinator(tmp_path, fleet) as (local, session):
         statuses = StatusLog(session, keys)
-        proc = swarm(endpoint, fleet, tmp_path / "swarm.log", "--count", str(count), "--processes", "2",
+        proc = swarm(local, count, "--processes", "2",
                      "--seed", "4", "--duration", "60", "--record", str(record), "--report", str(report))
         try:
             robots = wait_until(lambda: len(robots_of(session, fleet)) == count and robots_of(session, fleet),
@@ -272,7 +236,7 @@ def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(t
             alive = robots_of(session, fleet)
             assert all(r["alive"] and r["last_progress_step"] > 0 for r in alive.values())
         finally:
-            code = stop_process(proc, grace=30)
+            code = stop_process(proc, timeout=30)
             statuses.close()
     output = (tmp_path / "swarm.log").read_text()
     assert code == 0, output
@@ -293,7 +257,7 @@ def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(t
 def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_error(tmp_path):
     fleet = "refuse"
     keys = Keys(fleet)
-    with coordinator(tmp_path, fleet) as (endpoint, session):
+    with coordinator(tmp_path, fleet) as (local, session):
         graph = fetch_map(session, keys)
         node = choose_starts(graph, 1, "random", seed=7)[0]  # the node `swarm --seed 7` picks
         first = RobotClient(session, keys, "a", SimulatedDriver(graph, node))
@@ -307,7 +271,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
             assert str(refused.value).startswith(f"robot b: announce at node {node} refused by the coordinator")
             # the same through the command line: exit code 2 and the reason, at once
             result = subprocess.run([sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL),
-                                     "--connect", endpoint, "--fleet", fleet, "--count", "1", "--seed", "7",
+                                     "--connect", local.endpoint, "--fleet", fleet, "--count", "1", "--seed", "7",
                                      "--id-prefix", "b", "--duration", "5"],
                                     cwd=REPO, capture_output=True, text=True, timeout=60)
             assert result.returncode == 2, result.stdout + result.stderr
@@ -322,8 +286,8 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
 
 def test_a_hung_robot_keeps_its_token_and_a_killed_process_loses_its_robots(tmp_path):
     fleet = "faults"
-    with coordinator(tmp_path, fleet) as (endpoint, session):
-        proc = swarm(endpoint, fleet, tmp_path / "swarm.log", "--count", "4", "--processes", "2", "--seed", "2",
+    with coordinator(tmp_path, fleet) as (local, session):
+        proc = swarm(local, 4, "--processes", "2", "--seed", "2",
                      "--duration", "4", "--hang", "r3", "--hang-after", "0.5", "--kill-after", "1.0",
                      "--kill", "r0")
         try:

@@ -36,7 +36,7 @@ import yaml
 import zenoh
 
 from connection import ConnectionSettings, SessionError
-from coordinator.demo import stop_process
+from coordinator.local_fleet import stop_process
 from coordinator.dispatcher import Dispatcher
 from shared import protocol
 from shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids

@@ -23,7 +23,7 @@ import msgpack
 import pytest
 
 import robot_client.swarm_state as swarm_state
-from coordinator.demo import free_port, open_when_ready, stop_process
+from coordinator.local_fleet import LocalFleet
 from files.maps import load_map
 from robot_client import PlanFollower, SimulatedDriver
 from robot_client.driver import StoppingPoint
@@ -316,24 +316,20 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
     keys = Keys(fleet)
     graph = load_map(SMALL)
     state = tmp_path / "state"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    command = swarm_command(state, "--fleet", fleet, "--count", str(count), "--seed", "5", "--log-level", "info",
-                            endpoint=endpoint)
-    daemon = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(SMALL),
-                               "--listen", endpoint, "--fleet", fleet, "--step-seconds", str(step),
-                               "--lead-steps", "3"],
-                              cwd=REPO, stdout=(tmp_path / "coordinator.log").open("w"), stderr=subprocess.STDOUT)
+    local = LocalFleet(SMALL, tmp_path, fleet=fleet, step_seconds=step)
+    local.start_coordinator("--lead-steps", "3")
     session = swarm = progress = None
     logs = []
 
     def start_swarm() -> subprocess.Popen:
-        logs.append(tmp_path / f"swarm-{len(logs)}.log")
-        return subprocess.Popen(command, cwd=REPO, stdout=logs[-1].open("w"), stderr=subprocess.STDOUT,
-                                start_new_session=True)  # its own process group: one killpg kills all of it
+        started = local.start_swarm(count, "--processes", "2", "--state", str(state), "--seed", "5",
+                                    "--log-level", "info",
+                                    start_new_session=True)  # its own process group: one killpg kills all of it
+        logs.append(local.folder / f"swarm-{len(logs)}.log")
+        return started
 
     try:
-        session = open_when_ready(endpoint, 20)
-        wait_until(lambda: status_of(session, keys), 20, "the coordinator")
+        session = local.session(20)
         progress = ProgressLog(session, keys)
         swarm = start_swarm()
         robots = wait_until(lambda: (lambda s: s if s and len(s["robots"]) == count else None)(status_of(session, keys)),
@@ -416,4 +412,4 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
                 os.killpg(swarm.pid, signal.SIGKILL)
         if session is not None:
             session.close()
-        stop_process(daemon)
+        local.stop()
