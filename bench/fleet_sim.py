@@ -1,11 +1,22 @@
 """A fleet simulated step by step against the pure coordinator logic (:class:`shared.fleet.Fleet`).
 
-No network and no clock: one loop plays both sides.  Each step it submits random tasks, lets the
-fleet tick (plans, order updates, releases), and moves every simulated robot the way the real
-simulated driver does (:mod:`robot_client.driver`): a robot drives on to the next entry of its
-plan only when that step is due and released to it, and a robot with a stall probability ``p``
-stays put on a *move* with probability ``p`` (standing still in the plan is not a move, so there
-is nothing to be late at).  Every robot then reports its progress with its plan index.
+No network and no clock: one loop plays both sides, and each side is the code that runs for
+real.  The robots are what ``chronofleet swarm`` runs: a
+:class:`~robot_client.follower.PlanFollower` (the robot's rules: order updates, releases, where
+a plan may start) on a :class:`~robot_client.driver.SimulatedDriver` (a robot with a stall
+probability ``p`` stays put on a *move* with probability ``p``; standing still in the plan is not
+a move, so there is nothing to be late at).  Each step ``s``, in the order the live system has
+them (the daemon's clock and the robots' ticker both start the step at the same instant):
+
+1. random tasks are submitted and the fleet ticks (plans, order updates, releases); what it
+   sends is on its way;
+2. every robot takes its step (reads its driver, moves its plan on, commands the next entry)
+   and reports its progress, to which the fleet answers (releases above all);
+3. half a step later everything sent has arrived and every robot looks again
+   (:meth:`PlanFollower.retry`), as the robot client's ticker does.
+
+So a robot acts on a release within the step it is made, and its report says what it knew
+when it drove, which is what the fleet measures its pace by.
 
 It is what the fleet tests run (``tests/test_fleet.py``) and what ``python -m bench.slow_robots``
 measures, so that a claim like "re-timing helps" is checked on exactly the loop the tests trust.
@@ -21,8 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from robot_client.driver import Faults, SimulatedDriver
+from robot_client.follower import PlanFollower
 from shared.fleet import Fleet
-from shared.protocol import RobotPlan, TaskRequest, TaskStatus
+from shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
 
 
 class OrderViolation(AssertionError):
@@ -37,8 +50,11 @@ class SimulationResult:
     executed: dict[str, list[str]]
     done: dict[str, int] = field(default_factory=dict)
     """Tasks finished, per robot."""
+    robots: dict[str, PlanFollower] = field(default_factory=dict)
+    """Every robot's follower, with its counters (plans started, late starts, held steps, ...)."""
     blocked: dict[str, int] = field(default_factory=dict)
-    """Steps a robot stood still although its next step was due, because it was not released."""
+    """Steps a robot stood still although its next step was due, because it was not released
+    (the follower's ``held_steps``)."""
 
     @property
     def tasks_done(self) -> int:
@@ -60,8 +76,8 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
     * ``deaths``: robot -> step at which it stops for good (no moves, no reports, token gone).
     * ``tasks_per_step`` random goals are submitted every ``every`` steps (from step 0).
-    * ``respect_releases=False`` is the control experiment: robots drive their whole plan as
-      soon as each step is due, ignoring what the coordinator has released.
+    * ``respect_releases=False`` is the control experiment: each plan reaches its robot released
+      in full, so robots drive their whole plan as soon as each step is due.
     * ``starts`` (robot -> node) and ``tasks`` (step -> tasks to submit then) replace the random
       starts and goals, for a scene set up by hand.
     """
@@ -70,69 +86,103 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     rng = np.random.default_rng(seed)
     if starts is None:
         starts = {f"r{i}": nodes[n] for i, n in enumerate(rng.choice(len(nodes), robots, replace=False))}
+    followers: dict[str, PlanFollower] = {}
     for robot, node in starts.items():
         if not fleet.announce(robot, node, None, 0).ok:
             raise ValueError(f"{robot} could not announce itself on {node}")
-    orders: dict[str, RobotPlan] = {}
-    index: dict[str, int] = {}
-    result = SimulationResult(fleet, {r: [] for r in fleet.robots}, {r: 0 for r in fleet.robots},
-                              {r: 0 for r in fleet.robots})
-    executed = result.executed
-
-    def where(rid: str) -> str:
-        return executed[rid][-1] if executed[rid] else fleet.robots[rid].node
+        driver = SimulatedDriver(fleet.graph, node, faults=Faults(delay_prob=slow.get(robot, delay_prob)),
+                                 seed=f"{seed}-{robot}")
+        followers[robot] = PlanFollower(robot, driver)
+        followers[robot].announced(0)
+    result = SimulationResult(fleet, {}, {r: 0 for r in followers}, followers)
+    wire = _Wire(followers, starts, result, respect_releases)
 
     for step in range(steps):
+        wire.step = step
         if tasks is not None:
             for task in tasks.get(step, []):
-                fleet.submit(task, step)
+                wire.send(fleet.submit(task, step))
         elif step % every == 0:
             for k in range(tasks_per_step):
-                fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
-        new_orders: set[str] = set()
-        for m in fleet.tick(step, epoch, step_seconds):
-            if not isinstance(m, RobotPlan):
-                continue
-            old = orders.get(m.robot)
-            if old is not None and old.order_id == m.order_id and m.order_update_id > old.order_update_id \
-                    and m.start_step == old.start_step:  # an update (as robot_client's follower tells them)
-                driven = index[m.robot] + 1
-                if m.path[:driven] != old.path[:driven]:
-                    raise OrderViolation(f"step {step}: update {m.order_update_id} of {m.robot}'s order "
-                                         f"{m.order_id} rewrites what it has driven")
-                orders[m.robot] = m
-                continue
-            if m.robot in new_orders:
-                raise OrderViolation(f"robot {m.robot} got two orders at step {step}")
-            new_orders.add(m.robot)
-            if m.path[0] != where(m.robot):
-                raise OrderViolation(f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, "
-                                     f"the robot is at {where(m.robot)}")
-            orders[m.robot], index[m.robot] = m, 0
-        for rid in fleet.robots:
-            order = orders.get(rid)
-            if rid in deaths and step >= deaths[rid]:
-                if step == deaths[rid]:
-                    fleet.set_alive(rid, False, step)  # its token vanishes
-                executed[rid].append(where(rid))
-                continue
-            if order is None:
-                executed[rid].append(fleet.robots[rid].node)
-                continue
-            i = index[rid]
-            record = fleet.robots[rid]
-            current = record.task == order.order_id
-            released = record.released_index if respect_releases and current else len(order.path) - 1
-            due = i + 1 < len(order.path) and order.start_step + i + 1 <= step
-            is_move = due and order.path[i + 1] != order.path[i]
-            stalled = is_move and rng.random() < slow.get(rid, delay_prob)
-            if due and i + 1 > released and current:
-                result.blocked[rid] += 1
-            if due and i + 1 <= released and not stalled:
-                i += 1
-            index[rid] = i
-            executed[rid].append(order.path[i])
-            out = fleet.progress(rid, step, order.path[i].split("->")[0], None, order.order_id, plan_index=i,
-                                 released_index=released)
-            result.done[rid] += sum(1 for s in out if isinstance(s, TaskStatus) and s.state == "done")
+                wire.send(fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]),
+                                       step))
+        wire.send(fleet.tick(step, epoch, step_seconds))
+        for rid, follower in followers.items():
+            if deaths.get(rid) == step:
+                fleet.set_alive(rid, False, step)  # its token vanishes
+                follower.freeze()  # and it stops where it is, for good
+            report = follower.step(step)
+            if report is not None:
+                wire.send(fleet.progress(rid, report.step, report.node, report.heading, report.order_id,
+                                         plan_index=report.plan_index, released_index=report.released_index,
+                                         now=step))
+        wire.arrive()
+        for follower in followers.values():
+            follower.retry(step)
+    for rid, follower in followers.items():
+        result.executed[rid] = follower.track.path(0, steps - 1)
+        result.blocked[rid] = follower.counters.held_steps
     return result
+
+
+class _Wire:
+    """The network between the fleet and its robots: what is sent in a step arrives half a step later.
+
+    It checks the protocol's promises on every order it carries (:class:`OrderViolation`): a new
+    order when it is sent (against what the fleet could know: where the robot stood), an order
+    update when it arrives (against what the robot has driven by then).
+    """
+
+    def __init__(self, followers: dict[str, PlanFollower], starts: dict[str, str], result: SimulationResult,
+                 respect_releases: bool):
+        self.followers = followers
+        self.starts = starts
+        self.result = result
+        self.respect_releases = respect_releases
+        self.step = 0
+        self._in_flight: list[Message] = []
+        self._new_orders: dict[str, int] = {}  # robot -> the step it last got a new order
+
+    def send(self, messages: list[Message]) -> None:
+        for m in messages:
+            if isinstance(m, RobotPlan) and not self._is_update(m):
+                self._check_new_order(m)
+            elif isinstance(m, TaskStatus) and m.state == "done" and m.robot is not None:
+                self.result.done[m.robot] += 1
+        self._in_flight += messages
+
+    def arrive(self) -> None:
+        messages, self._in_flight = self._in_flight, []
+        for m in messages:
+            if isinstance(m, RobotPlan):
+                follower = self.followers[m.robot]
+                if self._is_update(m):
+                    self._check_update(m)
+                follower.offer(m)
+                if not self.respect_releases:
+                    follower.release(m.order_id, m.order_update_id, len(m.path) - 1)
+            elif isinstance(m, Release) and self.respect_releases:
+                self.followers[m.robot].release(m.order_id, m.order_update_id, m.released_index)
+
+    def _is_update(self, m: RobotPlan) -> bool:
+        """A newer version of the order the robot drives (as the follower tells them), or the same again."""
+        old = self.followers[m.robot].plan
+        return old is not None and old.order_id == m.order_id and m.order_update_id >= old.order_update_id \
+            and m.start_step == old.start_step
+
+    def _check_update(self, m: RobotPlan) -> None:
+        follower = self.followers[m.robot]
+        assert follower.plan is not None
+        driven = follower.cursor + 1
+        if m.path[:driven] != follower.plan.path[:driven]:
+            raise OrderViolation(f"step {self.step}: update {m.order_update_id} of {m.robot}'s order "
+                                 f"{m.order_id} rewrites what it has driven")
+
+    def _check_new_order(self, m: RobotPlan) -> None:
+        if self._new_orders.get(m.robot) == self.step:
+            raise OrderViolation(f"robot {m.robot} got two orders at step {self.step}")
+        self._new_orders[m.robot] = self.step
+        track = self.followers[m.robot].track
+        here = track.runs[-1][1] if track.runs else self.starts[m.robot]
+        if m.path[0] != here:
+            raise OrderViolation(f"{m.robot}'s order {m.order_id} starts at {m.path[0]}, the robot is at {here}")

@@ -8,7 +8,7 @@ import pytest
 
 import numpy as np
 
-from bench.fleet_sim import simulate
+from bench.fleet_sim import OrderViolation, simulate
 from files.maps import load_map
 from shared.audit import audit_plan
 from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
@@ -413,6 +413,37 @@ def test_a_robot_bound_for_where_a_lost_robot_may_be_stops_short_and_its_task_is
     assert r1.stranded and fleet.tasks["far"].state == "failed"
     assert near.state == "accepted" and "held by robot r1" in near.reason, near
     assert r2.task is None and run.executed["r2"][-1] in ("0,0", "1,0")  # it stopped short and is idle
+
+
+def test_the_simulated_robots_are_the_real_plan_followers():
+    """bench/fleet_sim.py drives robot_client's PlanFollower: its counters are what the robots did."""
+    run = simulate(Fleet(load_map(MAPS / "warehouse-small.yaml")), robots=8, steps=80, seed=1, delay_prob=0.2)
+    counters = [follower.counters for follower in run.robots.values()]
+    assert sum(c.arrivals for c in counters) >= run.tasks_done > 0
+    assert sum(c.plans_started for c in counters) >= run.tasks_done
+    assert {r: f.track.path(0, 79) for r, f in run.robots.items()} == run.executed
+    assert all(c.plans_refused == 0 and c.driver_errors == 0 for c in counters)
+
+
+@pytest.mark.parametrize("lie, complaint", [
+    ("elsewhere", "r0's order bogus starts at 5,0, the robot is at 0,0"),
+    ("twice", "robot r0 got two orders at step 3"),
+])
+def test_the_simulation_catches_orders_that_break_the_protocol(lie, complaint):
+    """The loop's own checks can fail: an order that starts away from the robot, or two new
+    orders for one robot in one step, are reported as such."""
+    class Liar(Fleet):
+        def tick(self, step, epoch, step_seconds, **options):
+            out = super().tick(step, epoch, step_seconds, **options)
+            if step == 3:
+                starts = ["5,0"] if lie == "elsewhere" else ["0,0", "0,0"]
+                out += [RobotPlan.from_path("r0", f"bogus{'' if i == 0 else i}", 0, step + 2, [node, "1,0"],
+                                            epoch, step_seconds) for i, node in enumerate(starts)]
+            return out
+
+    aisle = grid_from_passable([[True] * 8], name="aisle")
+    with pytest.raises(OrderViolation, match=complaint):
+        simulate(Liar(aisle), robots=2, steps=6, seed=0, starts={"r0": "0,0", "r1": "7,0"}, tasks={})
 
 
 # -- issue 10's causes of executed collisions, one regression test each -----------------------
