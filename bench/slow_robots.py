@@ -2,8 +2,8 @@
 
 Issue 5 asks that a robot running late past a bound be re-planned, "so that one slow robot does not
 hold up the fleet for long".  This measures exactly that, on the pure coordinator logic
-(:mod:`bench.fleet_sim`, the loop the fleet tests run), where hundreds of runs take minutes and
-the only difference between two runs is the setting under test:
+and the robots' own plan follower (:mod:`bench.fleet_sim`, the loop the fleet tests run), where
+hundreds of runs take minutes and the only difference between two runs is the setting under test:
 
 * warehouse-small, 30 robots, a saturated lifelong queue (3 random goals submitted per step),
   300 steps, every robot stalling on 5 % of its moves;
@@ -68,8 +68,11 @@ def render(rows: list[list[str]], args: argparse.Namespace, seconds: float) -> s
         "## Results", markdown_table(headers, rows),
         "Tasks done are over the whole fleet in the window, slow robots included; *blocked* counts the "
         "steps the other robots had a move due but were not released, summed over them (median over "
-        "seeds). The bound only acts on a robot whose own measured pace is slow (it takes under 70 % "
-        "of its chances to move), so a fleet that keeps up is left exactly as it is.",
+        "seeds). The robots are robot_client's PlanFollower on a SimulatedDriver each (bench/fleet_sim.py): "
+        "a release reaches a robot half a step after it is made, as in the live system. The bound only "
+        "acts on a robot whose own measured pace is slow (it takes under 70 % of its chances to move), so "
+        "a fleet that keeps up is left as it is unless a robot's ordinary stalls happen to bunch up "
+        "(*seeds better* in the first row counts the runs where that happened).",
     ]) + "\n"
 
 

@@ -118,7 +118,7 @@ def run_live(args) -> int:
     if run_report is None:
         print("the swarm wrote no recording; its output was:\n" + swarm_out[-2000:])
     ok = finished and timeline_report.ok and run_report is not None and run_report.ok
-    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/swarm.log, {out}/run.png")
+    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/run.png")
     return 0 if ok else 1
 
 

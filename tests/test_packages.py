@@ -10,6 +10,8 @@ function, under ``TYPE_CHECKING``, or a literal ``importlib.import_module("...")
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -98,3 +100,18 @@ def test_the_import_reader_sees_every_kind_of_import(tmp_path: Path) -> None:
     # and on the real tree: robot_client's client imports its follower, the daemon its store
     assert "robot_client.follower" in imported_modules(REPO / "robot_client" / "client.py")
     assert "coordinator.store" in imported_modules(REPO / "coordinator" / "daemon.py")
+
+
+@pytest.mark.parametrize("side, modules, other", [
+    ("robot_client", ["robot_client", "robot_client.swarm", "robot_client.swarm_state"], "coordinator"),
+    ("coordinator", ["coordinator.daemon", "coordinator.dispatcher", "coordinator.live_audit", "coordinator.watch",
+                     "coordinator.store", "coordinator.local_fleet"], "robot_client"),
+])
+def test_importing_one_side_loads_nothing_of_the_other(side: str, modules: list[str], other: str) -> None:
+    """The same rule as loaded in a fresh interpreter: nothing pulls the other side in on the way
+    (through ``files``, ``connection`` or ``shared``)."""
+    script = "import importlib, sys\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules) + \
+        f"print(sorted(m for m in sys.modules if m == {other!r} or m.startswith({other + '.'!r})))"
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", f"importing {side} loaded {result.stdout.strip()}"
