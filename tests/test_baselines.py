@@ -19,7 +19,7 @@ from collections import deque
 from typing import Iterator
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from shared.audit import audit_plan, format_report
@@ -209,7 +209,7 @@ def test_cbs_matches_exhaustive_joint_search(prob):
     if plan.unplanned:  # basic CBS blows up on some tiny instances: a failure, never a wrong answer
         event("cbs timed out on a solvable tiny instance")
         assert all("CBS time limit" in u.reason for u in plan.unplanned)
-        return
+    assume(not plan.unplanned)  # nothing left to compare; hypothesis fails the test if this is common
     assert_clean(prob.graph, plan)
     assert plan.sum_of_costs == pytest.approx(expected, abs=1e-6)
 
@@ -239,9 +239,7 @@ def corridor_instances(draw) -> Problem:
 def test_improved_cbs_matches_plain_cbs(prob):
     """Prioritization, bypass, the CG heuristic and corridor reasoning never change the optimum."""
     plain = cbs.plan(prob, time_limit=2.0, improvements=False)
-    if plain.unplanned:
-        event("plain cbs gave up")
-        return
+    assume(not plain.unplanned)  # plain CBS gave up: no reference to compare with
     improved = cbs.plan(prob, time_limit=10.0)
     assert not improved.unplanned, improved.unplanned
     assert_clean(prob.graph, improved)
@@ -251,18 +249,44 @@ def test_improved_cbs_matches_plain_cbs(prob):
             event(f"improved cbs used {key}")
 
 
-def test_cbs_corridor_reasoning_keeps_the_optimum():
-    """Two robots meet head-on in a one-cell corridor: the corridor split finds the joint optimum."""
-    g = grid([".......", ".@@@.@.", "......."])
-    prob = problem(g, [("5,0", "5,2"), ("4,2", "4,0")])
+ROOMS = ["..@@@@..", "........", "..@@@@.."]
+"""Two rooms of 2 x 3 cells joined by a one-cell-wide corridor of four cells, 2,1 to 5,1."""
+CORRIDOR_CASES = [
+    pytest.param(grid([".......", ".@@@.@.", "......."]), [("5,0", "5,2"), ("4,2", "4,0")], None,
+                 id="one-cell-corridor"),
+    pytest.param(grid(ROOMS), [("1,0", "7,1"), ("6,2", "0,1")], None, id="rooms-swap"),
+    pytest.param(grid(ROOMS, long_edges={("3,1", "4,1"): 2.0}), [("1,0", "7,1"), ("6,2", "0,1")],
+                 CostModel(rotation_steps=1), id="rooms-swap-long-edge-rotation-time"),
+    pytest.param(grid(["..@@@@@..", ".........", "..@@@@@.."]), [("1,0", "8,1"), ("7,2", "0,1")],
+                 CostModel(rotation_steps=1), id="rooms-swap-five-cell-corridor-rotation-time"),
+]
+
+
+@pytest.mark.parametrize("graph, tasks, cost_model", CORRIDOR_CASES)
+def test_cbs_corridor_reasoning_is_used_and_keeps_the_optimum(graph, tasks, cost_model):
+    """Two robots must pass each other through a one-cell-wide corridor: the improved search
+    splits that meeting with corridor reasoning (its counter says so), and finds the cost plain
+    CBS and the exhaustive joint search find."""
+    prob = problem(graph, tasks, cost_model)
     improved = cbs.plan(prob, time_limit=20)
     plain = cbs.plan(prob, time_limit=20, improvements=False)
     assert not improved.unplanned and not plain.unplanned
     assert improved.stats["corridor_splits"] > 0
-    assert_clean(g, improved)
-    expected = joint_optimum(prob)
-    assert improved.sum_of_costs == pytest.approx(expected, abs=1e-6)
-    assert plain.sum_of_costs == pytest.approx(expected, abs=1e-6)
+    assert plain.stats["corridor_splits"] == 0
+    assert improved.stats["high_level_expanded"] <= plain.stats["high_level_expanded"]
+    assert_clean(graph, improved)
+    assert improved.sum_of_costs == pytest.approx(plain.sum_of_costs, abs=1e-6)
+    assert improved.sum_of_costs == pytest.approx(joint_optimum(prob), abs=1e-6)
+
+
+def test_cbs_corridor_reasoning_leaves_robots_going_the_same_way_alone():
+    """Robots entering the corridor the same way at once are not a head-on meeting: the conflict
+    at its mouth is split one step at a time, and the optimum is found."""
+    prob = problem(grid(ROOMS), [("1,0", "6,1"), ("1,2", "7,1")])
+    improved = cbs.plan(prob, time_limit=20)
+    assert not improved.unplanned
+    assert improved.stats["high_level_expanded"] > 0 and improved.stats["corridor_splits"] == 0
+    assert improved.sum_of_costs == pytest.approx(joint_optimum(prob), abs=1e-6)
 
 
 def test_cbs_conflicts_follow_the_reservation_rules():

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from coordinator.mapfiles import load_map, load_scen
@@ -34,8 +34,7 @@ def random_problem(graph: Graph, seed: int, k: int, cost: CostModel) -> Problem 
        wp=st.sampled_from([0.0, 0.8]), rotation=st.sampled_from([0, 0, 1]), gap=st.sampled_from([0, 1]))
 def test_every_plan_passes_the_audit(graph: Graph, seed: int, k: int, wp: float, rotation: int, gap: int):
     problem = random_problem(graph, seed, k, CostModel(wd=0.2, wp=wp, rotation_steps=rotation))
-    if problem is None:
-        return
+    assume(problem is not None)  # too few free cells for k robots
     plan = reservation_dijkstra.plan(problem, expansion_budget=20_000, gap=gap)
     report = audit_plan(graph, plan.to_dict())
     assert report.ok, report.findings

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from shared.costs import CostModel
@@ -108,8 +108,7 @@ def test_searches_match_brute_force(graph: Graph, seed: int, others: int, wp: fl
     start, goal = int(rng.integers(V)), int(rng.integers(V))
     space = compiled.search_space(CostModel(wd=0.2, wp=wp, rotation_steps=rotation))
     table = fill_table(space, seed, others, avoid={start}, gap=gap)
-    if not table.node_free(start, 0, "me"):
-        return
+    assume(table.node_free(start, 0, "me"))  # another robot already stands on the start
     horizon = 18
     expected = brute_force_cost(space, table, "me", start, goal, horizon)
     for name, search in SEARCHES.items():
@@ -136,8 +135,7 @@ def test_a_paced_robot_stands_before_every_move_at_the_least_cost(graph: Graph, 
     start, goal = int(rng.integers(V)), int(rng.integers(V))
     space = compiled.search_space(CostModel(wd=0.2, wp=0.8))
     table = fill_table(space, seed, others, avoid={start}, gap=gap)
-    if not table.node_free(start, 0, "me"):
-        return
+    assume(table.node_free(start, 0, "me"))  # another robot already stands on the start
     horizon = 24
     expected = brute_force_cost(space, table, "me", start, goal, horizon, dwell=dwell)
     result = safe_interval_search.plan_robot(space, table, "me", start, goal, horizon=horizon,
