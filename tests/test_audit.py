@@ -338,21 +338,62 @@ def test_format_report_groups_and_caps(graph):
     assert sum(1 for line in lines if line.startswith("  vertex conflict")) == 50
 
 
-def test_large_plan_is_linear(graph):
-    """1,000 robots shuttling on their own lanes for 500 steps: no conflicts, and quick."""
+def shuttles(robots: int, shuttles_each: int) -> tuple[Graph, dict]:
+    """``robots`` robots, each on its own lane of tau 3, driving there and back ``shuttles_each``
+    times (6 steps a shuttle): a conflict-free plan of ``robots`` x ``6 * shuttles_each + 2`` steps."""
     g = Graph(name="lanes")
-    robots = []
-    for i in range(1000):
+    paths = []
+    for i in range(robots):
         a, b = f"a{i}", f"b{i}"
         g.add_node(a, i, 0)
         g.add_node(b, i, 3)
         g.add_edge(a, b, 2.5)
         there_and_back = [a, f"{a}->{b}", f"{a}->{b}", b, f"{b}->{a}", f"{b}->{a}"]
-        path = there_and_back * 83 + [a, a]
-        robots.append(robot(str(i), path))
-    report = audit_plan(g, plan(*robots))
-    assert report.ok, format_report(report)[:2000]
-    assert report.horizon == 500
+        paths.append(robot(str(i), there_and_back * shuttles_each + [a, a]))
+    return g, plan(*paths)
+
+
+def audit_lines_executed(g: Graph, doc: dict) -> tuple[AuditReport, int]:
+    """The audit's report, and how many lines of shared/audit.py it executed (a count of work
+    done, the same on every run, unlike a time)."""
+    audit_file = sys.modules[audit_plan.__module__].__file__
+    executed = 0
+
+    def trace(frame, event, arg):
+        nonlocal executed
+        if frame.f_code.co_filename != audit_file:
+            return None  # no line events from other modules' frames
+        if event == "line":
+            executed += 1
+        return trace
+
+    previous = sys.gettrace()
+    sys.settrace(trace)
+    try:
+        report = audit_plan(g, doc)
+    finally:
+        sys.settrace(previous)
+    return report, executed
+
+
+def test_audit_work_grows_linearly_with_robots_and_steps():
+    """The audit keys occupancies by (step, place) instead of comparing robots pairwise, so its
+    work is linear in robots x steps: a fixed part plus a part per robot-step, so doubling either
+    at most doubles the lines it executes (a pairwise check would quadruple them when the robots
+    double).  Each plan is conflict-free.  This replaces a 1,000-robot test that said "quick" but
+    asserted nothing about its time: lines executed are counted, the same on every run."""
+    base_robots, base_shuttles = 40, 8
+    counts = {}
+    for robots, shuttles_each in ((base_robots, base_shuttles), (2 * base_robots, base_shuttles),
+                                  (base_robots, 2 * base_shuttles)):
+        g, doc = shuttles(robots, shuttles_each)
+        report, counts[robots, shuttles_each] = audit_lines_executed(g, doc)
+        assert report.ok, format_report(report)[:2000]
+        assert report.horizon == 6 * shuttles_each + 2
+    base = counts[base_robots, base_shuttles]
+    assert base > 0
+    for doubled in ((2 * base_robots, base_shuttles), (base_robots, 2 * base_shuttles)):
+        assert 1.5 * base < counts[doubled] <= 2.0 * base, (doubled, counts)
 
 
 # -- properties -----------------------------------------------------------------------------
