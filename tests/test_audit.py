@@ -380,8 +380,8 @@ def test_audit_work_grows_linearly_with_robots_and_steps():
     """The audit keys occupancies by (step, place) instead of comparing robots pairwise, so its
     work is linear in robots x steps: a fixed part plus a part per robot-step, so doubling either
     at most doubles the lines it executes (a pairwise check would quadruple them when the robots
-    double).  Each plan is conflict-free.  This replaces a 1,000-robot test that said "quick" but
-    asserted nothing about its time: lines executed are counted, the same on every run."""
+    double).  Each plan is conflict-free.  Lines executed are counted, not timed: the same on every
+    run, on any machine."""
     base_robots, base_shuttles = 40, 8
     counts = {}
     for robots, shuttles_each in ((base_robots, base_shuttles), (2 * base_robots, base_shuttles),
