@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test bench clean
+.PHONY: demo check test bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/chronofleet demo
 
-test: $(STAMP)
+# ruff (bug-finding rules only, see pyproject.toml) on the whole tree, mypy on shared/: seconds
+check: $(STAMP)
+	$(BIN)/ruff check --quiet .
+	$(BIN)/mypy
+
+test: check
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
@@ -25,4 +30,4 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.slow_robots
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
+	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis .mypy_cache .ruff_cache

@@ -240,7 +240,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         config = next((n for n in host.files if n.endswith(".json5")), None)
         if config is not None and not relative.startswith(("robots/", "dispatchers/", "observers/")):
             print(f"  {relative + '/':<28} {config}")
-    print(f"  robots/<id>/ (one folder per robot), dispatchers/, observers/; ca/ keeps the CA's key: copy it to no host")
+    print("  robots/<id>/ (one folder per robot), dispatchers/, observers/; ca/ keeps the CA's key: copy it to no host")
     return 0
 
 

@@ -307,7 +307,8 @@ class Coordinator:
                 self.log.error("handler-failed", kind=item.kind, key=item.key, error=repr(exc),
                                traceback=traceback.format_exc())
                 if item.query is not None:
-                    self._guarded("reply", lambda: reply_error(item.query, f"internal error: {exc!r}".encode()))
+                    query, answer = item.query, f"internal error: {exc!r}".encode()  # now: `exc` is deleted when the except block ends
+                    self._guarded("reply", lambda: reply_error(query, answer))
             outbox += self.fleet.outbox
             self.fleet.outbox = []
         if any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox):

@@ -226,7 +226,7 @@ def _parse_entry(raw: Any, where: str, index: int, planned: bool,
                             else f"{key} must be a string, got {raw[key]!r}")
     if planned:
         problems.extend(_path_problems(raw))
-    if problems:
+    if problems or robot_id is None:  # (a missing id is one of the problems)
         named = f"{where} (robot {robot_id})" if robot_id is not None else where
         findings.append(_malformed(f"{named}: " + "; ".join(problems), label))
         return None

@@ -20,7 +20,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
+
+if TYPE_CHECKING:
+    from shared.compiled import CompiledGraph
 
 ANGLE_DIGITS = 6
 """Angles are rounded to this many decimals so that float noise does not create new headings."""
@@ -89,7 +92,7 @@ class Graph:
     nodes: dict[str, Node] = field(default_factory=dict)
     adjacency: dict[str, dict[str, Edge]] = field(default_factory=dict)
     grid: "GridShape | None" = None
-    _compiled: object | None = field(default=None, repr=False, compare=False)
+    _compiled: CompiledGraph | None = field(default=None, repr=False, compare=False)
 
     # -- building -------------------------------------------------------------------------
     def add_node(self, node_id: str, x: float, y: float) -> Node:
@@ -170,7 +173,7 @@ class Graph:
     def edge_count(self) -> int:
         return sum(len(t) for t in self.adjacency.values())
 
-    def compile(self):
+    def compile(self) -> CompiledGraph:
         """The integer-indexed form for planners; built once and cached until the graph changes."""
         if self._compiled is None:
             from shared.compiled import CompiledGraph

@@ -28,7 +28,7 @@ import math
 import re
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, Iterable, NamedTuple, TypeVar
 
 import msgpack
 import numpy as np
@@ -538,7 +538,7 @@ def check_document(doc: Any, limits: DecodeLimits, *, from_json: bool = False) -
                 if type(key) is not str:
                     raise ProtocolError("wrong-type", f"{where}: field names must be strings, got {type(key).__name__}")
                 _check_string(key, limits, from_json, f"{where}: a field name")
-            entries = container.items()
+            entries: Iterable[tuple[Any, Any]] = container.items()
         else:
             if len(container) > limits.max_items:
                 raise ProtocolError("too-large", f"{where} has {len(container)} items; the limit is {limits.max_items}")
@@ -673,6 +673,7 @@ def _check_field(owner: str, rule: _FieldRule, value: Any) -> Any:
                 if type(item) is not str:
                     raise ProtocolError("wrong-type", f"{name}[{i}] must be str, got {type(item).__name__}")
             return value
+        assert rule.item is not None  # every list rule names its items
         record = RECORDS[rule.item]
         return [from_document(record, item, where=f"{name}[{i}]") for i, item in enumerate(value)]
     if kind == "str":
@@ -707,16 +708,21 @@ def _bounds_text(bounds: Bounds) -> str:
     return f"{show(bounds.low)}..{show(bounds.high)}"
 
 
-def decode(cls: type[Message], payload: bytes, *, allow_json: bool = False,
-           limit: int = MAX_PAYLOAD_BYTES) -> Message:
-    """Bytes to message ``cls``, or :class:`ProtocolError` with a reason code (never anything else)."""
+M = TypeVar("M", bound=Message)
+
+
+def decode(cls: type[M], payload: bytes, *, allow_json: bool = False,
+           limit: int = MAX_PAYLOAD_BYTES) -> M:
+    """Bytes to message ``cls``, or :class:`ProtocolError` with a reason code (never anything else).
+
+    Generic in ``cls``: ``decode(Progress, data)`` is typed as a :class:`Progress`.
+    """
     return from_document(cls, decode_document(payload, allow_json=allow_json, limit=limit, limits=cls.LIMITS))
 
 
 def decode_task(payload: bytes, limit: int = MAX_PAYLOAD_BYTES) -> TaskRequest:
     """A task request (msgpack or JSON); its ids are checked as key chunks by :func:`decode`."""
     task = decode(TaskRequest, payload, allow_json=True, limit=limit)
-    assert isinstance(task, TaskRequest)
     if not task.goal:
         raise ProtocolError("wrong-type", "TaskRequest.goal must be a non-empty node id")
     return task

@@ -23,6 +23,7 @@ step from its first step: a node index ``n`` (``0 <= n < V``) or ``V + e`` for "
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 from shared.compiled import CompiledGraph
 
@@ -280,7 +281,7 @@ class ReservationTable:
         return robot
 
     def put_back(self, robot: str, path: TimedPath | None, parked: tuple[int, int] | None = None,
-                 held: list[tuple[int, int]] = ()) -> None:
+                 held: Sequence[tuple[int, int]] = ()) -> None:
         """Write ``robot``'s reservations back exactly as they were taken from this table, unchecked.
 
         Only for undoing a change to the table (the state before it was consistent by

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import heapq
+import inspect
 import itertools
 import random
 from collections import deque
@@ -401,6 +402,21 @@ def test_every_planner_emits_audit_clean_plans(name, options, prob):
 
 def test_registry_holds_the_baselines():
     assert {"reservation-dijkstra", "prioritized", "cbs", "whca"} <= set(PLANNERS)
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_every_planner_has_the_planner_shape(name):
+    """What mypy cannot check of the Planner protocol: the problem is the one positional parameter,
+    every option is keyword-only with a default (so ``plan(problem)`` works and the command line
+    can offer options by name), and a plan comes back."""
+    planner = PLANNERS[name]
+    parameters = list(inspect.signature(planner).parameters.values())
+    assert parameters[0].name == "problem" and parameters[0].kind is inspect.Parameter.POSITIONAL_OR_KEYWORD
+    for option in parameters[1:]:
+        assert option.kind is inspect.Parameter.KEYWORD_ONLY, f"{name}: option {option.name} is not keyword-only"
+        assert option.default is not inspect.Parameter.empty, f"{name}: option {option.name} has no default"
+    plan = planner(problem(grid(["..."]), [("0,0", "2,0")]))
+    assert isinstance(plan, Plan) and plan.planner == name and [r.id for r in plan.robots] == ["0"]
 
 
 # -- prioritized: starvation ----------------------------------------------------------------

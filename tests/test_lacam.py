@@ -27,7 +27,6 @@ from shared.audit import audit_plan, format_report
 from shared.costs import CostModel
 from shared.graph import Graph, grid_node_id
 from shared.planners import PLANNERS, Agent, Problem, lacam, reservation_dijkstra
-from shared.planners.joint_steps import JointSteps
 from shared.planners.lacam import LaCAM
 from shared.planners.retiming import RetimingError, retime
 from shared.reservations import ReservationTable, TimedPath

@@ -30,7 +30,7 @@ from robot_client.driver import StoppingPoint
 from robot_client.swarm import choose_starts, place_robots
 from robot_client.swarm_state import (StateError, StateLock, StateRecorder, lay_out, read_state, read_state_file,
                                       state_document, worker_file, write_state_file)
-from shared.graph import Graph, grid_from_passable
+from shared.graph import Graph
 from shared.plan import is_edge_position, split_edge_position
 from shared.protocol import Keys, RobotPlan
 from tests.test_robot_client import corridor, wait_until

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import random
 import sys
+from typing import Sequence
 
 import numpy as np
 
@@ -190,14 +191,15 @@ class PIBT:
 
     # -- one joint step --------------------------------------------------------------------
     def next_steps(self, codes: list[int], order: list[int],
-                   fixed: list[tuple[int, Step]] = ()) -> list[Step] | None:
+                   fixed: Sequence[tuple[int, Step]] = ()) -> list[Step] | None:
         """Every robot's next step from situations ``codes``, or None if none fits ``fixed``.
 
         ``order`` is the priority order (highest first); ``fixed`` are (robot, step) pairs
         decided beforehand.
         """
         self.codes = codes
-        self.next = nxt = [None] * len(codes)
+        nxt: list[Step | None] = [None] * len(codes)
+        self.next = nxt
         self.broken = False
         occupant_now, occupant_next = self.occupant_now, self.occupant_next
         lane_now, lane_next = self.lane_now, self.lane_next
@@ -224,12 +226,12 @@ class PIBT:
                 occupant_now[node] = NOBODY
             if lane != NONE:
                 lane_now[lane] = NOBODY
-        for step in nxt:
-            if step is not None:
-                if step.node != NONE:
-                    occupant_next[step.node] = NOBODY
-                if step.lane != NONE:
-                    lane_next[step.lane] = NOBODY
+        for placed in nxt:
+            if placed is not None:
+                if placed.node != NONE:
+                    occupant_next[placed.node] = NOBODY
+                if placed.lane != NONE:
+                    lane_next[placed.lane] = NOBODY
         return nxt if ok else None  # type: ignore[return-value]
 
     def _fits(self, i: int, step: Step) -> bool:

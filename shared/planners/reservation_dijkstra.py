@@ -73,7 +73,7 @@ def plan(
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
-    own_deadline = deadline if deadline is None or not completion else began + SEQUENTIAL_SHARE * time_limit
+    own_deadline = deadline if time_limit is None or not completion else began + SEQUENTIAL_SHARE * time_limit
     space = problem.space
     order = list(range(len(problem.agents)))
     best: Pass | None = None
@@ -101,8 +101,8 @@ def plan(
     if best.failed and completion:
         # lacam first: if it plans everyone the repair is not needed; keep some time for it
         now = time.perf_counter()
-        left = None if deadline is None else max(0.0, deadline - now - min(REPAIR_RESERVE * time_limit,
-                                                                             2.0 * (now - began) / attempts))
+        left = None if time_limit is None else max(0.0, began + time_limit - now - min(
+            REPAIR_RESERVE * time_limit, 2.0 * (now - began) / attempts))
         completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap)
         stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
         if not completed.unplanned:
@@ -160,7 +160,7 @@ def _repair(problem: Problem, space: SearchSpace, best: Pass, budget: int, gap: 
                                 start_heading=agent.heading, expansion_budget=budget)
             expansions += result.expansions
             replanned += 1
-            if result.ok:
+            if result.path is not None:
                 table.reserve(agent.id, result.path)
                 found[i] = (result.path, result.cost)
             else:
@@ -191,7 +191,7 @@ def _fallback_diagnostic(problem: Problem, space: SearchSpace, table: Reservatio
         if holder is not None and holder != agent.id:
             clashes += 1
             first = first or (holder, space.graph.node_ids[node], t)
-    if not clashes:
+    if not clashes or first is None:
         return ""
     return (f"; its free-map optimal path would break {clashes} reservation(s), first with robot "
             f"{first[0]} at {first[1]} step {first[2]} (diagnostic only, not executed)")

@@ -122,6 +122,7 @@ def plan_robot(
     intervals = SafeIntervals(table, robot)
     interval_cache = intervals.cache
     start_iv = intervals.index_at(start, start_step)
+    assert start_iv is not None  # prepare() checked that the start is free at start_step
 
     lane_holder, L, gap = table.lane_holder, table.lane_count, table.gap
     state_node, moves = space.state_node, space.moves

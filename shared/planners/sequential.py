@@ -62,7 +62,7 @@ def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck:
         found = search(space, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
                        start_heading=agent.heading, expansion_budget=budget)
         result.expansions += found.expansions
-        if found.ok:
+        if found.path is not None:
             table.reserve(agent.id, found.path)
             result.found[i] = (found.path, found.cost)
         else:

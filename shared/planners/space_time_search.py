@@ -25,6 +25,8 @@ from __future__ import annotations
 import heapq
 from dataclasses import dataclass
 
+import numpy as np
+
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
 
@@ -64,16 +66,17 @@ class SearchSetup:
     """What both single-robot searches work out before their loop: the same checks, the same bound."""
 
     start_state: int
-    h_goal: object
+    h_goal: np.ndarray
     goal_from: int
     horizon: int
-    excess: object
+    excess: np.ndarray | None
+    """Set whenever the goal frees up after the start (``goal_from`` later than the start step)."""
 
     def bound(self, state: int, t: int, step_cost: float) -> float:
         """Lower bound on the cost still to pay from ``state`` at step ``t`` (see module doc)."""
         h = self.h_goal[state]
         wait_left = self.goal_from - t
-        if wait_left > 0:
+        if wait_left > 0 and self.excess is not None:
             return max(h, wait_left * step_cost + self.excess[state])
         return h
 

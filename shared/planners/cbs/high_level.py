@@ -76,7 +76,7 @@ class _Node:
         return sum(r.cost for r in self.routes)
 
     def constraints_of(self, robot: int) -> list[Constraint]:
-        found = []
+        found: list[Constraint] = []
         node: _Node | None = self
         while node is not None:
             found.extend(c for c in node.added if c.robot == robot)
@@ -166,16 +166,15 @@ def plan(problem: Problem, *, time_limit: float = DEFAULT_TIME_LIMIT, max_nodes:
 
 def _run(search: _Search, max_nodes: int | None) -> _Node | str:
     """The high-level best-first search; the solution node, or why there is none."""
-    n = len(search.robots)
-    routes: list[Route | None] = [None] * n
-    for i in range(n):
-        routes[i] = search.replan(i, [], routes)
-        if routes[i] is None:
+    routes: list[Route] = []  # robot i's route is planned against those of robots 0 .. i-1
+    for i, robot in enumerate(search.robots):
+        route = search.replan(i, [], routes)
+        if route is None:
             name = search.table.graph.node_ids
-            robot = search.robots[i]
             return (f"robot {i}: goal {name[robot.goal]} cannot be reached from "
                     f"{name[robot.costs.space.state_node[robot.start]]}; CBS plans all robots jointly or none")
-    root = _Node(None, (), list(routes), find_conflicts(routes, search.V, search.L))
+        routes.append(route)
+    root = _Node(None, (), routes, find_conflicts(routes, search.V, search.L))
     _evaluate(search, root)
     open_list = [(root.cost + root.h, len(root.conflicts), 0, root)]
     tie = 0
