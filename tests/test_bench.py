@@ -207,6 +207,7 @@ def csv_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_bench_paper_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     from coordinator.cli import main as cli_main
 
@@ -255,6 +256,7 @@ def test_bench_paper_refuses_a_csv_with_other_columns(tmp_path):
         paper.main(paper_args(tmp_path))
 
 
+@pytest.mark.slow
 def test_bench_paper_gives_up_on_a_planner_after_its_time_outs(tmp_path, monkeypatch, capsys):
     """--give-up 2: two time-outs at k=5 skip the third seed and all of k=10, also on resume."""
     import bench.paper as paper
@@ -293,6 +295,7 @@ def test_bench_paper_gives_up_on_a_planner_after_its_time_outs(tmp_path, monkeyp
 
 
 # -- bench movingai and make bench ----------------------------------------------------------
+@pytest.mark.slow
 def test_bench_movingai_writes_csv_and_markdown(tmp_path, capsys):
     import bench.movingai as movingai
 
@@ -307,6 +310,7 @@ def test_bench_movingai_writes_csv_and_markdown(tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_make_bench_reports_machine_and_skips_what_it_says(tmp_path, capsys):
     import bench.planning as planning
 
@@ -321,6 +325,7 @@ def test_make_bench_reports_machine_and_skips_what_it_says(tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_bench_paper_divides_by_the_reference_planner_of_the_same_instance(tmp_path, monkeypatch, capsys):
     """With a stand-in "cbs" that plans like the paper's method, every ratio is exactly 1."""
     import bench.paper as paper
@@ -336,6 +341,7 @@ def test_bench_paper_divides_by_the_reference_planner_of_the_same_instance(tmp_p
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_bench_slow_robots_writes_its_table(tmp_path, capsys):
     import bench.slow_robots as slow_robots
 

@@ -18,6 +18,8 @@ from coordinator.mapfiles import load_map
 from coordinator.store import Store
 from tests.test_daemon import free_endpoint
 
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"
 

@@ -156,6 +156,7 @@ def test_a_wrong_password_is_refused_in_one_line_naming_the_endpoint_and_the_use
             parse(Role.CLIENT, "--connect", endpoint).open()
 
 
+@pytest.mark.slow
 def test_every_tool_reaches_the_coordinator_its_config_file_names(tmp_path):
     """``swarm --config`` used to ignore the file's endpoint; ``dispatch`` and ``watch`` had no
     ``--config``.  Here the file is all they are given."""

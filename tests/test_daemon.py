@@ -36,6 +36,8 @@ from shared.audit import audit_plan
 from shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,
                              RobotPlan, TaskRequest, TaskStatus, encode)
 
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 DEPLOY = REPO / "deploy"
 STEP = 0.05

@@ -23,6 +23,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from connection.fleet_description import FleetDescriptionError, fleet_description_from, read_fleet_description
 from connection.deployment import Deployment
 
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 
 FLEET = {

@@ -17,6 +17,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 GUIDE = REPO / "deploy" / "README.md"
 

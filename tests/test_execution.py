@@ -12,9 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.mapfiles import load_map
 from shared.audit import audit_plan
+
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"

@@ -53,6 +53,7 @@ def fuzzed(tmp_path_factory):
     return run(FuzzSettings.quick_run(seed=3, workdir=tmp_path_factory.mktemp("fuzz")))
 
 
+@pytest.mark.slow
 def test_the_run_itself_worked(fuzzed):
     assert not fuzzed.error, fuzzed.error
     assert fuzzed.announced == 20
@@ -62,6 +63,7 @@ def test_the_run_itself_worked(fuzzed):
     assert fuzzed.forgeries > 0 and fuzzed.valid_put > 0
 
 
+@pytest.mark.slow
 def test_every_input_problem_is_an_ordinary_rejection(fuzzed):
     assert fuzzed.daemon_alive and fuzzed.daemon_exit == 0
     assert fuzzed.internal_errors == 0, fuzzed.rejected
@@ -72,20 +74,24 @@ def test_every_input_problem_is_an_ordinary_rejection(fuzzed):
     assert not fuzzed.accepted_hostile
 
 
+@pytest.mark.slow
 def test_no_error_in_the_daemons_log(fuzzed):
     assert not fuzzed.tracebacks, fuzzed.tracebacks[:3]
     assert not [k for k in fuzzed.log_events if k.startswith("error ")], fuzzed.log_errors[:3]
 
 
+@pytest.mark.slow
 def test_zero_executed_conflicts(fuzzed):
     assert fuzzed.executed_conflicts == 0, fuzzed.conflicts[:5]
 
 
+@pytest.mark.slow
 def test_zero_tasks_done_early(fuzzed):
     assert fuzzed.executed_conflicts is not None  # the recording was audited
     assert not fuzzed.done_early, fuzzed.done_early[:5]
     assert not fuzzed.done_by_robots_without_track
 
 
+@pytest.mark.slow
 def test_every_valid_task_done(fuzzed):
     assert fuzzed.valid_done == fuzzed.valid_put, fuzzed.valid_not_done[:5]

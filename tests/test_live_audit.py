@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 
 from coordinator.demo import free_port, open_when_ready, stop_process
 from coordinator.dispatcher import Dispatcher
@@ -52,6 +53,7 @@ def plant_vertex_conflict(run: dict) -> tuple[str, str]:
     return first["id"], second["id"]
 
 
+@pytest.mark.slow
 def test_live_audit_of_a_running_fleet_and_of_its_recording(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record = tmp_path / "run.json"
@@ -103,12 +105,14 @@ def test_live_audit_of_a_running_fleet_and_of_its_recording(tmp_path):
     assert f"vertex conflict: robots {a} and {b} both at node" in caught.stdout, caught.stdout
 
 
+@pytest.mark.slow
 def test_audit_without_a_file_or_live_says_what_it_needs():
     result = subprocess.run(cli("audit"), cwd=REPO, capture_output=True, text=True, timeout=30)
     assert result.returncode == 2
     assert "say what to audit" in result.stderr and "--live" in result.stderr
 
 
+@pytest.mark.slow
 def test_live_audit_needs_a_duration_and_a_reachable_coordinator():
     no_bound = subprocess.run(cli("audit", "--live"), cwd=REPO, capture_output=True, text=True, timeout=30)
     assert no_bound.returncode == 2 and "--duration" in no_bound.stderr

@@ -23,6 +23,8 @@ import pytest
 
 from bench.partitions import netns_unavailable
 
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 
 

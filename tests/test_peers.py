@@ -18,6 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"
 
 
+@pytest.mark.slow
 def test_without_the_peers_chronofleet_runs_alone_and_says_so(tmp_path):
     """A user's checkout: no ../shared; the maps/ copies serve, the peers are skipped with a note."""
     empty = tmp_path / "shared"
@@ -66,6 +67,7 @@ def test_lacam3_results_are_read_per_agent():
     assert peers.parse_lacam3_result("solved=0\ncomp_time=30000\n", 2) == (30.0, None)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (REPO.parent / "shared" / "peers" / "pypibt").is_dir()
                     and not (REPO.parent.parent / "shared" / "peers" / "pypibt").is_dir(),
                     reason="pypibt is not next to this checkout")

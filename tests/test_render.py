@@ -48,6 +48,7 @@ def warehouse_plan(tmp_path_factory) -> Path:
     return write_plan(plan, tmp_path_factory.mktemp("render") / "plan.json")
 
 
+@pytest.mark.slow
 def test_png_still_of_a_grid_plan(warehouse_plan, tmp_path):
     out = tmp_path / "out.png"
     result = chronofleet("render", str(warehouse_plan), "--map", str(MAPS / "warehouse-small.yaml"), "-o", str(out))
@@ -56,6 +57,7 @@ def test_png_still_of_a_grid_plan(warehouse_plan, tmp_path):
     assert 0.8 < width / height < 1.2  # a 20 x 20 grid is drawn square
 
 
+@pytest.mark.slow
 def test_gif_animation_is_subsampled_to_max_frames(warehouse_plan, tmp_path):
     out = tmp_path / "out.gif"
     result = chronofleet("render", str(warehouse_plan), "--map", str(MAPS / "warehouse-small.yaml"),
@@ -66,6 +68,7 @@ def test_gif_animation_is_subsampled_to_max_frames(warehouse_plan, tmp_path):
         assert 1 < image.n_frames <= 20
 
 
+@pytest.mark.slow
 def test_waypoint_graph_renders(tmp_path):
     graph = load_map(MAPS / "figure1.yaml")
     plan_path = write_plan(reservation_plan(Problem(graph, random_agents(graph, 3, seed=4, min_distance=3))),
@@ -77,6 +80,7 @@ def test_waypoint_graph_renders(tmp_path):
     assert width > height  # figure1 is wider (x 0..6) than high (y 0..3)
 
 
+@pytest.mark.slow
 def test_unknown_node_is_exit_2_naming_the_node(warehouse_plan, tmp_path):
     doc = json.loads(warehouse_plan.read_text())
     doc["robots"][2]["path"][3] = "Z9"

@@ -248,6 +248,7 @@ class StatusLog:
         self._sub.undeclare()
 
 
+@pytest.mark.slow
 def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(tmp_path):
     fleet, count = "e2e", 8
     keys = Keys(fleet)
@@ -290,6 +291,7 @@ def test_swarm_robots_carry_out_their_tasks_and_what_they_did_passes_the_audit(t
     assert "resources:" in output
 
 
+@pytest.mark.slow
 def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_error(tmp_path):
     fleet = "refuse"
     keys = Keys(fleet)
@@ -320,6 +322,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
             first.close()
 
 
+@pytest.mark.slow
 def test_a_hung_robot_keeps_its_token_and_a_killed_process_loses_its_robots(tmp_path):
     fleet = "faults"
     with coordinator(tmp_path, fleet) as (endpoint, session):

@@ -41,6 +41,8 @@ from coordinator.dispatcher import Dispatcher
 from shared import protocol
 from shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids
 
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
+
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
 FLEET = "sec"

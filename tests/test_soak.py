@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from bench.soak import (SoakRecorder, SoakSpec, fault_schedule, merged_tracks, sat_where_it_reappeared,
                         task_outcomes, audit_executed, initial_starts, write_scen)
 from coordinator.mapfiles import load_map, load_scen
@@ -24,6 +26,7 @@ REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
 
 
+@pytest.mark.slow
 def test_the_quick_soak_has_no_executed_conflict_and_loses_no_task(tmp_path):
     run = subprocess.run([sys.executable, "-m", "bench.soak", "--quick", "--out", str(tmp_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=85)

@@ -400,6 +400,7 @@ def test_reset_state_moves_the_damaged_files_aside_and_starts_afresh(crashed):
 
 # -- a real coordinator, killed ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_path: Path):
     """Tasks accepted over Zenoh, SIGKILL, half the WAL lost: the restart exits 2 with one line
     naming the WAL; ``--reset-state`` starts afresh with the old files kept aside."""
@@ -451,6 +452,7 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
         daemon.kill()
 
 
+@pytest.mark.slow
 def test_the_store_benchmark_measures_every_variant(tmp_path: Path):
     from bench import store as bench_store
 

@@ -240,6 +240,7 @@ def swarm_command(state: Path, *extra: str, endpoint: str = "tcp/127.0.0.1:9") -
             "--processes", "2", "--connect", endpoint, "--state", str(state), *extra]
 
 
+@pytest.mark.slow
 def test_a_corrupt_state_is_one_line_and_exit_2_and_reset_state_moves_it_aside(tmp_path):
     state = tmp_path / "state"
     state.mkdir()
@@ -311,6 +312,7 @@ def status_of(session, keys: Keys) -> dict | None:
     return None
 
 
+@pytest.mark.slow
 def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_path):
     fleet, count, step = "state", 6, 0.2
     keys = Keys(fleet)
