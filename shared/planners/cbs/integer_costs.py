@@ -91,6 +91,7 @@ _INTEGER_COSTS: "weakref.WeakKeyDictionary[SearchSpace, IntegerCosts]" = weakref
 
 
 def integer_costs(space: SearchSpace) -> IntegerCosts:
+    """The space's integer costs, built on first use and kept as long as the space lives."""
     costs = _INTEGER_COSTS.get(space)
     if costs is None:
         costs = _INTEGER_COSTS[space] = IntegerCosts(space)
