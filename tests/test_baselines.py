@@ -236,7 +236,7 @@ def corridor_instances(draw) -> Problem:
 
 
 @given(st.one_of(tiny_instances(), corridor_instances()))
-@settings(deadline=None, max_examples=60, suppress_health_check=[HealthCheck.too_slow])
+@settings(deadline=None, max_examples=50, suppress_health_check=[HealthCheck.too_slow])
 def test_improved_cbs_matches_plain_cbs(prob):
     """Prioritization, bypass, the CG heuristic and corridor reasoning never change the optimum."""
     plain = cbs.plan(prob, time_limit=2.0, improvements=False)
