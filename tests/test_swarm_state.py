@@ -30,7 +30,7 @@ from robot_client.driver import StoppingPoint
 from robot_client.swarm import choose_starts, place_robots
 from robot_client.swarm_state import (StateError, StateLock, StateRecorder, lay_out, read_state, read_state_file,
                                       state_document, worker_file, write_state_file)
-from shared.graph import Graph, grid_from_passable
+from shared.graph import Graph
 from shared.plan import is_edge_position, split_edge_position
 from shared.protocol import Keys, RobotPlan
 from tests.test_robot_client import corridor, wait_until
@@ -240,6 +240,7 @@ def swarm_command(state: Path, *extra: str, endpoint: str = "tcp/127.0.0.1:9") -
             "--processes", "2", "--connect", endpoint, "--state", str(state), *extra]
 
 
+@pytest.mark.slow
 def test_a_corrupt_state_is_one_line_and_exit_2_and_reset_state_moves_it_aside(tmp_path):
     state = tmp_path / "state"
     state.mkdir()
@@ -311,6 +312,7 @@ def status_of(session, keys: Keys) -> dict | None:
     return None
 
 
+@pytest.mark.slow
 def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_path):
     fleet, count, step = "state", 6, 0.2
     keys = Keys(fleet)
