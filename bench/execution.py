@@ -391,6 +391,10 @@ def run_table(r: RunResult) -> str:
          f"{_f(r.status_end.get('plans_sent'))} / {_f(r.status_end.get('aside_moves'))} / "
          f"{_f(r.status_end.get('planning_latency', {}).get('p50_ms'))} / "
          f"{_f(r.status_end.get('planning_latency', {}).get('p99_ms'))} ms"),
+        ("daemon: progress -> the releases it unlocks, p50 / p99 / count",
+         f"{_f(r.status_end.get('release_latency', {}).get('p50_ms'))} / "
+         f"{_f(r.status_end.get('release_latency', {}).get('p99_ms'))} ms / "
+         f"{_f(r.status_end.get('release_latency', {}).get('count'))}"),
         ("daemon log lines by level", ", ".join(f"{n} {k}" for k, n in sorted(r.daemon_log_levels.items())) or "-"),
         ("exit codes: swarm / daemon", f"{_f(r.swarm_exit)} / {_f(r.daemon_exit)}"),
         ("wall time of the run (setup, window, stop, audit)", f"{r.wall_seconds:.0f} s"),

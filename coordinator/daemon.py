@@ -59,7 +59,8 @@ class DaemonSettings:
 
 @dataclass
 class LatencyLog:
-    """Task-to-plan latencies (seconds), for the status queryable's percentiles."""
+    """Latencies (seconds) for the status queryable's percentiles: task put to planned (per task,
+    from ``received``), or any other span given to :meth:`add`."""
 
     received: dict[str, float] = field(default_factory=dict)
     samples: list[float] = field(default_factory=list)
@@ -67,9 +68,12 @@ class LatencyLog:
     def planned(self, task_id: str) -> None:
         began = self.received.pop(task_id, None)
         if began is not None:
-            self.samples.append(time.perf_counter() - began)
-            if len(self.samples) > 10_000:
-                del self.samples[:5_000]
+            self.add(time.perf_counter() - began)
+
+    def add(self, seconds: float) -> None:
+        self.samples.append(seconds)
+        if len(self.samples) > 10_000:
+            del self.samples[:5_000]
 
     def percentiles(self) -> dict[str, float | None]:
         if not self.samples:
@@ -102,6 +106,9 @@ class Coordinator:
         self._reset_state = reset_state
         self.epoch = time.time()
         self.latency = LatencyLog()
+        # progress to the releases it unlocks: from Zenoh's thread handing over the batch's first
+        # progress report to those releases being published (the wire must never wait for planning)
+        self.release_latency = LatencyLog()
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
@@ -313,9 +320,15 @@ class Coordinator:
             self.fleet.outbox = []
         if any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox):
             outbox += self._guarded("assign", self._assign) or []
-        if any(item.kind == "progress" for item in batch):  # robots that waited may go on now
-            outbox += self._guarded("release", lambda: self.fleet.extend_releases(self.step)) or []
+        reports = [item.received for item in batch if item.kind == "progress"]
+        released = False
+        if reports:  # robots that waited may go on now
+            releases = self._guarded("release", lambda: self.fleet.extend_releases(self.step)) or []
+            released = bool(releases)
+            outbox += releases
         self._commit_and_publish(outbox)
+        if released:
+            self.release_latency.add(time.perf_counter() - min(reports))
         self._log_fleet_events()
 
     def _assign(self) -> list[Message]:
@@ -471,6 +484,7 @@ class Coordinator:
             "tasks": f.task_counts(),
             "queued": len(f.queue),
             "planning_latency": self.latency.percentiles(),
+            "release_latency": self.release_latency.percentiles(),
             "rejected": dict(f.counters.rejected),
             "plans_sent": f.counters.plans_sent,
             "aside_moves": f.counters.aside_moves,

@@ -13,7 +13,8 @@ from __future__ import annotations
 import asyncio
 import queue
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import zenoh
@@ -27,6 +28,7 @@ class Incoming:
     payload: bytes
     query: Any = None
     sample_kind: str = "PUT"
+    received: float = field(default_factory=time.perf_counter)  # when Zenoh's thread handed it over
 
 
 class LoopBridge:

@@ -742,6 +742,9 @@ def test_queryables_timeline_status_map_clock(served, islands_map: Path):
     assert (q1_status["node"], q1_status["idle"], q1_status["alive"], q1_status["task"]) == ("5,3", False, True, "t-q1")
     latency = status["planning_latency"]
     assert latency["count"] == 4 and 0 < latency["p50_ms"] <= latency["p90_ms"] <= latency["p99_ms"] < 1000
+    releases = status["release_latency"]  # progress -> releases it unlocked (robots drove, so some were)
+    assert set(releases) == {"p50_ms", "p90_ms", "p99_ms", "count"}
+    assert releases["count"] == 0 or 0 < releases["p50_ms"] <= releases["p99_ms"]
     assert status["plans_sent"] == 4 + status["aside_moves"] and status["rejected"] == {}
 
     rebuilt = protocol.graph_from_document(client.query_doc(KEYS.map))
