@@ -14,9 +14,11 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from coordinator.mapfiles import load_map
 from coordinator.store import Store
+from files.maps import load_map
 from tests.test_daemon import free_endpoint
+
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
 REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"

@@ -29,12 +29,14 @@ import msgpack
 import pytest
 import zenoh
 
-from coordinator.mapfiles import load_map
 from connection import session_config
+from files.maps import load_map
 from shared import protocol
 from shared.audit import audit_plan
 from shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,
                              RobotPlan, TaskRequest, TaskStatus, encode)
+
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
 REPO = Path(__file__).resolve().parent.parent
 DEPLOY = REPO / "deploy"
@@ -601,9 +603,9 @@ BAD_TASKS: list[tuple[str, bytes, str | None, str]] = [
     ("wrong-type", b'{"id": "t-prio", "goal": "1,1", "priority": "high"}', "t-prio",
      "TaskRequest.priority must be int, got str"),
     ("wrong-type", b'{"id": "t-null", "goal": null}', "t-null", "TaskRequest.goal must not be null"),
-    ("wrong-type", b'{"id": "t-empty-goal", "goal": ""}', "t-empty-goal", "non-empty node id"),
+    ("wrong-type", b'{"id": "t-empty-goal", "goal": ""}', "t-empty-goal", "non-empty goal"),
     ("wrong-type", msgpack.packb({"id": 7, "goal": "1,1"}), None, ""),
-    ("missing-field", b'{"id": "t-nogoal"}', "t-nogoal", "TaskRequest needs field 'goal'"),
+    ("missing-field", b'{"id": "t-nogoal"}', "t-nogoal", "TaskRequest needs a non-empty goal"),
     ("unknown-field", b'{"id": "t-colour", "goal": "1,1", "colour": "red"}', "t-colour",
      "TaskRequest has no field(s) colour"),
     ("bad-version", b'{"id": "t-v2", "goal": "1,1", "version": 2}', "t-v2", "schema version 2 is not supported"),
@@ -740,6 +742,9 @@ def test_queryables_timeline_status_map_clock(served, islands_map: Path):
     assert (q1_status["node"], q1_status["idle"], q1_status["alive"], q1_status["task"]) == ("5,3", False, True, "t-q1")
     latency = status["planning_latency"]
     assert latency["count"] == 4 and 0 < latency["p50_ms"] <= latency["p90_ms"] <= latency["p99_ms"] < 1000
+    releases = status["release_latency"]  # progress -> releases it unlocked (robots drove, so some were)
+    assert set(releases) == {"p50_ms", "p90_ms", "p99_ms", "count"}
+    assert releases["count"] == 0 or 0 < releases["p50_ms"] <= releases["p99_ms"]
     assert status["plans_sent"] == 4 + status["aside_moves"] and status["rejected"] == {}
 
     rebuilt = protocol.graph_from_document(client.query_doc(KEYS.map))

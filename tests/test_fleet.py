@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 
 import numpy as np
 
-from bench.fleet_sim import simulate
-from coordinator.mapfiles import load_map
+from bench.fleet_sim import OrderViolation, simulate
+from files.maps import load_map
 from shared.audit import audit_plan
-from shared.fleet import ASIDE_PREFIX, SLOW_PACE, Fleet
+from shared.fleet import ASIDE_PREFIX, RESEND_STEPS, SLOW_PACE, Fleet
 from shared.graph import Graph, grid_from_passable
-from shared.protocol import RobotPlan, TaskRequest, TaskStatus
+from shared.protocol import Release, RobotPlan, TaskRequest, TaskStatus
 
 MAPS = Path(__file__).resolve().parent.parent / "maps"
 EPOCH, DT = 1000.0, 1.0
@@ -415,6 +416,37 @@ def test_a_robot_bound_for_where_a_lost_robot_may_be_stops_short_and_its_task_is
     assert r2.task is None and run.executed["r2"][-1] in ("0,0", "1,0")  # it stopped short and is idle
 
 
+def test_the_simulated_robots_are_the_real_plan_followers():
+    """bench/fleet_sim.py drives robot_client's PlanFollower: its counters are what the robots did."""
+    run = simulate(Fleet(load_map(MAPS / "warehouse-small.yaml")), robots=8, steps=80, seed=1, delay_prob=0.2)
+    counters = [follower.counters for follower in run.robots.values()]
+    assert sum(c.arrivals for c in counters) >= run.tasks_done > 0
+    assert sum(c.plans_started for c in counters) >= run.tasks_done
+    assert {r: f.track.path(0, 79) for r, f in run.robots.items()} == run.executed
+    assert all(c.plans_refused == 0 and c.driver_errors == 0 for c in counters)
+
+
+@pytest.mark.parametrize("lie, complaint", [
+    ("elsewhere", "r0's order bogus starts at 5,0, the robot is at 0,0"),
+    ("twice", "robot r0 got two orders at step 3"),
+])
+def test_the_simulation_catches_orders_that_break_the_protocol(lie, complaint):
+    """The loop's own checks can fail: an order that starts away from the robot, or two new
+    orders for one robot in one step, are reported as such."""
+    class Liar(Fleet):
+        def tick(self, step, epoch, step_seconds, **options):
+            out = super().tick(step, epoch, step_seconds, **options)
+            if step == 3:
+                starts = ["5,0"] if lie == "elsewhere" else ["0,0", "0,0"]
+                out += [RobotPlan.from_path("r0", f"bogus{'' if i == 0 else i}", 0, step + 2, [node, "1,0"],
+                                            epoch, step_seconds) for i, node in enumerate(starts)]
+            return out
+
+    aisle = grid_from_passable([[True] * 8], name="aisle")
+    with pytest.raises(OrderViolation, match=complaint):
+        simulate(Liar(aisle), robots=2, steps=6, seed=0, starts={"r0": "0,0", "r1": "7,0"}, tasks={})
+
+
 # -- issue 10's causes of executed collisions, one regression test each -----------------------
 
 def _lone_trip(lead_steps: int = 2, **options) -> tuple[Fleet, RobotPlan]:
@@ -525,7 +557,7 @@ def test_one_phase_that_raises_does_not_stop_the_others():
     """The daemon runs the tick's phases one by one; they are named, so its log says which failed."""
     fleet, _ = _lone_trip()
     names = [name for name, _ in fleet.tick_phases(1, EPOCH, DT)]
-    assert names == ["forget", "strand", "claims", "retime", "assign", "release"]
+    assert names == ["forget", "strand", "claims", "retime", "deadlocks", "assign", "release"]
 
 
 def test_a_lost_robot_that_cannot_be_stranded_still_gives_its_task_back():
@@ -586,3 +618,108 @@ def test_a_robot_that_announces_in_a_late_robots_corridor_steps_aside_for_it():
     assert all(mover.plan[i] not in ("3,0", "2,0->3,0") for i in range(mover.released_index + 1))
     report = audit_plan(fleet.graph, fleet.timeline_document("corridor-with-a-bay", 1))
     assert report.ok, [f.message for f in report.findings[:5]]
+
+
+def _punctual_reports(fleet: Fleet, step: int, robots: str) -> None:
+    """Every robot reports one more entry of its plan if it is released and due (else where it is)."""
+    for rid in robots:
+        r = fleet.robots[rid]
+        if r.task is None:
+            fleet.progress(rid, step, r.node, None, None, now=step)
+            continue
+        i = min(r.released_index, r.progress_index + 1, max(0, step - r.plan_start))
+        fleet.progress(rid, step, r.plan[i].split("->")[0], None, r.task, plan_index=i, now=step)
+
+
+def test_robots_boxed_in_behind_a_robot_that_announced_among_them_are_planned_again_together():
+    """A corridor with one side pocket: robots a and b are planned along it, then c announces on
+    it, between them and their goals.  Neither can be routed around c, and c may not move while
+    they are planned through it: a deadlock.  The group is planned again from where each stands:
+    c into the pocket first, then b and a after it."""
+    corridor = grid_from_passable([[c == "." for c in row] for row in ["........", "####.###"]])
+    fleet = Fleet(corridor, lead_steps=2)
+    assert fleet.announce("a", "0,0", None, 0).ok and fleet.announce("b", "1,0", None, 0).ok
+    fleet.submit(TaskRequest(id="tb", goal="7,0", robot="b"), 0)
+    fleet.submit(TaskRequest(id="ta", goal="6,0", robot="a"), 0)
+    assert {p.robot for p in plans(fleet.tick(0, EPOCH, DT))} == {"a", "b"}
+    assert fleet.announce("c", "3,0", None, 1).ok
+    regrouped = []
+    for step in range(1, 30):
+        out = fleet.tick(step, EPOCH, DT)
+        regrouped += [(p.robot, p.path[-1]) for p in plans(out)]
+        for rid in "ab":  # nobody is released onto c's node while c stands there
+            r = fleet.robots[rid]
+            if fleet.robots["c"].node == "3,0":
+                assert "3,0" not in r.plan[: r.released_index + 1], (step, rid, r.plan)
+        _punctual_reports(fleet, step, "abc")
+    assert sorted(regrouped) == [("a", "6,0"), ("b", "7,0"), ("c", "4,1")]
+    assert fleet.counters.deadlocks_broken == 1
+    assert {t.id: t.state for t in fleet.tasks.values()} == {"ta": "done", "tb": "done"}
+
+
+def test_a_robot_that_missed_its_release_is_sent_its_order_and_release_again():
+    """A coordinator killed between commit and publish, or a robot paused while a release was
+    sent: the robot waits at its old release.  Its reports say so, and after ``RESEND_STEPS``
+    of them its order and release are sent again (not at once: a release may be on its way)."""
+    fleet, plan = _lone_trip()
+    robot = fleet.robots["r1"]
+    sent_again = []
+    for step in range(8):
+        fleet.tick(step, EPOCH, DT)
+        known = min(plan.released_index, robot.released_index)  # what it heard: the plan's first release
+        index = min(known, max(0, step - plan.start_step))
+        out = fleet.progress("r1", step, plan.path[index].split("->")[0], None, "t1", plan_index=index,
+                             released_index=known, now=step)
+        sent_again += [(step, type(m).__name__, m.released_index) for m in out if isinstance(m, (RobotPlan, Release))]
+    assert robot.released_index > plan.released_index
+    first = [s for s, kind, _ in sent_again if kind == "RobotPlan"]
+    assert first and first[0] >= plan.released_index + RESEND_STEPS - 1
+    assert {kind for _, kind, _ in sent_again} == {"RobotPlan", "Release"}
+    assert len(first) <= 1 + (7 - first[0]) // RESEND_STEPS  # at most every RESEND_STEPS
+    assert fleet.counters.resent == len(first)
+
+
+def test_a_task_of_several_goals_takes_its_robot_through_them_in_order():
+    """A LoRR task: errands in order, done at the last; from its first errand on it is its robot's."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok and fleet.announce("r2", "9,9", None, 0).ok
+    out = fleet.submit(TaskRequest(id="t", goals=["5,0", "0,3", "9,0"]), 0)
+    assert [(m.state, m.goal, m.errand, m.errands) for m in out if isinstance(m, TaskStatus)] == [
+        ("accepted", "5,0", 0, 3)]
+    seen, step, reached = [], 0, []
+    for _ in range(3):
+        (plan,) = plans(fleet.tick(step, EPOCH, DT))
+        assert plan.robot == "r1"  # the nearest robot, and then the one that did the first errand
+        reached.append(plan.path[-1])
+        for i, position in enumerate(plan.path):
+            step = plan.start_step + i
+            if i:
+                fleet.tick(step, EPOCH, DT)
+            out = fleet.progress("r1", step, position.split("->")[0], None, plan.order_id, plan_index=i, now=step)
+            seen += [(m.state, m.errand, m.goal) for m in out if isinstance(m, TaskStatus)]
+        step += 1
+    assert reached == ["5,0", "0,3", "9,0"]
+    # each errand: active when the robot sets off (after its planned status), and on arrival the
+    # next errand's goal (still active: the robot has the task), then done at the last goal
+    assert seen == [("active", 0, "5,0"), ("active", 1, "0,3"), ("active", 1, "0,3"), ("active", 2, "9,0"),
+                    ("active", 2, "9,0"), ("done", 2, "9,0")]
+    assert fleet.tasks["t"].robot == "r1" and fleet.counters.tasks_done == 1 and fleet.counters.errands_done == 3
+
+
+def test_a_restart_between_two_errands_queues_the_task_for_the_robot_that_has_it():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t", goals=["3,0", "6,0"]), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    for i, position in enumerate(plan.path):
+        if i:
+            fleet.tick(i, EPOCH, DT)
+        fleet.progress("r1", i, position.split("->")[0], None, "t", plan_index=i, now=i)
+    assert fleet.tasks["t"].errand == 1 and fleet.queue == ["t"]
+    robots = [fleet.robot_document(r) for r in fleet.robots]
+    tasks = [asdict(t) for t in fleet.tasks.values()]
+    again = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    again.restore(robots, tasks, len(plan.path))
+    assert again.queue == ["t"]
+    (second,) = plans(again.tick(len(plan.path), EPOCH, DT))
+    assert (second.robot, second.path[0], second.path[-1]) == ("r1", "3,0", "6,0")

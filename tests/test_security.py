@@ -36,10 +36,12 @@ import yaml
 import zenoh
 
 from connection import ConnectionSettings, SessionError
-from coordinator.demo import stop_process
+from coordinator.local_fleet import stop_process
 from coordinator.dispatcher import Dispatcher
 from shared import protocol
 from shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids
+
+pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"

@@ -25,9 +25,9 @@ from typing import Any, Callable
 
 import pytest
 
-from coordinator.mapfiles import load_map
 from coordinator.store import (DB_NAME, GENERATION_NAME, SHM_NAME, WAL_NAME, DamagedState, GenerationFile,
                                StateMismatch, Store, StoreError, check_record, conforms)
+from files.maps import load_map
 from shared.fleet import RobotRecord, TaskRecord
 from tests.test_daemon import Client, Daemon, free_endpoint, wait_until
 
@@ -41,8 +41,8 @@ TASKS = 12
 
 WRITER = """
 import os, sys
-from coordinator.mapfiles import load_map
 from coordinator.store import Store
+from files.maps import load_map
 from shared.fleet import Fleet
 from shared.protocol import TaskRequest
 
@@ -400,6 +400,7 @@ def test_reset_state_moves_the_damaged_files_aside_and_starts_afresh(crashed):
 
 # -- a real coordinator, killed ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_path: Path):
     """Tasks accepted over Zenoh, SIGKILL, half the WAL lost: the restart exits 2 with one line
     naming the WAL; ``--reset-state`` starts afresh with the old files kept aside."""
@@ -451,6 +452,7 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
         daemon.kill()
 
 
+@pytest.mark.slow
 def test_the_store_benchmark_measures_every_variant(tmp_path: Path):
     from bench import store as bench_store
 

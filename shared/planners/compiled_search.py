@@ -160,7 +160,14 @@ def _rebuild(arrays, V: int, eid: int, entries: np.ndarray) -> TimedPath:
 
 # -- the compiled search ------------------------------------------------------------------------
 
-@njit(cache=True, inline="always", _nrt=False)
+# ``_nrt=False`` compiles without numba's reference counting of arrays (an option its type hints
+# do not list): the search allocates nothing, it only reads and writes the arrays it is given, and
+# the atomic counter updates measured as half of its time on this machine.  Helpers are inlined
+# into the search, where the same holds.
+_compiled = njit(cache=True, _nrt=False)  # type: ignore[call-overload]
+_inlined = njit(cache=True, inline="always", _nrt=False)  # type: ignore[call-overload]
+
+@_inlined
 def _first_at_or_after(steps, o, c, t):
     """Index (from ``o``) of the first of ``steps[o:o+c]`` that is ``>= t``."""
     lo = 0
@@ -174,7 +181,7 @@ def _first_at_or_after(steps, o, c, t):
     return lo
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _first_end_at_or_after(intervals, o, c, t):
     """Index (from ``o``) of the first interval of ``intervals[:, o:o+c]`` that ends at ``>= t``."""
     lo = 0
@@ -188,7 +195,7 @@ def _first_end_at_or_after(intervals, o, c, t):
     return lo
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _lane_held_by_other(l_off, l_cnt, l_steps, l_holders, lane, x, robot):
     o = l_off[lane]
     c = l_cnt[lane]
@@ -196,7 +203,7 @@ def _lane_held_by_other(l_off, l_cnt, l_steps, l_holders, lane, x, robot):
     return i < c and l_steps[o + i] == x and l_holders[o + i] != robot
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _first_free_departure(l_off, l_cnt, l_steps, l_holders, lane, depart, latest, tau, gap, robot):
     """Earliest d in [depart, latest] with the lane free for steps d .. d+tau-1 (-1 if none)."""
     d = depart
@@ -212,7 +219,7 @@ def _first_free_departure(l_off, l_cnt, l_steps, l_holders, lane, depart, latest
     return -1
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _heap_less(keys, he, i, j):
     """The readable heap's order on ``(f, -g, entry id)``."""
     if keys[0, i] != keys[0, j]:
@@ -222,14 +229,14 @@ def _heap_less(keys, he, i, j):
     return he[i] < he[j]
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _heap_swap(keys, he, i, j):
     keys[0, i], keys[0, j] = keys[0, j], keys[0, i]
     keys[1, i], keys[1, j] = keys[1, j], keys[1, i]
     he[i], he[j] = he[j], he[i]
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _sift_up(keys, he, i):
     while i > 0:
         parent = (i - 1) // 2
@@ -240,7 +247,7 @@ def _sift_up(keys, he, i):
             break
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _sift_down(keys, he, size):
     i = 0
     while True:
@@ -258,7 +265,7 @@ def _sift_down(keys, he, size):
             break
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _bound(h_goal, excess, goal_from, step_cost, state, t):
     """``SearchSetup.bound``: the cost-to-go, raised to the steps the goal is still held for."""
     h = h_goal[state]
@@ -269,7 +276,7 @@ def _bound(h_goal, excess, goal_from, step_cost, state, t):
     return h
 
 
-@njit(cache=True, inline="always", _nrt=False)
+@_inlined
 def _open_node(n, n_off, n_cnt, n_steps, n_holders, park_from, robot, gap, node_state_count,
                per_node, opened, n_opened, intervals, iv_used, closed_head, closed_used):
     """Node ``n``'s safe intervals (``SafeIntervals.of``) and room for their arrival lists.
@@ -344,7 +351,7 @@ def _positions(eid, entries, state_node, m_edge, m_tau, m_target, V):
     return first_step, positions
 
 
-@njit(cache=True, _nrt=False)
+@_compiled
 def _search(ptr, m_next, m_target, m_lane, m_tau, m_rot, m_cost,
             state_node, node_first_state, node_state_count,
             h_goal, excess, goal_from, step_cost,
