@@ -151,9 +151,10 @@ def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile
         f"- per robot (readable / compiled): median {statistics.median(per_robot):.1f}x, "
         f"min {min(per_robot):.1f}x, max {max(per_robot):.1f}x",
         f"- same cost for every robot: {'yes' if same else 'NO'}",
-        f"- first call of the compiled search with an empty numba cache: import {compile_s[0]:.2f} s, "
-        f"first search {compile_s[1]:.2f} s (compiling); with the on-disk cache it left: import "
-        f"{cached_s[0]:.2f} s, first search {cached_s[1]:.2f} s",
+        (f"- first call of the compiled search with an empty numba cache: import {compile_s[0]:.2f} s, "
+         f"first search {compile_s[1]:.2f} s (compiling); with the on-disk cache it left: import "
+         f"{cached_s[0]:.2f} s, first search {cached_s[1]:.2f} s" if compile_s and cached_s
+         else "- first call with an empty numba cache: not measured (--no-compile-time)"),
         "",
     ])
 
@@ -167,11 +168,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wd", type=float, default=0.2, help="weight of distance (default %(default)g)")
     parser.add_argument("--wp", type=float, default=0.8, help="turn penalty weight (default %(default)g)")
     parser.add_argument("--out", help="results directory (default bench/results)")
+    parser.add_argument("--no-compile-time", action="store_true",
+                        help="leave out measuring the first call with an empty cache (two fresh processes)")
 
 
 def run(args: argparse.Namespace) -> int:
     from bench.movingai import scen_problem
-    from coordinator.mapfiles import load_map
+    from files.maps import load_map
 
     if args.repeats < 1 or args.agents < 1:
         raise SystemExit("--repeats and --agents must be at least 1")
@@ -186,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         space.cost_to_go(problem.goal_index(agent))
         space.excess_to_go(problem.goal_index(agent))
     heuristics_s = time.perf_counter() - began
-    compile_s, cached_s = first_call_seconds()
+    compile_s, cached_s = (None, None) if args.no_compile_time else first_call_seconds()
     compiled_search.plan_robot(space, ReservationTable(space.graph), "warm-up", 0, 0)  # load from the cache
     passes: dict[str, list[PassTimes]] = {name: [] for name in SEARCHES}
     for r in range(args.repeats):

@@ -351,3 +351,14 @@ def test_bench_slow_robots_writes_its_table(tmp_path, capsys):
     assert [row.split(" | ")[0].strip("| ") for row in table] == list(slow_robots.SCENARIOS)
     assert all(row.rstrip(" |").endswith("| 0") for row in table)  # zero executed conflicts
     capsys.readouterr()
+
+
+def test_single_robot_bench_compares_the_searches_on_a_small_instance(tmp_path):
+    """bench.single_robot on 20 robots: both searches plan them all with the same costs."""
+    from bench import single_robot
+
+    code = single_robot.main(["--agents", "20", "--repeats", "1", "--no-compile-time", "--out", str(tmp_path)])
+    text = (tmp_path / "single_robot.md").read_text()
+    assert code == 0
+    assert "| readable | 20/20 |" in text and "| compiled | 20/20 |" in text
+    assert "same cost for every robot: yes" in text
