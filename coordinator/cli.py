@@ -18,26 +18,31 @@ from connection import Role, SessionError, add_connection_options
 from connection.deployment import DeploymentError, FleetDescriptionError
 from coordinator.errors import UsageError
 from coordinator.mapfiles import load_map, load_scen, load_tasks
-from coordinator.planfiles import read_plan_document, write_plan
+from coordinator.planfiles import PlanFileError, read_plan_document, write_plan
 from shared.audit import audit_plan, format_report
 from shared.costs import CostModel, TurnPenalty
-from shared.graph import Graph
+from shared.graph import Graph, GraphError
 from shared.instances import random_agents
 from shared.mapformats import MapFormatError, check_scen_on_graph
 from shared.plan import Plan
+from shared.protocol import ProtocolError
 from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
+from robot_client.swarm import SwarmOptionError
+from robot_client.swarm_state import StateError
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
 INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError,
-                                             FleetDescriptionError, DeploymentError)
+                                             FleetDescriptionError, DeploymentError, SwarmOptionError,
+                                             PlanFileError, ProtocolError, StateError, GraphError)
 """What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError;
-a SessionError is a Zenoh session that could not be configured or opened)."""
+a SessionError is a Zenoh session that could not be configured or opened; a ProtocolError here is an
+id given on the command line that cannot be a key, such as ``--fleet a/b``)."""
 
-PLAIN_ERROR_COMMANDS = frozenset({"audit", "swarm", "dispatch", "watch", "render", "demo", "bench"})
+PLAIN_ERROR_COMMANDS = frozenset({"bench"})
 """Commands whose modules still report some bad input as a plain ValueError, FileNotFoundError or
 TimeoutError rather than a named error: for them those are still taken as input problems.  For
-``plan`` and ``coordinator`` they are bugs, and keep their traceback."""
+every other command they are bugs, and keep their traceback."""
 
 
 # -- shared option groups -------------------------------------------------------------------
@@ -78,6 +83,9 @@ def agents_from(args: argparse.Namespace, graph: Graph) -> list[Agent]:
     if args.scen:
         if args.agents is None:
             raise UsageError("--scen needs --agents K (the first K rows are the robots)")
+        if args.agents < 1:
+            raise UsageError(f"--agents must be at least 1 (the first K rows of the scen are the robots), "
+                             f"got {args.agents}")
         rows = load_scen(args.scen, args.agents)
         check_scen_on_graph(rows, graph, Path(args.scen).name)
         return [Agent(str(i), r.start, r.goal) for i, r in enumerate(rows)]
@@ -194,13 +202,35 @@ def cmd_audit(args: argparse.Namespace) -> int:
         raise UsageError(f"no plan file {args.plan}") from None
     if live_audit.is_run_document(doc):
         graph = load_map_from(args) if args.map else live_audit.run_graph(doc)
-        return 0 if live_audit.print_reports(live_audit.audit_run_document(graph, doc)) else 1
+        reports = live_audit.audit_run_document(graph, doc)
+        check_made_on(args.plan, doc.get("executed"), graph, [report for _, report in reports])
+        return 0 if live_audit.print_reports(reports) else 1
     if not args.map:
         raise UsageError("auditing a plan file needs --map MAP")
     graph = load_map_from(args)
     report = audit_plan(graph, doc)
+    check_made_on(args.plan, doc, graph, [report])
     print(format_report(report))
     return 0 if report.ok else 1
+
+
+OFF_MAP_FINDINGS = frozenset({"unknown-node", "not-an-edge"})
+
+
+def check_made_on(path: str, doc: object, graph: Graph, reports: list) -> None:
+    """Refuse, in one line, a document audited against another map than the one it names.
+
+    Against the wrong map every position is a finding: thousands of lines that all say one thing.
+    A document that names its map (every plan, timeline and run does) and has positions off this
+    map was made on another one; that is a usage error, not a finding about the plan.
+    """
+    made_on = doc.get("map") if isinstance(doc, dict) else None
+    if not made_on or made_on == graph.name:
+        return
+    off_map = sum(1 for report in reports for f in report.findings if f.kind in OFF_MAP_FINDINGS)
+    if off_map:
+        raise UsageError(f"{path} was made on map {made_on!r}, not on {graph.name!r} ({off_map} of its positions "
+                         f"are not on {graph.name!r}); give --map the map it was made on")
 
 
 # -- bench ----------------------------------------------------------------------------------
@@ -325,18 +355,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; what the user can fix ends in one line on stderr and exit code 2.
+
+    Besides the named input errors, two kinds of failure come from the world rather than from a
+    bug, and each gets its own line instead of a traceback: an operating-system error (a file or
+    folder that is missing, not readable or not writable) and an error from Zenoh that
+    :mod:`connection` did not already explain.  Ctrl-C ends a command quietly with code 130.
+    """
+    import zenoh
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except INPUT_ERRORS as exc:
         return report_input_error(args.command, exc)
-    except (ValueError, FileNotFoundError, TimeoutError) as exc:
+    except OSError as exc:
+        return report_input_error(args.command, os_error_line(exc))
+    except zenoh.ZError as exc:
+        from connection.opening import zenoh_reason
+
+        return report_input_error(args.command, f"Zenoh: {zenoh_reason(exc)}; check the connection options "
+                                                "(--connect, --listen, --config) and that the coordinator runs")
+    except (ValueError, TimeoutError) as exc:
         if args.command not in PLAIN_ERROR_COMMANDS:
             raise
         return report_input_error(args.command, exc)
+    except KeyboardInterrupt:
+        print(f"chronofleet {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
-def report_input_error(command: str, exc: Exception) -> int:
+def os_error_line(exc: OSError) -> str:
+    """``PATH: permission denied``: the file and the reason, without Python's ``[Errno 13]``."""
+    reason = exc.strerror or str(exc)
+    what = {PermissionError: "; give this user access to it, or choose another path",
+            FileNotFoundError: "", IsADirectoryError: "; give a file, not a folder",
+            NotADirectoryError: "; a part of the path is a file, not a folder"}.get(type(exc), "")
+    if exc.filename is None:
+        return f"{reason}{what}"
+    return f"{exc.filename}: {reason}{what}"
+
+
+def report_input_error(command: str, exc: Exception | str) -> int:
     """One line on stderr, exit code 2."""
     print(f"chronofleet {command}: error: {exc}", file=sys.stderr)
     return 2

@@ -28,8 +28,9 @@ import numpy as np
 import zenoh
 
 from connection import ConnectionSettings, Role, add_connection_options, open_session
+from connection.config import config_value, endpoints_of
 from coordinator.errors import UsageError
-from coordinator.logs import EventLog
+from coordinator.logs import FORMATS, EventLog, default_format
 from coordinator.store import Store
 from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
 from shared import protocol
@@ -190,8 +191,13 @@ class Coordinator:
                     session.declare_queryable(k.map, bridge.query_callback("map")),
                     session.declare_queryable(k.clock, bridge.query_callback("clock")),
                 ]
+                mode = config_value(self.config, "mode") or "peer"
+                endpoints = endpoints_of(self.config, "connect/endpoints" if mode == "client" else "listen/endpoints",
+                                         mode)
                 self.log.info("serving", fleet=k.fleet, map=self.graph.name, nodes=len(self.graph),
+                              **{"connected_to" if mode == "client" else "listening_on": ", ".join(endpoints)},
                               step_seconds=self.settings.step_seconds, durable=self.store is not None,
+                              data=None if self.settings.data_dir is None else str(self.settings.data_dir),
                               step=self.step)
                 ticker = asyncio.create_task(self._tick_forever())
                 await self._stopping.wait()
@@ -534,6 +540,9 @@ def add_arguments(parser) -> None:
                         help="a task that failed to plan is tried again after 1, 2, 4, ... steps, at most "
                              "STEPS (default 1: every step)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    parser.add_argument("--log-format", choices=FORMATS, default=None,
+                        help="text: one readable line an event; json: one JSON object a line, for tools "
+                             "(default: text on a terminal, json otherwise)")
     parser.add_argument("--profile", metavar="FILE",
                         help="profile the event loop (cProfile) and write the stats to FILE on exit, "
                              "for `python -m pstats FILE`")
@@ -563,7 +572,7 @@ def run_from_args(args) -> int:
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
                               retry_backoff_steps=args.retry_backoff)
-    log = EventLog(args.log_level, component="coordinator")
+    log = EventLog(args.log_level, format=args.log_format or default_format(), component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:
         asyncio.run(coordinator.run())

@@ -22,9 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
+from coordinator.errors import UsageError
 from coordinator.dispatcher import Dispatcher, random_tasks, summarize
 from coordinator.mapfiles import load_map
 from coordinator.planfiles import read_plan_document, write_plan
@@ -67,7 +67,10 @@ def run_offline(args) -> int:
     from shared.planners import Problem, reservation_dijkstra
 
     graph = load_map(args.map)
-    agents = random_agents(graph, args.robots, seed=args.seed, min_distance=15)
+    try:
+        agents = random_agents(graph, args.robots, seed=args.seed, min_distance=15)
+    except ValueError as exc:  # more robots than the map has room for
+        raise UsageError(f"--robots {args.robots}: {exc}") from None
     plan = reservation_dijkstra.plan(Problem(graph, agents))
     print(f"chronofleet demo --offline: {args.robots} robots on {graph.name} ({len(graph)} nodes)")
     print(summary_line(plan))
@@ -164,44 +167,36 @@ def run_live(args) -> int:
     run_report = audit_plan(graph, executed) if executed is not None else None
     numbers = json.loads(swarm_report.read_text()) if swarm_report.exists() else {}
     _print_summary(watches, elapsed, status, timeline_report, run_report, numbers)
-    if executed is not None:
-        _picture(graph, executed, out / "run.png")
+    picture = _picture(graph, executed, out / "run.png") if executed is not None else None
     if run_report is None:
         print("the swarm wrote no recording; its output was:\n" + swarm_out[-2000:])
     ok = finished and timeline_report.ok and run_report is not None and run_report.ok
-    print(f"files: {out}/run.json (what the robots did), {out}/coordinator.log, {out}/run.png")
+    files = ([f"{record} (what the robots did)"] if record.exists() else []) + [f"{out}/coordinator.log"]
+    files += [str(picture)] if picture is not None else []
+    print("files: " + ", ".join(files))
     return 0 if ok else 1
 
 
 def _print_summary(watches, elapsed, status, timeline_report, run_report, numbers) -> None:
     done = sum(1 for w in watches if w.final == "done")
-    planned = [w.latency_ms("planned") for w in watches if w.latency_ms("planned") is not None]
     counters = numbers.get("counters", {})
     rows = [
         ("tasks done", f"{done} of {len(watches)} in {elapsed:.1f} s"),
-        ("put -> planned (median / p99)",
-         f"{np.percentile(planned, 50):.1f} / {np.percentile(planned, 99):.1f} ms" if planned else "-"),
         ("robot stalls injected", str(counters.get("stalls", "-"))),
         ("steps robots waited for a release", str(counters.get("held_steps", "-"))),
         ("conflicts in the plans (timeline audit)", str(len(timeline_report.findings))),
         ("conflicts in what robots did (run audit)", "-" if run_report is None else str(len(run_report.findings))),
-        ("coordinator planning latency p50 / p99",
-         f"{status['planning_latency']['p50_ms']} / {status['planning_latency']['p99_ms']} ms"),
         ("rejected inputs", str(sum(status.get("rejected", {}).values()))),
     ]
-    try:
-        from rich.console import Console
-        from rich.table import Table
+    from rich.console import Console
+    from rich.table import Table
 
-        table = Table(title="chronofleet demo")
-        table.add_column("what")
-        table.add_column("result", justify="right")
-        for what, value in rows:
-            table.add_row(what, value)
-        Console().print(table)
-    except ImportError:
-        for what, value in rows:
-            print(f"  {what:<44} {value}")
+    table = Table(title="chronofleet demo")
+    table.add_column("what")
+    table.add_column("result", justify="right")
+    for what, value in rows:
+        table.add_row(what, value)
+    Console().print(table)
     print(summarize(watches))
     if not timeline_report.ok:
         print("timeline " + format_report(timeline_report))
@@ -209,13 +204,14 @@ def _print_summary(watches, elapsed, status, timeline_report, run_report, number
         print("run " + format_report(run_report))
 
 
-def _picture(graph, doc, path: Path) -> None:
-    try:
-        from coordinator.render import render_run_png
-    except ImportError:
-        return
+def _picture(graph, doc, path: Path) -> Path | None:
+    """Draw ``doc`` to ``path``; the path if it was written (a picture is a bonus, the audit is the result)."""
+    from coordinator.render import SceneError, render_run_png
+
     try:
         render_run_png(graph, doc, path)
-        print(f"picture: {path}")
-    except Exception as exc:  # a picture is a bonus; the audit is the result
+    except (SceneError, OSError) as exc:
         print(f"(no picture: {exc})")
+        return None
+    print(f"picture: {path}")
+    return path

@@ -14,13 +14,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import yaml
 import zenoh
 
 from connection import ConnectionSettings, Role, add_connection_options
+from coordinator.errors import NoCoordinatorError, UsageError, no_coordinator_message
 from shared import protocol
 from shared.audit import audit_plan, format_report
 from shared.graph import Graph
@@ -38,6 +39,9 @@ class TaskWatch:
     seen: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     robot: str | None = None
+    state: str = "sent"
+    """The latest state heard of ("sent" before any): a task may go back from planned to accepted."""
+    planned_arrival_step: int | None = None
 
     @property
     def final(self) -> str | None:
@@ -49,14 +53,17 @@ class TaskWatch:
 
 def tasks_from_file(path: str | Path) -> list[TaskRequest]:
     """A YAML/JSON list of ``{id, goal, robot?, priority?}`` (or ``{tasks: [...]}``)."""
-    doc = yaml.safe_load(Path(path).read_text())
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as exc:
+        raise UsageError(f"{path}: not a YAML or JSON list of tasks ({str(exc).splitlines()[0]})") from None
     items = doc.get("tasks") if isinstance(doc, dict) else doc
     if not isinstance(items, list):
-        raise ValueError(f"{path}: expected a list of tasks (or a mapping with 'tasks:')")
+        raise UsageError(f"{path}: expected a list of tasks (or a mapping with 'tasks:')")
     tasks = []
     for i, item in enumerate(items):
         if not isinstance(item, dict) or "id" not in item or "goal" not in item:
-            raise ValueError(f"{path}: tasks[{i}] needs at least 'id' and 'goal'")
+            raise UsageError(f"{path}: tasks[{i}] needs at least 'id' and 'goal'")
         tasks.append(TaskRequest(id=str(item["id"]), goal=str(item["goal"]),
                                  robot=None if item.get("robot") is None else str(item["robot"]),
                                  priority=int(item.get("priority", 0))))
@@ -81,12 +88,16 @@ def random_tasks(graph: Graph, count: int, seed: int, prefix: str) -> list[TaskR
 class Dispatcher:
     """Puts tasks and follows their statuses on one client session."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys):
+    def __init__(self, session: zenoh.Session, keys: Keys, where: str = ""):
         self.session = session
         self.keys = keys
+        self.where = where
+        """The endpoint the session reached, for the message when no coordinator answers there."""
         self.watches: dict[str, TaskWatch] = {}
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
+        self.last_change = time.time()
+        """When a status last came in (unix time): while statuses come, the fleet is working."""
         self._sub = session.declare_subscriber(keys.all_task_status, self._on_status)
 
     def close(self) -> None:
@@ -103,6 +114,11 @@ class Dispatcher:
             if watch is None:
                 return
             watch.seen.setdefault(status.state, now)
+            if watch.final is None or status.state in FINAL_STATES:
+                watch.state = status.state
+            if status.planned_arrival_step is not None:
+                watch.planned_arrival_step = status.planned_arrival_step
+            self.last_change = time.time()
             if status.reason:
                 watch.reason = status.reason
             if status.robot:
@@ -114,7 +130,7 @@ class Dispatcher:
             if reply.ok is not None:
                 return protocol.decode_document(reply.ok.payload.to_bytes(), limit=1 << 30)
             raise RuntimeError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
-        raise TimeoutError(f"no answer on {key} within {timeout} s: is the coordinator running?")
+        raise NoCoordinatorError(no_coordinator_message(key, timeout, self.keys.fleet, self.where))
 
     def query_with_retries(self, key: str, attempts: int = 3, timeout: float = 5.0) -> Any:
         """:meth:`query`, asked again a few times, a second apart.
@@ -174,6 +190,114 @@ class Dispatcher:
                 self._changed.wait(min(left, 0.5))
         return True
 
+    def follow(self, deadline: Callable[[list[TaskWatch], float], float]) -> bool:
+        """Block until every task has ended or the deadline has passed; True if all ended.
+
+        ``deadline(watches, last_change)`` gives it in unix time and is asked again each time
+        round, so it may move as statuses come in (:meth:`Patience.deadline`)."""
+        with self._changed:
+            while not all(w.final for w in self.watches.values()):
+                left = deadline(list(self.watches.values()), self.last_change) - time.time()
+                if left <= 0:
+                    return False
+                self._changed.wait(min(left, 0.5))
+        return True
+
+    def counts(self) -> dict[str, int]:
+        """How many tasks are in each state now ("sent": put, no status heard yet)."""
+        with self._lock:
+            found: dict[str, int] = {}
+            for w in self.watches.values():
+                found[w.state] = found.get(w.state, 0) + 1
+            return found
+
+
+STATE_ORDER = ("sent", "accepted", "planned", "active", "done", "failed", "rejected")
+"""The order tasks go through, for counts a person reads left to right."""
+
+
+def counts_line(counts: dict[str, int]) -> str:
+    """``3 accepted, 12 planned, 40 done``: the states in their order, those with no task left out."""
+    known = [s for s in STATE_ORDER if counts.get(s)] + sorted(set(counts) - set(STATE_ORDER))
+    return ", ".join(f"{counts[s]} {s}" for s in known)
+
+
+@dataclass(frozen=True)
+class Patience:
+    """How long ``dispatch`` waits for its tasks when no ``--timeout`` is given.
+
+    A fixed time-out is wrong for every fleet but one: the README's 500 tasks at 1 s steps need
+    about 180 s, the demo's at 0.2 s steps a fifth of that.  The coordinator's clock says what is
+    due when: each planned task has its arrival step.  So the dispatcher waits
+
+    * while any task is planned or driving and its planned arrival, plus ``late_steps`` for
+      robots running late, is still ahead;
+    * and, for tasks still waiting for a robot (they have no arrival yet), while the fleet keeps
+      changing: it gives up only once no status at all has come for ``idle_steps`` steps.
+    """
+
+    epoch: float
+    step_seconds: float
+    late_steps: int = 50
+    """The coordinator's default progress time-out: a robot this late has stopped reporting."""
+    idle_steps: int = 60
+    idle_at_least_s: float = 30.0
+
+    def idle_s(self) -> float:
+        return max(self.idle_at_least_s, self.idle_steps * self.step_seconds)
+
+    def deadline(self, watches: Iterable[TaskWatch], last_change: float) -> float:
+        due = [self.epoch + (w.planned_arrival_step + self.late_steps) * self.step_seconds
+               for w in watches if w.final is None and w.planned_arrival_step is not None
+               and w.state in ("planned", "active")]
+        return max([last_change + self.idle_s(), *due])
+
+    def step_at(self, when: float) -> int:
+        return max(0, int((when - self.epoch) // self.step_seconds))
+
+
+NAMED_UNFINISHED = 20
+"""Unfinished tasks named one a line at the end of ``dispatch`` before "and N more"."""
+
+
+def _steps(count: int) -> str:
+    return f"{count} step" if count == 1 else f"{count} steps"
+
+
+def unfinished_lines(watches: list[TaskWatch], now_step: int | None) -> list[str]:
+    """One line per task that did not end: its state, its robot and when it was due.
+
+    "2 unfinished" alone leaves a person guessing whether the fleet is stuck or was merely not
+    given enough time; the planned arrival against the current step tells those apart.
+    """
+    left = [w for w in watches if w.final is None]
+    lines = []
+    for w in left[:NAMED_UNFINISHED]:
+        if w.state == "sent":
+            what = "sent, no status heard from the coordinator"
+        elif w.state == "accepted":
+            what = "accepted, waiting for a free robot (or for a path to its goal)"
+        else:
+            what = f"{w.state} on robot {w.robot or '?'}"
+            if w.planned_arrival_step is not None:
+                what += f", planned to arrive at step {w.planned_arrival_step}"
+                if now_step is not None:
+                    gap = w.planned_arrival_step - now_step
+                    what += f" ({_steps(gap)} from now)" if gap > 0 else f" ({_steps(-gap)} late)" if gap < 0 else " (now)"
+        lines.append(f"  unfinished {w.request.id} (goal {w.request.goal}): {what}")
+    if len(left) > NAMED_UNFINISHED:
+        lines.append(f"  ... and {len(left) - NAMED_UNFINISHED} more unfinished")
+    return lines
+
+
+def fleet_line(status: dict[str, Any]) -> str:
+    """The robots as the coordinator sees them, which says why tasks wait: none present, all busy."""
+    robots = list(status.get("robots", {}).values())
+    present = [r for r in robots if r.get("alive", True) and not r.get("silent")]
+    idle = [r for r in present if r.get("idle")]
+    return (f"  the coordinator knows {len(robots)} robot(s): {len(present)} present and reporting "
+            f"({len(idle)} idle), {len(robots) - len(present)} lost or silent; {status.get('queued', 0)} task(s) queued")
+
 
 def summarize(watches: list[TaskWatch]) -> str:
     lines = []
@@ -201,45 +325,92 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="with --random: random seed (default 0)")
     parser.add_argument("--id-prefix", default=None, help="with --random: task id prefix (default: task-<time>-)")
     parser.add_argument("--rate", type=float, default=None, help="tasks per second (default: as fast as possible)")
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for tasks to end (default 120)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                        help="give up waiting for the tasks after this long (default: follow the coordinator's "
+                             "clock: wait while a planned arrival, plus 50 steps, is ahead, and while statuses "
+                             "keep coming; give up after 60 steps (at least 30 s) without any)")
     parser.add_argument("--quiet", action="store_true", help="no per-task lines")
 
 
 def run_from_args(args) -> int:
+    if args.timeout is not None and not args.timeout > 0:
+        raise UsageError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
+    if args.rate is not None and not args.rate > 0:
+        raise UsageError(f"--rate must be a positive number of tasks per second, got {args.rate:g}")
+    if args.random is not None and args.random < 1:
+        raise UsageError(f"--random must be at least 1 task, got {args.random}")
     keys = Keys(args.fleet)
-    with ConnectionSettings.from_args(args, Role.CLIENT).open() as session:
-        dispatcher = Dispatcher(session, keys)
+    connection = ConnectionSettings.from_args(args, Role.CLIENT)
+    with connection.open() as session:
+        dispatcher = Dispatcher(session, keys, where=", ".join(connection.endpoints()))
         try:
-            graph = dispatcher.map()
-            if args.scen:
-                if not args.agents:
-                    raise ValueError("--scen needs --agents K")
-                tasks = tasks_from_scen(args.scen, args.agents, args.robot_prefix)
-            elif args.tasks:
-                tasks = tasks_from_file(args.tasks)
-            else:
-                prefix = args.id_prefix or f"task-{int(time.time())}-"
-                tasks = random_tasks(graph, args.random, args.seed, prefix)
-            print(f"dispatching {len(tasks)} task(s) to fleet {keys.fleet!r} on map {graph.name!r}")
-            dispatcher.send(tasks, args.rate)
-            finished = dispatcher.wait(args.timeout)
-            watches = list(dispatcher.watches.values())
-            if not args.quiet:
-                for w in watches:
-                    lat = " ".join(f"{s} {w.latency_ms(s):.0f} ms" for s in ("accepted", "planned", "done")
-                                   if w.latency_ms(s) is not None)
-                    print(f"  {w.request.id:<16} {w.final or 'unfinished':<10} robot {w.robot or '-':<8} {lat}"
-                          + (f"  ({w.reason})" if w.reason else ""))
-            print(summarize(watches))
-            try:
-                timeline = dispatcher.query_with_retries(keys.timeline)
-            except TimeoutError as exc:  # e.g. the coordinator restarted and is still coming back
-                print(f"timeline: not audited: {exc}")
-                return 3
-            report = audit_plan(graph, timeline)
-            print("timeline " + format_report(report))
+            return dispatch(args, dispatcher)
         finally:
             dispatcher.close()
+
+
+def dispatch(args, dispatcher: Dispatcher) -> int:
+    """Send the tasks, show their states while they run, explain the end, audit the timeline."""
+    from coordinator.progress import ProgressReport, Snapshot
+
+    keys = dispatcher.keys
+    status = dispatcher.query(keys.status)  # no coordinator: one line on how to start one
+    graph = dispatcher.map()
+    if args.scen:
+        if not args.agents:
+            raise UsageError("--scen needs --agents K")
+        tasks = tasks_from_scen(args.scen, args.agents, args.robot_prefix)
+    elif args.tasks:
+        tasks = tasks_from_file(args.tasks)
+    else:
+        prefix = args.id_prefix or f"task-{int(time.time())}-"
+        tasks = random_tasks(graph, args.random, args.seed, prefix)
+    patience = Patience(epoch=float(status["epoch"]), step_seconds=float(status["step_seconds"]))
+    began = time.time()
+    if args.timeout is None:
+        deadline = patience.deadline
+        how_long = (f"while planned arrivals are ahead and statuses come (steps of {patience.step_seconds:g} s; "
+                    f"--timeout bounds it)")
+    else:
+        def deadline(watches: list[TaskWatch], last_change: float) -> float:
+            return began + args.timeout
+        how_long = f"at most {args.timeout:g} s (--timeout)"
+    rate = f" at {args.rate:g}/s" if args.rate else ""
+    print(f"dispatching {len(tasks)} task(s){rate} to fleet {keys.fleet!r} on map {graph.name!r}\n"
+          f"  following them {how_long}", flush=True)
+
+    def snapshot() -> Snapshot:
+        counts = dispatcher.counts()
+        ended = sum(counts.get(s, 0) for s in FINAL_STATES)
+        unsent = len(tasks) - sum(counts.values())
+        return Snapshot(ended, len(tasks), counts_line({"to send": unsent, **counts} if unsent else counts))
+
+    with ProgressReport("tasks", snapshot):
+        dispatcher.send(tasks, args.rate)
+        finished = dispatcher.follow(deadline)
+    stopped = time.time()
+    watches = list(dispatcher.watches.values())
+    if not args.quiet:
+        for w in watches:
+            lat = " ".join(f"{s} {w.latency_ms(s):.0f} ms" for s in ("accepted", "planned", "done")
+                           if w.latency_ms(s) is not None)
+            print(f"  {w.request.id:<16} {w.final or 'unfinished':<10} robot {w.robot or '-':<8} {lat}"
+                  + (f"  ({w.reason})" if w.reason else ""))
+    print(summarize(watches))
+    if not finished:
+        why = (f"--timeout {args.timeout:g} s passed" if args.timeout is not None else
+               f"no status for {stopped - dispatcher.last_change:.0f} s and no planned arrival ahead")
+        print(f"stopped waiting after {stopped - began:.0f} s ({why}), at step {patience.step_at(stopped)}:")
+        for line in unfinished_lines(watches, patience.step_at(stopped)):
+            print(line)
+        print(fleet_line(dispatcher.query(keys.status)))
+    try:
+        timeline = dispatcher.query_with_retries(keys.timeline)
+    except TimeoutError as exc:  # e.g. the coordinator restarted and is still coming back
+        print(f"timeline: not audited: {exc}")
+        return 3
+    report = audit_plan(graph, timeline)
+    print("timeline " + format_report(report))
     if not report.ok:
         return 1
     return 0 if finished and all(w.final == "done" for w in watches) else 3

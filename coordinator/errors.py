@@ -16,3 +16,21 @@ from __future__ import annotations
 
 class UsageError(Exception):
     """Something the user can fix: reported in one line, exit code 2."""
+
+
+class NoCoordinatorError(UsageError, TimeoutError):
+    """A query that no coordinator answered: a Zenoh router is there, but no coordinator of this
+    fleet behind it (not started, still starting, or another ``--fleet``).
+
+    A TimeoutError too, so that the callers that wait and ask again (a coordinator restarting)
+    keep catching it as the time-out it is.
+    """
+
+
+def no_coordinator_message(key: str, timeout: float, fleet: str, where: str) -> str:
+    """What to do when nothing answers on ``key``: start a coordinator there, or point at the right one."""
+    at = f" at {where}" if where else ""
+    listen = f" --listen {where.split(', ')[0]}" if where.startswith("tcp/") else ""
+    return (f"no coordinator of fleet {fleet!r} answered{at} (nothing replied on {key} within {timeout:g} s); "
+            f"start one with `chronofleet coordinator --map MAP{listen}`, or name the running one's "
+            f"endpoint with --connect and its fleet with --fleet")

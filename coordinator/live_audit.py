@@ -32,6 +32,7 @@ import msgpack
 import zenoh
 
 from connection import ConnectionSettings, Role, SessionError
+from coordinator.errors import UsageError
 from coordinator.dispatcher import Dispatcher
 from coordinator.planfiles import is_msgpack
 from robot_client.follower import ExecutedTrack
@@ -223,13 +224,13 @@ def run_graph(doc: dict[str, Any]) -> Graph:
     try:
         return protocol.graph_from_document(doc["map"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"the run file has no usable map ({type(exc).__name__}: {exc}); give --map") from None
+        raise UsageError(f"the run file has no usable map ({type(exc).__name__}: {exc}); give --map") from None
 
 
 def audit_run_document(graph: Graph, doc: dict[str, Any]) -> list[tuple[str, AuditReport]]:
     """Audit a run's timeline (when it has one) and its executed trajectories."""
     if doc.get("version") != RUN_VERSION:
-        raise ValueError(f"run file version {doc.get('version')!r} is not supported (expected {RUN_VERSION})")
+        raise UsageError(f"run file version {doc.get('version')!r} is not supported (expected {RUN_VERSION})")
     reports = []
     if doc.get("timeline") is not None:
         reports.append(("timeline", audit_plan(graph, doc["timeline"])))
@@ -336,7 +337,7 @@ def watch(args) -> int:
 def run_from_args(args) -> int:
     """``audit --live``: connection problems are exit 2 with one line, like bad input files."""
     if args.duration is None or args.duration <= 0:
-        raise ValueError("--live needs --duration SECONDS > 0 (how long to watch the fleet)")
+        raise UsageError("--live needs --duration SECONDS > 0 (how long to watch the fleet)")
     try:
         return watch(args)
     except (zenoh.ZError, CoordinatorError, SessionError) as exc:

@@ -14,6 +14,10 @@ import msgpack
 from shared.plan import Plan
 
 
+class PlanFileError(ValueError):
+    """A plan file that is not JSON or msgpack: bad input, reported in one line by the CLI."""
+
+
 def is_msgpack(path: Path) -> bool:
     return path.suffix.lower() in (".msgpack", ".mpk")
 
@@ -38,8 +42,8 @@ def read_plan_document(path: str | Path) -> Any:
         try:
             return msgpack.unpackb(data, raw=False)
         except (msgpack.UnpackException, ValueError) as exc:
-            raise ValueError(f"{path}: not a msgpack plan ({exc})") from None
+            raise PlanFileError(f"{path}: not a msgpack plan ({exc})") from None
     try:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a JSON plan ({exc})") from None
+        raise PlanFileError(f"{path}: not a JSON plan ({exc})") from None

@@ -25,8 +25,9 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
+from coordinator.errors import UsageError
 from shared.graph import Graph
 from shared.plan import Plan, is_edge_position, split_edge_position
 
@@ -36,10 +37,18 @@ if TYPE_CHECKING:  # only for type hints; never imported at run time here
 DEFAULT_TRAIL = 8
 DEFAULT_FPS = 8.0
 DEFAULT_MAX_FRAMES = 300
+DEFAULT_PNG_DPI = 120.0
+DEFAULT_GIF_DPI = 80.0
 MAX_LABELLED_NODES = 60
 """Waypoint graphs up to this many nodes get their node ids written next to them."""
-MAX_LABELLED_ROBOTS = 30
-"""Up to this many robots get their id written on their dot; beyond that it is only clutter."""
+MIN_LABELLED_DOT_PT = 9.0
+"""Robots get a label on their dot when the dot is at least this wide (points): below, text is a smudge."""
+MAX_ID_LABEL = 3
+"""Ids up to this many characters are written on the dots; longer ones become numbers with a legend."""
+MAX_LEGEND_ROWS = 60
+"""Legend entries drawn beside the map; beyond them one line says how many more there are."""
+LEGEND_ROW_IN = 0.19
+LEGEND_COLUMN_IN = 1.7
 TITLE_IN = 0.45
 CAPTION_IN = 0.3
 """Inches above the map for the title and below it for the caption line."""
@@ -47,6 +56,11 @@ FULL_TRAIL_MIN_ALPHA = 0.35
 """The oldest part of a whole-route trail stays this visible, so a route can still be read."""
 
 Point = tuple[float, float]
+
+
+class SceneError(UsageError, ValueError):
+    """A document that cannot be drawn on the map given (or an output that cannot be written):
+    one line, exit code 2.  A ValueError too, for callers that draw documents of their own."""
 
 
 # -- the scene: positions per step, no drawing ------------------------------------------------
@@ -104,7 +118,7 @@ def _lane_fractions(run: int, tau: int, cut_before: bool, cut_after: bool) -> li
 def path_points(graph: Graph, path: Sequence[str], where: str = "path") -> list[Point]:
     """The (x, y) point of every entry of ``path``, lanes interpolated between their ends.
 
-    Raises ValueError naming ``where`` and the entry if a node or lane is not on ``graph``: a
+    Raises :class:`SceneError` naming ``where`` and the entry if a node or lane is not on ``graph``: a
     plan drawn on the wrong map must fail loudly, not produce a plausible-looking picture.
     """
     nodes = graph.nodes
@@ -114,7 +128,7 @@ def path_points(graph: Graph, path: Sequence[str], where: str = "path") -> list[
         entry = path[i]
         if not is_edge_position(entry):
             if entry not in nodes:
-                raise ValueError(f"{where}[{i}]: {entry!r} is not a node of map {graph.name!r}")
+                raise SceneError(f"{where}[{i}]: {entry!r} is not a node of map {graph.name!r}")
             node = nodes[entry]
             points.append((node.x, node.y))
             i += 1
@@ -122,9 +136,9 @@ def path_points(graph: Graph, path: Sequence[str], where: str = "path") -> list[
         source, target = split_edge_position(entry)
         for end in (source, target):
             if end not in nodes:
-                raise ValueError(f"{where}[{i}]: {entry!r}: {end!r} is not a node of map {graph.name!r}")
+                raise SceneError(f"{where}[{i}]: {entry!r}: {end!r} is not a node of map {graph.name!r}")
         if not graph.has_edge(source, target):
-            raise ValueError(f"{where}[{i}]: {entry!r} is not a lane of map {graph.name!r}")
+            raise SceneError(f"{where}[{i}]: {entry!r} is not a lane of map {graph.name!r}")
         j = i
         while j < len(path) and path[j] == entry:
             j += 1
@@ -140,7 +154,7 @@ def path_points(graph: Graph, path: Sequence[str], where: str = "path") -> list[
 def build_scene(graph: Graph, doc: Plan | dict[str, Any], source: str = "plan") -> Scene:
     """Check ``doc`` (a :class:`Plan` or its document) against ``graph`` and lay out every step.
 
-    Every error is a ValueError that starts with ``source`` (the file name) and says what is
+    Every error is a :class:`SceneError` that starts with ``source`` (the file name) and says what is
     wrong, so the command line can print it as one line.  Robots get their colours by natural
     order of their ids, not by their place in the file, so that the plan, the coordinator's
     timeline and the recorded run of the same fleet show each robot in the same colour.
@@ -148,14 +162,14 @@ def build_scene(graph: Graph, doc: Plan | dict[str, Any], source: str = "plan") 
     try:
         plan = doc if isinstance(doc, Plan) else Plan.from_dict(doc)
     except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+        raise SceneError(f"{source}: {exc}") from None
 
     ids = [r.id for r in plan.robots] + [u.id for u in plan.unplanned]
     colour_of = {rid: i for i, rid in enumerate(sorted(set(ids), key=_natural_key))}
 
     def point(node_id: str, where: str) -> Point:
         if node_id not in graph.nodes:
-            raise ValueError(f"{source}: {where} {node_id!r} is not a node of map {graph.name!r}")
+            raise SceneError(f"{source}: {where} {node_id!r} is not a node of map {graph.name!r}")
         node = graph.nodes[node_id]
         return (node.x, node.y)
 
@@ -177,7 +191,7 @@ def build_scene(graph: Graph, doc: Plan | dict[str, Any], source: str = "plan") 
             message = f"{source}: {message}"
         if plan.map and plan.map != graph.name:
             message += f" (the document was made on map {plan.map!r})"
-        raise ValueError(message) from None
+        raise SceneError(message) from None
 
     steps = max((len(t.positions) for t in tracks), default=1)
     for t in tracks:  # after its last entry a robot parks; an unplanned one never moves
@@ -211,7 +225,7 @@ class _Layout:
     """Length of one map unit (one grid cell) in points, for sizing markers."""
 
 
-def _layout(graph: Graph) -> _Layout:
+def _layout(graph: Graph, size_in: float | None = None) -> _Layout:
     """Size the figure from the map's extent: equal aspect, about 8 in on the long side.
 
     Big grids get a larger figure (up to 14 in) so that a cell stays a few pixels wide.  Labelled
@@ -231,6 +245,8 @@ def _layout(graph: Graph) -> _Layout:
         ylim = (min(ys) - pad, max(ys) + pad)
         span_x, span_y = xlim[1] - xlim[0], ylim[1] - ylim[0]
     long_side_in = min(14.0, max(8.0, 0.07 * max(span_x, span_y))) if graph.grid is not None else 8.0
+    if size_in is not None:  # --size: the map's long side, as asked
+        long_side_in = size_in
     scale = long_side_in / max(span_x, span_y)
     if graph.grid is None and len(graph.nodes) <= MAX_LABELLED_NODES:
         # a label is about 0.6 em per character of 8 pt text, set off by ~14 pt from its node
@@ -351,15 +367,41 @@ def _faded(colour: Sequence[float], strength: float, background: Sequence[float]
     return tuple(background[i] + strength * (colour[i] - background[i]) for i in range(3)) + (1.0,)
 
 
+def robot_labels(robots: Sequence[RobotTrack]) -> tuple[dict[str, str], bool]:
+    """What is written on each robot's dot and beside its goal, and whether a legend must say who that is.
+
+    Short ids (``"3"``, ``"r12"``) are written as they are.  Longer ones (``"robot-amr-017"``)
+    would not fit a dot: every robot then gets a number, 1, 2, ... in the natural order of the
+    ids (the order of the colours), and the legend beside the map pairs numbers with ids.
+    Colours repeat after twenty robots; the labels never do.
+    """
+    if all(len(r.id) <= MAX_ID_LABEL for r in robots):
+        return {r.id: r.id for r in robots}, False
+    return {r.id: str(r.colour_index + 1) for r in robots}, True
+
+
+def _legend_layout(count: int, map_height_in: float) -> tuple[int, int, float]:
+    """Rows per column, columns and width (inches) of a legend of ``count`` entries beside the map."""
+    shown = min(count, MAX_LEGEND_ROWS) + (1 if count > MAX_LEGEND_ROWS else 0)
+    rows = max(1, int(map_height_in / LEGEND_ROW_IN))
+    columns = -(-shown // rows)
+    return rows, columns, columns * LEGEND_COLUMN_IN
+
+
 def render_frames(graph: Graph, doc: Plan | dict[str, Any] | Scene, *, steps: Sequence[int] | None = None,
                   trail: int | None = DEFAULT_TRAIL, source: str = "plan",
-                  dpi: float = 100.0) -> Iterator[tuple[int, "Figure"]]:
+                  dpi: float = 100.0, size_in: float | None = None) -> Iterator[tuple[int, "Figure"]]:
     """Yield ``(step, figure)`` for each step in ``steps`` (default: every step), on one figure.
 
-    The map is drawn once; only robots, trails and the title change from frame to frame, which
-    is what keeps a 300-frame GIF of a big map quick.  The caller must use the figure before
+    The map is drawn once; only robots, trails, labels and the title change from frame to frame,
+    which is what keeps a 300-frame GIF of a big map quick.  The caller must use the figure before
     asking for the next frame (save it, grab it).  ``steps`` are absolute (as in the title,
-    counted from the document's ``start_step``); ``trail=None`` draws whole routes.
+    counted from the document's ``start_step``); ``trail=None`` draws whole routes.  ``size_in``:
+    the map's long side in inches (default: from the map's size).
+
+    Every robot has one colour for its dot, its trail and the square on its goal; its label is
+    written on its dot and beside its goal for as long as it has not arrived there, so that a
+    robot can be matched to its goal when colours repeat.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
@@ -370,22 +412,28 @@ def render_frames(graph: Graph, doc: Plan | dict[str, Any] | Scene, *, steps: Se
     steps = list(range(scene.start_step, scene.last_step + 1)) if steps is None else list(steps)
     for s in steps:
         if not scene.start_step <= s <= scene.last_step:
-            raise ValueError(f"{source}: step {s} is outside the document's steps "
+            raise SceneError(f"{source}: step {s} is outside the document's steps "
                              f"{scene.start_step}..{scene.last_step}")
 
-    layout = _layout(graph)
-    fig = Figure(figsize=layout.figsize, dpi=dpi)
+    robots = scene.robots
+    layout = _layout(graph, size_in)
+    map_w, fig_h = layout.figsize
+    dot = max(4.0, _marker_unit(graph, layout) * 0.62)  # marker diameters in points
+    label_of, numbered = robot_labels(robots)
+    labelled = bool(robots) and dot >= MIN_LABELLED_DOT_PT
+    legend_rows, _, legend_w = _legend_layout(len(robots), fig_h - TITLE_IN - CAPTION_IN) if labelled and numbered \
+        else (0, 0, 0.0)
+    fig_w = map_w + legend_w
+    fig = Figure(figsize=(fig_w, fig_h), dpi=dpi)
     FigureCanvasAgg(fig)
-    top = 1.0 - TITLE_IN / layout.figsize[1]
-    bottom = CAPTION_IN / layout.figsize[1]
-    ax = fig.add_axes((0.02, bottom, 0.96, top - bottom))
+    top = 1.0 - TITLE_IN / fig_h
+    bottom = CAPTION_IN / fig_h
+    ax = fig.add_axes((0.02 * map_w / fig_w, bottom, 0.96 * map_w / fig_w, top - bottom))
     unit = _draw_map(ax, graph, layout)
 
-    robots = scene.robots
     background = to_rgb(FLOOR_COLOUR if graph.grid is not None else GRAPH_BACKGROUND)
     colours = robot_colours(len(robots))
     colour = [colours[r.colour_index] for r in robots]
-    dot = max(4.0, unit * 0.62)  # marker diameters in points
     goal_size = max(5.0, unit * 0.78)
 
     trails = LineCollection([], linewidths=max(1.2, unit * 0.18), capstyle="round", joinstyle="round", zorder=4)
@@ -401,21 +449,34 @@ def render_frames(graph: Graph, doc: Plan | dict[str, Any] | Scene, *, steps: Se
         ax.scatter([r.positions[0][0] for r in stuck], [r.positions[0][1] for r in stuck],
                    s=(dot * 0.7) ** 2, marker="x", c="#22252a", linewidths=max(1.0, unit * 0.06), zorder=7)
     labels = []
-    if len(robots) <= MAX_LABELLED_ROBOTS and dot >= 11:
+    goal_labels = []
+    if labelled:
+        longest = max(len(label_of[r.id]) for r in robots)
+        size = min(9.0, dot * 0.45) if longest <= 2 else min(7.0, dot * 0.32)
         for r, c in zip(robots, colour):
+            text = label_of[r.id]
+            # the goal's label sits at the square's upper right corner, in the robot's colour
+            goal_labels.append((r, ax.annotate(text, r.goal, xytext=(goal_size * 0.5, goal_size * 0.5),
+                                               textcoords="offset points", fontsize=max(6.0, size * 0.85),
+                                               color=_readable(c),
+                                               fontweight="bold", ha="left", va="bottom", zorder=8)))
             if r.unplanned:  # its cross says enough; a label on top of it would be a smudge
                 continue
             light = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2] > 0.6
-            labels.append((r, ax.text(*r.positions[0], r.id, ha="center", va="center",
-                                  fontsize=min(9.0, dot * 0.45) if len(r.id) <= 2 else min(7.0, dot * 0.32),
-                                  color="#22252a" if light else "white", zorder=8, fontweight="bold")))
+            labels.append((r, ax.text(*r.positions[0], text, ha="center", va="center", fontsize=size,
+                                      color="#22252a" if light else "white", zorder=9, fontweight="bold")))
+    if labelled and numbered:
+        _draw_legend(fig, robots, label_of, colour, map_w=map_w, fig_w=fig_w, top=top, rows=legend_rows)
     title = ax.set_title("", fontsize=12, loc="center", pad=6)
     caption = [scene.planner or "plan", f"{len(robots)} robots"]
     if stuck:
         caption.append(f"{len(stuck)} unplanned (x)")
     caption.append("whole routes" if trail is None else f"trail {trail} steps")
-    caption.append("square = goal")
-    fig.text(0.02, bottom * 0.35, "  ·  ".join(caption), fontsize=8, color="#555a63", ha="left", va="bottom")
+    caption.append("square = goal, in its robot's colour")
+    if labelled:
+        caption.append("numbers: see the legend" if numbered else "labels: robot ids")
+    fig.text(0.02 * map_w / fig_w, bottom * 0.35, "  ·  ".join(caption), fontsize=8, color="#555a63",
+             ha="left", va="bottom")
 
     for s in steps:
         t = s - scene.start_step
@@ -431,12 +492,46 @@ def render_frames(graph: Graph, doc: Plan | dict[str, Any] | Scene, *, steps: Se
             dots.set_offsets([r.positions[t] for r in robots])
         for r, label in labels:
             label.set_position(r.positions[t])
+        for r, label in goal_labels:  # once a robot is home, its own label says whose goal it is
+            label.set_visible(r.unplanned or r.positions[t] != r.goal)
         title.set_text(f"{graph.name}  —  step {s} / {scene.last_step}")
         yield s, fig
 
 
+READABLE_LUMINANCE = 0.5
+
+
+def _readable(colour: Sequence[float]) -> tuple[float, ...]:
+    """``colour`` darkened just enough to read as text on the light floor (tab20's light shades are not)."""
+    luminance = 0.299 * colour[0] + 0.587 * colour[1] + 0.114 * colour[2]
+    factor = min(1.0, READABLE_LUMINANCE / luminance) if luminance > 0 else 1.0
+    return tuple(factor * colour[i] for i in range(3)) + (1.0,)
+
+
+def _marker_unit(graph: Graph, layout: _Layout) -> float:
+    """The marker unit :func:`_draw_map` will use, known before the figure exists (for its size)."""
+    return layout.unit_pt if graph.grid is not None else _waypoint_marker_unit(graph, layout)
+
+
+def _draw_legend(fig: Any, robots: Sequence[RobotTrack], label_of: dict[str, str], colour: list, *,
+                 map_w: float, fig_w: float, top: float, rows: int) -> None:
+    """Number and id of each robot, in its colour, in columns to the right of the map."""
+    ordered = sorted(zip(robots, colour), key=lambda rc: rc[0].colour_index)
+    entries = [(f"{label_of[r.id]:>3}  {r.id}", c) for r, c in ordered[:MAX_LEGEND_ROWS]]
+    if len(ordered) > MAX_LEGEND_ROWS:
+        entries.append((f"... and {len(ordered) - MAX_LEGEND_ROWS} more", "#555a63"))
+    fig_h = fig.get_figheight()
+    for i, (text, c) in enumerate(entries):
+        column, row = divmod(i, rows)
+        x_in = map_w + column * LEGEND_COLUMN_IN
+        y = top - (row + 0.5) * LEGEND_ROW_IN / fig_h
+        fig.text(x_in / fig_w, y, text, fontsize=7.5, family="monospace", ha="left", va="center",
+                 color=c if isinstance(c, str) else _readable(c))
+
+
 def draw_still(graph: Graph, doc: Plan | dict[str, Any], out_path: str | Path, *, step: int | None = None,
-               trail: int | None = None, source: str = "plan", dpi: float = 120.0) -> Path:
+               trail: int | None = None, source: str = "plan", dpi: float = DEFAULT_PNG_DPI,
+               size_in: float | None = None) -> Path:
     """Write a PNG of one step (default: the last, when everyone has arrived).
 
     ``trail=None`` (the default) draws every robot's whole route up to that step: on the final
@@ -446,7 +541,7 @@ def draw_still(graph: Graph, doc: Plan | dict[str, Any], out_path: str | Path, *
     step = scene.last_step if step is None else step
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    for _, fig in render_frames(graph, scene, steps=[step], trail=trail, source=source, dpi=dpi):
+    for _, fig in render_frames(graph, scene, steps=[step], trail=trail, source=source, dpi=dpi, size_in=size_in):
         fig.savefig(out_path, dpi=dpi, format="png")
     return out_path
 
@@ -463,9 +558,11 @@ def frame_steps(first: int, last: int, max_frames: int) -> list[int]:
 
 def write_gif(graph: Graph, doc: Plan | dict[str, Any], out_path: str | Path, *, fps: float = DEFAULT_FPS,
               trail: int | None = DEFAULT_TRAIL, max_frames: int = DEFAULT_MAX_FRAMES, source: str = "plan",
-              dpi: float = 80.0) -> tuple[Path, int]:
+              dpi: float = DEFAULT_GIF_DPI, size_in: float | None = None,
+              on_frame: Callable[[int], None] | None = None) -> tuple[Path, int]:
     """Write an animated GIF over all steps (subsampled to ``max_frames``); return it and its frame count.
 
+    ``on_frame(n)`` is called after the n-th frame is written (progress for a person waiting).
     The final state is held for about a second (identical frames, which Pillow merges into one
     longer frame), so a looping GIF does not jump straight back to the start.
     """
@@ -477,12 +574,14 @@ def write_gif(graph: Graph, doc: Plan | dict[str, Any], out_path: str | Path, *,
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     writer = PillowWriter(fps=fps)
-    frames = render_frames(graph, scene, steps=steps, trail=trail, source=source, dpi=dpi)
+    frames = render_frames(graph, scene, steps=steps, trail=trail, source=source, dpi=dpi, size_in=size_in)
     _, fig = next(frames)
     with writer.saving(fig, str(out_path), dpi):
         writer.grab_frame()
-        for _, fig in frames:
+        for written, (_, fig) in enumerate(frames, start=2):
             writer.grab_frame()
+            if on_frame is not None:
+                on_frame(written)
         for _ in range(hold):
             writer.grab_frame()
     return out_path, len(steps)
@@ -533,10 +632,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the whole route in a .png)")
     parser.add_argument("--max-frames", type=_positive_int, metavar="M", default=DEFAULT_MAX_FRAMES,
                         help=f".gif: at most this many frames, steps evenly subsampled (default {DEFAULT_MAX_FRAMES})")
+    parser.add_argument("--size", type=_positive_float, metavar="INCHES", default=None,
+                        help="the map's long side in inches (default: 8, up to 14 for big grids)")
+    parser.add_argument("--dpi", type=_positive_float, metavar="DPI", default=None,
+                        help=f"dots per inch (default {DEFAULT_PNG_DPI:g} for a .png, {DEFAULT_GIF_DPI:g} for a .gif)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """``chronofleet render``: bad input is a ValueError, which the CLI reports with exit code 2."""
+    """``chronofleet render``: bad input is a :class:`SceneError` (or another named error), one line and exit 2."""
     from coordinator.live_audit import RUN_FORMAT
     from coordinator.mapfiles import load_map
     from coordinator.planfiles import read_plan_document
@@ -544,27 +647,36 @@ def run_from_args(args: argparse.Namespace) -> int:
     out = Path(args.out)
     kind = out.suffix.lower()
     if kind not in (".png", ".gif"):
-        raise ValueError(f"-o {out}: the output must end in .png (a still) or .gif (an animation)")
+        raise SceneError(f"-o {out}: the output must end in .png (a still) or .gif (an animation)")
     if kind == ".gif" and args.step is not None:
-        raise ValueError("--step picks the step of a .png still; a .gif shows every step")
+        raise SceneError("--step picks the step of a .png still; a .gif shows every step")
     document = Path(args.document)
     if not document.is_file():
-        raise ValueError(f"no plan file {document}")
+        raise SceneError(f"no plan file {document}")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     doc = read_plan_document(document)
     source = document.name
     if isinstance(doc, dict) and doc.get("format") == RUN_FORMAT:
         # a recorded run (``audit --live --record``): replay what the robots did
         if not isinstance(doc.get("executed"), dict):
-            raise ValueError(f"{document}: the recorded run has no executed trajectories")
+            raise SceneError(f"{document}: the recorded run has no executed trajectories")
         doc = doc["executed"]
         source = f"{document.name} (executed)"
     if kind == ".png":
-        draw_still(graph, doc, out, step=args.step, trail=args.trail, source=source)
+        draw_still(graph, doc, out, step=args.step, trail=args.trail, source=source,
+                   dpi=args.dpi or DEFAULT_PNG_DPI, size_in=args.size)
         print(f"wrote {out}")
-    else:
-        trail = DEFAULT_TRAIL if args.trail is None else args.trail
+        return 0
+    from coordinator.progress import ProgressReport, Snapshot
+
+    trail = DEFAULT_TRAIL if args.trail is None else args.trail
+    scene = build_scene(graph, doc, source)  # checked before the progress display starts
+    total = len(frame_steps(scene.start_step, scene.last_step, args.max_frames))
+    written = [0]
+    with ProgressReport("frames", lambda: Snapshot(written[0], total, f"of {out.name}")):
         _, frames = write_gif(graph, doc, out, fps=args.fps, trail=trail, max_frames=args.max_frames,
-                              source=source)
-        print(f"wrote {out} ({frames} frame{'s' if frames != 1 else ''} at {args.fps:g} fps)")
+                              source=source, dpi=args.dpi or DEFAULT_GIF_DPI, size_in=args.size,
+                              on_frame=lambda n: written.__setitem__(0, n))
+        written[0] = frames
+    print(f"wrote {out} ({frames} frame{'s' if frames != 1 else ''} at {args.fps:g} fps)")
     return 0

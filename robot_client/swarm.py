@@ -97,6 +97,10 @@ def robot_ids(count: int, prefix: str) -> list[str]:
     return numbered_ids(prefix, count)
 
 
+class SwarmOptionError(ValueError):
+    """A swarm command line that cannot work (a count, a robot id, a start): one line, exit 2."""
+
+
 def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[str] = ()) -> list[str]:
     """Distinct start nodes: random ones (seeded) off the nodes in ``avoid``, or the starts of a
     .scen file's first rows."""
@@ -104,12 +108,12 @@ def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[s
     from shared.mapformats import check_scen_on_graph
 
     if count < 1:
-        raise ValueError("--count must be at least 1")
+        raise SwarmOptionError("--count must be at least 1")
     if starts == "random":
         nodes = [n for n in graph.nodes if n not in avoid]
         if count > len(nodes):
             free = f"{len(nodes)} free nodes" if avoid else f"{len(nodes)} nodes"
-            raise ValueError(f"map {graph.name} has {free}: too few for {count} robots")
+            raise SwarmOptionError(f"map {graph.name} has {free}: too few for {count} robots")
         return random.Random(seed).sample(nodes, count)
     rows = load_scen(starts, count)
     check_scen_on_graph(rows, graph, Path(starts).name)
@@ -129,7 +133,7 @@ def place_robots(graph, ids: list[str], args: argparse.Namespace, stored: Mappin
         chosen = {rid: node for rid, node in zip(ids, rows) if rid in fresh}
         for rid, node in chosen.items():
             if node in taken:
-                raise ValueError(f"{Path(args.starts).name}: robot {rid}'s start {node} is where robot "
+                raise SwarmOptionError(f"{Path(args.starts).name}: robot {rid}'s start {node} is where robot "
                                  f"{taken[node]} stands (the state folder says so)")
     return {rid: stored[rid] if rid in stored else StoppingPoint(chosen[rid], None) for rid in ids}
 
@@ -157,20 +161,23 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     Keys(args.fleet)
     check_key_chunk(args.id_prefix + "0", "robot id prefix")
     if args.duration is not None and args.duration <= 0:
-        raise ValueError("--duration must be positive")
+        raise SwarmOptionError("--duration must be positive")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
     if args.count < 1:
-        raise ValueError("--count must be at least 1")
+        raise SwarmOptionError("--count must be at least 1")
     if args.reset_state and not args.state:
-        raise ValueError("--reset-state needs --state DIR (the folder to move aside)")
+        raise SwarmOptionError("--reset-state needs --state DIR (the folder to move aside)")
     ids = robot_ids(args.count, args.id_prefix)
     connection = ConnectionSettings.from_args(args, Role.CLIENT)
     endpoint = ", ".join(connection.for_robot(ids[0]).endpoints())  # a bad --config: one line, before any worker
-    faults = {rid: Faults(delay_prob=args.delay_prob) for rid in ids}
+    try:
+        faults = {rid: Faults(delay_prob=args.delay_prob) for rid in ids}
+    except ValueError as exc:
+        raise SwarmOptionError(f"--delay-prob: {exc}") from None
     for option, names in (("--slow", args.slow), ("--hang", args.hang), ("--kill", [args.kill] if args.kill else [])):
         unknown = sorted(set(names or []) - set(ids))
         if unknown:
-            raise ValueError(f"{option}: no robot {', '.join(unknown)} in this swarm (ids are {ids[0]} .. {ids[-1]})")
+            raise SwarmOptionError(f"{option}: no robot {', '.join(unknown)} in this swarm (ids are {ids[0]} .. {ids[-1]})")
     for rid in args.slow or []:
         faults[rid].slow = True
     for rid in args.hang or []:
@@ -179,7 +186,7 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
         faults[args.kill or ids[0]].die_after = args.kill_after
     processes = args.processes or default_processes(args.count)
     if processes < 1:
-        raise ValueError("--processes must be at least 1")
+        raise SwarmOptionError("--processes must be at least 1")
     notes: list[str] = []  # the command line is fine: only now touch the state folder
     lock, stored = (open_state(Path(args.state), graph, args.reset_state, notes) if args.state
                     else (None, StoredState(Path("."))))
@@ -726,5 +733,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_from_args(args: argparse.Namespace) -> int:
     if args.kill is not None and args.kill_after is None:
-        raise ValueError("--kill needs --kill-after SECONDS")
+        raise SwarmOptionError("--kill needs --kill-after SECONDS")
     return Swarm(plan_swarm(args)).run()

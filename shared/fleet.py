@@ -581,7 +581,7 @@ class Fleet:
         if task.id.startswith(ASIDE_PREFIX):
             return "bad-id", f"task ids starting with {ASIDE_PREFIX!r} are reserved for the coordinator"
         if task.goal not in self.graph:
-            return "unknown-node", f"goal {task.goal!r} is not a node of map {self.graph.name!r}"
+            return "unknown-node", f"goal {self.graph.why_not_a_node(task.goal)}"
         if task.robot is not None and task.robot not in self.robots:
             return "unknown-robot", f"robot {task.robot!r} has not announced itself to this coordinator"
         goal = self._index(task.goal)

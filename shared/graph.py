@@ -19,6 +19,7 @@ Conventions
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Iterator
 
@@ -169,6 +170,27 @@ class Graph:
 
     def edge_count(self) -> int:
         return sum(len(t) for t in self.adjacency.values())
+
+    def why_not_a_node(self, node_id: object) -> str:
+        """Why ``node_id`` is not a node, for a message: ``'3,4' is a wall of map 'm'``.
+
+        On a grid map a goal on a wall and a goal off the map are different mistakes (a blocked
+        cell of the right map, or a cell of another, bigger map, or x and y swapped); saying
+        which one it is saves a person from checking the map by hand.
+        """
+        name = f"map {self.name!r}"
+        if self.grid is not None and isinstance(node_id, str):
+            found = re.fullmatch(r"\s*(-?\d+)\s*,\s*(-?\d+)\s*", node_id)
+            if found is None:
+                return f"{node_id!r} is not a node of {name} (grid cells are named 'x,y')"
+            x, y = int(found.group(1)), int(found.group(2))
+            width, height = self.grid.width, self.grid.height
+            if not (0 <= x < width and 0 <= y < height):
+                return (f"{node_id!r} is off {name}, which is {width} x {height} cells "
+                        f"(x from 0 to {width - 1}, y from 0 to {height - 1})")
+            if (x, y) in self.grid.blocked:
+                return f"{node_id!r} is a wall (a blocked cell) of {name}"
+        return f"{node_id!r} is not a node of {name}"
 
     def compile(self):
         """The integer-indexed form for planners; built once and cached until the graph changes."""

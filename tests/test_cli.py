@@ -78,7 +78,7 @@ def test_unknown_node_in_tasks_file_is_refused(tmp_path):
     tasks.write_text("- {id: r1, start: '0,0', goal: '99,99'}\n")
     result = chronofleet("plan", "--map", str(MAPS / "warehouse-small.yaml"), "--tasks", str(tasks))
     assert result.returncode == 2
-    assert "99,99" in result.stderr and "not a node" in result.stderr
+    assert "99,99" in result.stderr and "is off map" in result.stderr
 
 
 def test_offline_demo_plans_and_audits_ten_robots(tmp_path):

@@ -612,7 +612,7 @@ BAD_TASKS: list[tuple[str, bytes, str | None, str]] = [
     ("bad-id", b'{"id": "t-robot-slash", "goal": "1,1", "robot": "r/1"}', "t-robot-slash",
      "robot id 'r/1' must not contain '/'"),
     ("bad-id", b'{"id": "aside-7", "goal": "1,1"}', "aside-7", "reserved for the coordinator"),
-    ("unknown-node", b'{"id": "t-nowhere", "goal": "99,99"}', "t-nowhere", "goal '99,99' is not a node of map"),
+    ("unknown-node", b'{"id": "t-nowhere", "goal": "99,99"}', "t-nowhere", "goal '99,99' is off map"),
     ("unreachable", b'{"id": "t-island", "goal": "8,1"}', "t-island", "goal 8,1 cannot be reached from where any robot is"),
     ("unreachable", b'{"id": "t-island-r", "goal": "9,3", "robot": "worker"}', "t-island-r",
      "cannot be reached from where robot worker is"),

@@ -199,7 +199,7 @@ def test_scen_more_agents_than_rows() -> None:
     rows = len([line for line in text.splitlines()[1:] if line.strip()])
     expect_error(lambda: parse_scen(text, "e.scen", agents=rows + 1),
                  "e.scen", f"asked for {rows + 1} agents", f"only {rows} rows")
-    expect_error(lambda: parse_scen(text, "e.scen", agents=0), "e.scen", "positive integer")
+    expect_error(lambda: parse_scen(text, "e.scen", agents=0), "e.scen", "must be at least 1, got 0")
 
 
 @pytest.mark.parametrize("name", ["empty-16-16", "random-32-32-10"])
@@ -218,7 +218,7 @@ def test_scen_start_on_blocked_cell() -> None:
             f"0\trandom-32-32-10.map\t32\t32\t{bx}\t{by}\t{fx}\t{fy}\t1\n")
     agents = parse_scen(scen, "blocked.scen")
     expect_error(lambda: check_scen_on_graph(agents, graph, "blocked.scen"),
-                 "blocked.scen line 3", f"start {bx},{by}", "not a free cell")
+                 "blocked.scen line 3", f"start '{bx},{by}' is a wall (a blocked cell)")
 
 
 def test_scen_wrong_map_size_and_shared_goal() -> None:

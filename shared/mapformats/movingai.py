@@ -150,7 +150,7 @@ def parse_scen(text: str, source: str, agents: int | None = None) -> list[ScenAg
     noticed the first time it is used rather than when someone raises the agent count.
     """
     if agents is not None and (isinstance(agents, bool) or not isinstance(agents, int) or agents < 1):
-        raise MapFormatError(source, f"agents must be a positive integer or None, got {agents!r}")
+        raise MapFormatError(source, f"the number of agents to read must be at least 1, got {agents!r}")
     lines = text.splitlines()
     first = lines[0].split() if lines else []
     if len(first) != 2 or first[0] != "version" or first[1] not in ("1", "1.0"):
@@ -230,7 +230,7 @@ def check_scen_on_graph(agents: list[ScenAgent], graph: Graph, source: str) -> N
         for role, node, seen in (("start", agent.start, starts), ("goal", agent.goal, goals)):
             if node not in graph:
                 raise MapFormatError(
-                    source, f"{role} {node} is not a free cell of {graph.name}", agent.line
+                    source, f"{role} {graph.why_not_a_node(node)}", agent.line
                 )
             if node in seen:
                 raise MapFormatError(

@@ -44,7 +44,7 @@ class Problem:
             seen_ids.add(a.id)
             for role, node in (("start", a.start), ("goal", a.goal)):
                 if node not in self.graph:
-                    raise ProblemError(f"robot {a.id}: {role} {node!r} is not a node of map {self.graph.name!r}")
+                    raise ProblemError(f"robot {a.id}: {role} {self.graph.why_not_a_node(node)}")
             if a.start in starts:
                 raise ProblemError(f"robots {starts[a.start]} and {a.id} both start on {a.start}")
             starts[a.start] = a.id
