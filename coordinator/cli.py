@@ -2,9 +2,10 @@
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file, a data
-folder that cannot be used, a port already in use) end with exit code 2 and one clear line; an
-audit that finds conflicts ends with exit code 1.  Only named errors are taken for input problems
-(:data:`INPUT_ERRORS`); anything else is a bug and shows its traceback.
+folder that cannot be used, a port already in use, no coordinator at the endpoint) end with exit
+code 2 and one clear line that says what to do; an audit that finds conflicts ends with exit code
+1.  Only named errors are taken for input problems (:data:`INPUT_ERRORS`), besides what the
+operating system or Zenoh refuses (:func:`main`); anything else is a bug and shows its traceback.
 """
 
 from __future__ import annotations
@@ -163,7 +164,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     agents = agents_from(args, graph)
     problem = Problem(graph, agents, cost_model_from(args))
     planner = get_planner(args.planner)
-    plan = planner(problem, **planner_options_from(args))
+    options = planner_options_from(args)
+    if sys.stderr.isatty():  # a minute of silence looks like a hang; a log needs no such line
+        print(f"planning {len(agents)} robot(s) on {graph.name} with {args.planner} "
+              f"(at most {args.time_limit:g} s, --time-limit) ...", file=sys.stderr, flush=True)
+    plan = planner(problem, **options)
     print(summary_line(plan))
     for line in unplanned_lines(plan):
         print(line)

@@ -302,7 +302,7 @@ def watch(args) -> int:
     endpoints = connection.endpoints()
     recorder = RunRecorder(keys)
     with connection.open() as session:
-        helper = Dispatcher(session, keys)  # its query helpers; its own status watch stays empty
+        helper = Dispatcher(session, keys, where=", ".join(endpoints))  # its query helpers; its status watch stays empty
         try:
             map_doc = _query(helper, keys.map)  # first: no coordinator means exit 2 now, not later
             graph = protocol.graph_from_document(map_doc)

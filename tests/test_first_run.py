@@ -91,7 +91,8 @@ def test_tools_with_a_router_but_no_coordinator_say_how_to_start_one():
     endpoint = free_endpoint()
     router = zenoh.open(session_config(mode="router", listen=[endpoint]))
     try:
-        for command in (("dispatch", "--random", "3"), ("watch", "--once"), ("watch",)):
+        for command in (("dispatch", "--random", "3"), ("watch", "--once"), ("watch",),
+                        ("audit", "--live", "--duration", "1")):
             one_line_error(chronofleet(*command, "--connect", endpoint), command[0],
                            f"no coordinator of fleet 'default' answered at {endpoint}",
                            f"start one with `chronofleet coordinator --map MAP --listen {endpoint}`", "--fleet")

@@ -191,3 +191,79 @@ def test_msgpack_record_with_late_start_step_renders_gif(tmp_path, capsys):
     assert main(["render", str(record), "--map", str(MAPS / "figure1.yaml"), "-o", str(still), "--step", "42",
                  "--trail", "2"]) == 0
     assert_png(still)
+
+
+# -- pictures a person reads at a glance: labels, goals, legend, size ----------------------------
+
+def renamed(plan_path: Path, tmp_path: Path, name) -> Path:
+    """The plan with every robot id ``i`` renamed to ``name(i)``."""
+    doc = json.loads(plan_path.read_text())
+    for r in doc["robots"]:
+        r["id"] = name(int(r["id"]))
+    out = tmp_path / "renamed.json"
+    out.write_text(json.dumps(doc))
+    return out
+
+
+def visible_texts(fig) -> list[str]:
+    return [t.get_text() for t in fig.axes[0].texts if t.get_visible()]
+
+
+def test_robots_and_their_goals_carry_the_same_label_until_they_arrive(warehouse_plan):
+    from coordinator.render import render_frames
+
+    graph = load_map(MAPS / "warehouse-small.yaml")
+    doc = json.loads(warehouse_plan.read_text())
+    ids = sorted(r["id"] for r in doc["robots"])
+    scene = build_scene(graph, doc)
+    frames = render_frames(graph, scene, steps=[scene.start_step, scene.last_step], trail=None)
+    _, first = next(frames)
+    assert sorted(visible_texts(first)) == sorted(ids * 2)  # on each dot, and beside each goal
+    _, last = next(frames)
+    assert sorted(visible_texts(last)) == ids  # all home: the dot's label says whose goal it is
+
+
+def test_long_ids_become_numbers_with_a_legend(warehouse_plan, tmp_path):
+    from coordinator.render import LEGEND_COLUMN_IN, robot_labels
+
+    graph = load_map(MAPS / "warehouse-small.yaml")
+    long_ids = renamed(warehouse_plan, tmp_path, lambda i: f"amr-east-{i:03d}")
+    scene = build_scene(graph, json.loads(long_ids.read_text()))
+    labels, numbered = robot_labels(scene.robots)
+    assert numbered and labels == {f"amr-east-{i:03d}": str(i + 1) for i in range(5)}
+    short = build_scene(graph, json.loads(warehouse_plan.read_text()))
+    assert robot_labels(short.robots) == ({str(i): str(i) for i in range(5)}, False)
+    plain, legend = tmp_path / "plain.png", tmp_path / "legend.png"
+    for doc, out in ((warehouse_plan, plain), (long_ids, legend)):
+        result = chronofleet("render", str(doc), "--map", str(MAPS / "warehouse-small.yaml"), "-o", str(out),
+                             "--size", "6", "--dpi", "50")
+        assert result.returncode == 0, result.stderr
+    plain_size, legend_size = assert_png(plain), assert_png(legend)
+    assert abs(plain_size[0] - 6 * 50) <= 1  # --size: the map's long side, here its width
+    assert abs(legend_size[0] - plain_size[0] - LEGEND_COLUMN_IN * 50) <= 1 and legend_size[1] == plain_size[1]
+
+
+def test_size_and_dpi_set_the_picture_and_a_gif_reports_its_frames(warehouse_plan, tmp_path):
+    small, big = tmp_path / "small.png", tmp_path / "big.png"
+    for out, dpi in ((small, "40"), (big, "80")):
+        assert chronofleet("render", str(warehouse_plan), "--map", str(MAPS / "warehouse-small.yaml"),
+                           "-o", str(out), "--size", "5", "--dpi", dpi).returncode == 0
+    (w1, h1), (w2, h2) = assert_png(small), assert_png(big)
+    assert abs(w2 - 2 * w1) <= 1 and abs(h2 - 2 * h1) <= 1
+    gif = tmp_path / "run.gif"
+    result = chronofleet("render", str(warehouse_plan), "--map", str(MAPS / "warehouse-small.yaml"),
+                         "-o", str(gif), "--max-frames", "12", "--dpi", "30")
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("frames: 12/12 of run.gif ("), result.stderr
+    bad = chronofleet("render", str(warehouse_plan), "--map", str(MAPS / "warehouse-small.yaml"),
+                      "-o", str(gif), "--dpi", "0")
+    assert bad.returncode == 2 and "--dpi: must be a positive number" in bad.stderr
+
+
+def test_the_demo_lists_only_the_picture_it_wrote(tmp_path, capsys):
+    from coordinator.demo import _picture
+
+    graph = load_map(MAPS / "figure1.yaml")
+    doc = {"map": "warehouse-small", "robots": [{"id": "0", "start": "3,3", "goal": "3,3", "path": ["3,3"]}]}
+    assert _picture(graph, doc, tmp_path / "run.png") is None
+    assert "(no picture:" in capsys.readouterr().out and not (tmp_path / "run.png").exists()
