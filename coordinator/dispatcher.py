@@ -226,8 +226,9 @@ def counts_line(counts: dict[str, int]) -> str:
 class Patience:
     """How long ``dispatch`` waits for its tasks when no ``--timeout`` is given.
 
-    A fixed time-out is wrong for every fleet but one: the README's 500 tasks at 1 s steps need
-    about 180 s, the demo's at 0.2 s steps a fifth of that.  The coordinator's clock says what is
+    A fixed time-out is wrong for every fleet but one: the README's 500 tasks at 1 s steps ran
+    past the old 120 s with a task due at step 177, while the demo's 0.2 s steps need a fraction
+    of it.  The coordinator's clock says what is
     due when: each planned task has its arrival step.  So the dispatcher waits
 
     * while any task is planned or driving and its planned arrival, plus ``late_steps`` for
@@ -257,36 +258,46 @@ class Patience:
 
 
 NAMED_UNFINISHED = 20
-"""Unfinished tasks named one a line at the end of ``dispatch`` before "and N more"."""
+"""Unfinished tasks on robots named one a line at the end of ``dispatch`` before "and N more"."""
+NAMED_PER_STATE = 8
+"""Ids named on the one line for the tasks still waiting in a state."""
 
 
 def _steps(count: int) -> str:
     return f"{count} step" if count == 1 else f"{count} steps"
 
 
+WAITING = {"sent": "sent, no status heard from the coordinator",
+           "accepted": "accepted, waiting for a free robot (or for a path to its goal)"}
+"""What a task not yet on a robot waits for: one line for all of them in that state."""
+
+
 def unfinished_lines(watches: list[TaskWatch], now_step: int | None) -> list[str]:
-    """One line per task that did not end: its state, its robot and when it was due.
+    """What did not end: a line per task on a robot (its state, robot and planned arrival) and
+    one line per state for the tasks still waiting for one, naming the first of them.
 
     "2 unfinished" alone leaves a person guessing whether the fleet is stuck or was merely not
     given enough time; the planned arrival against the current step tells those apart.
     """
     left = [w for w in watches if w.final is None]
     lines = []
-    for w in left[:NAMED_UNFINISHED]:
-        if w.state == "sent":
-            what = "sent, no status heard from the coordinator"
-        elif w.state == "accepted":
-            what = "accepted, waiting for a free robot (or for a path to its goal)"
-        else:
-            what = f"{w.state} on robot {w.robot or '?'}"
-            if w.planned_arrival_step is not None:
-                what += f", planned to arrive at step {w.planned_arrival_step}"
-                if now_step is not None:
-                    gap = w.planned_arrival_step - now_step
-                    what += f" ({_steps(gap)} from now)" if gap > 0 else f" ({_steps(-gap)} late)" if gap < 0 else " (now)"
+    for state, what in WAITING.items():
+        waiting = [w.request.id for w in left if w.state == state]
+        if waiting:
+            named = ", ".join(waiting[:NAMED_PER_STATE])
+            more = f" and {len(waiting) - NAMED_PER_STATE} more" if len(waiting) > NAMED_PER_STATE else ""
+            lines.append(f"  {len(waiting)} unfinished {what}: {named}{more}")
+    driving = [w for w in left if w.state not in WAITING]
+    for w in driving[:NAMED_UNFINISHED]:
+        what = f"{w.state} on robot {w.robot or '?'}"
+        if w.planned_arrival_step is not None:
+            what += f", planned to arrive at step {w.planned_arrival_step}"
+            if now_step is not None:
+                gap = w.planned_arrival_step - now_step
+                what += f" ({_steps(gap)} from now)" if gap > 0 else f" ({_steps(-gap)} late)" if gap < 0 else " (now)"
         lines.append(f"  unfinished {w.request.id} (goal {w.request.goal}): {what}")
-    if len(left) > NAMED_UNFINISHED:
-        lines.append(f"  ... and {len(left) - NAMED_UNFINISHED} more unfinished")
+    if len(driving) > NAMED_UNFINISHED:
+        lines.append(f"  ... and {len(driving) - NAMED_UNFINISHED} more unfinished on robots")
     return lines
 
 

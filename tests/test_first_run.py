@@ -212,8 +212,8 @@ def test_dispatch_names_what_did_not_finish_and_why(coordinator_endpoint):
     out = result.stdout
     assert "following them at most 2 s (--timeout)" in out
     assert "stopped waiting after 2 s (--timeout 2 s passed)" in out, out
-    for i in range(3):
-        assert f"unfinished wait-{i} (goal " in out and "accepted, waiting for a free robot" in out, out
+    assert "3 unfinished accepted, waiting for a free robot (or for a path to its goal): wait-0, wait-1, wait-2" \
+        in out, out
     assert "the coordinator knows 0 robot(s): 0 present and reporting" in out, out
     # not a terminal: progress as plain lines on stderr, the last one when waiting ended
     assert result.stderr.strip().splitlines()[-1].startswith("tasks: 0/3 3 accepted ("), result.stderr
@@ -248,12 +248,15 @@ def test_unfinished_lines_say_state_robot_and_planned_arrival():
                watch("new", state="sent"),
                watch("finished", state="done", seen={"done": 1.0})]
     assert unfinished_lines(watches, now_step=160) == [
+        "  1 unfinished sent, no status heard from the coordinator: new",
         "  unfinished late (goal 1,1): active on robot r3, planned to arrive at step 177 (17 steps from now)",
-        "  unfinished early (goal 1,1): planned on robot r4, planned to arrive at step 161 (1 step from now)",
-        "  unfinished new (goal 1,1): sent, no status heard from the coordinator"]
+        "  unfinished early (goal 1,1): planned on robot r4, planned to arrive at step 161 (1 step from now)"]
     many = [watch(f"t{i}", state="accepted") for i in range(25)]
+    many += [watch(f"d{i}", state="active", robot="r1", planned_arrival_step=100) for i in range(22)]
     lines = unfinished_lines(many, now_step=None)
-    assert len(lines) == 21 and lines[-1] == "  ... and 5 more unfinished"
+    assert lines[0] == ("  25 unfinished accepted, waiting for a free robot (or for a path to its goal): "
+                        "t0, t1, t2, t3, t4, t5, t6, t7 and 17 more")
+    assert len(lines) == 22 and lines[-1] == "  ... and 2 more unfinished on robots"
     assert counts_line({"done": 3, "accepted": 1, "to send": 2}) == "1 accepted, 3 done, 2 to send"
 
 
