@@ -125,7 +125,7 @@ def test_an_impossible_robot_is_reported_and_stays_put_without_conflicts():
 
 @pytest.mark.parametrize("agents, message", [
     ([Agent("a", "0,0", "1,0"), Agent("a", "2,0", "0,0")], "duplicate robot id"),
-    ([Agent("a", "0,0", "9,9")], "is not a node"),
+    ([Agent("a", "0,0", "9,9")], "is off map"),
     ([Agent("a", "0,0", "1,0"), Agent("b", "0,0", "2,0")], "both start"),
     ([Agent("a", "0,0", "2,0"), Agent("b", "1,0", "2,0")], "both have goal"),
 ])
