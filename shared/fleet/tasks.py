@@ -47,7 +47,7 @@ class TaskQueue:
         for i, goal_id in enumerate(errands):
             if goal_id not in self.state.graph:
                 which = f"goal {i + 1} of {len(errands)}" if len(errands) > 1 else "goal"
-                return "unknown-node", f"{which} {goal_id!r} is not a node of map {self.state.graph.name!r}"
+                return "unknown-node", f"{which} {self.state.graph.why_not_a_node(goal_id)}"
         if task.robot is not None and task.robot not in self.state.robots:
             return "unknown-robot", f"robot {task.robot!r} has not announced itself to this coordinator"
         goal = self.state.index(errands[0])
