@@ -69,6 +69,8 @@ class Assignment:
                 task.last_attempt_step = step
                 if task.waiting_for is not None:
                     continue
+                if task.robot is None and robot.id not in task.tried:
+                    task.tried.append(robot.id)
                 task.attempts += 1
                 task.next_attempt_step = step + min(2 ** (task.attempts - 1), self.state.retry_backoff_steps)
                 if task.attempts >= self.state.max_plan_attempts:
@@ -82,8 +84,13 @@ class Assignment:
         return out
 
     def _pick_robot(self, task: TaskRecord, idle: list[RobotRecord]) -> RobotRecord | None:
-        """The robot the task names, if idle; else the idle robot with the cheapest route.
+        """The robot the task names, if idle; else the idle robot with the cheapest route, among
+        those that have not failed it since it last failed with every idle robot.
 
+        The cheapest robot by the free map can be the one that cannot go: boxed in, in a dead
+        end, by an idle robot that could only move out of its way through where it stands
+        (while the next robot would have driven straight there).  So a robot the task failed
+        with is passed over (``TaskRecord.tried``) until every idle robot has had its go.
         ``idle`` is the round's list of idle robots (made once per round: a fleet of a thousand
         robots with a thousand queued tasks must not rescan the fleet per task).
         """
@@ -91,13 +98,16 @@ class Assignment:
             r = self.state.robots.get(task.robot)
             return r if r is not None and r.idle and r.available else None
         idle[:] = [r for r in idle if r.idle]  # some got orders earlier in this round
-        if not idle:
+        candidates = [r for r in idle if r.id not in task.tried] or idle
+        if not candidates:
             return None
+        if len(candidates) == len(idle) and task.tried:
+            task.tried = []  # every idle robot failed it (or those that did are busy): a new round
         h = self.state.space.cost_to_go(self.state.index(task.goal))
-        states = np.fromiter((self._search_state(r) for r in idle), dtype=np.int64, count=len(idle))
+        states = np.fromiter((self._search_state(r) for r in candidates), dtype=np.int64, count=len(candidates))
         costs = h[states]
         cheapest = costs.min()
-        return min((r for r, c in zip(idle, costs) if c == cheapest), key=lambda r: r.id)
+        return min((r for r, c in zip(candidates, costs) if c == cheapest), key=lambda r: r.id)
 
     def _search_state(self, robot: RobotRecord) -> int:
         """The (node, heading) search state a robot stands in, cached: asked per task per robot."""
@@ -139,7 +149,7 @@ class Assignment:
             plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds) if moved else None
             if plan is None:
                 return out or None
-        task.state, task.assigned = "planned", robot.id
+        task.state, task.assigned, task.tried = "planned", robot.id, []
         task.planned_arrival = plan.start_step + len(plan.path) - 1
         out.append(plan)
         out.append(self.task_queue.status(task))

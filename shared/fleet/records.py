@@ -101,6 +101,7 @@ class TaskRecord:
     waiting_for: str | None = None   # a busy robot that will park on the goal and must leave it first
     goals: list[str] = field(default_factory=list)  # every errand's goal, in order ([] : just ``goal``)
     errand: int = 0                  # index in ``goals`` of the errand under way (``goal`` is its goal)
+    tried: list[str] = field(default_factory=list)  # idle robots it failed with, passed over until all have
 
     @property
     def errands(self) -> int:
