@@ -16,8 +16,9 @@ new order per step, and a new order starts where the robot stands.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, Collection, Protocol
 
 import numpy as np
 
@@ -27,6 +28,19 @@ from shared.protocol import RobotPlan, TaskRequest, TaskStatus
 
 class OrderViolation(AssertionError):
     """The coordinator sent an order that breaks a promise of the protocol."""
+
+
+class TaskFeed(Protocol):
+    """Tasks that depend on what happened, for a lifelong run (``bench.lifelong``): the feed is
+    asked for the step's new tasks before each tick and told every task status the fleet sends."""
+
+    def due(self, step: int) -> list[TaskRequest]:
+        """The tasks to submit at ``step``."""
+        ...
+
+    def report(self, status: TaskStatus, step: int) -> None:
+        """A status the fleet sent at ``step`` (accepted, planned, done, failed, rejected...)."""
+        ...
 
 
 @dataclass
@@ -39,6 +53,10 @@ class SimulationResult:
     """Tasks finished, per robot."""
     blocked: dict[str, int] = field(default_factory=dict)
     """Steps a robot stood still although its next step was due, because it was not released."""
+    tick_seconds: list[float] = field(default_factory=list)
+    """Per step, the wall time of :meth:`Fleet.tick` (planning, order updates, releases)."""
+    coordinator_seconds: list[float] = field(default_factory=list)
+    """Per step, the wall time of all the fleet's calls: submits, the tick and every progress."""
 
     @property
     def tasks_done(self) -> int:
@@ -54,7 +72,9 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
              slow: dict[str, float] | None = None, deaths: dict[str, int] | None = None,
              tasks_per_step: int = 1, every: int = 1, respect_releases: bool = True,
              epoch: float = 1000.0, step_seconds: float = 1.0, starts: dict[str, str] | None = None,
-             tasks: dict[int, list[TaskRequest]] | None = None) -> SimulationResult:
+             tasks: dict[int, list[TaskRequest]] | None = None, feed: TaskFeed | None = None,
+             held: Callable[[int], Collection[str]] | None = None,
+             time_limit: float | None = None) -> SimulationResult:
     """Run ``robots`` robots (``r0``, ``r1``, ...) on ``fleet`` for ``steps`` steps.
 
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
@@ -63,7 +83,12 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     * ``respect_releases=False`` is the control experiment: robots drive their whole plan as
       soon as each step is due, ignoring what the coordinator has released.
     * ``starts`` (robot -> node) and ``tasks`` (step -> tasks to submit then) replace the random
-      starts and goals, for a scene set up by hand.
+      starts and goals, for a scene set up by hand; a ``feed`` instead hands out tasks as the
+      run goes (it hears every task status).
+    * ``held(step)``: the robots held up at ``step`` (an execution-delay model): they make no
+      move that step, on top of ``delay_prob``.
+    * ``time_limit``: stop after the step during which this many seconds of wall time have
+      passed (``len(result.tick_seconds)`` says how many steps ran).
     """
     slow, deaths = slow or {}, deaths or {}
     nodes = list(fleet.graph.nodes)
@@ -82,15 +107,35 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     def where(rid: str) -> str:
         return executed[rid][-1] if executed[rid] else fleet.robots[rid].node
 
+    def tell(messages: list[Any], step: int) -> None:
+        if feed is not None:
+            for message in messages:
+                if isinstance(message, TaskStatus):
+                    feed.report(message, step)
+
+    run_began = time.perf_counter()
     for step in range(steps):
-        if tasks is not None:
+        if time_limit is not None and step > 0 and time.perf_counter() - run_began > time_limit:
+            break
+        began = time.perf_counter()
+        if feed is not None:
+            for task in feed.due(step):
+                tell(fleet.submit(task, step), step)
+        elif tasks is not None:
             for task in tasks.get(step, []):
                 fleet.submit(task, step)
         elif step % every == 0:
             for k in range(tasks_per_step):
                 fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]), step)
+        coordinator = time.perf_counter() - began
+        began = time.perf_counter()
+        messages = fleet.tick(step, epoch, step_seconds)
+        result.tick_seconds.append(time.perf_counter() - began)
+        coordinator += result.tick_seconds[-1]
+        tell(messages, step)
+        held_now = held(step) if held is not None else ()
         new_orders: set[str] = set()
-        for m in fleet.tick(step, epoch, step_seconds):
+        for m in messages:
             if not isinstance(m, RobotPlan):
                 continue
             old = orders.get(m.robot)
@@ -125,14 +170,18 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
             released = record.released_index if respect_releases and current else len(order.path) - 1
             due = i + 1 < len(order.path) and order.start_step + i + 1 <= step
             is_move = due and order.path[i + 1] != order.path[i]
-            stalled = is_move and rng.random() < slow.get(rid, delay_prob)
+            stalled = is_move and (rid in held_now or rng.random() < slow.get(rid, delay_prob))
             if due and i + 1 > released and current:
                 result.blocked[rid] += 1
             if due and i + 1 <= released and not stalled:
                 i += 1
             index[rid] = i
             executed[rid].append(order.path[i])
+            began = time.perf_counter()
             out = fleet.progress(rid, step, order.path[i].split("->")[0], None, order.order_id, plan_index=i,
                                  released_index=released)
+            coordinator += time.perf_counter() - began
             result.done[rid] += sum(1 for s in out if isinstance(s, TaskStatus) and s.state == "done")
+            tell(out, step)
+        result.coordinator_seconds.append(coordinator)
     return result

@@ -17,11 +17,14 @@ from typing import Any, Callable
 
 from shared.graph import Graph
 from shared.mapformats import (
+    LorrInstance,
     MapFormatError,
     ScenAgent,
     YamlDocument,
+    build_lorr_instance,
     format_path,
     load_yaml,
+    parse_lorr_problem,
     parse_map,
     parse_scen,
 )
@@ -146,3 +149,16 @@ def load_tasks(path: str | os.PathLike[str]) -> list[TaskSpec]:
     """Load a YAML or JSON tasks file (see :func:`parse_tasks`)."""
     path = Path(path)
     return parse_tasks(_read_text(path), path.name)
+
+
+def load_lorr_problem(path: str | os.PathLike[str]) -> LorrInstance:
+    """Load a League of Robot Runners problem: its ``.json`` and the map, agents and tasks files
+    it names (paths relative to the ``.json``, as LoRR reads them).  See
+    :mod:`shared.mapformats.lorr`; the instance is named after the ``.json``'s stem."""
+    path = Path(path)
+    problem = parse_lorr_problem(_read_text(path), path.name)
+    parts = {key: path.parent / name for key, name in
+             (("map", problem.map_file), ("agents", problem.agent_file), ("tasks", problem.task_file))}
+    return build_lorr_instance(
+        problem, *(_read_text(parts[key]) for key in ("map", "agents", "tasks")), name=path.stem,
+        map_source=parts["map"].name, agents_source=parts["agents"].name, tasks_source=parts["tasks"].name)

@@ -9,7 +9,10 @@ Formats (see docs/formats.md, section "Maps"):
 
 * MovingAI ``.map`` grids and ``.scen`` scenarios (:mod:`shared.mapformats.movingai`);
 * Open-RMF navigation graph YAML (:mod:`shared.mapformats.rmf`);
-* chronofleet's own YAML, graph form or ASCII grid form (:mod:`shared.mapformats.native`).
+* chronofleet's own YAML, graph form or ASCII grid form (:mod:`shared.mapformats.native`);
+* League of Robot Runners problems: ``.json`` + map + ``.agents`` + ``.tasks``
+  (:mod:`shared.mapformats.lorr`; its maps are read by :func:`parse_lorr_map`, not by
+  :func:`parse_map`, because they share the ``.map`` suffix with MovingAI's but not its cells).
 
 :func:`parse_map` picks the parser from the file suffix.
 """
@@ -162,6 +165,13 @@ from shared.mapformats.movingai import (  # noqa: E402
     parse_movingai_map,
     parse_scen,
 )
+from shared.mapformats.lorr import (  # noqa: E402
+    LorrInstance,
+    LorrProblem,
+    build_lorr_instance,
+    parse_lorr_map,
+    parse_lorr_problem,
+)
 from shared.mapformats.native import parse_native  # noqa: E402
 from shared.mapformats.rmf import parse_rmf  # noqa: E402
 
@@ -205,13 +215,18 @@ def parse_map(
 
 
 __all__ = [
+    "LorrInstance",
+    "LorrProblem",
     "MAP_SUFFIXES",
     "MapFormatError",
     "ScenAgent",
     "YamlDocument",
+    "build_lorr_instance",
     "check_scen_on_graph",
     "format_path",
     "load_yaml",
+    "parse_lorr_map",
+    "parse_lorr_problem",
     "parse_map",
     "parse_movingai_map",
     "parse_native",

@@ -44,11 +44,18 @@ def _header_value(lines: list[str], index: int, keyword: str, source: str) -> in
     return int(parts[1])
 
 
-def parse_movingai_passable(text: str, source: str) -> list[list[bool]]:
+def _cell_list(cells: frozenset[str]) -> str:
+    return " ".join(sorted(cells))
+
+
+def parse_movingai_passable(text: str, source: str, *, passable: frozenset[str] = PASSABLE,
+                            blocked: frozenset[str] = BLOCKED) -> list[list[bool]]:
     """Parse a MovingAI ``.map`` into rows of passable flags (``rows[y][x]``).
 
     Kept separate from :func:`parse_movingai_map` so callers that want the raw grid (pictures,
-    generators) need not rebuild it from the graph.
+    generators) need not rebuild it from the graph.  ``passable`` and ``blocked`` are the cell
+    characters of the dialect: the League of Robot Runners writes the same header but its own
+    cell letters (:mod:`shared.mapformats.lorr`).
     """
     lines = text.splitlines()
     if not lines or lines[0].split() != ["type", "octile"]:
@@ -83,15 +90,15 @@ def parse_movingai_passable(text: str, source: str) -> list[list[bool]]:
             )
         flags: list[bool] = []
         for x, cell in enumerate(row):
-            if cell in PASSABLE:
+            if cell in passable:
                 flags.append(True)
-            elif cell in BLOCKED:
+            elif cell in blocked:
                 flags.append(False)
             else:
                 raise MapFormatError(
                     source,
                     f"column {x + 1} (cell {x},{y}): unknown cell character {cell!r} "
-                    f"(passable: . G S; blocked: @ T O W)",
+                    f"(passable: {_cell_list(passable)}; blocked: {_cell_list(blocked)})",
                     line_no,
                 )
         rows.append(flags)

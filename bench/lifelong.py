@@ -1,0 +1,375 @@
+"""``python -m bench.lifelong``: lifelong operation on the League of Robot Runners' instances.
+
+The pure fleet model (:class:`shared.fleet.Fleet`) runs step by step in :func:`bench.fleet_sim.simulate`,
+the loop the fleet tests trust, on a LoRR problem (``maps/lorr/*.json``,
+:mod:`shared.mapformats.lorr`):
+
+* robots ``r0 .. r{k-1}`` start on the first k locations of the agents file (``--robots k``);
+* tasks are revealed as LoRR does: ``numTasksReveal * k`` unfinished tasks are open at any time,
+  taken in file order (cycling), and each finished (or failed) task reveals the next one;
+* LoRR's delay model (``delayConfig``) holds robots up: a held robot makes no move (see
+  :class:`LorrDelays` for how its execution ticks are read as steps);
+* each step's planning time is the wall time of ``Fleet.tick`` (assignment, searches, order
+  updates, releases); the coordinator's time adds the submits and every progress report;
+* the executed tracks are audited independently (:func:`shared.audit.audit_plan`): executed
+  conflicts must be 0.
+
+**Interim method for multi-errand tasks.**  The Fleet has no multi-stop tasks yet, so a LoRR
+task is driven as consecutive single-goal tasks: its first errand is submitted unpinned (the
+Fleet gives it to the idle robot with the cheapest route there), and when an errand is done the
+next one is submitted *pinned to the same robot* (``TaskRequest.robot``) with priority 1, so it
+goes before first errands waiting in the queue.  The LoRR task is done when its last errand is.
+
+Results are kept in ``bench/results/lifelong.csv`` (one row per instance, robots, steps and
+seed; a new run replaces its row) and ``lifelong.md`` and ``lifelong.png`` are written from all
+rows, so small and large instances can be measured by separate commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
+from bench.fleet_sim import simulate
+from coordinator.mapfiles import load_lorr_problem
+from shared.audit import audit_plan
+from shared.fleet import Fleet
+from shared.mapformats import MapFormatError
+from shared.mapformats.lorr import DelayConfig, LorrInstance
+from shared.protocol import TaskRequest, TaskStatus
+
+LORR_DIR = MAPS_DIR / "lorr"
+CONFLICT_KINDS = ("vertex", "edge", "swap")
+CONTINUATION_PRIORITY = 1
+"""Priority of a task's later errands, pinned to its robot: ahead of first errands in the queue."""
+SLOW_STEP_SECONDS = 1.0
+"""LoRR's planning time per step: the bar each step's planning is held against."""
+
+
+class LorrDelays:
+    """LoRR's execution delays (``delayConfig``), as robots held up step by step.
+
+    As in the start kit's DelayGenerator, each step first counts down every running delay, then
+    picks among the robots not delayed: each independently with probability ``pDelay``
+    (``bernoulli``), or a Poisson number of them with mean ``robots * pDelay`` (``poisson``);
+    each picked robot is held for a duration drawn between ``minDelay`` and ``maxDelay``
+    (``uniform`` integers, or ``gaussian`` with mean ``min + ratio * span`` and deviation
+    ``std_ratio * span``, rounded and clipped).  A robot is held while its delay runs.
+
+    LoRR counts delays in execution ticks (``agentCounter`` ticks make one action); here one
+    tick is read as one step.  Robots are then held about ``agentCounter`` times less often but
+    for ``agentCounter`` times longer than in LoRR, so the share of time lost to delays (pDelay
+    times the mean duration) is the same.  The random numbers are numpy's, seeded with
+    ``seed``: the same model, not LoRR's exact draws.
+    """
+
+    def __init__(self, config: DelayConfig, robots: list[str]) -> None:
+        self.config = config
+        self.robots = robots
+        self.remaining = np.zeros(len(robots), dtype=np.int64)
+        self.rng = np.random.default_rng(config.seed)
+        self.step = -1
+        self.current: set[str] = set()
+        self.robot_steps_held = 0
+        self.events = 0
+
+    def _duration(self, count: int) -> np.ndarray:
+        c = self.config
+        if c.min_delay == c.max_delay:
+            return np.full(count, c.min_delay)
+        if c.duration_model == "uniform":
+            return self.rng.integers(c.min_delay, c.max_delay + 1, size=count)
+        span = c.max_delay - c.min_delay
+        drawn = self.rng.normal(c.min_delay + span * c.gauss_mean_ratio, span * c.gauss_std_ratio, size=count)
+        return np.clip(np.rint(drawn), c.min_delay, c.max_delay).astype(np.int64)
+
+    def held(self, step: int) -> set[str]:
+        """The robots held up at ``step`` (asked once per step, in order)."""
+        if step == self.step:
+            return self.current
+        self.step = step
+        np.subtract(self.remaining, 1, out=self.remaining, where=self.remaining > 0)
+        free = np.flatnonzero(self.remaining == 0)
+        if self.config.event_model == "bernoulli":
+            picked = free[self.rng.random(len(free)) < self.config.p_delay]
+        else:
+            count = min(int(self.rng.poisson(len(self.robots) * self.config.p_delay)), len(free))
+            picked = self.rng.choice(free, size=count, replace=False) if count else free[:0]
+        self.remaining[picked] = self._duration(len(picked))
+        self.events += len(picked)
+        self.current = {self.robots[i] for i in np.flatnonzero(self.remaining > 0)}
+        self.robot_steps_held += len(self.current)
+        return self.current
+
+
+class LorrTaskFeed:
+    """LoRR's task pool for the fleet (a :class:`bench.fleet_sim.TaskFeed`).
+
+    Task ``n`` of the run is line ``n mod m`` of the tasks file; its errand ``j`` is submitted as
+    fleet task ``L<n>.<j>`` (see the module doc for the interim method).
+    """
+
+    def __init__(self, tasks: list[tuple[str, ...]], open_tasks: int) -> None:
+        self.tasks = tasks
+        self.open_tasks = open_tasks
+        self.revealed = 0
+        self.open = 0
+        self.pending: list[TaskRequest] = []
+        self.errands_done = 0
+        self.tasks_done = 0
+        self.failed: list[str] = []
+
+    def due(self, step: int) -> list[TaskRequest]:
+        while self.open < self.open_tasks:
+            errands = self.tasks[self.revealed % len(self.tasks)]
+            self.pending.append(TaskRequest(id=f"L{self.revealed}.0", goal=errands[0]))
+            self.revealed += 1
+            self.open += 1
+        due, self.pending = self.pending, []
+        return due
+
+    def report(self, status: TaskStatus, step: int) -> None:
+        if not status.task_id.startswith("L") or status.state not in ("done", "failed", "rejected"):
+            return
+        number, errand = (int(part) for part in status.task_id[1:].split("."))
+        errands = self.tasks[number % len(self.tasks)]
+        if status.state != "done":
+            self.failed.append(f"{status.task_id}: {status.reason}")
+            self.open -= 1  # LoRR tasks never fail; a failed one is dropped and the next revealed
+            return
+        self.errands_done += 1
+        if errand + 1 < len(errands):
+            self.pending.append(TaskRequest(id=f"L{number}.{errand + 1}", goal=errands[errand + 1],
+                                            robot=status.robot, priority=CONTINUATION_PRIORITY))
+        else:
+            self.tasks_done += 1
+            self.open -= 1
+
+
+@dataclass
+class LifelongRow:
+    """One run, as a row of ``lifelong.csv``."""
+
+    instance: str
+    robots: int
+    steps_asked: int
+    steps_run: int
+    seed: int
+    wall_s: float
+    errands_done: int
+    tasks_done: int
+    errands_per_step: float
+    tasks_per_step: float
+    plan_p50_ms: float
+    plan_p99_ms: float
+    plan_max_ms: float
+    steps_over_1s: int
+    coordinator_p50_ms: float
+    coordinator_p99_ms: float
+    failed_tasks: int
+    delay_events: int
+    held_robot_steps: int
+    conflicts: int
+    other_findings: int
+    command: str
+
+
+def percentile_ms(values: list[float], q: float) -> float:
+    return round(1000.0 * float(np.percentile(values, q)), 1) if values else 0.0
+
+
+def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int = 0,
+                 time_limit: float | None = None, command: str = "") -> tuple[LifelongRow, list[str]]:
+    """Run ``robots`` robots of ``instance`` for ``steps`` steps (or until ``time_limit`` s);
+    return the row and the audit's findings (as lines, for a report or a failing test)."""
+    if not 1 <= robots <= len(instance.starts):
+        raise MapFormatError(instance.name, f"asked for {robots} robots; the instance has "
+                                            f"{len(instance.starts)} (teamSize)")
+    began = time.perf_counter()
+    fleet = Fleet(instance.graph, strand_after_steps=10 ** 6)
+    starts = {f"r{i}": instance.starts[i] for i in range(robots)}
+    feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots))
+    delays = LorrDelays(instance.problem.delay, list(starts))
+    run = simulate(fleet, robots=robots, steps=steps, seed=seed, starts=starts, feed=feed,
+                   held=delays.held, time_limit=time_limit)
+    wall = time.perf_counter() - began
+    report = audit_plan(instance.graph, run.trajectories())
+    conflicts = sum(report.count(kind) for kind in CONFLICT_KINDS)
+    ran = len(run.tick_seconds)
+    row = LifelongRow(
+        instance.name, robots, steps, ran, seed, round(wall, 1), feed.errands_done, feed.tasks_done,
+        round(feed.errands_done / ran, 3), round(feed.tasks_done / ran, 3),
+        percentile_ms(run.tick_seconds, 50), percentile_ms(run.tick_seconds, 99),
+        percentile_ms(run.tick_seconds, 100), sum(t > SLOW_STEP_SECONDS for t in run.tick_seconds),
+        percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
+        len(feed.failed), delays.events, delays.robot_steps_held, conflicts,
+        len(report.findings) - conflicts, command)
+    return row, [f"{f.kind}: {f.message}" for f in report.findings] + feed.failed
+
+
+# -- results ------------------------------------------------------------------------------------
+
+COLUMNS = [f.name for f in fields(LifelongRow)]
+
+
+CASTS = {"int": int, "float": float, "str": str}
+"""The CSV's columns back to the row's field types (spelled as strings: annotations are lazy)."""
+
+
+def read_rows(path: Path) -> list[LifelongRow]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as handle:
+        return [LifelongRow(**{f.name: CASTS[str(f.type)](raw[f.name]) for f in fields(LifelongRow)})
+                for raw in csv.DictReader(handle)]
+
+
+def merge_rows(old: list[LifelongRow], new: list[LifelongRow]) -> list[LifelongRow]:
+    """``old`` with the rows of the same run (instance, robots, steps asked, seed) replaced."""
+    def key(r: LifelongRow) -> tuple:
+        return r.instance, r.robots, r.steps_asked, r.seed
+    replaced = {key(r) for r in new}
+    rows = [r for r in old if key(r) not in replaced] + new
+    return sorted(rows, key=lambda r: (r.instance, r.robots, r.steps_asked, r.seed))
+
+
+def write_csv(rows: list[LifelongRow], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(asdict(r) for r in rows)
+
+
+def plot(rows: list[LifelongRow], path: Path) -> Path:
+    """Throughput and planning time per step against the number of robots, one line per instance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name in sorted({r.instance for r in rows}):
+        mine = sorted((r for r in rows if r.instance == name), key=lambda r: r.robots)
+        ks = [r.robots for r in mine]
+        left.plot(ks, [r.errands_per_step for r in mine], marker="o", label=f"{name}: errands")
+        left.plot(ks, [r.tasks_per_step for r in mine], marker="x", linestyle="--", label=f"{name}: tasks")
+        right.plot(ks, [r.plan_p50_ms / 1000 for r in mine], marker="o", label=f"{name}: p50")
+        right.plot(ks, [r.plan_p99_ms / 1000 for r in mine], marker="^", linestyle="--", label=f"{name}: p99")
+    right.axhline(SLOW_STEP_SECONDS, color="red", linewidth=0.8, label="LoRR's 1 s per step")
+    left.set(xlabel="robots", ylabel="done per step", title="Throughput")
+    right.set(xlabel="robots", ylabel="planning time per step (s)", title="Planning per step (Fleet.tick)",
+              yscale="log")
+    for ax in (left, right):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done", "Tasks done",
+           "Errands / step", "Tasks / step", "Planning p50 / p99 / max ms", "Steps planned over 1 s",
+           "Coordinator p50 / p99 ms", "Failed tasks", "Delays (events, robot-steps held)",
+           "Executed conflicts", "Other audit findings"]
+
+
+def render(rows: list[LifelongRow], plot_name: str) -> str:
+    table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s, r.errands_done, r.tasks_done,
+              r.errands_per_step, r.tasks_per_step, f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}",
+              r.steps_over_1s, f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks,
+              f"{r.delay_events}, {r.held_robot_steps}", r.conflicts, r.other_findings] for r in rows]
+    commands = sorted({r.command for r in rows if r.command})
+    return "\n\n".join([
+        "# Lifelong operation on the League of Robot Runners' instances (bench/lifelong.py)",
+        "The pure fleet model (`shared.fleet.Fleet`) driven step by step by `bench.fleet_sim.simulate` on "
+        "LoRR start-kit problems (`maps/lorr/`): robots start on the agents file's first k locations, "
+        "`numTasksReveal * k` tasks are open at any time (revealed in file order as others finish), "
+        "LoRR's `delayConfig` holds robots up (one LoRR tick read as one step: same share of time lost, "
+        "fewer and longer delays), and the executed tracks are audited by `shared.audit` (executed "
+        "conflicts must be 0). One step is one move; there are no rotation actions (LoRR has them).",
+        "**Interim method for multi-errand tasks** (until the Fleet has `goals`): a LoRR task's first "
+        "errand is a single-goal task for the nearest idle robot; each later errand is submitted, when "
+        "the previous is done, as a single-goal task pinned to the same robot (`TaskRequest.robot`) "
+        "with priority 1. *Errands* counts those single-goal tasks; a *task* is done with its last "
+        "errand. In warehouse_small_200 and warehouse_large_5000 tasks have 1 and 2 errands; in "
+        "fulfill-example_2500, 3.",
+        "*Planning* is the wall time of `Fleet.tick` per step (assignment, searches, order updates, "
+        "releases), p50 / p99 / max over the steps run; *coordinator* adds the submits and every "
+        "robot's progress report of the step. Coordinator CPU share does not apply (no daemon here).",
+        "## Commands", "\n".join(f"    {c}" for c in commands) or "(none recorded)",
+        "## Machine", machine_markdown(),
+        "## Results", markdown_table(HEADERS, table),
+        f"![throughput and planning time against robots]({plot_name})",
+    ]) + "\n"
+
+
+def load_instance(name: str) -> LorrInstance:
+    """An instance by name (``warehouse_small_200``) from ``maps/lorr``, or by path to its .json."""
+    path = Path(name) if name.endswith(".json") else LORR_DIR / f"{name}.json"
+    return load_lorr_problem(path)
+
+
+def parse_counts(text: str) -> list[int]:
+    try:
+        counts = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected robot counts like 50,100,200, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"robot counts must be positive integers, got {text!r}")
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.lifelong", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--instance", default="warehouse_small_200",
+                        help="a problem in maps/lorr (warehouse_small_200, warehouse_large_5000, "
+                             "fulfill-example_2500) or a path to a LoRR .json")
+    parser.add_argument("--robots", type=parse_counts, default=None,
+                        help="robot counts to run, e.g. 50,100,200 (default: the problem's teamSize)")
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the run's own random draws")
+    parser.add_argument("--time-limit", type=float, default=None,
+                        help="stop a run after this many seconds of wall time (steps run are reported)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "lifelong.md",
+                        help="the report; the .csv and .png go beside it")
+    args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error(f"--steps must be positive, got {args.steps}")
+    command = "python -m bench.lifelong " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        instance = load_instance(args.instance)
+        counts = args.robots or [instance.problem.team_size]
+        rows = []
+        for robots in counts:
+            row, findings = run_lifelong(instance, robots, args.steps, seed=args.seed,
+                                         time_limit=args.time_limit, command=command)
+            rows.append(row)
+            print(" | ".join(f"{k}={v}" for k, v in asdict(row).items() if k != "command"), flush=True)
+            for line in findings[:10]:
+                print(f"  {line}")
+    except MapFormatError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    csv_path, png_path = args.out.with_suffix(".csv"), args.out.with_suffix(".png")
+    rows = merge_rows(read_rows(csv_path), rows)
+    write_csv(rows, csv_path)
+    plot(rows, png_path)
+    args.out.write_text(render(rows, png_path.name))
+    print(f"written: {args.out}, {csv_path}, {png_path}")
+    return 0 if all(r.conflicts == 0 for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
