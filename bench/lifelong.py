@@ -168,6 +168,7 @@ class LifelongRow:
     tasks_done: int
     errands_per_step: float
     tasks_per_step: float
+    plan_first_ms: float
     plan_p50_ms: float
     plan_p99_ms: float
     plan_max_ms: float
@@ -207,6 +208,7 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
     row = LifelongRow(
         instance.name, robots, steps, ran, seed, round(wall, 1), feed.errands_done, feed.tasks_done,
         round(feed.errands_done / ran, 3), round(feed.tasks_done / ran, 3),
+        round(1000.0 * run.tick_seconds[0], 1),
         percentile_ms(run.tick_seconds, 50), percentile_ms(run.tick_seconds, 99),
         percentile_ms(run.tick_seconds, 100), sum(t > SLOW_STEP_SECONDS for t in run.tick_seconds),
         percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
@@ -279,34 +281,47 @@ def plot(rows: list[LifelongRow], path: Path) -> Path:
 
 
 HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done", "Tasks done",
-           "Errands / step", "Tasks / step", "Planning p50 / p99 / max ms", "Steps planned over 1 s",
+           "Errands / step", "Tasks / step", "Planning step 0 ms", "Planning p50 / p99 / max ms",
+           "Steps planned over 1 s",
            "Coordinator p50 / p99 ms", "Failed tasks", "Delays (events, robot-steps held)",
            "Executed conflicts", "Other audit findings"]
 
 
+METHOD = (
+    "The pure fleet model (`shared.fleet.Fleet`) driven step by step by `bench.fleet_sim.simulate` on "
+    "LoRR start-kit problems (`maps/lorr/`): robots start on the agents file's first k locations, "
+    "`numTasksReveal * k` tasks are open at any time (revealed in file order as others finish), "
+    "LoRR's `delayConfig` holds robots up (one LoRR tick read as one step: same share of time lost, "
+    "fewer and longer delays), and the executed tracks are audited by `shared.audit` (executed "
+    "conflicts must be 0). One step is one move; there are no rotation actions (LoRR has them)."
+)
+INTERIM = (
+    "**Interim method for multi-errand tasks** (until the Fleet has `goals`): a LoRR task's first "
+    "errand is a single-goal task for the nearest idle robot; each later errand is submitted, when "
+    "the previous is done, as a single-goal task pinned to the same robot (`TaskRequest.robot`) "
+    "with priority 1. *Errands* counts those single-goal tasks; a *task* is done with its last "
+    "errand. Tasks have 1 errand in warehouse_small_200, 2 in warehouse_large_5000, 3 in "
+    "fulfill-example_2500."
+)
+TIMES = (
+    "*Planning* is the wall time of `Fleet.tick` per step (assignment, searches, order updates, "
+    "releases): step 0 alone (every robot planned at once), then p50 / p99 / max over all the steps "
+    "run, step 0 included; *steps planned over 1 s* held against LoRR's 1 s per step. *Coordinator* "
+    "adds the submits and every robot's progress report of the step. Coordinator CPU share does not "
+    "apply (no daemon here). A run stopped by `--time-limit` shows fewer steps run than asked."
+)
+
+
 def render(rows: list[LifelongRow], plot_name: str) -> str:
     table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s, r.errands_done, r.tasks_done,
-              r.errands_per_step, r.tasks_per_step, f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}",
-              r.steps_over_1s, f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks,
+              r.errands_per_step, r.tasks_per_step, r.plan_first_ms,
+              f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}", r.steps_over_1s,
+              f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks,
               f"{r.delay_events}, {r.held_robot_steps}", r.conflicts, r.other_findings] for r in rows]
     commands = sorted({r.command for r in rows if r.command})
     return "\n\n".join([
         "# Lifelong operation on the League of Robot Runners' instances (bench/lifelong.py)",
-        "The pure fleet model (`shared.fleet.Fleet`) driven step by step by `bench.fleet_sim.simulate` on "
-        "LoRR start-kit problems (`maps/lorr/`): robots start on the agents file's first k locations, "
-        "`numTasksReveal * k` tasks are open at any time (revealed in file order as others finish), "
-        "LoRR's `delayConfig` holds robots up (one LoRR tick read as one step: same share of time lost, "
-        "fewer and longer delays), and the executed tracks are audited by `shared.audit` (executed "
-        "conflicts must be 0). One step is one move; there are no rotation actions (LoRR has them).",
-        "**Interim method for multi-errand tasks** (until the Fleet has `goals`): a LoRR task's first "
-        "errand is a single-goal task for the nearest idle robot; each later errand is submitted, when "
-        "the previous is done, as a single-goal task pinned to the same robot (`TaskRequest.robot`) "
-        "with priority 1. *Errands* counts those single-goal tasks; a *task* is done with its last "
-        "errand. In warehouse_small_200 and warehouse_large_5000 tasks have 1 and 2 errands; in "
-        "fulfill-example_2500, 3.",
-        "*Planning* is the wall time of `Fleet.tick` per step (assignment, searches, order updates, "
-        "releases), p50 / p99 / max over the steps run; *coordinator* adds the submits and every "
-        "robot's progress report of the step. Coordinator CPU share does not apply (no daemon here).",
+        METHOD, INTERIM, TIMES,
         "## Commands", "\n".join(f"    {c}" for c in commands) or "(none recorded)",
         "## Machine", machine_markdown(),
         "## Results", markdown_table(HEADERS, table),
@@ -344,10 +359,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="stop a run after this many seconds of wall time (steps run are reported)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "lifelong.md",
                         help="the report; the .csv and .png go beside it")
+    parser.add_argument("--render", action="store_true",
+                        help="run nothing: write the report and the plot again from the .csv")
     args = parser.parse_args(argv)
+    csv_path = args.out.with_suffix(".csv")
+    if args.render:
+        return write_report(read_rows(csv_path), args.out)
     if args.steps < 1:
         parser.error(f"--steps must be positive, got {args.steps}")
-    command = "python -m bench.lifelong " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    given = argv if argv is not None else sys.argv[1:]
+    command = "python -m bench.lifelong " + " ".join(shlex.quote(a) for a in given)
     try:
         instance = load_instance(args.instance)
         counts = args.robots or [instance.problem.team_size]
@@ -362,12 +383,19 @@ def main(argv: list[str] | None = None) -> int:
     except MapFormatError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    csv_path, png_path = args.out.with_suffix(".csv"), args.out.with_suffix(".png")
     rows = merge_rows(read_rows(csv_path), rows)
     write_csv(rows, csv_path)
-    plot(rows, png_path)
-    args.out.write_text(render(rows, png_path.name))
-    print(f"written: {args.out}, {csv_path}, {png_path}")
+    return write_report(rows, args.out)
+
+
+def write_report(rows: list[LifelongRow], out: Path) -> int:
+    """Write the report and the plot from ``rows``; exit status 1 if any run had an executed conflict."""
+    if not rows:
+        print(f"error: no results in {out.with_suffix('.csv')}", file=sys.stderr)
+        return 2
+    png = plot(rows, out.with_suffix(".png"))
+    out.write_text(render(rows, png.name))
+    print(f"written: {out}, {out.with_suffix('.csv')}, {png}")
     return 0 if all(r.conflicts == 0 for r in rows) else 1
 
 

@@ -232,5 +232,5 @@ def test_the_bench_reports_a_bad_problem_in_one_line(tmp_path, capsys):
     edit_json(path, mapFile=None)
     assert lifelong.main(["--instance", str(path), "--steps", "5", "--out", str(tmp_path / "x.md")]) == 2
     err = capsys.readouterr().err
-    assert err == "error: warehouse_small_200.json: missing key 'mapFile' " \
-                  "(required: mapFile, agentFile, teamSize, taskFile, delayConfig)\n"
+    assert err == ("error: warehouse_small_200.json: missing key 'mapFile' "
+                   "(required: mapFile, agentFile, teamSize, taskFile, delayConfig)\n")
