@@ -117,14 +117,17 @@ class LorrTaskFeed:
     fleet task ``L<n>.<j>`` (see the module doc for the interim method).
     """
 
-    def __init__(self, tasks: list[tuple[str, ...]], open_tasks: int) -> None:
+    def __init__(self, tasks: list[tuple[str, ...]], open_tasks: int, lead_steps: int) -> None:
         self.tasks = tasks
         self.open_tasks = open_tasks
+        self.lead_steps = lead_steps
         self.revealed = 0
         self.open = 0
         self.pending: list[TaskRequest] = []
         self.errands_done = 0
         self.tasks_done = 0
+        self.errands_without_move = 0
+        """Errands planned for a robot that already stood on the errand's cell."""
         self.failed: list[str] = []
 
     def due(self, step: int) -> list[TaskRequest]:
@@ -137,7 +140,12 @@ class LorrTaskFeed:
         return due
 
     def report(self, status: TaskStatus, step: int) -> None:
-        if not status.task_id.startswith("L") or status.state not in ("done", "failed", "rejected"):
+        if not status.task_id.startswith("L"):
+            return
+        if status.state == "planned" and status.planned_arrival_step is not None \
+                and status.planned_arrival_step - step <= self.lead_steps:
+            self.errands_without_move += 1  # its plan only stands for the lead time: no move
+        if status.state not in ("done", "failed", "rejected"):
             return
         number, errand = (int(part) for part in status.task_id[1:].split("."))
         errands = self.tasks[number % len(self.tasks)]
@@ -165,6 +173,7 @@ class LifelongRow:
     seed: int
     wall_s: float
     errands_done: int
+    errands_without_move: int
     tasks_done: int
     errands_per_step: float
     tasks_per_step: float
@@ -176,6 +185,7 @@ class LifelongRow:
     coordinator_p50_ms: float
     coordinator_p99_ms: float
     failed_tasks: int
+    failed_searches: int
     delay_events: int
     held_robot_steps: int
     conflicts: int
@@ -197,7 +207,7 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
     began = time.perf_counter()
     fleet = Fleet(instance.graph, strand_after_steps=10 ** 6)
     starts = {f"r{i}": instance.starts[i] for i in range(robots)}
-    feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots))
+    feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots), fleet.lead_steps)
     delays = LorrDelays(instance.problem.delay, list(starts))
     run = simulate(fleet, robots=robots, steps=steps, seed=seed, starts=starts, feed=feed,
                    held=delays.held, time_limit=time_limit)
@@ -206,13 +216,15 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
     conflicts = sum(report.count(kind) for kind in CONFLICT_KINDS)
     ran = len(run.tick_seconds)
     row = LifelongRow(
-        instance.name, robots, steps, ran, seed, round(wall, 1), feed.errands_done, feed.tasks_done,
+        instance.name, robots, steps, ran, seed, round(wall, 1), feed.errands_done, feed.errands_without_move,
+        feed.tasks_done,
         round(feed.errands_done / ran, 3), round(feed.tasks_done / ran, 3),
         round(1000.0 * run.tick_seconds[0], 1),
         percentile_ms(run.tick_seconds, 50), percentile_ms(run.tick_seconds, 99),
         percentile_ms(run.tick_seconds, 100), sum(t > SLOW_STEP_SECONDS for t in run.tick_seconds),
         percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
-        len(feed.failed), delays.events, delays.robot_steps_held, conflicts,
+        len(feed.failed), sum(task.attempts for task in fleet.tasks.values()),
+        delays.events, delays.robot_steps_held, conflicts,
         len(report.findings) - conflicts, command)
     return row, [f"{f.kind}: {f.message}" for f in report.findings] + feed.failed
 
@@ -280,10 +292,11 @@ def plot(rows: list[LifelongRow], path: Path) -> Path:
     return path
 
 
-HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done", "Tasks done",
+HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done (of them without a move)",
+           "Tasks done",
            "Errands / step", "Tasks / step", "Planning step 0 ms", "Planning p50 / p99 / max ms",
            "Steps planned over 1 s",
-           "Coordinator p50 / p99 ms", "Failed tasks", "Delays (events, robot-steps held)",
+           "Coordinator p50 / p99 ms", "Failed tasks", "Failed searches", "Delays (events, robot-steps held)",
            "Executed conflicts", "Other audit findings"]
 
 
@@ -310,18 +323,27 @@ TIMES = (
     "adds the submits and every robot's progress report of the step. Coordinator CPU share does not "
     "apply (no daemon here). A run stopped by `--time-limit` shows fewer steps run than asked."
 )
+COUNTS = (
+    "*Without a move*: errands planned for a robot that already stood on the errand's cell (the "
+    "Fleet gives a task to the idle robot with the cheapest route, and robots park on their last "
+    "errand's cell, which later tasks of the file often name again); LoRR would count them too. "
+    "*Failed searches*: plan attempts that found no conflict-free path and were tried again later "
+    "(`TaskRecord.attempts` summed); *failed tasks* gave up after 100 attempts (the next task is "
+    "then revealed)."
+)
 
 
 def render(rows: list[LifelongRow], plot_name: str) -> str:
-    table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s, r.errands_done, r.tasks_done,
+    table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s,
+              f"{r.errands_done} ({r.errands_without_move})", r.tasks_done,
               r.errands_per_step, r.tasks_per_step, r.plan_first_ms,
               f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}", r.steps_over_1s,
-              f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks,
+              f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks, r.failed_searches,
               f"{r.delay_events}, {r.held_robot_steps}", r.conflicts, r.other_findings] for r in rows]
     commands = sorted({r.command for r in rows if r.command})
     return "\n\n".join([
         "# Lifelong operation on the League of Robot Runners' instances (bench/lifelong.py)",
-        METHOD, INTERIM, TIMES,
+        METHOD, INTERIM, TIMES, COUNTS,
         "## Commands", "\n".join(f"    {c}" for c in commands) or "(none recorded)",
         "## Machine", machine_markdown(),
         "## Results", markdown_table(HEADERS, table),

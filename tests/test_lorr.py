@@ -166,9 +166,12 @@ def test_a_missing_part_file_is_one_line(tmp_path):
 # -- the lifelong bench --------------------------------------------------------------------------
 
 def test_later_errands_are_pinned_to_the_robot_that_did_the_first():
-    feed = LorrTaskFeed([("1,1", "2,2", "3,3"), ("4,4",)], open_tasks=2)
+    feed = LorrTaskFeed([("1,1", "2,2", "3,3"), ("4,4",)], open_tasks=2, lead_steps=2)
     first = feed.due(0)
     assert [(t.id, t.goal, t.robot) for t in first] == [("L0.0", "1,1", None), ("L1.0", "4,4", None)]
+    feed.report(TaskStatus(task_id="L0.0", state="planned", robot="r7", planned_arrival_step=9), 1)
+    feed.report(TaskStatus(task_id="L1.0", state="planned", robot="r2", planned_arrival_step=3), 1)
+    assert feed.errands_without_move == 1  # r2 stood on 4,4: planned to arrive after the lead steps only
     feed.report(TaskStatus(task_id="L0.0", state="done", robot="r7"), 3)
     feed.report(TaskStatus(task_id="L1.0", state="done", robot="r2"), 3)
     second = feed.due(4)
