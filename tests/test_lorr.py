@@ -237,3 +237,13 @@ def test_the_bench_reports_a_bad_problem_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err == ("error: warehouse_small_200.json: missing key 'mapFile' "
                    "(required: mapFile, agentFile, teamSize, taskFile, delayConfig)\n")
+
+
+def test_load_map_reads_a_lorr_map_as_the_same_graph():
+    from coordinator.mapfiles import load_map
+
+    path = LORR / "maps" / "warehouse_small.map"
+    strict = parse_lorr_map(path.read_text(), path.name)
+    loaded = load_map(path)
+    assert sorted(loaded.nodes) == sorted(strict.nodes) and len(loaded.nodes) == 1277
+    assert sorted((e.source, e.target) for e in loaded.edges()) == sorted((e.source, e.target) for e in strict.edges())

@@ -11,8 +11,8 @@ Formats (see docs/formats.md, section "Maps"):
 * Open-RMF navigation graph YAML (:mod:`shared.mapformats.rmf`);
 * chronofleet's own YAML, graph form or ASCII grid form (:mod:`shared.mapformats.native`);
 * League of Robot Runners problems: ``.json`` + map + ``.agents`` + ``.tasks``
-  (:mod:`shared.mapformats.lorr`; its maps are read by :func:`parse_lorr_map`, not by
-  :func:`parse_map`, because they share the ``.map`` suffix with MovingAI's but not its cells).
+  (:mod:`shared.mapformats.lorr`; its maps have MovingAI's header, and :func:`parse_map` reads
+  them too, since MovingAI's reader takes LoRR's emitter cell ``E`` as free).
 
 :func:`parse_map` picks the parser from the file suffix.
 """

@@ -11,7 +11,9 @@ reading its files lets chronofleet run on the same instances as published solver
     map
     <H rows of W characters>
 
-``.``, ``G`` and ``S`` are passable; ``@``, ``T``, ``O`` and ``W`` are blocked.  Cell (x, y) is
+``.``, ``G`` and ``S`` are passable; ``@``, ``T``, ``O`` and ``W`` are blocked.  ``E`` is passable
+too: it is the League of Robot Runners' emitter cell, the one letter its maps (same header, no
+other new letters) add, so their ``.map`` files load as maps like any other.  Cell (x, y) is
 column x of row y, origin top-left, and becomes node ``"x,y"``.
 
 ``.scen``: a ``version 1`` line, then one agent a row with nine tab-separated fields: bucket,
@@ -28,7 +30,7 @@ from pathlib import PurePath
 from shared.graph import Graph, grid_from_passable, grid_node_id
 from shared.mapformats import MapFormatError
 
-PASSABLE = frozenset(".GS")
+PASSABLE = frozenset(".GSE")
 BLOCKED = frozenset("@TOW")
 
 
