@@ -264,25 +264,43 @@ def write_csv(rows: list[LifelongRow], path: Path) -> None:
 
 
 def plot(rows: list[LifelongRow], path: Path) -> Path:
-    """Throughput and planning time per step against the number of robots, one line per instance."""
+    """Throughput and planning time per step against the number of robots, one colour per instance.
+
+    Throughput is drawn only for runs that ran every step asked: a run cut short by its time
+    limit ran a handful of steps, and its per-step counts are those of the start-up.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for name in sorted({r.instance for r in rows}):
+    for index, name in enumerate(sorted({r.instance for r in rows})):
+        colour = f"C{index}"
         mine = sorted((r for r in rows if r.instance == name), key=lambda r: r.robots)
+        whole = [r for r in mine if r.steps_run == r.steps_asked]
+        if whole:
+            left.plot([r.robots for r in whole], [r.errands_per_step for r in whole], marker="o", color=colour,
+                      label=f"{name}: errands")
+            left.plot([r.robots for r in whole], [r.tasks_per_step for r in whole], marker="x", linestyle="--",
+                      color=colour, label=f"{name}: tasks")
         ks = [r.robots for r in mine]
-        left.plot(ks, [r.errands_per_step for r in mine], marker="o", label=f"{name}: errands")
-        left.plot(ks, [r.tasks_per_step for r in mine], marker="x", linestyle="--", label=f"{name}: tasks")
-        right.plot(ks, [r.plan_p50_ms / 1000 for r in mine], marker="o", label=f"{name}: p50")
-        right.plot(ks, [r.plan_p99_ms / 1000 for r in mine], marker="^", linestyle="--", label=f"{name}: p99")
+        right.plot(ks, [r.plan_p50_ms / 1000 for r in mine], marker="o", color=colour, label=f"{name}: p50")
+        right.plot(ks, [r.plan_p99_ms / 1000 for r in mine], marker="^", linestyle="--", color=colour,
+                   label=f"{name}: p99")
     right.axhline(SLOW_STEP_SECONDS, color="red", linewidth=0.8, label="LoRR's 1 s per step")
-    left.set(xlabel="robots", ylabel="done per step", title="Throughput")
+    left.set(xlabel="robots", ylabel="done per step", title="Throughput (runs of all the steps asked)",
+             xscale="log")
     right.set(xlabel="robots", ylabel="planning time per step (s)", title="Planning per step (Fleet.tick)",
-              yscale="log")
+              xscale="log", yscale="log")
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    counts = sorted({r.robots for r in rows})
     for ax in (left, right):
+        ax.set_xticks(counts)
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.tick_params(axis="x", labelrotation=45, labelsize=7)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -321,7 +339,8 @@ TIMES = (
     "releases): step 0 alone (every robot planned at once), then p50 / p99 / max over all the steps "
     "run, step 0 included; *steps planned over 1 s* held against LoRR's 1 s per step. *Coordinator* "
     "adds the submits and every robot's progress report of the step. Coordinator CPU share does not "
-    "apply (no daemon here). A run stopped by `--time-limit` shows fewer steps run than asked."
+    "apply (no daemon here). A run stopped by `--time-limit` shows fewer steps run than asked; its "
+    "per-step counts are those of its first few steps (start-up), so the plot leaves them out."
 )
 COUNTS = (
     "*Without a move*: errands planned for a robot that already stood on the errand's cell (the "
