@@ -28,15 +28,14 @@ from shared.mapformats import MapFormatError, check_scen_on_graph
 from shared.plan import Plan
 from shared.protocol import ProtocolError
 from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
-from robot_client.swarm import SwarmOptionError
-from robot_client.swarm_state import StateError
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
 INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError,
-                                             FleetDescriptionError, DeploymentError, SwarmOptionError,
-                                             PlanFileError, ProtocolError, StateError, GraphError)
-"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError;
+                                             FleetDescriptionError, DeploymentError, PlanFileError,
+                                             ProtocolError, GraphError)
+"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError, and
+so are the swarm's ``SwarmOptionError`` and ``StateError``;
 a SessionError is a Zenoh session that could not be configured or opened; a ProtocolError here is an
 id given on the command line that cannot be a key, such as ``--fleet a/b``)."""
 

@@ -13,9 +13,9 @@ get a second copy of the module whose classes the running main does not catch.
 
 from __future__ import annotations
 
+from shared.errors import UsageError
 
-class UsageError(Exception):
-    """Something the user can fix: reported in one line, exit code 2."""
+__all__ = ["NoCoordinatorError", "UsageError", "no_coordinator_message"]
 
 
 class NoCoordinatorError(UsageError, TimeoutError):

@@ -45,6 +45,7 @@ from robot_client.client import AnnounceError
 from robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
 from robot_client.swarm_state import (StateError, StateLock, StoredState, lay_out, move_aside, read_state,
                                       worker_file)
+from shared.errors import UsageError
 
 WORKER_SPAWN_SECONDS = 60.0
 """Allowance for a spawned worker to import Python, numpy and zenoh before it can announce."""
@@ -97,7 +98,7 @@ def robot_ids(count: int, prefix: str) -> list[str]:
     return numbered_ids(prefix, count)
 
 
-class SwarmOptionError(ValueError):
+class SwarmOptionError(UsageError, ValueError):
     """A swarm command line that cannot work (a count, a robot id, a start): one line, exit 2."""
 
 

@@ -69,6 +69,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from robot_client.driver import SimulatedDriver, StoppingPoint
+from shared.errors import UsageError
 from shared.graph import Graph
 from shared.plan import is_edge_position, split_edge_position
 from shared.protocol import ProtocolError, check_key_chunk
@@ -85,7 +86,7 @@ _ROBOT_FIELDS = {"node", "heading", "lane"}
 _WORKER_FILE = re.compile(r"worker-(\d+)\.json")
 
 
-class StateError(ValueError):
+class StateError(UsageError, ValueError):
     """The state folder cannot be used as it is: one line that says which file and why."""
 
 
