@@ -14,11 +14,10 @@ the loop the fleet tests trust, on a LoRR problem (``maps/lorr/*.json``,
 * the executed tracks are audited independently (:func:`shared.audit.audit_plan`): executed
   conflicts must be 0.
 
-**Interim method for multi-errand tasks.**  The Fleet has no multi-stop tasks yet, so a LoRR
-task is driven as consecutive single-goal tasks: its first errand is submitted unpinned (the
-Fleet gives it to the idle robot with the cheapest route there), and when an errand is done the
-next one is submitted *pinned to the same robot* (``TaskRequest.robot``) with priority 1, so it
-goes before first errands waiting in the queue.  The LoRR task is done when its last errand is.
+**Tasks of several errands** are the fleet's own (``TaskRequest.goals``): a LoRR task is
+submitted whole, the Fleet gives it to the idle robot with the cheapest route to its first
+errand and plans that robot through its errands one after the other; the task is done at its
+last errand.
 
 Results are kept in ``bench/results/lifelong.csv`` (one row per instance, robots, steps and
 seed; a new run replaces its row) and ``lifelong.md`` and ``lifelong.png`` are written from all
@@ -48,8 +47,6 @@ from shared.protocol import TaskRequest, TaskStatus
 
 LORR_DIR = MAPS_DIR / "lorr"
 CONFLICT_KINDS = ("vertex", "edge", "swap")
-CONTINUATION_PRIORITY = 1
-"""Priority of a task's later errands, pinned to its robot: ahead of first errands in the queue."""
 SLOW_STEP_SECONDS = 1.0
 """LoRR's planning time per step: the bar each step's planning is held against."""
 
@@ -113,8 +110,9 @@ class LorrDelays:
 class LorrTaskFeed:
     """LoRR's task pool for the fleet (a :class:`bench.fleet_sim.TaskFeed`).
 
-    Task ``n`` of the run is line ``n mod m`` of the tasks file; its errand ``j`` is submitted as
-    fleet task ``L<n>.<j>`` (see the module doc for the interim method).
+    Task ``n`` of the run is line ``n mod m`` of the tasks file, submitted as fleet task ``L<n>``
+    with its errands as ``goals`` (a single errand as ``goal``).  The statuses say which errand
+    each task is on, which is how errands are counted.
     """
 
     def __init__(self, tasks: list[tuple[str, ...]], open_tasks: int, lead_steps: int) -> None:
@@ -123,43 +121,45 @@ class LorrTaskFeed:
         self.lead_steps = lead_steps
         self.revealed = 0
         self.open = 0
-        self.pending: list[TaskRequest] = []
         self.errands_done = 0
         self.tasks_done = 0
         self.errands_without_move = 0
         """Errands planned for a robot that already stood on the errand's cell."""
         self.failed: list[str] = []
+        self._errand: dict[str, int] = {}  # task -> the errand its statuses last named
 
     def due(self, step: int) -> list[TaskRequest]:
+        due = []
         while self.open < self.open_tasks:
             errands = self.tasks[self.revealed % len(self.tasks)]
-            self.pending.append(TaskRequest(id=f"L{self.revealed}.0", goal=errands[0]))
+            task_id = f"L{self.revealed}"
+            due.append(TaskRequest(id=task_id, goals=list(errands)) if len(errands) > 1
+                       else TaskRequest(id=task_id, goal=errands[0]))
+            self._errand[task_id] = 0
             self.revealed += 1
             self.open += 1
-        due, self.pending = self.pending, []
         return due
 
     def report(self, status: TaskStatus, step: int) -> None:
-        if not status.task_id.startswith("L"):
+        task_id = status.task_id
+        if task_id not in self._errand:
             return
         if status.state == "planned" and status.planned_arrival_step is not None \
                 and status.planned_arrival_step - step <= self.lead_steps:
             self.errands_without_move += 1  # its plan only stands for the lead time: no move
+        errand = status.errand or 0
+        if errand > self._errand[task_id]:  # the robot reached the errands before this one
+            self.errands_done += errand - self._errand[task_id]
+            self._errand[task_id] = errand
         if status.state not in ("done", "failed", "rejected"):
             return
-        number, errand = (int(part) for part in status.task_id[1:].split("."))
-        errands = self.tasks[number % len(self.tasks)]
+        del self._errand[task_id]
+        self.open -= 1
         if status.state != "done":
-            self.failed.append(f"{status.task_id}: {status.reason}")
-            self.open -= 1  # LoRR tasks never fail; a failed one is dropped and the next revealed
-            return
+            self.failed.append(f"{task_id}: {status.reason}")
+            return  # LoRR tasks never fail; a failed one is dropped and the next revealed
         self.errands_done += 1
-        if errand + 1 < len(errands):
-            self.pending.append(TaskRequest(id=f"L{number}.{errand + 1}", goal=errands[errand + 1],
-                                            robot=status.robot, priority=CONTINUATION_PRIORITY))
-        else:
-            self.tasks_done += 1
-            self.open -= 1
+        self.tasks_done += 1
 
 
 @dataclass
@@ -327,11 +327,10 @@ METHOD = (
     "conflicts must be 0). One step is one move; there are no rotation actions (LoRR has them)."
 )
 INTERIM = (
-    "**Interim method for multi-errand tasks** (until the Fleet has `goals`): a LoRR task's first "
-    "errand is a single-goal task for the nearest idle robot; each later errand is submitted, when "
-    "the previous is done, as a single-goal task pinned to the same robot (`TaskRequest.robot`) "
-    "with priority 1. *Errands* counts those single-goal tasks; a *task* is done with its last "
-    "errand. Tasks have 1 errand in warehouse_small_200, 2 in warehouse_large_5000, 3 in "
+    "**Tasks of several errands** are the fleet's own (`TaskRequest.goals`): a LoRR task is "
+    "submitted whole, given to the idle robot with the cheapest route to its first errand, and "
+    "planned one errand after the other for that robot; a *task* is done with its last errand. "
+    "Tasks have 1 errand in warehouse_small_200, 2 in warehouse_large_5000, 3 in "
     "fulfill-example_2500."
 )
 TIMES = (

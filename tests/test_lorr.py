@@ -165,19 +165,20 @@ def test_a_missing_part_file_is_one_line(tmp_path):
 
 # -- the lifelong bench --------------------------------------------------------------------------
 
-def test_later_errands_are_pinned_to_the_robot_that_did_the_first():
+def test_a_lorr_task_is_one_fleet_task_of_several_goals_and_its_errands_are_counted():
     feed = LorrTaskFeed([("1,1", "2,2", "3,3"), ("4,4",)], open_tasks=2, lead_steps=2)
     first = feed.due(0)
-    assert [(t.id, t.goal, t.robot) for t in first] == [("L0.0", "1,1", None), ("L1.0", "4,4", None)]
-    feed.report(TaskStatus(task_id="L0.0", state="planned", robot="r7", planned_arrival_step=9), 1)
-    feed.report(TaskStatus(task_id="L1.0", state="planned", robot="r2", planned_arrival_step=3), 1)
+    assert [(t.id, t.goal, t.goals) for t in first] == [("L0", "", ["1,1", "2,2", "3,3"]), ("L1", "4,4", None)]
+    feed.report(TaskStatus(task_id="L0", state="planned", robot="r7", planned_arrival_step=9, errand=0, errands=3), 1)
+    feed.report(TaskStatus(task_id="L1", state="planned", robot="r2", planned_arrival_step=3), 1)
     assert feed.errands_without_move == 1  # r2 stood on 4,4: planned to arrive after the lead steps only
-    feed.report(TaskStatus(task_id="L0.0", state="done", robot="r7"), 3)
-    feed.report(TaskStatus(task_id="L1.0", state="done", robot="r2"), 3)
+    feed.report(TaskStatus(task_id="L0", state="active", robot="r7", errand=1, errands=3), 3)
+    feed.report(TaskStatus(task_id="L1", state="done", robot="r2"), 3)
+    assert (feed.errands_done, feed.tasks_done, feed.open) == (2, 1, 1)
     second = feed.due(4)
-    assert [(t.id, t.goal, t.robot, t.priority) for t in second] == [
-        ("L0.1", "2,2", "r7", 1), ("L2.0", "1,1", None, 0)]  # task 2 is line 0 again (LoRR cycles)
-    assert (feed.errands_done, feed.tasks_done, feed.open) == (2, 1, 2)
+    assert [t.id for t in second] == ["L2"] and second[0].goals == ["1,1", "2,2", "3,3"]  # LoRR cycles
+    feed.report(TaskStatus(task_id="L0", state="done", robot="r7", errand=2, errands=3), 9)
+    assert (feed.errands_done, feed.tasks_done, feed.open) == (4, 2, 1)  # L0: 3 errands, L1: 1
 
 
 def test_delays_hold_robots_for_their_drawn_duration():
