@@ -27,8 +27,9 @@ new order per step, and a new order starts where the robot stands.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, Collection, Protocol
 
 import numpy as np
 
@@ -40,6 +41,19 @@ from shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
 
 class OrderViolation(AssertionError):
     """The coordinator sent an order that breaks a promise of the protocol."""
+
+
+class TaskFeed(Protocol):
+    """Tasks that depend on what happened, for a lifelong run (``bench.lifelong``): the feed is
+    asked for the step's new tasks before each tick and told every task status the fleet sends."""
+
+    def due(self, step: int) -> list[TaskRequest]:
+        """The tasks to submit at ``step``."""
+        ...
+
+    def report(self, status: TaskStatus, step: int) -> None:
+        """A status the fleet sent at ``step`` (accepted, planned, done, failed, rejected...)."""
+        ...
 
 
 @dataclass
@@ -55,6 +69,10 @@ class SimulationResult:
     blocked: dict[str, int] = field(default_factory=dict)
     """Steps a robot stood still although its next step was due, because it was not released
     (the follower's ``held_steps``)."""
+    tick_seconds: list[float] = field(default_factory=list)
+    """Per step, the wall time of :meth:`Fleet.tick` (planning, order updates, releases)."""
+    coordinator_seconds: list[float] = field(default_factory=list)
+    """Per step, the wall time of all the fleet's calls: submits, the tick and every progress."""
 
     @property
     def tasks_done(self) -> int:
@@ -70,7 +88,9 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
              slow: dict[str, float] | None = None, deaths: dict[str, int] | None = None,
              tasks_per_step: int = 1, every: int = 1, respect_releases: bool = True,
              epoch: float = 1000.0, step_seconds: float = 1.0, starts: dict[str, str] | None = None,
-             tasks: dict[int, list[TaskRequest]] | None = None) -> SimulationResult:
+             tasks: dict[int, list[TaskRequest]] | None = None, feed: TaskFeed | None = None,
+             held: Callable[[int], Collection[str]] | None = None,
+             time_limit: float | None = None) -> SimulationResult:
     """Run ``robots`` robots (``r0``, ``r1``, ...) on ``fleet`` for ``steps`` steps.
 
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
@@ -79,7 +99,12 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     * ``respect_releases=False`` is the control experiment: each plan reaches its robot released
       in full, so robots drive their whole plan as soon as each step is due.
     * ``starts`` (robot -> node) and ``tasks`` (step -> tasks to submit then) replace the random
-      starts and goals, for a scene set up by hand.
+      starts and goals, for a scene set up by hand; a ``feed`` instead hands out tasks as the
+      run goes (it hears every task status).
+    * ``held(step)``: the robots held up at ``step`` (an execution-delay model): they make no
+      move that step, on top of ``delay_prob``.
+    * ``time_limit``: stop after the step during which this many seconds of wall time have
+      passed (``len(result.tick_seconds)`` says how many steps ran).
     """
     slow, deaths = slow or {}, deaths or {}
     nodes = list(fleet.graph.nodes)
@@ -87,40 +112,70 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
     if starts is None:
         starts = {f"r{i}": nodes[n] for i, n in enumerate(rng.choice(len(nodes), robots, replace=False))}
     followers: dict[str, PlanFollower] = {}
+    drivers: dict[str, SimulatedDriver] = {}
     for robot, node in starts.items():
         if not fleet.announce(robot, node, None, 0).ok:
             raise ValueError(f"{robot} could not announce itself on {node}")
         driver = SimulatedDriver(fleet.graph, node, faults=Faults(delay_prob=slow.get(robot, delay_prob)),
                                  seed=f"{seed}-{robot}")
+        drivers[robot] = driver
         followers[robot] = PlanFollower(robot, driver)
         followers[robot].announced(0)
     result = SimulationResult(fleet, {}, {r: 0 for r in followers}, followers)
     wire = _Wire(followers, starts, result, respect_releases)
 
+    def tell(messages: list[Any], step: int) -> None:
+        if feed is not None:
+            for message in messages:
+                if isinstance(message, TaskStatus):
+                    feed.report(message, step)
+
+    run_began = time.perf_counter()
     for step in range(steps):
         wire.step = step
-        if tasks is not None:
+        if time_limit is not None and step > 0 and time.perf_counter() - run_began > time_limit:
+            break
+        began = time.perf_counter()
+        if feed is not None:
+            for task in feed.due(step):
+                out = fleet.submit(task, step)
+                tell(out, step)
+                wire.send(out)
+        elif tasks is not None:
             for task in tasks.get(step, []):
                 wire.send(fleet.submit(task, step))
         elif step % every == 0:
             for k in range(tasks_per_step):
                 wire.send(fleet.submit(TaskRequest(id=f"t{step}-{k}", goal=nodes[int(rng.integers(len(nodes)))]),
                                        step))
-        wire.send(fleet.tick(step, epoch, step_seconds))
+        coordinator = time.perf_counter() - began
+        began = time.perf_counter()
+        messages = fleet.tick(step, epoch, step_seconds)
+        result.tick_seconds.append(time.perf_counter() - began)
+        coordinator += result.tick_seconds[-1]
+        tell(messages, step)
+        wire.send(messages)
+        held_now = held(step) if held is not None else ()
         for rid, follower in followers.items():
             if deaths.get(rid) == step:
                 fleet.set_alive(rid, False, step)  # its token vanishes
                 follower.freeze()  # and it stops where it is, for good
+            drivers[rid].held = rid in held_now  # an execution delay: no move this step
             report = follower.step(step)
             if report is not None:
-                wire.send(fleet.progress(rid, report.step, report.node, report.heading, report.order_id,
-                                         plan_index=report.plan_index, released_index=report.released_index,
-                                         now=step))
+                began = time.perf_counter()
+                out = fleet.progress(rid, report.step, report.node, report.heading, report.order_id,
+                                     plan_index=report.plan_index, released_index=report.released_index, now=step)
+                coordinator += time.perf_counter() - began
+                tell(out, step)
+                wire.send(out)
         wire.arrive()
         for follower in followers.values():
             follower.retry(step)
+        result.coordinator_seconds.append(coordinator)
+    ran = len(result.tick_seconds)
     for rid, follower in followers.items():
-        result.executed[rid] = follower.track.path(0, steps - 1)
+        result.executed[rid] = follower.track.path(0, ran - 1)
         result.blocked[rid] = follower.counters.held_steps
     return result
 

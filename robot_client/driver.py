@@ -140,6 +140,9 @@ class SimulatedDriver:
     faults: Faults = field(default_factory=Faults)
     seed: int | str = 0
     counters: DriverCounters = field(default_factory=DriverCounters)
+    held: bool = False
+    """Held up from outside (a simulator's execution-delay model, LoRR's ``delayConfig``): while
+    set, no move is made; counted as a stall."""
 
     def __post_init__(self) -> None:
         if self.node not in self.graph:
@@ -167,6 +170,9 @@ class SimulatedDriver:
         if next_position == self._position:
             return  # holding still cannot be delayed
         self._check_reachable(next_position)
+        if self.held:
+            self.counters.stalls += 1
+            return
         if self._skips_this_move():
             return
         self._under_way = next_position

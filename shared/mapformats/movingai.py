@@ -11,7 +11,9 @@ reading its files lets chronofleet run on the same instances as published solver
     map
     <H rows of W characters>
 
-``.``, ``G`` and ``S`` are passable; ``@``, ``T``, ``O`` and ``W`` are blocked.  Cell (x, y) is
+``.``, ``G`` and ``S`` are passable; ``@``, ``T``, ``O`` and ``W`` are blocked.  ``E`` is passable
+too: it is the League of Robot Runners' emitter cell, the one letter its maps (same header, no
+other new letters) add, so their ``.map`` files load as maps like any other.  Cell (x, y) is
 column x of row y, origin top-left, and becomes node ``"x,y"``.
 
 ``.scen``: a ``version 1`` line, then one agent a row with nine tab-separated fields: bucket,
@@ -28,7 +30,7 @@ from pathlib import PurePath
 from shared.graph import Graph, grid_from_passable, grid_node_id
 from shared.mapformats import MapFormatError
 
-PASSABLE = frozenset(".GS")
+PASSABLE = frozenset(".GSE")
 BLOCKED = frozenset("@TOW")
 
 
@@ -44,11 +46,18 @@ def _header_value(lines: list[str], index: int, keyword: str, source: str) -> in
     return int(parts[1])
 
 
-def parse_movingai_passable(text: str, source: str) -> list[list[bool]]:
+def _cell_list(cells: frozenset[str]) -> str:
+    return " ".join(sorted(cells))
+
+
+def parse_movingai_passable(text: str, source: str, *, passable: frozenset[str] = PASSABLE,
+                            blocked: frozenset[str] = BLOCKED) -> list[list[bool]]:
     """Parse a MovingAI ``.map`` into rows of passable flags (``rows[y][x]``).
 
     Kept separate from :func:`parse_movingai_map` so callers that want the raw grid (pictures,
-    generators) need not rebuild it from the graph.
+    generators) need not rebuild it from the graph.  ``passable`` and ``blocked`` are the cell
+    characters of the dialect: the League of Robot Runners writes the same header but its own
+    cell letters (:mod:`shared.mapformats.lorr`).
     """
     lines = text.splitlines()
     if not lines or lines[0].split() != ["type", "octile"]:
@@ -83,15 +92,15 @@ def parse_movingai_passable(text: str, source: str) -> list[list[bool]]:
             )
         flags: list[bool] = []
         for x, cell in enumerate(row):
-            if cell in PASSABLE:
+            if cell in passable:
                 flags.append(True)
-            elif cell in BLOCKED:
+            elif cell in blocked:
                 flags.append(False)
             else:
                 raise MapFormatError(
                     source,
                     f"column {x + 1} (cell {x},{y}): unknown cell character {cell!r} "
-                    f"(passable: . G S; blocked: @ T O W)",
+                    f"(passable: {_cell_list(passable)}; blocked: {_cell_list(blocked)})",
                     line_no,
                 )
         rows.append(flags)
@@ -150,7 +159,7 @@ def parse_scen(text: str, source: str, agents: int | None = None) -> list[ScenAg
     noticed the first time it is used rather than when someone raises the agent count.
     """
     if agents is not None and (isinstance(agents, bool) or not isinstance(agents, int) or agents < 1):
-        raise MapFormatError(source, f"agents must be a positive integer or None, got {agents!r}")
+        raise MapFormatError(source, f"the number of agents to read must be at least 1, got {agents!r}")
     lines = text.splitlines()
     first = lines[0].split() if lines else []
     if len(first) != 2 or first[0] != "version" or first[1] not in ("1", "1.0"):
@@ -230,7 +239,7 @@ def check_scen_on_graph(agents: list[ScenAgent], graph: Graph, source: str) -> N
         for role, node, seen in (("start", agent.start, starts), ("goal", agent.goal, goals)):
             if node not in graph:
                 raise MapFormatError(
-                    source, f"{role} {node} is not a free cell of {graph.name}", agent.line
+                    source, f"{role} {graph.why_not_a_node(node)}", agent.line
                 )
             if node in seen:
                 raise MapFormatError(
