@@ -2,12 +2,16 @@
 
 Algorithm 3 of the paper plans the robots one after another; each robot takes the least-cost
 timed path that is free in the table (:func:`~shared.planners.space_time_search.plan_robot`) and
-reserves it.  The paper leaves open what happens when a robot finds no free path; its
+reserves it.  The search that finds it is the safe-interval search, compiled
+(:mod:`shared.planners.compiled_search`; ``CHRONOFLEET_SEARCH=readable`` runs the readable one,
+with the same result).  The paper leaves open what happens when a robot finds no free path; its
 "least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
 
 1. **Retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
-   ``max_retries`` times, keeping the best attempt.  With completion, the retries stop as soon as
+   ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
+   other robots keep their paths from the attempt before, in order, for as long as those are
+   still free and so still least-cost (:func:`~shared.planners.sequential.plan_in_order`).  With completion, the retries stop as soon as
    one plans no more robots than the best attempt before it: at densities where robots remain,
    further retries measured noisy (room-32-32-4 with 150 robots: 136, 142, 138, 148, 148, 145,
    149, ... robots in 7 s), while lacam plans them all in 0.1 s.
@@ -38,8 +42,8 @@ from shared.plan import Plan
 from shared.planners import lacam
 from shared.planners.problem import Agent, Problem
 from shared.planners.results import build_plan
-from shared.planners.safe_interval_search import plan_robot
-from shared.planners.sequential import Pass, plan_in_order
+from shared.planners.safe_interval_search import default_search
+from shared.planners.sequential import Pass, Search, plan_in_order
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
 from shared.reservations import ReservationConflict, ReservationTable
 from shared.search_space import SearchSpace
@@ -75,15 +79,18 @@ def plan(
     deadline = None if time_limit is None else began + time_limit
     own_deadline = deadline if time_limit is None or not completion else began + SEQUENTIAL_SHARE * time_limit
     space = problem.space
+    plan_robot = default_search()
     order = list(range(len(problem.agents)))
     best: Pass | None = None
+    attempt: Pass | None = None
     attempts = 0
-    expansions = 0
+    expansions = reused = 0
     while True:
         attempts += 1
         attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
-                                deadline=own_deadline, failure_prefix="")
+                                deadline=own_deadline, failure_prefix="", previous=attempt)
         expansions += attempt.expansions
+        reused += attempt.reused
         improved = best is None or len(attempt.found) > len(best.found)
         if best is None or attempt.better_than(best):
             best = attempt
@@ -96,7 +103,8 @@ def plan(
         failed_first = [i for i in order if i in attempt.failed]
         order = failed_first + [i for i in order if i not in attempt.failed]
     best_count = len(best.found)
-    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count}
+    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count,
+                             "retries_kept_paths": reused}
     note = ""
     if best.failed and completion:
         # lacam first: if it plans everyone the repair is not needed; keep some time for it
@@ -114,7 +122,7 @@ def plan(
     final = best
     repaired = 0
     if best.failed:
-        final, repaired, more = _repair(problem, space, best, expansion_budget, gap, deadline)
+        final, repaired, more = _repair(problem, space, best, plan_robot, expansion_budget, gap, deadline)
         expansions += more
         for i in final.failed:
             final.failed[i] += note
@@ -129,7 +137,7 @@ def plan(
     return build_plan(problem, NAME, found, failed, stats)
 
 
-def _repair(problem: Problem, space: SearchSpace, best: Pass, budget: int, gap: int,
+def _repair(problem: Problem, space: SearchSpace, best: Pass, plan_robot: Search, budget: int, gap: int,
             deadline: float | None) -> tuple[Pass, int, int]:
     """Step 2 of the module docstring: park the failed robots, re-plan only those in their way.
 
