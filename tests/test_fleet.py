@@ -659,23 +659,27 @@ def test_robots_boxed_in_behind_a_robot_that_announced_among_them_are_planned_ag
 
 def test_a_robot_that_missed_its_release_is_sent_its_order_and_release_again():
     """A coordinator killed between commit and publish, or a robot paused while a release was
-    sent: the robot waits at its old release.  Its reports say so, and after ``RESEND_STEPS``
-    of them its order and release are sent again (not at once: a release may be on its way)."""
+    sent: the robot waits at its old release.  Its reports say so; once the coordinator's release
+    has stayed the same for ``RESEND_STEPS`` reports (one that keeps growing is on its way), its
+    order and release are sent again, at most every ``RESEND_STEPS``."""
     fleet, plan = _lone_trip()
     robot = fleet.robots["r1"]
-    sent_again = []
-    for step in range(8):
+    known = plan.released_index  # all it ever hears: the plan's first release
+    sent_again, settled = [], None
+    for step in range(len(plan.path) + 8):
         fleet.tick(step, EPOCH, DT)
-        known = min(plan.released_index, robot.released_index)  # what it heard: the plan's first release
+        if settled is None and robot.released_index == len(plan.path) - 1:
+            settled = step  # the whole plan is released from here on: no release changes any more
         index = min(known, max(0, step - plan.start_step))
         out = fleet.progress("r1", step, plan.path[index].split("->")[0], None, "t1", plan_index=index,
                              released_index=known, now=step)
         sent_again += [(step, type(m).__name__, m.released_index) for m in out if isinstance(m, (RobotPlan, Release))]
-    assert robot.released_index > plan.released_index
+    assert settled is not None
     first = [s for s, kind, _ in sent_again if kind == "RobotPlan"]
-    assert first and first[0] >= plan.released_index + RESEND_STEPS - 1
-    assert {kind for _, kind, _ in sent_again} == {"RobotPlan", "Release"}
-    assert len(first) <= 1 + (7 - first[0]) // RESEND_STEPS  # at most every RESEND_STEPS
+    assert first and first[0] == settled + RESEND_STEPS  # not while the release still grew
+    assert {(kind, index) for _, kind, index in sent_again} == {("RobotPlan", len(plan.path) - 1),
+                                                                ("Release", len(plan.path) - 1)}
+    assert all(b - a >= RESEND_STEPS for a, b in zip(first, first[1:]))
     assert fleet.counters.resent == len(first)
 
 

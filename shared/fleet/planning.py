@@ -1,7 +1,8 @@
 """Planning one robot against the table: a new order, a plan continued, a robot moved aside.
 
 Every plan the fleet sends is made here, with the single-robot search of the paper's method
-(:func:`shared.planners.safe_interval_search.plan_robot`) against everything else in the
+(:func:`shared.planners.safe_interval_search.default_search`: compiled, unless
+``CHRONOFLEET_SEARCH=readable``) against everything else in the
 reservation table, and reserved at once:
 
 * :meth:`RobotPlanner.plan_idle_robot` plans an idle robot from where it is parked, ``lead_steps``
@@ -26,7 +27,7 @@ from shared.fleet.history import History
 from shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
 from shared.fleet.release_gate import ReleaseGate
 from shared.fleet.state import FleetState
-from shared.planners.safe_interval_search import plan_robot
+from shared.planners.safe_interval_search import default_search
 from shared.protocol import Message, RobotPlan
 from shared.reservations import ReservationConflict, TimedPath
 from shared.search_space import INF
@@ -42,6 +43,7 @@ class RobotPlanner:
         self.state = state
         self.history = history
         self.gate = gate
+        self.search = default_search()  # the compiled safe-interval search (or the readable one, by choice)
 
     def dwell_of(self, record: RobotRecord) -> int:
         """Steps to stand before each move when planning ``record``: 0 for a robot that keeps up,
@@ -77,7 +79,7 @@ class RobotPlanner:
             return None
         saved = self.state.table.snapshot(robot.id)
         self.state.table.release(robot.id)
-        result = plan_robot(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
+        result = self.search(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
                             start_heading=robot.heading, expansion_budget=self.state.expansion_budget,
                             dwell=self.dwell_of(robot))
         if result.path is None:  # the search failed (not result.ok)
@@ -168,7 +170,7 @@ class RobotPlanner:
         self.state.table.release(r.id)
         self.state.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
         goal = self.state.index(r.plan[-1]) if goal is None else goal
-        result = plan_robot(self.state.space, self.state.table, r.id, here, goal, start_step=depart,
+        result = self.search(self.state.space, self.state.table, r.id, here, goal, start_step=depart,
                             expansion_budget=self.state.expansion_budget, dwell=self.dwell_of(r))
         if result.path is None:  # the search failed (not result.ok)
             self.state.last_failure = result.reason

@@ -28,7 +28,8 @@ class ProgressReports:
         self.state = state
         self.task_queue = task_queue
         self.faults = faults
-        self._behind_since: dict[str, int] = {}  # robot -> first report of a run that shows a missed message
+        # robot -> ((order, update, release) sent to it, the first report since it was): a missed message shows
+        self._sent: dict[str, tuple[tuple[str | None, int, int], int]] = {}
         self._resent_at: dict[str, int] = {}
 
     def progress(self, robot: str, step: int, node: str, heading: float | None, order_id: str | None,
@@ -105,18 +106,21 @@ class ProgressReports:
         Messages to a robot can be lost: the coordinator may be killed between committing a
         change and publishing it, or the robot may be paused while it was sent.  The robot
         would then wait for ever at its old release (safe, but its task is never done).  Its
-        reports say which order it drives and how much of it it knows is released, so a
-        difference that lasts ``RESEND_STEPS`` reports is a lost message, not one on its way.
-        (An older order update is replaced by the one sent again: an update keeps everything
-        the robot may have driven.)
+        reports say which order it drives and how much of it it knows is released.  When the
+        coordinator's order and release for it have stayed the same for ``RESEND_STEPS`` reports
+        and the robot still reports another order, or less released, the message was lost, not
+        on its way.  (A robot that follows another closely is a release behind a release that
+        grows every step: that is not a lost message, and the unchanged-for rule tells them apart.)
         """
         clock = self.state.clock
+        sent = (record.task, record.order_update, record.released_index)
+        if self._sent.get(record.id, (None, -1))[0] != sent:
+            self._sent[record.id] = (sent, step)  # first report since the coordinator last changed it
         behind = clock is not None and record.task is not None and bool(record.plan) and not record.stranded and (
             order_id != record.task or released_index is not None and released_index < record.released_index)
         if not behind or clock is None or record.task is None:
-            self._behind_since.pop(record.id, None)
             return []
-        since = self._behind_since.setdefault(record.id, step)
+        since = self._sent[record.id][1]
         if step - since < RESEND_STEPS or step - self._resent_at.get(record.id, -RESEND_STEPS) < RESEND_STEPS:
             return []
         self._resent_at[record.id] = step
