@@ -35,6 +35,7 @@ from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
 from files.logs import FORMATS, EventLog, default_format
 from shared import protocol
 from shared.fleet import Fleet
+from shared.planners.safe_interval_search import warm_up as warm_up_search
 from shared.graph import Graph
 from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
                              TaskStatus, encode)
@@ -186,6 +187,7 @@ class Coordinator:
             with session:
                 self.session = session
                 self._restore()  # only now: a start that failed on its endpoint has written nothing
+                self.log.info("search-ready", seconds=round(warm_up_search(), 3))  # compiled (or loaded) now, not mid-plan
                 bridge = LoopBridge(loop, self._on_batch)
                 declared = [
                     session.declare_subscriber(k.tasks, bridge.sample_callback("task")),

@@ -460,7 +460,8 @@ def test_task_life_over_json_and_msgpack(served):
         done = client.wait_state(task_id, "done")
         assert client.states(task_id) == ["accepted", "planned", "active", "done"]
         assert done.robot == robot and done.goal == goal
-        (plan,) = client.plans_for(task_id)
+        # one plan (a robot slow to show it has it may be sent the same plan again: it is the same)
+        (plan,) = {(p.order_id, p.order_update_id): p for p in client.plans_for(task_id)}.values()
         planned = next(s for s in client.statuses[task_id] if s.state == "planned")
         assert plan.robot == robot and plan.path[0] == start and plan.path[-1] == goal
         assert planned.planned_arrival_step == plan.start_step + len(plan.path) - 1

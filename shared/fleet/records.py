@@ -25,7 +25,7 @@ FUTURE_STEPS = 2
 drift a little; a report from further ahead is a lie)."""
 STALE_STEPS = 30
 """A progress report for a step this far behind the coordinator's clock is old news: ignored."""
-RESEND_STEPS = 3
+RESEND_STEPS = 5
 """A robot that reports for this many steps an older order, or less of its order released, than
 the coordinator sent has missed a message: its order and release are sent again (at most this
 often)."""

@@ -71,6 +71,24 @@ def default_search():
     raise SearchChoiceError(f"{SEARCH_ENV} must be 'compiled' or 'readable', got {choice!r}")
 
 
+def warm_up() -> float:
+    """Run the default search once on a map of two nodes; the seconds it took.
+
+    The compiled search is compiled on its first call (seconds), or loaded from numba's on-disk
+    cache (a fraction of a second).  A coordinator does that before it serves, so that its first
+    plan does not hold up every message behind a compiler.
+    """
+    import time
+
+    from shared.costs import CostModel
+    from shared.graph import grid_from_passable
+
+    compiled = grid_from_passable([[True, True]], name="warm-up").compile()
+    began = time.perf_counter()
+    default_search()(compiled.search_space(CostModel()), ReservationTable(compiled), "warm-up", 0, 1)
+    return time.perf_counter() - began
+
+
 class SafeIntervals:
     """Safe intervals of every node for one robot, computed when first asked for."""
 
