@@ -81,7 +81,7 @@ class ProgressReports:
         if heading is not None:
             record.heading = heading
         self.state.dirty_robots.add(robot)
-        out: list[Message] = self.send_again_if_missed(record, step, order_id, released_index)
+        out: list[Message] = self.send_again_if_missed(record, step, order_id, released_index, now)
         task = self.state.tasks.get(record.task) if record.task else None
         if task is not None and task.state == "planned" and order_id == task.id and task.assigned == robot:
             task.state = "active"
@@ -100,7 +100,7 @@ class ProgressReports:
         return out
 
     def send_again_if_missed(self, record: RobotRecord, step: int, order_id: str | None,
-                             released_index: int | None) -> list[Message]:
+                             released_index: int | None, now: int | None = None) -> list[Message]:
         """Send ``record``'s order and release again if its reports say it missed them.
 
         Messages to a robot can be lost: the coordinator may be killed between committing a
@@ -111,11 +111,13 @@ class ProgressReports:
         and the robot still reports another order, or less released, the message was lost, not
         on its way.  (A robot that follows another closely is a release behind a release that
         grows every step: that is not a lost message, and the unchanged-for rule tells them apart.)
+        The count starts at the coordinator's step ``now`` when it first sees the change, so
+        that a backlog of reports made before the change was published cannot count.
         """
         clock = self.state.clock
         sent = (record.task, record.order_update, record.released_index)
         if self._sent.get(record.id, (None, -1))[0] != sent:
-            self._sent[record.id] = (sent, step)  # first report since the coordinator last changed it
+            self._sent[record.id] = (sent, step if now is None else max(step, now))  # since the change
         behind = clock is not None and record.task is not None and bool(record.plan) and not record.stranded and (
             order_id != record.task or released_index is not None and released_index < record.released_index)
         if not behind or clock is None or record.task is None:
