@@ -21,7 +21,7 @@ safely) and the group is tried again :data:`DEADLOCK_RETRY_STEPS` later.  Its ph
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 from shared.fleet.planning import RobotPlanner, TableSnapshot
 from shared.fleet.records import ASIDE_PREFIX, DEADLOCK_RETRY_STEPS, DEADLOCK_STEPS, RobotRecord
@@ -161,10 +161,7 @@ class DeadlockBreaker:
                 self.state.events.append(("deadlock-broken", {"robots": sorted(group), "step": step}))
                 return messages
             self.planner.undo(saved_table)
-            for x in members:
-                for f in fields(x):
-                    setattr(x, f.name, getattr(saved_records[x.id], f.name))
-                self.state.position_cache.pop(x.id, None)  # it may hold the plan of the try, under the same key
+            self.planner.undo_records(members, saved_records)
             self.state.claims.clear()
             self.state.claims.update(saved_claims)
             if not failed or failed[0] is order[0]:

@@ -21,6 +21,7 @@ takes which task is :mod:`shared.fleet.assignment`'s question, not this module's
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import fields
 from collections.abc import Set as AbstractSet
 
 from shared.fleet.history import History
@@ -186,6 +187,17 @@ class RobotPlanner:
             self.state.table.release(rid)
         for rid, snapshot in saved.items():
             self.state.table.put_back(rid, *snapshot)
+
+    def undo_records(self, records: list[RobotRecord], saved: dict[str, RobotRecord]) -> None:
+        """Put every record in ``records`` back as it was (``saved``: copies taken before a try).
+
+        Its cached positions go too: the try may have left the plan it made under the order
+        update the record returns to, and the next plan made under that number would read it.
+        """
+        for record in records:
+            for f in fields(record):
+                setattr(record, f.name, getattr(saved[record.id], f.name))
+            self.state.position_cache.pop(record.id, None)
 
     def free_spot(self, start: int, step: int, avoid: AbstractSet[int]) -> int | None:
         """Nearest node (in hops) where a robot could park from now on without bothering anyone."""

@@ -13,7 +13,7 @@ liveliness token (:meth:`Presence.set_alive`) and by whether it still reports
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 from shared.fleet.history import History
 from shared.fleet.planning import RobotPlanner
@@ -244,10 +244,7 @@ class Presence:
         self.state.claims[n] = (claimer, since)
         if aside is None or names is None:
             self.planner.undo(saved_table)
-            for x in (c, r):
-                for f in fields(x):
-                    setattr(x, f.name, getattr(saved_records[x.id], f.name))
-                self.state.position_cache.pop(x.id, None)  # it may hold the plan of the try, under the same key
+            self.planner.undo_records([c, r], saved_records)
             return None
         r.plan = names
         r.order_update += 1
