@@ -157,6 +157,21 @@ def _occupancy_arrays(pos, first_step, V, edge_lane, edge_ptr, edge_by_source, e
     return nodes[:nn], node_steps[:nn], lanes[:nl], lane_steps[:nl]
 
 
+@njit(cache=True, inline="always")
+def first_at_or_after(steps, o, c, t):
+    """Index (from ``o``) of the first of ``steps[o:o+c]`` that is ``>= t`` (a sorted run): where
+    ``t`` goes.  Inlined into its callers, here and in the compiled search."""
+    lo = 0
+    hi = c
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if steps[o + mid] < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @njit(cache=True)
 def _insert(offset, count, capacity, steps, holders, used, keys, at, holder, first):
     """Insert items ``first..`` in sorted place; returns how far it got (all, or where the pool filled)."""
@@ -165,14 +180,7 @@ def _insert(offset, count, capacity, steps, holders, used, keys, at, holder, fir
         t = at[i]
         o = offset[k]
         c = count[k]
-        lo = 0
-        hi = c
-        while lo < hi:  # first place with step >= t
-            mid = (lo + hi) // 2
-            if steps[o + mid] < t:
-                lo = mid + 1
-            else:
-                hi = mid
+        lo = first_at_or_after(steps, o, c, t)
         if lo < c and steps[o + lo] == t:
             holders[o + lo] = holder  # the dicts overwrite the holder too
             continue
@@ -204,14 +212,7 @@ def _delete(offset, count, steps, holders, keys, at, holder):
         t = at[i]
         o = offset[k]
         c = count[k]
-        lo = 0
-        hi = c
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if steps[o + mid] < t:
-                lo = mid + 1
-            else:
-                hi = mid
+        lo = first_at_or_after(steps, o, c, t)
         if lo < c and steps[o + lo] == t and holders[o + lo] == holder:
             for j in range(lo, c - 1):
                 steps[o + j] = steps[o + j + 1]

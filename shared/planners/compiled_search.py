@@ -53,6 +53,7 @@ if _fallback_cache is not None:
 from numba import njit  # noqa: E402  (after the cache folder is settled: numba reads it on import)
 
 from shared.planners.safe_interval_search import FOREVER, least_step_cost_at_pace
+from shared.reservation_index import first_at_or_after
 from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
 from shared.reservations import ReservationTable, TimedPath
 from shared.search_space import INF, SearchSpace
@@ -189,19 +190,6 @@ def _rebuild(arrays, V: int, eid: int, entries: np.ndarray) -> TimedPath:
 _compiled = njit(cache=True, _nrt=False)  # type: ignore[call-overload]
 _inlined = njit(cache=True, inline="always", _nrt=False)  # type: ignore[call-overload]
 
-@_inlined
-def _first_at_or_after(steps, o, c, t):
-    """Index (from ``o``) of the first of ``steps[o:o+c]`` that is ``>= t``."""
-    lo = 0
-    hi = c
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if steps[o + mid] < t:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
 
 @_inlined
 def _first_end_at_or_after(intervals, o, c, t):
@@ -221,7 +209,7 @@ def _first_end_at_or_after(intervals, o, c, t):
 def _lane_held_by_other(l_off, l_cnt, l_steps, l_holders, lane, x, robot):
     o = l_off[lane]
     c = l_cnt[lane]
-    i = _first_at_or_after(l_steps, o, c, x)
+    i = first_at_or_after(l_steps, o, c, x)
     return i < c and l_steps[o + i] == x and l_holders[o + i] != robot
 
 
