@@ -17,17 +17,18 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/chronofleet demo
 
-# ruff (bug-finding rules only, see pyproject.toml) on the whole tree, mypy on shared/: seconds
+# ruff (bug-finding rules only, see pyproject.toml) on the whole tree, mypy on chronofleet.shared: seconds
 check: $(STAMP)
 	$(BIN)/ruff check --quiet .
+	mkdir -p build/typecheck && ln -sfn ../.. build/typecheck/chronofleet
 	$(BIN)/mypy
 
 test: check
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python -m bench.planning
-	$(BIN)/python -m bench.slow_robots
+	$(BIN)/python -m chronofleet.bench.planning
+	$(BIN)/python -m chronofleet.bench.slow_robots
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis .mypy_cache .ruff_cache

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from shared.plan import Plan
-from shared.planners import PLANNERS, Problem, get_planner
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners import PLANNERS, Problem, get_planner
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MAPS_DIR = REPO_ROOT / "maps"
@@ -45,7 +45,7 @@ PAPER_METHOD = "reservation-dijkstra"
 REFERENCE_PLANNER = "cbs"
 """The optimal baseline that path optimality ratios divide by."""
 
-# the paper's Table 2 protocol, shared by bench.paper and bench.planning
+# the paper's Table 2 protocol, shared by chronofleet.bench.paper and chronofleet.bench.planning
 PAPER_MAPS = ("warehouse-small", "warehouse-large", "office-narrow", "open-grid", "crossed-corridors")
 ROBOT_COUNTS = (5, 10, 25, 50)
 MIN_DISTANCE = 15
@@ -120,7 +120,7 @@ def prepare(problem: Problem) -> None:
 def forget_heuristics(problem: Problem) -> None:
     """Empty the per-goal heuristic cache, so each planner computes the heuristics it uses.
 
-    The cache is a private attribute of :class:`~shared.search_space.SearchSpace`; if it ever
+    The cache is a private attribute of :class:`~chronofleet.shared.search_space.SearchSpace`; if it ever
     goes away this does nothing, and planners that run later on an instance may be a bit faster.
     """
     cache = getattr(problem.space, "_cost_to_go", None)

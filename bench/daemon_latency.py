@@ -1,9 +1,9 @@
-"""``python -m bench.daemon_latency``: the coordinator daemon's latency and ingest rate with 100 robots.
+"""``python -m chronofleet.bench.daemon_latency``: the coordinator daemon's latency and ingest rate with 100 robots.
 
 What a deployment cares about is not the planner alone but the whole loop: a dispatcher puts a
 task, and how long until the robot *holds its plan*?  This runs that loop for real, on loopback:
 
-* the daemon is a subprocess (``python -m coordinator.cli coordinator``) on a free 127.0.0.1
+* the daemon is a subprocess (``python -m chronofleet.coordinator.cli coordinator``) on a free 127.0.0.1
   port, in router mode, durable (``--data`` in a temporary directory) unless ``--no-data``;
 * ``--robots`` robots (default 100) live in a second process (multiprocessing "spawn": Zenoh
   sessions must not be forked), one client session each.  Every robot keeps a liveliness token,
@@ -56,11 +56,11 @@ import msgpack
 import numpy as np
 import zenoh
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from connection import session_config
-from files.maps import load_map
-from shared import protocol
-from shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, RobotPlan, TaskRequest, encode
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
+from chronofleet.connection import session_config
+from chronofleet.files.maps import load_map
+from chronofleet.shared import protocol
+from chronofleet.shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, RobotPlan, TaskRequest, encode
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FLEET = "bench"
@@ -383,7 +383,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     keys = Keys(FLEET)
     tmp = tempfile.TemporaryDirectory(prefix="chronofleet-bench-")
     log_path = Path(tmp.name) / "daemon.log"
-    argv = [sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(args.map), "--fleet", FLEET,
+    argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(args.map), "--fleet", FLEET,
             "--listen", endpoint, "--step-seconds", str(args.step_seconds)]
     if not args.no_data:
         argv += ["--data", str(Path(tmp.name) / "data")]
@@ -608,7 +608,7 @@ def report(result: dict[str, Any], args: argparse.Namespace) -> str:
     lines = [
         "# Coordinator daemon: task-to-plan latency and ingest rate",
         "",
-        "Measured by `python -m bench.daemon_latency` (bench/daemon_latency.py explains the method).",
+        "Measured by `python -m chronofleet.bench.daemon_latency` (bench/daemon_latency.py explains the method).",
         "",
         "## Machine",
         "",

@@ -1,4 +1,4 @@
-"""``python -m bench.execution [--quick]``: the issue-5 execution benchmark, run for real.
+"""``python -m chronofleet.bench.execution [--quick]``: the issue-5 execution benchmark, run for real.
 
 The question is not "is the plan conflict-free" (the planner benchmarks answer that) but "does
 the fleet stay collision-free, and how much throughput does it lose, when robots are late?".
@@ -46,13 +46,13 @@ from typing import Any
 
 import numpy as np
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from coordinator.local_fleet import LocalFleet, stop_process
-from coordinator.dispatcher import Dispatcher
-from files.maps import load_map
-from files.plans import read_plan_document
-from shared.audit import CONFLICT_KINDS, audit_plan, format_report
-from shared.protocol import Keys, TaskRequest
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
+from chronofleet.coordinator.local_fleet import LocalFleet, stop_process
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.files.maps import load_map
+from chronofleet.files.plans import read_plan_document
+from chronofleet.shared.audit import CONFLICT_KINDS, audit_plan, format_report
+from chronofleet.shared.protocol import Keys, TaskRequest
 
 FLEET = "bench-exec"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -409,7 +409,7 @@ def render(results: list[RunResult], args: argparse.Namespace, total_s: float) -
     except OSError:
         pass
     lines = ["# Execution under delays: lifelong tasks, executed conflicts, throughput, resources", "",
-             f"Measured by `python -m bench.execution{' --quick' if args.quick else ''}` "
+             f"Measured by `python -m chronofleet.bench.execution{' --quick' if args.quick else ''}` "
              f"(bench/execution.py explains the method) in {total_s:.0f} s.", "",
              "## Machine", "", "\n".join(f"- **{k}**: {v}" for k, v in machine.items()), "",
              "## Method", "",

@@ -1,9 +1,9 @@
-"""A fleet simulated step by step against the pure coordinator logic (:class:`shared.fleet.Fleet`).
+"""A fleet simulated step by step against the pure coordinator logic (:class:`chronofleet.shared.fleet.Fleet`).
 
 No network and no clock: one loop plays both sides, and each side is the code that runs for
 real.  The robots are what ``chronofleet swarm`` runs: a
-:class:`~robot_client.follower.PlanFollower` (the robot's rules: order updates, releases, where
-a plan may start) on a :class:`~robot_client.driver.SimulatedDriver` (a robot with a stall
+:class:`~chronofleet.robot_client.follower.PlanFollower` (the robot's rules: order updates, releases, where
+a plan may start) on a :class:`~chronofleet.robot_client.driver.SimulatedDriver` (a robot with a stall
 probability ``p`` stays put on a *move* with probability ``p``; standing still in the plan is not
 a move, so there is nothing to be late at).  Each step ``s``, in the order the live system has
 them (the daemon's clock and the robots' ticker both start the step at the same instant):
@@ -18,7 +18,7 @@ them (the daemon's clock and the robots' ticker both start the step at the same 
 So a robot acts on a release within the step it is made, and its report says what it knew
 when it drove, which is what the fleet measures its pace by.
 
-It is what the fleet tests run (``tests/test_fleet.py``) and what ``python -m bench.slow_robots``
+It is what the fleet tests run (``tests/test_fleet.py``) and what ``python -m chronofleet.bench.slow_robots``
 measures, so that a claim like "re-timing helps" is checked on exactly the loop the tests trust.
 The loop also checks the protocol's promises as it goes and raises :class:`OrderViolation` when
 one breaks: an order update agrees with everything the robot has driven, a robot gets at most one
@@ -33,10 +33,10 @@ from typing import Any, Callable, Collection, Protocol
 
 import numpy as np
 
-from robot_client.driver import Faults, SimulatedDriver
-from robot_client.follower import PlanFollower
-from shared.fleet import Fleet
-from shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
+from chronofleet.robot_client.driver import Faults, SimulatedDriver
+from chronofleet.robot_client.follower import PlanFollower
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
 
 
 class OrderViolation(AssertionError):
@@ -44,7 +44,7 @@ class OrderViolation(AssertionError):
 
 
 class TaskFeed(Protocol):
-    """Tasks that depend on what happened, for a lifelong run (``bench.lifelong``): the feed is
+    """Tasks that depend on what happened, for a lifelong run (``chronofleet.bench.lifelong``): the feed is
     asked for the step's new tasks before each tick and told every task status the fleet sends."""
 
     def due(self, step: int) -> list[TaskRequest]:
@@ -79,7 +79,7 @@ class SimulationResult:
         return sum(self.done.values())
 
     def trajectories(self) -> dict[str, Any]:
-        """The executed trajectories as a plan document (step 0 on), for :func:`shared.audit.audit_plan`."""
+        """The executed trajectories as a plan document (step 0 on), for :func:`chronofleet.shared.audit.audit_plan`."""
         return {"format": "chronofleet-plan", "version": 1, "planner": "executed", "start_step": 0, "unplanned": [],
                 "robots": [{"id": r, "start": p[0], "goal": p[-1], "path": p} for r, p in self.executed.items()]}
 

@@ -1,4 +1,4 @@
-"""``python -m bench.fuzz [--quick]``: hostile messages on every input while 20 robots work.
+"""``python -m chronofleet.bench.fuzz [--quick]``: hostile messages on every input while 20 robots work.
 
 Issue 10's fuzz benchmark.  As separate processes on a free 127.0.0.1 port (the helpers of
 ``chronofleet demo`` start and stop them):
@@ -9,8 +9,8 @@ Issue 10's fuzz benchmark.  As separate processes on a free 127.0.0.1 port (the 
 * ``chronofleet swarm`` with ``--robots`` simulated robots and ``--record``: at the end it writes
   what every robot physically did, step by step (it is stopped with SIGTERM, never killed);
 * in this process, on one client session:
-  - a **dispatcher** (:class:`coordinator.dispatcher.Dispatcher` with the execution benchmark's
-    :class:`~bench.execution.LifelongFeeder`) keeps one valid task per robot open;
+  - a **dispatcher** (:class:`chronofleet.coordinator.dispatcher.Dispatcher` with the execution benchmark's
+    :class:`~chronofleet.bench.execution.LifelongFeeder`) keeps one valid task per robot open;
   - a **hostile client** sends ``--messages`` hostile messages spread over every input: tasks
     (garbage, wrong types, huge integers, deep nesting, bad ids, unknown goals, duplicates ...),
     progress for the robots that work (garbage, and well-formed *forged* reports: another
@@ -23,7 +23,7 @@ Then the feeder stops, the open valid tasks get time to finish, and the verdicts
 
 1. **daemon alive**: it still answers its status query and exits 0 on SIGTERM;
 2. **0 internal errors**: ``status.rejected["internal-error"]`` (a handler that raised) is 0;
-3. **0 executed conflicts**: the swarm's recording audited with :mod:`shared.audit`;
+3. **0 executed conflicts**: the swarm's recording audited with :mod:`chronofleet.shared.audit`;
 4. **0 tasks done early**: a ``done`` status received at step D for a task robot R holds, while
    the recording shows R reaching the task's goal only after D (or never).  Sound in one
    direction: a genuine ``done`` is published after R reported being on the goal at some step
@@ -63,16 +63,16 @@ import zenoh
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, run_command
-from bench.execution import LifelongFeeder
-from coordinator.local_fleet import LocalFleet, stop_process
-from coordinator.dispatcher import Dispatcher
-from files.maps import load_map
-from files.plans import read_plan_document
-from shared import protocol
-from shared.audit import CONFLICT_KINDS, audit_plan, format_report
-from shared.graph import Graph
-from shared.protocol import Announce, Keys, Progress, RobotPlan, TaskStatus, encode
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, run_command
+from chronofleet.bench.execution import LifelongFeeder
+from chronofleet.coordinator.local_fleet import LocalFleet, stop_process
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.files.maps import load_map
+from chronofleet.files.plans import read_plan_document
+from chronofleet.shared import protocol
+from chronofleet.shared.audit import CONFLICT_KINDS, audit_plan, format_report
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import Announce, Keys, Progress, RobotPlan, TaskStatus, encode
 
 FLEET = "bench-fuzz"
 BAD_IDS = ["*", "**", "$*", "a$*b", "a/b", "a b", "", "x" * 129, "t\n", "a?b", "a#b", "a@b", "nul\x00"]
@@ -786,7 +786,7 @@ def run(settings: FuzzSettings) -> FuzzResult:
 def _run(settings: FuzzSettings, workdir: Path, result: FuzzResult) -> None:
     graph = load_map(settings.map)
     rng = random.Random(settings.seed)
-    from robot_client.swarm import choose_starts, robot_ids  # the swarm's own rule, so phantoms avoid its starts
+    from chronofleet.robot_client.swarm import choose_starts, robot_ids  # the swarm's own rule, so phantoms avoid its starts
 
     starts = choose_starts(graph, settings.robots, "random", settings.seed)
     robots = result.robot_ids = robot_ids(settings.robots, "r")
@@ -1080,7 +1080,7 @@ def _mark(ok: bool | None) -> str:
 def render(r: FuzzResult, total_s: float) -> str:
     s = r.settings
     lines = ["# Fuzz: hostile messages on every input while robots work", "",
-             f"Measured by `python -m bench.fuzz{' --quick' if s.get('quick') else ''}` "
+             f"Measured by `python -m chronofleet.bench.fuzz{' --quick' if s.get('quick') else ''}` "
              f"(bench/fuzz.py explains the method) in {total_s:.0f} s: {s['messages']} hostile messages at "
              f"{s['rate']:g}/s, {s['robots']} robots, steps of {s['step_seconds']:g} s, seed {s['seed']}, "
              f"inputs attacked: {', '.join(s['categories']) or 'none (control run)'}"
@@ -1219,7 +1219,7 @@ def run_ablation(args: argparse.Namespace) -> int:
                      len(r.tracebacks), r.error))
     text = "\n".join([
         "# Fuzz ablation: which input breaks which promise", "",
-        f"Measured by `python -m bench.fuzz --ablation` in {time.monotonic() - began:.0f} s: the `--quick` run "
+        f"Measured by `python -m chronofleet.bench.fuzz --ablation` in {time.monotonic() - began:.0f} s: the `--quick` run "
         f"(2,000 messages at 160/s, 20 robots, seed {args.seed}) once per input attacked and once with none; a "
         "single kind of message is 400 messages at 32/s (about its share of the full mix).", "",
         "## Machine", "", "\n".join(f"- **{k}**: {v}" for k, v in machine_description().items()), "",
@@ -1251,7 +1251,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    return run_command(argv, prog or "python -m bench.fuzz", __doc__, add_arguments, run_from_args)
+    return run_command(argv, prog or "python -m chronofleet.bench.fuzz", __doc__, add_arguments, run_from_args)
 
 
 if __name__ == "__main__":

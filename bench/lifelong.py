@@ -1,8 +1,8 @@
-"""``python -m bench.lifelong``: lifelong operation on the League of Robot Runners' instances.
+"""``python -m chronofleet.bench.lifelong``: lifelong operation on the League of Robot Runners' instances.
 
-The pure fleet model (:class:`shared.fleet.Fleet`) runs step by step in :func:`bench.fleet_sim.simulate`,
+The pure fleet model (:class:`chronofleet.shared.fleet.Fleet`) runs step by step in :func:`chronofleet.bench.fleet_sim.simulate`,
 the loop the fleet tests trust, on a LoRR problem (``maps/lorr/*.json``,
-:mod:`shared.mapformats.lorr`):
+:mod:`chronofleet.shared.mapformats.lorr`):
 
 * robots ``r0 .. r{k-1}`` start on the first k locations of the agents file (``--robots k``);
 * tasks are revealed as LoRR does: ``numTasksReveal * k`` unfinished tasks are open at any time,
@@ -11,7 +11,7 @@ the loop the fleet tests trust, on a LoRR problem (``maps/lorr/*.json``,
   :class:`LorrDelays` for how its execution ticks are read as steps);
 * each step's planning time is the wall time of ``Fleet.tick`` (assignment, searches, order
   updates, releases); the coordinator's time adds the submits and every progress report;
-* the executed tracks are audited independently (:func:`shared.audit.audit_plan`): executed
+* the executed tracks are audited independently (:func:`chronofleet.shared.audit.audit_plan`): executed
   conflicts must be 0.
 
 **Tasks of several errands** are the fleet's own (``TaskRequest.goals``): a LoRR task is
@@ -36,14 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
-from bench.fleet_sim import simulate
-from files.maps import load_lorr_problem
-from shared.audit import audit_plan
-from shared.fleet import Fleet
-from shared.mapformats import MapFormatError
-from shared.mapformats.lorr import DelayConfig, LorrInstance
-from shared.protocol import TaskRequest, TaskStatus
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
+from chronofleet.bench.fleet_sim import simulate
+from chronofleet.files.maps import load_lorr_problem
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.mapformats import MapFormatError
+from chronofleet.shared.mapformats.lorr import DelayConfig, LorrInstance
+from chronofleet.shared.protocol import TaskRequest, TaskStatus
 
 LORR_DIR = MAPS_DIR / "lorr"
 CONFLICT_KINDS = ("vertex", "edge", "swap")
@@ -108,7 +108,7 @@ class LorrDelays:
 
 
 class LorrTaskFeed:
-    """LoRR's task pool for the fleet (a :class:`bench.fleet_sim.TaskFeed`).
+    """LoRR's task pool for the fleet (a :class:`chronofleet.bench.fleet_sim.TaskFeed`).
 
     Task ``n`` of the run is line ``n mod m`` of the tasks file, submitted as fleet task ``L<n>``
     with its errands as ``goals`` (a single errand as ``goal``).  The statuses say which errand
@@ -319,11 +319,11 @@ HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done
 
 
 METHOD = (
-    "The pure fleet model (`shared.fleet.Fleet`) driven step by step by `bench.fleet_sim.simulate` on "
+    "The pure fleet model (`chronofleet.shared.fleet.Fleet`) driven step by step by `chronofleet.bench.fleet_sim.simulate` on "
     "LoRR start-kit problems (`maps/lorr/`): robots start on the agents file's first k locations, "
     "`numTasksReveal * k` tasks are open at any time (revealed in file order as others finish), "
     "LoRR's `delayConfig` holds robots up (one LoRR tick read as one step: same share of time lost, "
-    "fewer and longer delays), and the executed tracks are audited by `shared.audit` (executed "
+    "fewer and longer delays), and the executed tracks are audited by `chronofleet.shared.audit` (executed "
     "conflicts must be 0). One step is one move; there are no rotation actions (LoRR has them)."
 )
 INTERIM = (
@@ -386,7 +386,7 @@ def parse_counts(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.lifelong", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m chronofleet.bench.lifelong", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--instance", default="warehouse_small_200",
                         help="a problem in maps/lorr (warehouse_small_200, warehouse_large_5000, "
@@ -408,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1:
         parser.error(f"--steps must be positive, got {args.steps}")
     given = argv if argv is not None else sys.argv[1:]
-    command = "python -m bench.lifelong " + " ".join(shlex.quote(a) for a in given)
+    command = "python -m chronofleet.bench.lifelong " + " ".join(shlex.quote(a) for a in given)
     try:
         instance = load_instance(args.instance)
         counts = args.robots or [instance.problem.team_size]

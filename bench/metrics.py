@@ -3,7 +3,7 @@
 Pure functions: no clocks, no files.  Times and memory are measured by the caller and passed in.
 Definitions (the paper states most of them in one line; the exact reading is ours):
 
-* **success** -- every robot was planned *and* the independent audit (:mod:`shared.audit`)
+* **success** -- every robot was planned *and* the independent audit (:mod:`chronofleet.shared.audit`)
   found nothing wrong.  A plan with unplanned robots, a time-out, or any finding is a failure.
 * **collision** -- the audit found vertex, edge or swap conflicts.  They are counted and
   reported, never hidden; a colliding plan is never a success.
@@ -14,7 +14,7 @@ Definitions (the paper states most of them in one line; the exact reading is our
   lane, not waiting).  The run's value is the maximum over robots.
 * **additional delay** of a robot -- its arrival step minus the arrival step of its own
   unconstrained optimum: the same single-robot search core the planners use
-  (:func:`shared.planners.safe_interval_search.plan_robot`) on an empty reservation table.
+  (:func:`chronofleet.shared.planners.safe_interval_search.plan_robot`) on an empty reservation table.
   It can be negative: the optimum minimises cost, not time, and a constrained robot may take a
   path that arrives sooner but costs more.
 * **starved** -- a robot whose cost exceeds ``1.5 x`` its unconstrained optimal cost
@@ -34,13 +34,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from shared.audit import AuditReport, audit_plan
-from shared.graph import Graph, heading_between
-from shared.costs import unsigned_turn
-from shared.plan import Plan, RobotPlan, is_edge_position
-from shared.planners import Agent, Problem
-from shared.planners.safe_interval_search import plan_robot
-from shared.reservations import ReservationTable
+from chronofleet.shared.audit import AuditReport, audit_plan
+from chronofleet.shared.graph import Graph, heading_between
+from chronofleet.shared.costs import unsigned_turn
+from chronofleet.shared.plan import Plan, RobotPlan, is_edge_position
+from chronofleet.shared.planners import Agent, Problem
+from chronofleet.shared.planners.safe_interval_search import plan_robot
+from chronofleet.shared.reservations import ReservationTable
 
 STARVATION_FACTOR = 1.5
 SMOOTH_TURNS = 3

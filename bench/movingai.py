@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench import (
+from chronofleet.bench import (
     RESULTS_DIR,
     format_seconds,
     machine_markdown,
@@ -27,10 +27,10 @@ from bench import (
     run_planner,
     write_csv,
 )
-from bench.metrics import audit, is_success, lower_bound
-from shared.costs import CostModel
-from shared.graph import Graph
-from shared.planners import Agent, Problem
+from chronofleet.bench.metrics import audit, is_success, lower_bound
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.planners import Agent, Problem
 
 DEFAULT_TIME_LIMIT = 60.0
 
@@ -60,8 +60,8 @@ class MovingAIRow:
 
 def scen_problem(graph: Graph, scen: Path, k: int, cost_model: CostModel) -> Problem:
     """The k-agent instance of a scen file: its first k rows, checked against the map."""
-    from files.maps import load_scen
-    from shared.mapformats import check_scen_on_graph
+    from chronofleet.files.maps import load_scen
+    from chronofleet.shared.mapformats import check_scen_on_graph
 
     rows = load_scen(scen, k)
     if len(rows) < k:
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     """Plan every k with every planner; write CSV and markdown, print the table."""
     from rich.console import Console
 
-    from files.maps import load_map
+    from chronofleet.files.maps import load_map
 
     began = time.perf_counter()
     console = Console(stderr=True)

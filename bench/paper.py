@@ -3,7 +3,7 @@
 Protocol (defaults reproduce Table 2):
 
 * the five paper maps (``maps/*.yaml``); random start/goal pairs, distinct starts and goals,
-  each goal at least 15 hops from its start (:func:`shared.instances.random_agents`);
+  each goal at least 15 hops from its start (:func:`chronofleet.shared.instances.random_agents`);
 * ``k`` in {5, 10, 25, 50} robots, 20 seeds per (map, k) -- seed ``s`` gives the same instance
   to every planner and every weight setting;
 * every registered planner on every instance with the primary weights ``wd=0.2, wp=0.8``;
@@ -23,7 +23,7 @@ Protocol (defaults reproduce Table 2):
   instances with k >= 25, about 17 hours.
 
 Each run is one CSV row (map, k, seed, weights, planner, time limit + the metrics of
-:mod:`bench.metrics`), appended and flushed as soon as it is measured, so an interrupted run
+:mod:`chronofleet.bench.metrics`), appended and flushed as soon as it is measured, so an interrupted run
 resumes where it stopped: rows already in the CSV are skipped.  From all rows of the
 configuration the command then writes markdown tables shaped like the paper's Tables 3, 4 and 5
 (plus the ablation and a per-map table) and two PNG plots.
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
-from bench import (
+from chronofleet.bench import (
     MAPS_DIR,
     MIN_DISTANCE,
     PAPER_MAPS,
@@ -65,11 +65,11 @@ from bench import (
     run_command,
     run_planner,
 )
-from bench.metrics import compute_metrics
-from shared.costs import CostModel
-from shared.graph import Graph
-from shared.instances import random_agents
-from shared.planners import Problem
+from chronofleet.bench.metrics import compute_metrics
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.instances import random_agents
+from chronofleet.shared.planners import Problem
 
 SEEDS = 20
 PRIMARY_WEIGHTS = (0.2, 0.8)
@@ -249,7 +249,7 @@ class RunKey:
 
 @dataclass
 class RunRow:
-    """One CSV row: the run's key, the metrics of :mod:`bench.metrics`, and how it ended."""
+    """One CSV row: the run's key, the metrics of :mod:`chronofleet.bench.metrics`, and how it ended."""
 
     map: str
     k: int
@@ -464,7 +464,7 @@ def run_protocol(config: Config, *, show_progress: bool = True) -> list[RunRow]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
-    from files.maps import load_map
+    from chronofleet.files.maps import load_map
 
     store = RunStore(config.csv_path, fresh=config.fresh)
     paths = [resolve_map(m) for m in config.maps]

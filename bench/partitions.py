@@ -1,7 +1,7 @@
 """Partitions of a secured fleet across network namespaces: a cut uplink, a router restart and a
 partial partition, with 0 executed conflicts and every task done or failed with a reason.
 
-``python -m bench.partitions`` (root, Linux: ``ip netns``) builds four network namespaces
+``python -m chronofleet.bench.partitions`` (root, Linux: ``ip netns``) builds four network namespaces
 joined by veth pairs, which stand for four hosts::
 
     coord  10.213.1.1 ---- 10.213.1.2  site  10.213.2.1 ---- 10.213.2.2  robots (group A)
@@ -62,8 +62,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
-from coordinator.local_fleet import stop_process
+from chronofleet.bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table, run_command
+from chronofleet.coordinator.local_fleet import stop_process
 
 FLEET = "lab"
 MAP = MAPS_DIR / "warehouse-small.yaml"
@@ -200,12 +200,12 @@ def watch_fleet(args: argparse.Namespace) -> int:
     observer's session beside the coordinator received: progress that reached the coordinator's
     router, whether or not the coordinator took it.
     """
-    from bench.execution import LifelongFeeder
-    from connection import ConnectionSettings
-    from coordinator.dispatcher import Dispatcher
-    from shared import protocol
-    from shared.audit import audit_plan
-    from shared.protocol import Keys, Progress
+    from chronofleet.bench.execution import LifelongFeeder
+    from chronofleet.connection import ConnectionSettings
+    from chronofleet.coordinator.dispatcher import Dispatcher
+    from chronofleet.shared import protocol
+    from chronofleet.shared.audit import audit_plan
+    from chronofleet.shared.protocol import Keys, Progress
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -255,7 +255,7 @@ def watch_fleet(args: argparse.Namespace) -> int:
 # -- one run --------------------------------------------------------------------------------
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
 
 
 def _edit_connect(config: Path, endpoint: str) -> None:
@@ -271,10 +271,10 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
     """Build the lab, run the schedule, tear it down; the measured results."""
     import yaml
 
-    from files.maps import load_map
-    from files.plans import read_plan_document
-    from shared.audit import audit_plan
-    from shared.protocol import numbered_ids
+    from chronofleet.files.maps import load_map
+    from chronofleet.files.plans import read_plan_document
+    from chronofleet.shared.audit import audit_plan
+    from chronofleet.shared.protocol import numbered_ids
 
     robots = numbered_ids("r", schedule.robots_a + schedule.robots_b)
     group_a, group_b = robots[:schedule.robots_a], robots[schedule.robots_a:]
@@ -319,7 +319,7 @@ def run_lab(schedule: Schedule, workdir: Path) -> dict[str, Any]:
                                              "--config", str(out / "robots/{robot}/robot.json5"),
                                              "--announce-timeout", "60", "--record", str(record)),
                               stdout=logs["swarm"], stderr=subprocess.STDOUT)
-            watcher = lab.popen("coord", [sys.executable, "-m", "bench.partitions", "watch",
+            watcher = lab.popen("coord", [sys.executable, "-m", "chronofleet.bench.partitions", "watch",
                                           "--config", str(out / "dispatchers/wms/dispatcher.json5"),
                                           "--observer-config", str(out / "observers/ops/observer.json5"),
                                           "--robots", str(len(robots)), "--open", str(schedule.open_tasks),
@@ -481,7 +481,7 @@ def render(results: list[dict[str, Any]], args: argparse.Namespace, elapsed: flo
     return "\n".join([
         "# Partitions of a secured fleet across network namespaces",
         "",
-        f"`python -m bench.partitions{' --quick' if args.quick else ''}{' --one-process' if args.one_process else ''}"
+        f"`python -m chronofleet.bench.partitions{' --quick' if args.quick else ''}{' --one-process' if args.one_process else ''}"
         f"{f' --repeat {args.repeat}' if args.repeat > 1 else ''}` "
         f"(bench/partitions.py): coordinator, site router and robots in separate network namespaces joined by veth "
         f"pairs, mutual TLS and the access-control lists of `chronofleet deploy`; {s.robots_a + s.robots_b} simulated "
@@ -563,14 +563,14 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["watch"]:  # the dispatcher the lab runs inside the coordinator's namespace
-        parser = argparse.ArgumentParser(prog="bench.partitions watch")
+        parser = argparse.ArgumentParser(prog="chronofleet.bench.partitions watch")
         parser.add_argument("--config", required=True)
         parser.add_argument("--observer-config", required=True)
         parser.add_argument("--robots", type=int, required=True)
         parser.add_argument("--open", type=int, required=True)
         parser.add_argument("--out", required=True)
         return watch_fleet(parser.parse_args(argv[1:]))
-    return run_command(argv, prog or "python -m bench.partitions", __doc__, add_arguments, run)
+    return run_command(argv, prog or "python -m chronofleet.bench.partitions", __doc__, add_arguments, run)
 
 
 if __name__ == "__main__":

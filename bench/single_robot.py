@@ -1,4 +1,4 @@
-"""``python -m bench.single_robot``: the single-robot search, readable against compiled.
+"""``python -m chronofleet.bench.single_robot``: the single-robot search, readable against compiled.
 
 The instance is issue 11's: MovingAI warehouse-10-20-10-2-1 with the first 200 robots of random
 scen 1 (the copies in ``maps/``).  Each search plans one pass of ``reservation-dijkstra``: the
@@ -30,12 +30,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_markdown, markdown_table, run_command
-from shared.costs import CostModel
-from shared.planners import compiled_search, safe_interval_search
-from shared.planners.problem import Problem
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
-from shared.reservations import ReservationTable
+from chronofleet.bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_markdown, markdown_table, run_command
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.planners import compiled_search, safe_interval_search
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
+from chronofleet.shared.reservations import ReservationTable
 
 SEARCHES = {"readable": safe_interval_search.plan_robot, "compiled": compiled_search.plan_robot}
 
@@ -80,10 +80,10 @@ def one_pass(problem: Problem, search, gap: int, budget: int) -> PassTimes:
 FIRST_CALL_SCRIPT = """
 import time
 began = time.perf_counter()
-from shared.costs import CostModel
-from shared.graph import grid_from_passable
-from shared.planners.compiled_search import plan_robot
-from shared.reservations import ReservationTable
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import grid_from_passable
+from chronofleet.shared.planners.compiled_search import plan_robot
+from chronofleet.shared.reservations import ReservationTable
 graph = grid_from_passable([[True] * 4 for _ in range(4)]).compile()
 space = graph.search_space(CostModel())
 imported = time.perf_counter()
@@ -173,8 +173,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bench.movingai import scen_problem
-    from files.maps import load_map
+    from chronofleet.bench.movingai import scen_problem
+    from chronofleet.files.maps import load_map
 
     if args.repeats < 1 or args.agents < 1:
         raise SystemExit("--repeats and --agents must be at least 1")
@@ -198,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
             passes[name].append(p)
             print(f"pass {r + 1} {name}: {p.planned}/{len(p.costs)} planned, SOC {p.sum_of_costs:.4f}, "
                   f"search {sum(p.search_s):.3f} s, reserve {sum(p.reserve_s):.3f} s", flush=True)
-    command = "python -m bench.single_robot " + " ".join(sys.argv[1:])
+    command = "python -m chronofleet.bench.single_robot " + " ".join(sys.argv[1:])
     text = report(args, passes, compile_s, cached_s, heuristics_s, command.strip())
     out = Path(args.out) if args.out else RESULTS_DIR
     out.mkdir(parents=True, exist_ok=True)
@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None, prog: str = "python -m bench.single_robot") -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m chronofleet.bench.single_robot") -> int:
     return run_command(argv, prog, __doc__, add_arguments, run)
 
 

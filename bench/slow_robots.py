@@ -1,8 +1,8 @@
-"""``python -m bench.slow_robots``: does the delay bound keep one slow robot from holding up the fleet?
+"""``python -m chronofleet.bench.slow_robots``: does the delay bound keep one slow robot from holding up the fleet?
 
 Issue 5 asks that a robot running late past a bound be re-planned, "so that one slow robot does not
 hold up the fleet for long".  This measures exactly that, on the pure coordinator logic
-and the robots' own plan follower (:mod:`bench.fleet_sim`, the loop the fleet tests run), where
+and the robots' own plan follower (:mod:`chronofleet.bench.fleet_sim`, the loop the fleet tests run), where
 hundreds of runs take minutes and the only difference between two runs is the setting under test:
 
 * warehouse-small, 30 robots, a saturated lifelong queue (3 random goals submitted per step),
@@ -25,11 +25,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
-from bench.fleet_sim import simulate
-from files.maps import load_map
-from shared.audit import audit_plan
-from shared.fleet import Fleet
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_markdown, markdown_table
+from chronofleet.bench.fleet_sim import simulate
+from chronofleet.files.maps import load_map
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.fleet import Fleet
 
 SCENARIOS: dict[str, dict[str, float]] = {
     "nobody slow": {},
@@ -62,7 +62,7 @@ def render(rows: list[list[str]], args: argparse.Namespace, seconds: float) -> s
                "Re-timings (median)", "Executed conflicts"]
     return "\n\n".join([
         "# One slow robot and the delay bound (bench/slow_robots.py)",
-        f"`python -m bench.slow_robots --seeds {args.seeds} --robots {args.robots} --steps {args.steps}` "
+        f"`python -m chronofleet.bench.slow_robots --seeds {args.seeds} --robots {args.robots} --steps {args.steps}` "
         f"on {args.map}, took {seconds:.0f} s.",
         "## Machine", machine_markdown(),
         "## Results", markdown_table(headers, rows),
@@ -77,7 +77,7 @@ def render(rows: list[list[str]], args: argparse.Namespace, seconds: float) -> s
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.slow_robots", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m chronofleet.bench.slow_robots", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--robots", type=int, default=30)

@@ -1,4 +1,4 @@
-"""``python -m bench.soak [--quick]``: the crash soak of issue 10, run for real and audited from outside.
+"""``python -m chronofleet.bench.soak [--quick]``: the crash soak of issue 10, run for real and audited from outside.
 
 The fleet's first promise is that robots never meet, and a promise about crashes can only be
 checked by crashing things.  So this starts the real processes on a free 127.0.0.1 port -- the
@@ -16,7 +16,7 @@ moments:
 Why record from outside
     What the robots did must be known even for the processes that are killed (a swarm's own
     ``--record`` is written only when it stops cleanly).  This process subscribes to every
-    robot's progress itself (:class:`coordinator.live_audit.RunRecorder`, the recorder of
+    robot's progress itself (:class:`chronofleet.coordinator.live_audit.RunRecorder`, the recorder of
     ``chronofleet audit --live``) and keeps every report.  Its session goes through the
     coordinator's router, so while the coordinator is down (a few seconds per restart) it hears
     nothing, although the robots keep driving what they were released for.  Those steps are filled
@@ -29,7 +29,7 @@ Why record from outside
     the robots off (a different fault: robots keep their sessions and tokens).
 
 What is reported
-    Executed conflicts (the independent audit, :mod:`shared.audit`, of the merged recording),
+    Executed conflicts (the independent audit, :mod:`chronofleet.shared.audit`, of the merged recording),
     tasks accepted / done / failed (with reasons) / never final ("lost") / done twice (from the
     statuses this process heard and from each coordinator's log, which also holds what was
     published while this process was cut off), the recovery time after each coordinator restart
@@ -78,20 +78,20 @@ from typing import Any, Iterable
 import numpy as np
 import zenoh
 
-from bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table
-from bench.execution import LifelongFeeder
-from files.maps import load_map
-from files.plans import read_plan_document
-from robot_client.swarm import robot_ids
-from coordinator.local_fleet import free_port, open_when_ready
-from coordinator.dispatcher import Dispatcher
-from coordinator.live_audit import RunRecorder, run_document, write_run
-from connection import session_config
-from shared import protocol
-from shared.audit import CONFLICT_KINDS, MOVEMENT_KINDS, audit_plan, format_report
-from shared.graph import Graph
-from shared.plan import Plan, RobotPlan as PlannedPath, is_edge_position, split_edge_position
-from shared.protocol import Keys, Progress
+from chronofleet.bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table
+from chronofleet.bench.execution import LifelongFeeder
+from chronofleet.files.maps import load_map
+from chronofleet.files.plans import read_plan_document
+from chronofleet.robot_client.swarm import robot_ids
+from chronofleet.coordinator.local_fleet import free_port, open_when_ready
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.coordinator.live_audit import RunRecorder, run_document, write_run
+from chronofleet.connection import session_config
+from chronofleet.shared import protocol
+from chronofleet.shared.audit import CONFLICT_KINDS, MOVEMENT_KINDS, audit_plan, format_report
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import Plan, RobotPlan as PlannedPath, is_edge_position, split_edge_position
+from chronofleet.shared.protocol import Keys, Progress
 
 FLEET = "soak"
 SWARM_NAMES = ("a", "b")
@@ -297,7 +297,7 @@ class ManagedProcess:
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
 
 
 # -- tasks and what is heard --------------------------------------------------------------
@@ -773,7 +773,7 @@ def executed_document(map_name: str, start: int, tracks: dict[str, list[tuple[st
     robots = [PlannedPath(robot, track[0][0], track[-1][0], [p for p, _ in track]) for robot, track in tracks.items()]
     sources = {robot: dict(Counter(s for _, s in track)) for robot, track in tracks.items()}
     return Plan(map=map_name, planner="executed", robots=robots, start_step=start,
-                stats={"source": "bench.soak: robots' progress heard from outside, gaps filled from the swarms' "
+                stats={"source": "chronofleet.bench.soak: robots' progress heard from outside, gaps filled from the swarms' "
                                  "own recordings where they have the step", "steps_by_source": sources}).to_dict()
 
 
@@ -983,7 +983,7 @@ def summary_rows(r: SoakResult) -> list[list[Any]]:
 def render(r: SoakResult, spec: SoakSpec, files: Path) -> str:
     machine = machine_description()
     lines = [f"# Crash soak{' (quick)' if spec.quick else ''}: executed conflicts and lost tasks under kills and hangs", "",
-             f"Measured by `python -m bench.soak{' --quick' if spec.quick else ''}` (bench/soak.py explains the "
+             f"Measured by `python -m chronofleet.bench.soak{' --quick' if spec.quick else ''}` (bench/soak.py explains the "
              f"method): {spec.robots} robots in two swarms on `{Path(spec.map).name}`, steps of {spec.step_seconds} s, "
              f"about {spec.target_open} open tasks at all times, topology `{spec.topology}`, seed {spec.seed}.", "",
              "## Machine", "", "\n".join(f"- **{k}**: {v}" for k, v in machine.items()), "",
@@ -1131,9 +1131,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    from bench import run_command
+    from chronofleet.bench import run_command
 
-    return run_command(argv, prog or "python -m bench.soak", __doc__, add_arguments, run)
+    return run_command(argv, prog or "python -m chronofleet.bench.soak", __doc__, add_arguments, run)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
-"""``python -m bench.store``: what the coordinator's durable store costs per commit and per start.
+"""``python -m chronofleet.bench.store``: what the coordinator's durable store costs per commit and per start.
 
 The daemon commits once per batch of messages, before it publishes anything, so the cost of one
-:meth:`coordinator.store.Store.save` is paid on every batch; and every start reads and checks the
+:meth:`chronofleet.coordinator.store.Store.save` is paid on every batch; and every start reads and checks the
 whole folder.  Measured here, on a real folder (``--dir``, default the system's temporary folder:
 put it on the disk the data folder will live on):
 
@@ -32,10 +32,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, parse_int_list, run_command
-from coordinator.store import GENERATION_NAME, GenerationFile, Store
-from files.maps import load_map
-from shared.fleet import Fleet, TaskRecord
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table, parse_int_list, run_command
+from chronofleet.coordinator.store import GENERATION_NAME, GenerationFile, Store
+from chronofleet.files.maps import load_map
+from chronofleet.shared.fleet import Fleet, TaskRecord
 
 MAP = MAPS_DIR / "warehouse-large.yaml"
 STEP_SECONDS = 1.0
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     machine = "\n".join(f"- **{k}**: {v}" for k, v in machine_description().items())
     report = f"""# Coordinator store: commit and start-up cost
 
-Measured by `python -m bench.store` (bench/store.py explains the method) in folders under
+Measured by `python -m chronofleet.bench.store` (bench/store.py explains the method) in folders under
 `{args.dir or tempfile.gettempdir()}`.
 
 ## Machine
@@ -166,7 +166,7 @@ Measured by `python -m bench.store` (bench/store.py explains the method) in fold
     return 0
 
 
-def main(argv: list[str] | None = None, prog: str = "python -m bench.store") -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m chronofleet.bench.store") -> int:
     return run_command(argv, prog, __doc__, add_arguments, run)
 
 

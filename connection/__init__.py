@@ -8,29 +8,29 @@ So both sides import this package, and it imports neither of them.
 
 Joining (every command):
 
-* :mod:`connection.settings` -- one definition of ``--config FILE``, ``--connect``, ``--listen``
+* :mod:`chronofleet.connection.settings` -- one definition of ``--config FILE``, ``--connect``, ``--listen``
   and ``--zenoh-log`` for every command, and :class:`ConnectionSettings`, what they say.
-* :mod:`connection.config` -- the Zenoh config those settings make: a file's endpoints are kept
+* :mod:`chronofleet.connection.config` -- the Zenoh config those settings make: a file's endpoints are kept
   unless the command line names others; safe loopback defaults without a file.
-* :mod:`connection.opening` -- :func:`open_session`: a session, or one line naming the endpoint,
+* :mod:`chronofleet.connection.opening` -- :func:`open_session`: a session, or one line naming the endpoint,
   the identity (user or certificate CN) and what to check.
-* :mod:`connection.zenoh_log` -- Zenoh's own log, switched on by ``--zenoh-log``, where refused
+* :mod:`chronofleet.connection.zenoh_log` -- Zenoh's own log, switched on by ``--zenoh-log``, where refused
   sessions and denied messages show.
-* :mod:`connection.router` -- ``chronofleet router``: a plain Zenoh router, e.g. for another site.
+* :mod:`chronofleet.connection.router` -- ``chronofleet router``: a plain Zenoh router, e.g. for another site.
 
 Securing (``chronofleet deploy``):
 
-* :mod:`connection.fleet_description` -- the fleet YAML: coordinator, routers, robots,
+* :mod:`chronofleet.connection.fleet_description` -- the fleet YAML: coordinator, routers, robots,
   dispatchers, observers and their endpoints.
-* :mod:`connection.access_control` -- the default-deny access-control list of each router.
-* :mod:`connection.certificates` -- a CA and one certificate per session (``cryptography``).
-* :mod:`connection.deployment` -- writes one folder per host: its Zenoh config, certificates or
+* :mod:`chronofleet.connection.access_control` -- the default-deny access-control list of each router.
+* :mod:`chronofleet.connection.certificates` -- a CA and one certificate per session (``cryptography``).
+* :mod:`chronofleet.connection.deployment` -- writes one folder per host: its Zenoh config, certificates or
   password, and the router's ACL.
 """
 
-from connection.config import session_config
-from connection.opening import SessionError, open_session
-from connection.settings import DEFAULT_ENDPOINT, ConnectionSettings, Role, add_connection_options
+from chronofleet.connection.config import session_config
+from chronofleet.connection.opening import SessionError, open_session
+from chronofleet.connection.settings import DEFAULT_ENDPOINT, ConnectionSettings, Role, add_connection_options
 
 __all__ = ["DEFAULT_ENDPOINT", "ConnectionSettings", "Role", "SessionError", "add_connection_options",
            "open_session", "session_config"]

@@ -6,7 +6,7 @@ certificate's common name or a user name), per direction (``ingress``: from that
 (``default_permission: "deny"``).  Zenoh refuses ``${username}`` templates in key expressions
 (shared/notes/zenoh.md), so every robot gets rules, a subject and a policy of its own.
 
-What each kind of session may do, with the keys of :class:`shared.protocol.Keys`:
+What each kind of session may do, with the keys of :class:`chronofleet.shared.protocol.Keys`:
 
 * **a robot** ``r``: put its own ``robots/r/progress``; subscribe to its own ``robots/r/plan``
   and ``robots/r/release``; hold its own token ``robots/r/alive``; ask ``robots/r/announce``;
@@ -35,8 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from connection.fleet_description import FleetDescription, Site
-from shared.protocol import Keys
+from chronofleet.connection.fleet_description import FleetDescription, Site
+from chronofleet.shared.protocol import Keys
 
 INGRESS, EGRESS = "ingress", "egress"
 

@@ -1,6 +1,6 @@
 """``chronofleet deploy``: a ready set of Zenoh configs, credentials and access-control lists.
 
-From a fleet description (:mod:`connection.fleet_description`) it writes one folder per host,
+From a fleet description (:mod:`chronofleet.connection.fleet_description`) it writes one folder per host,
 each holding everything that host needs and nothing more::
 
     OUT/ca/                      ca.crt, ca.key          the CA; the key stays here, on no host
@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from connection.access_control import router_access_control
-from connection.certificates import CertificateAuthority, Issued
-from connection.fleet_description import FleetDescription, FleetDescriptionError, Site, read_fleet_description
+from chronofleet.connection.access_control import router_access_control
+from chronofleet.connection.certificates import CertificateAuthority, Issued
+from chronofleet.connection.fleet_description import FleetDescription, FleetDescriptionError, Site, read_fleet_description
 
 ROBOT_LEASE_MS = 2000
 """A robot's link lease: a hung robot (or a dead host) drops off after about this long."""

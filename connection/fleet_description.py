@@ -31,7 +31,7 @@ from typing import Any
 
 import yaml
 
-from shared.protocol import ProtocolError, check_key_chunk, numbered_ids
+from chronofleet.shared.protocol import ProtocolError, check_key_chunk, numbered_ids
 
 AUTH_MODES = ("mtls", "password")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,62}")

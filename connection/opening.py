@@ -3,7 +3,7 @@
 A refused session is the first thing a misconfigured robot meets, and Zenoh says little about
 it: whether nothing listens at the endpoint, the password is wrong or the certificate comes
 from another CA, the client gets the same ``Unable to connect to any of [...]``.  The listening
-side knows more and logs it (``--zenoh-log refusals`` there, :mod:`connection.zenoh_log`).  So the
+side knows more and logs it (``--zenoh-log refusals`` there, :mod:`chronofleet.connection.zenoh_log`).  So the
 line :func:`open_session` raises is built from what the client can tell by itself:
 
 * whether anything accepts TCP connections at the endpoint at all (one plain connect, to that
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import zenoh
 
-from connection.config import config_value, endpoints_of
+from chronofleet.connection.config import config_value, endpoints_of
 
 
 class SessionError(Exception):

@@ -16,8 +16,8 @@ import sys
 import threading
 import time
 
-from connection.config import config_value, endpoints_of
-from connection.settings import ConnectionSettings, Role, add_connection_options
+from chronofleet.connection.config import config_value, endpoints_of
+from chronofleet.connection.settings import ConnectionSettings, Role, add_connection_options
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,9 +20,9 @@ from dataclasses import dataclass, replace
 
 import zenoh
 
-from connection.config import DEFAULT_ENDPOINT, config_value, endpoints_of, load_file, session_config
-from connection.opening import SessionError, open_session, zenoh_reason
-from connection.zenoh_log import check_zenoh_log_spec, enable_zenoh_log
+from chronofleet.connection.config import DEFAULT_ENDPOINT, config_value, endpoints_of, load_file, session_config
+from chronofleet.connection.opening import SessionError, open_session, zenoh_reason
+from chronofleet.connection.zenoh_log import check_zenoh_log_spec, enable_zenoh_log
 
 __all__ = ["DEFAULT_ENDPOINT", "ConnectionSettings", "Role", "add_connection_options"]
 

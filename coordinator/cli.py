@@ -12,29 +12,31 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
+import time
 from pathlib import Path
 
-from connection import Role, SessionError, add_connection_options
-from connection.deployment import DeploymentError, FleetDescriptionError
-from coordinator.errors import UsageError
-from files.maps import load_map, load_scen, load_tasks
-from files.plans import PlanFileError, read_plan_document, write_plan
-from shared.audit import audit_plan, format_report
-from shared.costs import CostModel, TurnPenalty
-from shared.graph import Graph, GraphError
-from shared.instances import random_agents
-from shared.mapformats import MapFormatError, check_scen_on_graph
-from shared.plan import Plan
-from shared.protocol import ProtocolError
-from shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
+from chronofleet.connection import Role, SessionError, add_connection_options
+from chronofleet.connection.deployment import DeploymentError, FleetDescriptionError
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.files.maps import load_map, load_scen, load_tasks
+from chronofleet.files.plans import PlanFileError, read_plan_document, write_plan
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.costs import CostModel, TurnPenalty
+from chronofleet.shared.graph import Graph, GraphError
+from chronofleet.shared.instances import random_agents
+from chronofleet.shared.mapformats import MapFormatError, check_scen_on_graph
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.protocol import ProtocolError
+from chronofleet.shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
 INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError,
                                              FleetDescriptionError, DeploymentError, PlanFileError,
                                              ProtocolError, GraphError)
-"""What a command raises for input the user can fix (``coordinator.store.StoreError`` is a UsageError, and
+"""What a command raises for input the user can fix (``chronofleet.coordinator.store.StoreError`` is a UsageError, and
 so are the swarm's ``SwarmOptionError`` and ``StateError``;
 a SessionError is a Zenoh session that could not be configured or opened; a ProtocolError here is an
 id given on the command line that cannot be a key, such as ``--fleet a/b``)."""
@@ -158,16 +160,37 @@ def unplanned_lines(plan: Plan) -> list[str]:
     return lines
 
 
+PLAN_PROGRESS_AFTER_S = 2.0
+"""A plan that takes longer than this shows how long it has been running, of its time limit."""
+
+
+def plan_progress(robots: int, planner: str, time_limit: float):
+    """A minute of silence looks like a hang: once planning has taken a while, show the seconds
+    spent of ``--time-limit`` (on stderr; a bar on a terminal, a line every few seconds elsewhere).
+
+    The planners are pure functions that return once, so what can be shown is time against the
+    limit, not robots planned; the limit is the point where the planner gives up and says why.
+    """
+    from chronofleet.coordinator.progress import ProgressReport, Snapshot
+
+    began = time.monotonic()
+    limit = max(1, math.ceil(time_limit))
+
+    def snapshot() -> Snapshot:
+        spent = min(limit, int(time.monotonic() - began))
+        return Snapshot(spent, limit, f"s of --time-limit: {robots} robot(s), {planner}")
+
+    return ProgressReport("planning", snapshot, show_after_s=PLAN_PROGRESS_AFTER_S)
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     graph = load_map_from(args)
     agents = agents_from(args, graph)
     problem = Problem(graph, agents, cost_model_from(args))
     planner = get_planner(args.planner)
     options = planner_options_from(args)
-    if sys.stderr.isatty():  # a minute of silence looks like a hang; a log needs no such line
-        print(f"planning {len(agents)} robot(s) on {graph.name} with {args.planner} "
-              f"(at most {args.time_limit:g} s, --time-limit) ...", file=sys.stderr, flush=True)
-    plan = planner(problem, **options)
+    with plan_progress(len(agents), args.planner, args.time_limit):
+        plan = planner(problem, **options)
     print(summary_line(plan))
     for line in unplanned_lines(plan):
         print(line)
@@ -184,7 +207,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_audit(args: argparse.Namespace) -> int:
     """A plan, timeline or recorded run file; or, with --live, a running fleet."""
-    from coordinator import live_audit
+    from chronofleet.coordinator import live_audit
 
     live_only = [opt for opt, value in (("--connect", args.connect), ("--config", args.config),
                                         ("--zenoh-log", args.zenoh_log), ("--duration", args.duration),
@@ -243,49 +266,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Hand the rest of the command line to bench/<name>.py, imported only now.
 
     The bench modules own their options (and load matplotlib and rich), so neither importing the
-    CLI nor any other subcommand pays for them.  ``bench`` is a repository directory, not part of
-    the installed packages: when it is not importable, the repository root is put on the path.
+    CLI nor any other subcommand pays for them.
     """
-    import importlib
-
-    name = f"bench.{args.bench_command}"
-    try:
-        module = importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        root = Path(__file__).resolve().parent.parent
-        if exc.name != "bench" or not (root / "bench" / "__init__.py").exists():
-            raise UsageError(f"cannot import {name} ({exc}); run from a chronofleet checkout") from None
-        sys.path.insert(0, str(root))
-        module = importlib.import_module(name)
+    module = importlib.import_module(f"chronofleet.bench.{args.bench_command}")
     return module.main(args.bench_args, prog=f"chronofleet bench {args.bench_command}")
 
 
 # -- parser ---------------------------------------------------------------------------------
 
 SHELL_COMMANDS = [
-    ("coordinator", "coordinator.daemon", "run the coordinator daemon (Zenoh router, tasks in, plans out)",
+    ("coordinator", "chronofleet.coordinator.daemon", "run the coordinator daemon (Zenoh router, tasks in, plans out)",
      "Run the coordinator: it owns the map and the reservation table, takes tasks on "
      "chronofleet/<fleet>/tasks and sends each robot its timed path. Keys and messages: docs/protocol.md."),
-    ("swarm", "robot_client.swarm", "run N simulated robots against a coordinator (load and fault tests)",
+    ("swarm", "chronofleet.robot_client.swarm", "run N simulated robots against a coordinator (load and fault tests)",
      "Spawn simulated robots in worker processes (one Zenoh session each): they announce, follow their "
      "plans on the coordinator's clock and report progress."),
-    ("dispatch", "coordinator.dispatcher", "put tasks to a running coordinator, follow them, audit the timeline",
+    ("dispatch", "chronofleet.coordinator.dispatcher", "put tasks to a running coordinator, follow them, audit the timeline",
      "Send tasks on chronofleet/<fleet>/tasks, print each task's latencies and a summary, then audit the "
      "coordinator's reservation timeline. Exit 0: all done and clean; 1: conflicts; 3: some task did not finish."),
-    ("watch", "coordinator.watch", "a live terminal view of a running fleet",
+    ("watch", "chronofleet.coordinator.watch", "a live terminal view of a running fleet",
      "Redraw the coordinator's status a few times a second: tasks by state, planning latency, rejected "
      "inputs and a row per robot. --once prints one snapshot."),
-    ("render", "coordinator.render", "draw a plan, timeline or recorded run: a PNG still or a GIF",
+    ("render", "chronofleet.coordinator.render", "draw a plan, timeline or recorded run: a PNG still or a GIF",
      "Draw the map, the robots, their trails and goals: -o OUT.png for one step (default: the last, with "
      "whole routes), -o OUT.gif for an animation."),
-    ("deploy", "connection.deployment", "write Zenoh configs, certificates and access-control lists for a fleet",
+    ("deploy", "chronofleet.connection.deployment", "write Zenoh configs, certificates and access-control lists for a fleet",
      "From a fleet description (YAML: fleet, auth mtls|password, coordinator endpoints, robots, dispatchers, "
      "observers, routers) write one folder per host: its Zenoh config, its certificate or password, and each "
      "router's default-deny access-control list. deploy/README.md walks through it."),
-    ("router", "connection.router", "run a plain Zenoh router (e.g. for the robots of another site)",
+    ("router", "chronofleet.connection.router", "run a plain Zenoh router (e.g. for the robots of another site)",
      "A Zenoh router with nothing else: its robots connect to it and it connects to the coordinator's router, "
      "with its own identity and access-control list (chronofleet deploy writes routers/<name>/router.json5)."),
-    ("demo", "coordinator.demo", "run coordinator, robots and dispatcher together and audit the run",
+    ("demo", "chronofleet.coordinator.demo", "run coordinator, robots and dispatcher together and audit the run",
      "Start the coordinator, a swarm of simulated robots and a dispatcher on a free loopback port, audit "
      "the plans and what the robots did, and draw the run. --offline only plans and audits."),
 ]
@@ -376,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         return report_input_error(args.command, os_error_line(exc))
     except zenoh.ZError as exc:
-        from connection.opening import zenoh_reason
+        from chronofleet.connection.opening import zenoh_reason
 
         return report_input_error(args.command, f"Zenoh: {zenoh_reason(exc)}; check the connection options "
                                                 "(--connect, --listen, --config) and that the coordinator runs")

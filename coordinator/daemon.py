@@ -1,9 +1,9 @@
 """``chronofleet coordinator``: the asyncio daemon that owns the graph and the reservation table.
 
-It is a thin shell around :class:`shared.fleet.Fleet`:
+It is a thin shell around :class:`chronofleet.shared.fleet.Fleet`:
 
 1. Zenoh hands samples and queries to the event loop through :class:`LoopBridge`.
-2. Each batch is decoded (:mod:`shared.protocol`) and applied to the fleet, which returns the
+2. Each batch is decoded (:mod:`chronofleet.shared.protocol`) and applied to the fleet, which returns the
    messages to publish (task statuses, robot plans).
 3. Changed records go to the SQLite store first (with ``--data``); only then are the messages
    published.  So ``accepted`` means "on disk".
@@ -27,17 +27,17 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from connection import ConnectionSettings, Role, add_connection_options, open_session
-from connection.config import config_value, endpoints_of
-from coordinator.errors import UsageError
-from coordinator.store import Store
-from coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
-from files.logs import FORMATS, EventLog, default_format
-from shared import protocol
-from shared.fleet import Fleet
-from shared.planners.safe_interval_search import warm_up as warm_up_search
-from shared.graph import Graph
-from shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
+from chronofleet.connection import ConnectionSettings, Role, add_connection_options, open_session
+from chronofleet.connection.config import config_value, endpoints_of
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.coordinator.store import Store
+from chronofleet.coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
+from chronofleet.files.logs import FORMATS, EventLog, default_format
+from chronofleet.shared import protocol
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.planners.safe_interval_search import warm_up as warm_up_search
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
                              TaskStatus, encode)
 
 
@@ -568,8 +568,8 @@ def add_arguments(parser) -> None:
 
 
 def run_from_args(args) -> int:
-    from connection.zenoh_log import enable_zenoh_log
-    from files.maps import load_map
+    from chronofleet.connection.zenoh_log import enable_zenoh_log
+    from chronofleet.files.maps import load_map
 
     if not (args.step_seconds > 0 and math.isfinite(args.step_seconds)):
         raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")

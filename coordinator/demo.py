@@ -17,13 +17,13 @@ import json
 import time
 from pathlib import Path
 
-from coordinator.errors import UsageError
-from coordinator.dispatcher import Dispatcher, random_tasks, summarize
-from coordinator.local_fleet import LocalFleet
-from files.maps import load_map
-from files.plans import read_plan_document, write_plan
-from shared.audit import audit_plan, format_report
-from shared.protocol import Keys
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.coordinator.dispatcher import Dispatcher, random_tasks, summarize
+from chronofleet.coordinator.local_fleet import LocalFleet
+from chronofleet.files.maps import load_map
+from chronofleet.files.plans import read_plan_document, write_plan
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.protocol import Keys
 
 REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
 
@@ -49,9 +49,9 @@ def run_from_args(args) -> int:
 # -- offline: the planning core alone -------------------------------------------------------
 
 def run_offline(args) -> int:
-    from coordinator.cli import summary_line
-    from shared.instances import random_agents
-    from shared.planners import Problem, reservation_dijkstra
+    from chronofleet.coordinator.cli import summary_line
+    from chronofleet.shared.instances import random_agents
+    from chronofleet.shared.planners import Problem, reservation_dijkstra
 
     graph = load_map(args.map)
     try:
@@ -152,7 +152,7 @@ def _print_summary(watches, elapsed, status, timeline_report, run_report, number
 
 def _picture(graph, doc, path: Path) -> Path | None:
     """Draw ``doc`` to ``path``; the path if it was written (a picture is a bonus, the audit is the result)."""
-    from coordinator.render import SceneError, render_run_png
+    from chronofleet.coordinator.render import SceneError, render_run_png
 
     try:
         render_run_png(graph, doc, path)

@@ -20,12 +20,12 @@ import numpy as np
 import yaml
 import zenoh
 
-from connection import ConnectionSettings, Role, add_connection_options
-from coordinator.errors import NoCoordinatorError, UsageError, no_coordinator_message
-from shared import protocol
-from shared.audit import audit_plan, format_report
-from shared.graph import Graph
-from shared.protocol import Keys, TaskRequest, TaskStatus
+from chronofleet.connection import ConnectionSettings, Role, add_connection_options
+from chronofleet.coordinator.errors import NoCoordinatorError, UsageError, no_coordinator_message
+from chronofleet.shared import protocol
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import Keys, TaskRequest, TaskStatus
 
 FINAL_STATES = ("done", "failed", "rejected")
 
@@ -72,7 +72,7 @@ def tasks_from_file(path: str | Path) -> list[TaskRequest]:
 
 def tasks_from_scen(path: str | Path, agents: int, robot_prefix: str) -> list[TaskRequest]:
     """Row i of a MovingAI scen becomes task ``scen-i``: robot ``<prefix>i`` to the row's goal."""
-    from files.maps import load_scen
+    from chronofleet.files.maps import load_scen
 
     return [TaskRequest(id=f"scen-{i}", goal=row.goal, robot=f"{robot_prefix}{i}")
             for i, row in enumerate(load_scen(path, agents))]
@@ -362,7 +362,7 @@ def run_from_args(args) -> int:
 
 def dispatch(args, dispatcher: Dispatcher) -> int:
     """Send the tasks, show their states while they run, explain the end, audit the timeline."""
-    from coordinator.progress import ProgressReport, Snapshot
+    from chronofleet.coordinator.progress import ProgressReport, Snapshot
 
     keys = dispatcher.keys
     status = dispatcher.query(keys.status)  # no coordinator: one line on how to start one

@@ -1,19 +1,19 @@
 """The errors a command ends in when what it was given cannot work, and the words for them.
 
-``chronofleet``'s main (:mod:`coordinator.cli`) prints such an error as one line after the
+``chronofleet``'s main (:mod:`chronofleet.coordinator.cli`) prints such an error as one line after the
 command's name and exits with code 2.  The message says what is wrong and what to do about it.
 Anything else that escapes a command is a bug and keeps its traceback, so that it is reported
 rather than mistaken for bad input.  Why a Zenoh session could not be opened is said by
 :class:`connection.SessionError`, which the CLI reports the same way.
 
-This lives apart from :mod:`coordinator.cli` because the commands raise these errors and the CLI
-imports the commands: run as ``python -m coordinator.cli``, a command importing the CLI back would
+This lives apart from :mod:`chronofleet.coordinator.cli` because the commands raise these errors and the CLI
+imports the commands: run as ``python -m chronofleet.coordinator.cli``, a command importing the CLI back would
 get a second copy of the module whose classes the running main does not catch.
 """
 
 from __future__ import annotations
 
-from shared.errors import UsageError
+from chronofleet.shared.errors import UsageError
 
 __all__ = ["NoCoordinatorError", "UsageError", "no_coordinator_message"]
 

@@ -5,7 +5,7 @@ For a bounded time it listens, on one client session, to every robot's progress 
 subscriber: each callback subscriber costs a thread), every plan the coordinator sends and every
 task status.  From the progress messages it rebuilds where each robot was at every step (a
 robot's position persists between its reports), and at the end it asks the coordinator for its
-reservation timeline.  Both go through the independent audit (:mod:`shared.audit`):
+reservation timeline.  Both go through the independent audit (:mod:`chronofleet.shared.audit`):
 
 * the **timeline** says whether the coordinator's reservations from now on are conflict-free;
 * the **executed** trajectories say whether the robots, with their delays, actually kept apart.
@@ -31,16 +31,16 @@ from typing import Any, Callable, Iterator
 import msgpack
 import zenoh
 
-from connection import ConnectionSettings, Role, SessionError
-from coordinator.errors import UsageError
-from coordinator.dispatcher import Dispatcher
-from files.plans import is_msgpack
-from shared import protocol
-from shared.audit import AuditReport, audit_plan, format_report
-from shared.executed_track import ExecutedTrack
-from shared.graph import Graph
-from shared.plan import Plan, RobotPlan as PlannedPath, is_edge_position
-from shared.protocol import Keys, Progress, RobotPlan, TaskStatus
+from chronofleet.connection import ConnectionSettings, Role, SessionError
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.files.plans import is_msgpack
+from chronofleet.shared import protocol
+from chronofleet.shared.audit import AuditReport, audit_plan, format_report
+from chronofleet.shared.executed_track import ExecutedTrack
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import Plan, RobotPlan as PlannedPath, is_edge_position
+from chronofleet.shared.protocol import Keys, Progress, RobotPlan, TaskStatus
 
 RUN_FORMAT = "chronofleet-run"
 RUN_VERSION = 1

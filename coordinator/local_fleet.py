@@ -14,10 +14,10 @@ everything again however it went.  :class:`LocalFleet` is that, once::
 
 Choices, and why:
 
-* **Real processes, started as a user starts them** (``python -m coordinator.cli ...``), so what
+* **Real processes, started as a user starts them** (``python -m chronofleet.coordinator.cli ...``), so what
   is tested and measured is the command line, not a Python shortcut.  They run in the caller's
-  working folder (relative paths mean what the caller meant) with this code first on their
-  ``PYTHONPATH``, so a checkout runs its own code whether or not it is installed.
+  working folder (relative paths mean what the caller meant) with this interpreter, hence the
+  ``chronofleet`` installed in it (``make`` installs the checkout in ``.venv``, editable).
 * **Every process writes its stdout and stderr to a file in** ``folder`` (``coordinator.log``,
   ``swarm-0.log``, ...), never to a pipe: a pipe nobody reads fills up and stalls a chatty
   process.  :meth:`LocalFleet.log` reads one back.
@@ -45,11 +45,8 @@ from typing import Any
 import msgpack
 import zenoh
 
-from connection import session_config
-from shared.protocol import Keys
-
-CODE_ROOT = Path(__file__).resolve().parent.parent
-"""The folder that holds this package (the checkout), first on the started processes' path."""
+from chronofleet.connection import session_config
+from chronofleet.shared.protocol import Keys
 
 
 def free_port() -> int:
@@ -66,7 +63,7 @@ def free_endpoint() -> str:
 
 def chronofleet_command(*args: str) -> list[str]:
     """The argv that runs ``chronofleet ARGS`` with this interpreter and this checkout."""
-    return [sys.executable, "-m", "coordinator.cli", *args]
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
 
 
 def open_when_ready(endpoint: str, timeout: float) -> zenoh.Session:
@@ -116,9 +113,7 @@ class LocalFleet:
         self.endpoint = endpoint or free_endpoint()
         self.coordinator: subprocess.Popen | None = None
         self.swarms: list[subprocess.Popen] = []
-        path = os.environ.get("PYTHONPATH")
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1",
-                        PYTHONPATH=str(CODE_ROOT) + (os.pathsep + path if path else ""))
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
         self._logs: dict[int, Path] = {}
 
     # -- starting ---------------------------------------------------------------------------

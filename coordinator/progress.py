@@ -41,25 +41,45 @@ class ProgressReport:
     """Shows ``snapshot()`` while the ``with`` block runs, and once more, final, when it ends.
 
     ``interactive``: rich's live display (default: when ``stream`` is a terminal); otherwise a
-    line ``WHAT: DONE/TOTAL DETAIL (N s)`` every ``every_s`` seconds.
+    line ``WHAT: DONE/TOTAL DETAIL (N s)`` every ``every_s`` seconds.  ``show_after_s``: show
+    nothing at all, not even the final line, for work done sooner (a plan that takes half a
+    second needs no progress bar; one that takes a minute does).
     """
 
     def __init__(self, what: str, snapshot: Callable[[], Snapshot], *, stream: TextIO | None = None,
-                 interactive: bool | None = None, every_s: float = PLAIN_EVERY_S):
+                 interactive: bool | None = None, every_s: float = PLAIN_EVERY_S, show_after_s: float = 0.0):
         self.what = what
         self.snapshot = snapshot
         self.stream = stream if stream is not None else sys.stderr
         self.interactive = _is_terminal(self.stream) if interactive is None else interactive
         self.every_s = every_s
+        self.show_after_s = show_after_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._began = 0.0
+        self._shown = threading.Event()
         self._progress = None
         self._task = None
         self._last_line: Snapshot | None = None
 
     def __enter__(self) -> ProgressReport:
         self._began = time.monotonic()
+        if self.show_after_s <= 0:
+            self._start_showing()
+        self._thread = threading.Thread(target=self._run, name=f"progress-{self.what}", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if self._shown.is_set():
+            self._show(self.snapshot(), final=True)
+        if self._progress is not None:
+            self._progress.stop()
+
+    def _start_showing(self) -> None:
         if self.interactive:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -71,19 +91,14 @@ class ProgressReport:
             self._task = self._progress.add_task(self.what, total=first.total, completed=first.done,
                                                  detail=first.detail)
             self._progress.start()
-        self._thread = threading.Thread(target=self._run, name=f"progress-{self.what}", daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-        self._show(self.snapshot(), final=True)
-        if self._progress is not None:
-            self._progress.stop()
+        self._shown.set()
 
     def _run(self) -> None:
+        if not self._shown.is_set():
+            if self._stop.wait(self.show_after_s):
+                return  # done before anything was due
+            self._start_showing()
+            self._show(self.snapshot())
         wait = INTERACTIVE_REFRESH_S if self.interactive else self.every_s
         while not self._stop.wait(wait):
             self._show(self.snapshot())

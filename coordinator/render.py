@@ -14,7 +14,7 @@ The module is split so that each part can be used and tested on its own:
 * :func:`render_run_png` is the one-call form for other commands (``chronofleet demo``).
 
 matplotlib is imported inside the drawing functions, and figures are built on an Agg canvas
-directly (no pyplot, no global backend switch), so importing :mod:`coordinator.cli` stays fast
+directly (no pyplot, no global backend switch), so importing :mod:`chronofleet.coordinator.cli` stays fast
 and rendering works on machines without a display and inside other programs.
 """
 
@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
-from coordinator.errors import UsageError
-from shared.graph import Graph
-from shared.plan import Plan, is_edge_position, split_edge_position
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import Plan, is_edge_position, split_edge_position
 
 if TYPE_CHECKING:  # only for type hints; never imported at run time here
     from matplotlib.figure import Figure
@@ -640,9 +640,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``chronofleet render``: bad input is a :class:`SceneError` (or another named error), one line and exit 2."""
-    from coordinator.live_audit import RUN_FORMAT
-    from files.maps import load_map
-    from files.plans import read_plan_document
+    from chronofleet.coordinator.live_audit import RUN_FORMAT
+    from chronofleet.files.maps import load_map
+    from chronofleet.files.plans import read_plan_document
 
     out = Path(args.out)
     kind = out.suffix.lower()
@@ -667,7 +667,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                    dpi=args.dpi or DEFAULT_PNG_DPI, size_in=args.size)
         print(f"wrote {out}")
         return 0
-    from coordinator.progress import ProgressReport, Snapshot
+    from chronofleet.coordinator.progress import ProgressReport, Snapshot
 
     trail = DEFAULT_TRAIL if args.trail is None else args.trail
     scene = build_scene(graph, doc, source)  # checked before the progress display starts

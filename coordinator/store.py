@@ -25,7 +25,7 @@ means lost commits; more means the generation file comes from an older copy of t
 The generation file is two fixed-width text lines, ``chronofleet-generation <g> <crc32>``; commit
 ``g`` overwrites line ``g % 2`` in place, then ``fdatasync``.  A write torn by a crash leaves a
 line whose checksum fails next to the intact line of the commit before.  The daemon commits once
-per batch of messages, so the cost is paid on every batch; measured by ``python -m bench.store``
+per batch of messages, so the cost is paid on every batch; measured by ``python -m chronofleet.bench.store``
 (bench/results/store.md: ext4, a commit of 10 robot records, ``synchronous=FULL``, p50): the WAL
 alone 0.36 ms, with the in-place line 0.52 ms.  The textbook atomic write instead (a new file,
 fsync, rename, fsync of the folder) cost 1.11 ms, and a rollback journal instead of the WAL
@@ -73,10 +73,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
-from coordinator.errors import UsageError
-from shared.fleet import Fleet, RobotRecord, TaskRecord
-from shared.graph import Graph
-from shared.protocol import TASK_STATES, is_key_chunk
+from chronofleet.coordinator.errors import UsageError
+from chronofleet.shared.fleet import Fleet, RobotRecord, TaskRecord
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import TASK_STATES, is_key_chunk
 
 DB_NAME = "coordinator.sqlite"
 WAL_NAME = DB_NAME + "-wal"

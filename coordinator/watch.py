@@ -12,9 +12,9 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from coordinator.dispatcher import Dispatcher
-from connection import ConnectionSettings, Role, add_connection_options
-from shared.protocol import Keys
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.connection import ConnectionSettings, Role, add_connection_options
+from chronofleet.shared.protocol import Keys
 
 
 def add_arguments(parser) -> None:
@@ -36,7 +36,7 @@ def header_lines(status: dict[str, Any]) -> list[str]:
 
     One long row wrapped into four lines at 80 columns; short lines, one topic each, do not.
     """
-    from coordinator.dispatcher import counts_line
+    from chronofleet.coordinator.dispatcher import counts_line
 
     latency = status.get("planning_latency", {})
     tasks = counts_line(status.get("tasks", {})) or "none"

@@ -6,7 +6,7 @@ imports neither: the coordinator reads maps and writes plans, and so does a robo
 log the same way.  ``shared`` is no place for it: the core there is pure, text in and objects
 out, so that it is tested without a file system.  So this is the thin I/O layer over it:
 
-* :mod:`files.maps` -- map, scenario and task files (the parsers are :mod:`shared.mapformats`).
-* :mod:`files.plans` -- plan, timeline and recorded-run files, JSON or msgpack.
-* :mod:`files.logs` -- :class:`~files.logs.EventLog`, one structured line per event on stderr.
+* :mod:`chronofleet.files.maps` -- map, scenario and task files (the parsers are :mod:`chronofleet.shared.mapformats`).
+* :mod:`chronofleet.files.plans` -- plan, timeline and recorded-run files, JSON or msgpack.
+* :mod:`chronofleet.files.logs` -- :class:`~chronofleet.files.logs.EventLog`, one structured line per event on stderr.
 """

@@ -1,8 +1,8 @@
-"""Reading map, scenario and task files from disk: the thin I/O layer over shared.mapformats.
+"""Reading map, scenario and task files from disk: the thin I/O layer over chronofleet.shared.mapformats.
 
-The parsers in :mod:`shared.mapformats` are pure (text in, graph out); this module is the only
+The parsers in :mod:`chronofleet.shared.mapformats` are pure (text in, graph out); this module is the only
 place that opens the files, so the planning core stays testable without a file system.  Every
-error is a :class:`~shared.mapformats.MapFormatError` naming the file: a malformed one, and also
+error is a :class:`~chronofleet.shared.mapformats.MapFormatError` naming the file: a malformed one, and also
 one that cannot be read at all (missing, a folder, not readable), so that a command reports it in
 one line like any other bad input.
 """
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from shared.graph import Graph
-from shared.mapformats import (
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.mapformats import (
     LorrInstance,
     MapFormatError,
     ScenAgent,
@@ -63,7 +63,7 @@ def load_map(
 def load_scen(path: str | os.PathLike[str], agents: int | None = None) -> list[ScenAgent]:
     """Load the first ``agents`` rows (all if None) of a MovingAI ``.scen`` file.
 
-    Check them against the map with :func:`shared.mapformats.check_scen_on_graph`.
+    Check them against the map with :func:`chronofleet.shared.mapformats.check_scen_on_graph`.
     """
     path = Path(path)
     return parse_scen(_read_text(path), path.name, agents)
@@ -91,7 +91,7 @@ def parse_tasks(text: str, source: str) -> list[TaskSpec]:
     ``.json`` sources are read with the JSON parser (its error positions are exact); anything
     else as YAML, which also gives line numbers for each entry.  Unknown keys are errors so that
     a field the coordinator does not understand is not silently dropped.  Whether the nodes exist
-    on the map is checked later, by :class:`shared.planners.problem.Problem`.
+    on the map is checked later, by :class:`chronofleet.shared.planners.problem.Problem`.
     """
     doc: YamlDocument | None = None
     if source.lower().endswith(".json"):
@@ -154,7 +154,7 @@ def load_tasks(path: str | os.PathLike[str]) -> list[TaskSpec]:
 def load_lorr_problem(path: str | os.PathLike[str]) -> LorrInstance:
     """Load a League of Robot Runners problem: its ``.json`` and the map, agents and tasks files
     it names (paths relative to the ``.json``, as LoRR reads them).  See
-    :mod:`shared.mapformats.lorr`; the instance is named after the ``.json``'s stem."""
+    :mod:`chronofleet.shared.mapformats.lorr`; the instance is named after the ``.json``'s stem."""
     path = Path(path)
     problem = parse_lorr_problem(_read_text(path), path.name)
     parts = {key: path.parent / name for key, name in

@@ -1,6 +1,6 @@
 """Reading and writing plan files: JSON by default, msgpack when the name ends in ``.msgpack``.
 
-The document itself is described in docs/formats.md and built by :meth:`shared.plan.Plan.to_dict`.
+The document itself is described in docs/formats.md and built by :meth:`chronofleet.shared.plan.Plan.to_dict`.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Any
 
 import msgpack
 
-from shared.plan import Plan
+from chronofleet.shared.plan import Plan
 
 
 class PlanFileError(ValueError):

@@ -1,7 +1,7 @@
 """The robot client over Zenoh: announce, follow plans on the coordinator's clock, report progress.
 
 Embedding it in a robot (or a simulator hosting hundreds of robots) takes a Zenoh session, the
-fleet's :class:`~shared.protocol.Keys`, an id and a :class:`~robot_client.driver.Driver`::
+fleet's :class:`~chronofleet.shared.protocol.Keys`, an id and a :class:`~chronofleet.robot_client.driver.Driver`::
 
     ticker = StepTicker(session, keys)            # one per session, shared by every robot on it
     robot = RobotClient(session, keys, "r7", driver, ticker=ticker)
@@ -20,8 +20,8 @@ Why it is shaped this way (facts from shared/notes/zenoh.md):
 * **One publisher per robot** for progress: the key is resolved once, not on every put.
 
 Every step ``s`` (see :class:`StepTicker`), each robot reads its driver, moves its plan on
-(:class:`~robot_client.follower.PlanFollower`), commands the next entry and publishes
-:class:`~shared.protocol.Progress` for step ``s`` on ``robots/<id>/progress``.
+(:class:`~chronofleet.robot_client.follower.PlanFollower`), commands the next entry and publishes
+:class:`~chronofleet.shared.protocol.Progress` for step ``s`` on ``robots/<id>/progress``.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
-from files.logs import EventLog
-from robot_client.driver import Driver
-from robot_client.follower import PlanFollower
-from shared import protocol
-from shared.graph import Graph
-from shared.plan import is_edge_position
-from shared.protocol import Announce, AnnounceReply, Clock, Keys, Progress, ProtocolError, Release, RobotPlan, encode
+from chronofleet.files.logs import EventLog
+from chronofleet.robot_client.driver import Driver
+from chronofleet.robot_client.follower import PlanFollower
+from chronofleet.shared import protocol
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import is_edge_position
+from chronofleet.shared.protocol import Announce, AnnounceReply, Clock, Keys, Progress, ProtocolError, Release, RobotPlan, encode
 
 PLAN_RING = 8
 RELEASE_RING = 4  # only the newest release matters; older ones are implied by it

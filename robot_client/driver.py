@@ -1,7 +1,7 @@
 """The seam between the robot client and a robot's motion control, plus a simulated robot.
 
 A real robot integrates chronofleet by implementing :class:`Driver`: three calls, so the
-vendor's motion stack stays its own.  The client (:mod:`robot_client.client`) calls them at the
+vendor's motion stack stays its own.  The client (:mod:`chronofleet.robot_client.client`) calls them at the
 start of every coordinator step:
 
 1. ``position()`` -- where the robot is now: a node id, or ``"u->v"`` while it is on a lane that
@@ -30,8 +30,8 @@ import random
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-from shared.graph import Graph
-from shared.plan import is_edge_position, split_edge_position
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import is_edge_position, split_edge_position
 
 DIE_EXIT_CODE = 17
 """Exit status of a swarm process that dies on purpose (the ``die`` fault), so it is told apart

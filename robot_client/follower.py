@@ -4,7 +4,7 @@ This is the robot's half of the paper's contract: the coordinator reserved every
 of ``plan.path`` for one step each, so the robot must be at ``path[s - start_step]`` at step
 ``s``.  :class:`PlanFollower` turns plans into one driver command per step and reports what the
 robot really did.  It is pure (a driver in, reports out) so its rules are tested without Zenoh;
-:class:`robot_client.client.RobotClient` is the thin shell that feeds it plans and publishes its
+:class:`chronofleet.robot_client.client.RobotClient` is the thin shell that feeds it plans and publishes its
 reports.
 
 Rules
@@ -31,15 +31,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from robot_client.driver import Driver, DriverError
-from shared.executed_track import ExecutedTrack
-from shared.plan import is_edge_position, split_edge_position
-from shared.protocol import RobotPlan
+from chronofleet.robot_client.driver import Driver, DriverError
+from chronofleet.shared.executed_track import ExecutedTrack
+from chronofleet.shared.plan import is_edge_position, split_edge_position
+from chronofleet.shared.protocol import RobotPlan
 
 
 @dataclass
 class StepReport:
-    """What the robot says about one step (the fields of :class:`shared.protocol.Progress`)."""
+    """What the robot says about one step (the fields of :class:`chronofleet.shared.protocol.Progress`)."""
 
     step: int
     node: str

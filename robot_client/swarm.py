@@ -5,7 +5,7 @@ The parent process never opens a Zenoh session.  It picks the robots' start node
 open session hangs in ``zenoh.open``: shared/notes/zenoh.md), waits, and reports.  Each worker
 opens ONE client session (or, when ``--config`` is a pattern with ``{robot}``, one per robot,
 each with the identity its own file gives it under an access-control list), fetches the coordinator's map, announces all its robots at once and
-ticks them from its main thread with one :class:`~robot_client.client.StepTicker`, so a worker
+ticks them from its main thread with one :class:`~chronofleet.robot_client.client.StepTicker`, so a worker
 with 250 robots runs the Zenoh threads plus one of its own.
 
 At the end every worker sends back its robots' executed tracks, counters and resource use; the
@@ -40,12 +40,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Collection, Iterator, Mapping
 
-from connection import ConnectionSettings, Role, SessionError, add_connection_options
-from robot_client.client import AnnounceError
-from robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
-from robot_client.swarm_state import (StateError, StateLock, StoredState, lay_out, move_aside, read_state,
+from chronofleet.connection import ConnectionSettings, Role, SessionError, add_connection_options
+from chronofleet.robot_client.client import AnnounceError
+from chronofleet.robot_client.driver import DIE_EXIT_CODE, Faults, StoppingPoint
+from chronofleet.robot_client.swarm_state import (StateError, StateLock, StoredState, lay_out, move_aside, read_state,
                                       worker_file)
-from shared.errors import UsageError
+from chronofleet.shared.errors import UsageError
 
 WORKER_SPAWN_SECONDS = 60.0
 """Allowance for a spawned worker to import Python, numpy and zenoh before it can announce."""
@@ -93,7 +93,7 @@ class SwarmPlan:
 
 
 def robot_ids(count: int, prefix: str) -> list[str]:
-    from shared.protocol import numbered_ids
+    from chronofleet.shared.protocol import numbered_ids
 
     return numbered_ids(prefix, count)
 
@@ -105,8 +105,8 @@ class SwarmOptionError(UsageError, ValueError):
 def choose_starts(graph, count: int, starts: str, seed: int, avoid: Collection[str] = ()) -> list[str]:
     """Distinct start nodes: random ones (seeded) off the nodes in ``avoid``, or the starts of a
     .scen file's first rows."""
-    from files.maps import load_scen
-    from shared.mapformats import check_scen_on_graph
+    from chronofleet.files.maps import load_scen
+    from chronofleet.shared.mapformats import check_scen_on_graph
 
     if count < 1:
         raise SwarmOptionError("--count must be at least 1")
@@ -156,8 +156,8 @@ def default_processes(count: int) -> int:
 
 def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     """Check the command line and lay out robots and workers (raises ValueError on bad input)."""
-    from files.maps import load_map
-    from shared.protocol import Keys, check_key_chunk
+    from chronofleet.files.maps import load_map
+    from chronofleet.shared.protocol import Keys, check_key_chunk
 
     Keys(args.fleet)
     check_key_chunk(args.id_prefix + "0", "robot id prefix")
@@ -344,11 +344,11 @@ def worker_main(spec: WorkerSpec, events, stop) -> None:
 
 
 def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> None:
-    from files.logs import EventLog
-    from robot_client.client import RobotClient, StepTicker, announce_all, fetch_map
-    from robot_client.driver import SimulatedDriver
-    from robot_client.swarm_state import StateRecorder
-    from shared.protocol import Keys
+    from chronofleet.files.logs import EventLog
+    from chronofleet.robot_client.client import RobotClient, StepTicker, announce_all, fetch_map
+    from chronofleet.robot_client.driver import SimulatedDriver
+    from chronofleet.robot_client.swarm_state import StateRecorder
+    from chronofleet.shared.protocol import Keys
 
     keys = Keys(spec.fleet)
     if spec.state_folder is not None:  # held until this process ends, however it ends
@@ -421,7 +421,7 @@ def _main_module_hidden() -> Iterator[None]:
 
     A "spawn" child first runs the parent's main module again (by name, or by path), so that
     objects defined there can be unpickled.  Workers need nothing from it -- their target lives
-    in this module -- and ``coordinator.cli`` pulls in the planners, numpy and scipy: about
+    in this module -- and ``chronofleet.coordinator.cli`` pulls in the planners, numpy and scipy: about
     45 MiB per worker for nothing.  ``Process.start()`` reads ``__main__.__spec__`` and
     ``__file__`` synchronously, so hiding them for the duration of the starts is enough; it is
     what the child sees when the parent is an interactive interpreter.
@@ -663,9 +663,9 @@ def resource_line(r: dict[str, Any]) -> str:
 
 def write_record(plan: SwarmPlan, results: list[WorkerResult]) -> int:
     """The executed tracks as a plan document (docs/formats.md) on one common step range."""
-    from files.plans import write_plan
-    from shared.executed_track import ExecutedTrack
-    from shared.plan import Plan, RobotPlan, Unplanned
+    from chronofleet.files.plans import write_plan
+    from chronofleet.shared.executed_track import ExecutedTrack
+    from chronofleet.shared.plan import Plan, RobotPlan, Unplanned
 
     tracks: dict[str, ExecutedTrack] = {}
     for r in results:

@@ -8,7 +8,7 @@ it stood.
 
 What is stored, and when
 ------------------------
-For each robot, its :class:`~robot_client.driver.StoppingPoint`: the node it stands on once
+For each robot, its :class:`~chronofleet.robot_client.driver.StoppingPoint`: the node it stands on once
 it stops, its heading there, and the lane it finishes on the way if it is on one.  A robot
 cannot stop on a lane and announce there (announces are on nodes), so a robot on the lane
 ``u->v`` is stored on ``v``, the node it drives on to -- never on ``u``, which it has left (the
@@ -68,11 +68,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from robot_client.driver import SimulatedDriver, StoppingPoint
-from shared.errors import UsageError
-from shared.graph import Graph
-from shared.plan import is_edge_position, split_edge_position
-from shared.protocol import ProtocolError, check_key_chunk
+from chronofleet.robot_client.driver import SimulatedDriver, StoppingPoint
+from chronofleet.shared.errors import UsageError
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import is_edge_position, split_edge_position
+from chronofleet.shared.protocol import ProtocolError, check_key_chunk
 
 STATE_FORMAT = "chronofleet-swarm-state"
 STATE_VERSION = 1

@@ -1,9 +1,9 @@
 """An independent audit of a plan: is every path drivable, and do any two robots ever collide?
 
 The audit is the check on the planners, so it shares no code with them.  It imports nothing
-from ``shared.planners``, ``shared.reservations``, ``shared.compiled`` or ``shared.costs``, and
-not even :mod:`shared.plan`: it reads the plan as the plain decoded document (a dict) and
-re-derives every occupancy from the map (:mod:`shared.graph`) and the path entries.  A
+from ``chronofleet.shared.planners``, ``chronofleet.shared.reservations``, ``chronofleet.shared.compiled`` or ``chronofleet.shared.costs``, and
+not even :mod:`chronofleet.shared.plan`: it reads the plan as the plain decoded document (a dict) and
+re-derives every occupancy from the map (:mod:`chronofleet.shared.graph`) and the path entries.  A
 malformed document is reported as findings, never raised.
 
 Semantics checked
@@ -73,7 +73,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator
 
-from shared.graph import Graph
+from chronofleet.shared.graph import Graph
 
 PLAN_FORMAT = "chronofleet-plan"
 EXECUTED = "executed"

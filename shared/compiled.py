@@ -1,6 +1,6 @@
 """The graph compiled into integers, once, for the planners' hot loops.
 
-The readable model is :class:`shared.graph.Graph` (``graph[u][v] -> Edge``).  Searching it directly
+The readable model is :class:`chronofleet.shared.graph.Graph` (``graph[u][v] -> Edge``).  Searching it directly
 would hash strings at every step; this module numbers nodes, edges, headings and lanes instead:
 
 * nodes ``0..V-1`` in the graph's insertion order (``node_ids[i]`` is the string id);
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.graph import Graph
+from chronofleet.shared.graph import Graph
 
 
 @dataclass
@@ -91,7 +91,7 @@ class CompiledGraph:
         """The (node, heading) state space priced by ``cost_model``; cached per model."""
         space = self._spaces.get(cost_model)
         if space is None:
-            from shared.search_space import SearchSpace
+            from chronofleet.shared.search_space import SearchSpace
 
             space = self._spaces[cost_model] = SearchSpace(self, cost_model)
         return space

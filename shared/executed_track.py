@@ -1,10 +1,10 @@
 """What a robot really did, step by step: the record both sides keep of an execution.
 
-A robot records its own positions as it follows its plans (:class:`robot_client.follower.PlanFollower`
+A robot records its own positions as it follows its plans (:class:`chronofleet.robot_client.follower.PlanFollower`
 keeps one, and ``chronofleet swarm --record`` writes them out), and the live audit
-(:mod:`coordinator.live_audit`) rebuilds the same record from the progress reports it hears.  It
+(:mod:`chronofleet.coordinator.live_audit`) rebuilds the same record from the progress reports it hears.  It
 is plain data with no I/O, so it lives in the core, where both may import it without importing
-each other; :func:`shared.audit.audit_plan` then checks the positions like any plan.
+each other; :func:`chronofleet.shared.audit.audit_plan` then checks the positions like any plan.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 robot must have to enter it, the heading it has when it leaves it, and whether the lane is
 two-way.  This dictionary is the readable model that loaders build, the audit checks against and
 people inspect.  Planners do not search it directly: :meth:`Graph.compile` turns it once into the
-integer-indexed :class:`~shared.compiled.CompiledGraph` that hot loops use.
+integer-indexed :class:`~chronofleet.shared.compiled.CompiledGraph` that hot loops use.
 
 Conventions
 -----------
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Iterator
 
 if TYPE_CHECKING:
-    from shared.compiled import CompiledGraph
+    from chronofleet.shared.compiled import CompiledGraph
 
 ANGLE_DIGITS = 6
 """Angles are rounded to this many decimals so that float noise does not create new headings."""
@@ -198,7 +198,7 @@ class Graph:
     def compile(self) -> CompiledGraph:
         """The integer-indexed form for planners; built once and cached until the graph changes."""
         if self._compiled is None:
-            from shared.compiled import CompiledGraph
+            from chronofleet.shared.compiled import CompiledGraph
 
             self._compiled = CompiledGraph.from_graph(self)
         return self._compiled

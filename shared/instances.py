@@ -11,8 +11,8 @@ from collections import deque
 
 import numpy as np
 
-from shared.graph import Graph
-from shared.planners.problem import Agent
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.planners.problem import Agent
 
 
 def hop_distances(graph: Graph, source: str) -> dict[str, int]:

@@ -33,7 +33,7 @@ from typing import Any, ClassVar, Iterable, NamedTuple, TypeVar
 import msgpack
 import numpy as np
 
-from shared.graph import Graph, GraphError
+from chronofleet.shared.graph import Graph, GraphError
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024

@@ -1,8 +1,8 @@
 """The reservation table's node-steps and lane-steps as sorted arrays, kept up to date as it changes.
 
-:class:`~shared.reservations.ReservationTable` keeps who holds what in dicts keyed by
+:class:`~chronofleet.shared.reservations.ReservationTable` keeps who holds what in dicts keyed by
 ``step * V + node``: the readable model, and quick for "is this node free at this step?".  The
-compiled safe-interval search (:mod:`shared.planners.compiled_search`) asks other questions:
+compiled safe-interval search (:mod:`chronofleet.shared.planners.compiled_search`) asks other questions:
 "which steps is this node held at, in order?" (its safe intervals) and "when is this lane next
 free?".  Answering them from the dicts means sorting a node's steps in Python for every robot
 planned, which is what made the readable search slow.  This index answers them from arrays that
@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from shared.compiled import CompiledGraph
+from chronofleet.shared.compiled import CompiledGraph
 
 _FIRST_CAPACITY = 4
 """Room a node's slot starts with; most nodes are held at a handful of steps."""
@@ -74,7 +74,7 @@ class ReservationIndex:
 
     @classmethod
     def from_table(cls, table) -> "ReservationIndex":
-        """The index of what ``table`` (a :class:`~shared.reservations.ReservationTable`) holds now."""
+        """The index of what ``table`` (a :class:`~chronofleet.shared.reservations.ReservationTable`) holds now."""
         index = cls(table.graph, table.lane_count)
         for holder_of, pool, size in ((table.node_holder, index.nodes, table.graph.node_count),
                                       (table.lane_holder, index.lanes, table.lane_count)):

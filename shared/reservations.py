@@ -16,7 +16,7 @@ Rules (the paper's reservation semantics, made exact):
   docs/planning.md, "Executing plans with delays").
 
 Robots are named by string ids; nodes and lanes by the integer indices of a
-:class:`~shared.compiled.CompiledGraph`.  A timed path is stored as a list of *positions*, one per
+:class:`~chronofleet.shared.compiled.CompiledGraph`.  A timed path is stored as a list of *positions*, one per
 step from its first step: a node index ``n`` (``0 <= n < V``) or ``V + e`` for "on edge ``e``".
 """
 
@@ -25,10 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
 
-from shared.compiled import CompiledGraph
+from chronofleet.shared.compiled import CompiledGraph
 
 if TYPE_CHECKING:
-    from shared.reservation_index import ReservationIndex
+    from chronofleet.shared.reservation_index import ReservationIndex
 
 
 class ReservationConflict(RuntimeError):
@@ -71,7 +71,7 @@ class ReservationTable:
         self._index: ReservationIndex | None = None  # the same node-steps and lane-steps as arrays, once asked for
 
     def index(self) -> ReservationIndex:
-        """This table's node-steps and lane-steps as sorted arrays (:mod:`shared.reservation_index`).
+        """This table's node-steps and lane-steps as sorted arrays (:mod:`chronofleet.shared.reservation_index`).
 
         Built from the dicts on first call, then kept up to date by every change that goes through
         this class (:meth:`reserve`, :meth:`release`, :meth:`forget_before`, :meth:`put_back`, ...);
@@ -79,7 +79,7 @@ class ReservationTable:
         asks, so a table searched by the readable one never pays for it.
         """
         if self._index is None:
-            from shared.reservation_index import ReservationIndex
+            from chronofleet.shared.reservation_index import ReservationIndex
 
             self._index = ReservationIndex.from_table(self)
         return self._index

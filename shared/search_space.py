@@ -8,7 +8,7 @@ A *state* is a node together with the heading the robot has there: the exit angl
 arrived by, or "free" before its first move.  Only headings that can actually occur at a node are
 states, so a grid node has at most five (four directions and free).  A *move* from state ``s``
 follows one out-edge of its node and lands in the state (target, exit heading of the edge).  Its
-price is ``wd * d + wp * P(turn) + w_wait * rotation_steps`` (see :mod:`shared.costs`).
+price is ``wd * d + wp * P(turn) + w_wait * rotation_steps`` (see :mod:`chronofleet.shared.costs`).
 
 The heuristic is the exact cost-to-go of a single robot on the empty map, from every state to a
 goal node, found by one backward Dijkstra over the state graph.  It is admissible and consistent,
@@ -28,8 +28,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from shared.compiled import CompiledGraph
-from shared.costs import CostModel
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.costs import CostModel
 
 INF = math.inf
 _ZERO_WEIGHT = 1e-12  # SciPy treats stored zeros as missing edges; real zero costs become this
@@ -100,7 +100,7 @@ class SearchSpace:
         """
         if angle is None:
             return self.state(node)
-        from shared.graph import normalize_angle
+        from chronofleet.shared.graph import normalize_angle
 
         a = normalize_angle(angle)
         for s in self.states_at[node]:

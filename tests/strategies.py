@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from shared.graph import Graph, grid_from_passable
+from chronofleet.shared.graph import Graph, grid_from_passable
 
 
 @st.composite

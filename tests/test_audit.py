@@ -16,9 +16,8 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for `shared`
 
-from shared.audit import (  # noqa: E402
+from chronofleet.shared.audit import (  # noqa: E402
     CONFLICT_KINDS,
     MOVEMENT_KINDS,
     AuditReport,
@@ -26,7 +25,7 @@ from shared.audit import (  # noqa: E402
     audit_plan,
     format_report,
 )
-from shared.graph import Graph, grid_from_passable  # noqa: E402
+from chronofleet.shared.graph import Graph, grid_from_passable  # noqa: E402
 
 HYPOTHESIS = settings(deadline=None, max_examples=100)
 
@@ -320,7 +319,7 @@ def test_audit_shares_no_code_with_the_planners():
             imported.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module or "")
-    assert {m for m in imported if m.startswith("shared")} == {"shared.graph"}
+    assert {m for m in imported if m.startswith("chronofleet.")} == {"chronofleet.shared.graph"}
 
 
 # -- the report -----------------------------------------------------------------------------

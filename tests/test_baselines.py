@@ -23,12 +23,12 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from shared.audit import audit_plan, format_report
-from shared.costs import CostModel
-from shared.graph import Graph, grid_node_id
-from shared.plan import Plan, is_edge_position, split_edge_position
-from shared.planners import PLANNERS, Agent, Problem, cbs, prioritized, reservation_dijkstra, whca
-from shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph, grid_node_id
+from chronofleet.shared.plan import Plan, is_edge_position, split_edge_position
+from chronofleet.shared.planners import PLANNERS, Agent, Problem, cbs, prioritized, reservation_dijkstra, whca
+from chronofleet.shared.reservations import ReservationTable, TimedPath
 
 HYPOTHESIS = settings(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 CBS_TEST_OPTIONS = {"time_limit": 0.3}

@@ -8,20 +8,18 @@ produces every output file, and the resume test checks that finished rows are no
 from __future__ import annotations
 
 import csv
-import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))  # the repo root, for `bench` and `shared`
 
-from bench import PlannerRun, planner_options, run_planner  # noqa: E402
-from bench import metrics as M  # noqa: E402
-from shared.costs import CostModel  # noqa: E402
-from shared.graph import Graph, grid_from_passable  # noqa: E402
-from shared.plan import Plan, RobotPlan, Unplanned  # noqa: E402
-from shared.planners import PLANNERS, Agent, Problem  # noqa: E402
+from chronofleet.bench import PlannerRun, planner_options, run_planner  # noqa: E402
+from chronofleet.bench import metrics as M  # noqa: E402
+from chronofleet.shared.costs import CostModel  # noqa: E402
+from chronofleet.shared.graph import Graph, grid_from_passable  # noqa: E402
+from chronofleet.shared.plan import Plan, RobotPlan, Unplanned  # noqa: E402
+from chronofleet.shared.planners import PLANNERS, Agent, Problem  # noqa: E402
 
 DATA = REPO / "tests" / "data"
 
@@ -209,7 +207,7 @@ def csv_rows(path: Path) -> list[dict[str, str]]:
 
 @pytest.mark.slow
 def test_bench_paper_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
-    from coordinator.cli import main as cli_main
+    from chronofleet.coordinator.cli import main as cli_main
 
     assert cli_main(["bench", "paper", *paper_args(tmp_path)]) == 0
     runs = tmp_path / "paper_runs.csv"
@@ -224,7 +222,7 @@ def test_bench_paper_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
         assert (tmp_path / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # resume: nothing is run again when every row is there ...
-    import bench.paper as paper
+    import chronofleet.bench.paper as paper
 
     calls: list[str] = []
     real_run_planner = paper.run_planner
@@ -249,7 +247,7 @@ def test_bench_paper_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
 
 
 def test_bench_paper_refuses_a_csv_with_other_columns(tmp_path):
-    import bench.paper as paper
+    import chronofleet.bench.paper as paper
 
     (tmp_path / "paper_runs.csv").write_text("map,k\nx,1\n")
     with pytest.raises(ValueError, match="--fresh"):
@@ -259,7 +257,7 @@ def test_bench_paper_refuses_a_csv_with_other_columns(tmp_path):
 @pytest.mark.slow
 def test_bench_paper_gives_up_on_a_planner_after_its_time_outs(tmp_path, monkeypatch, capsys):
     """--give-up 2: two time-outs at k=5 skip the third seed and all of k=10, also on resume."""
-    import bench.paper as paper
+    import chronofleet.bench.paper as paper
 
     calls: list[tuple[str, int]] = []
     real_run_planner = paper.run_planner
@@ -297,7 +295,7 @@ def test_bench_paper_gives_up_on_a_planner_after_its_time_outs(tmp_path, monkeyp
 # -- bench movingai and make bench ----------------------------------------------------------
 @pytest.mark.slow
 def test_bench_movingai_writes_csv_and_markdown(tmp_path, capsys):
-    import bench.movingai as movingai
+    import chronofleet.bench.movingai as movingai
 
     assert movingai.main(["--map", str(DATA / "empty-16-16.map"), "--scen", str(DATA / "empty-16-16-random-1.scen"),
                           "--agents", "4,8", "--planners", "reservation-dijkstra", "--out", str(tmp_path)]) == 0
@@ -312,7 +310,7 @@ def test_bench_movingai_writes_csv_and_markdown(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_make_bench_reports_machine_and_skips_what_it_says(tmp_path, capsys):
-    import bench.planning as planning
+    import chronofleet.bench.planning as planning
 
     assert planning.main(["--maps", "warehouse-small", "--robots", "5,10", "--seeds", "2", "--movingai-agents", "",
                           "--planners", "reservation-dijkstra", "--max-k", "reservation-dijkstra=5",
@@ -328,7 +326,7 @@ def test_make_bench_reports_machine_and_skips_what_it_says(tmp_path, capsys):
 @pytest.mark.slow
 def test_bench_paper_divides_by_the_reference_planner_of_the_same_instance(tmp_path, monkeypatch, capsys):
     """With a stand-in "cbs" that plans like the paper's method, every ratio is exactly 1."""
-    import bench.paper as paper
+    import chronofleet.bench.paper as paper
 
     monkeypatch.setitem(PLANNERS, "cbs", PLANNERS["reservation-dijkstra"])
     args = paper_args(tmp_path)
@@ -343,7 +341,7 @@ def test_bench_paper_divides_by_the_reference_planner_of_the_same_instance(tmp_p
 
 @pytest.mark.slow
 def test_bench_slow_robots_writes_its_table(tmp_path, capsys):
-    import bench.slow_robots as slow_robots
+    import chronofleet.bench.slow_robots as slow_robots
 
     out = tmp_path / "slow.md"
     assert slow_robots.main(["--seeds", "1", "--robots", "8", "--steps", "40", "--out", str(out)]) == 0
@@ -354,8 +352,8 @@ def test_bench_slow_robots_writes_its_table(tmp_path, capsys):
 
 
 def test_single_robot_bench_compares_the_searches_on_a_small_instance(tmp_path):
-    """bench.single_robot on 20 robots: both searches plan them all with the same costs."""
-    from bench import single_robot
+    """chronofleet.bench.single_robot on 20 robots: both searches plan them all with the same costs."""
+    from chronofleet.bench import single_robot
 
     code = single_robot.main(["--agents", "20", "--repeats", "1", "--no-compile-time", "--out", str(tmp_path)])
     text = (tmp_path / "single_robot.md").read_text()

@@ -14,8 +14,8 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from coordinator.store import Store
-from files.maps import load_map
+from chronofleet.coordinator.store import Store
+from chronofleet.files.maps import load_map
 from tests.test_daemon import free_endpoint
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
@@ -25,7 +25,7 @@ MAPS = REPO / "maps"
 
 
 def chronofleet(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "coordinator.cli", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=300)
 
 
@@ -106,7 +106,7 @@ def test_live_demo_runs_coordinator_robots_and_dispatcher(tmp_path):
 
 def coordinator(*args: str, prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     """Start ``chronofleet coordinator`` on a free port; it must end by itself (here: refuse to start)."""
-    argv = [*prefix, sys.executable, "-m", "coordinator.cli", "coordinator", *args]
+    argv = [*prefix, sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", *args]
     if "--listen" not in args and "--connect" not in args:
         argv += ["--listen", free_endpoint()]
     return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
@@ -196,7 +196,7 @@ def test_coordinator_option_mistakes(tmp_path):
 def test_an_internal_error_is_not_taken_for_bad_input(monkeypatch):
     """Only named errors are input problems: a ValueError from a bug in plan or coordinator keeps
     its traceback instead of passing for a one-line usage error."""
-    from coordinator import cli, daemon
+    from chronofleet.coordinator import cli, daemon
 
     def bug(args):
         raise ValueError("a bug, not the user's input")
@@ -265,3 +265,15 @@ def test_plan_options_that_do_not_apply_are_one_line_and_exit_2(tmp_path, option
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"chronofleet plan: error: {result.stderr.split('error: ', 1)[1].strip()}"]
     assert message in result.stderr
+
+
+def test_a_long_plan_shows_its_time_against_the_limit_and_a_quick_one_shows_nothing():
+    """`plan --planner cbs` used to be a minute of silence: past a couple of seconds, the time
+    spent of --time-limit is shown on stderr (lines here, a bar on a terminal); stdout keeps the result."""
+    slow = chronofleet("plan", "--map", str(MAPS / "room-32-32-4.map"), "--random", "40", "--seed", "1",
+                       "--planner", "cbs", "--time-limit", "3")
+    lines = [line for line in slow.stderr.splitlines() if line.startswith("planning: ")]
+    assert lines and lines[-1].startswith("planning: 3/3 s of --time-limit: 40 robot(s), cbs"), slow.stderr
+    assert "planning:" not in slow.stdout and "planner cbs on room-32-32-4" in slow.stdout
+    quick = chronofleet("plan", "--map", str(MAPS / "figure1.yaml"), "--random", "2", "--min-distance", "2")
+    assert quick.returncode == 0 and quick.stderr == "", quick.stderr

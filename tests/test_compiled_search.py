@@ -1,10 +1,10 @@
 """The compiled safe-interval search against its model, the readable one, on tables that change.
 
-The readable search (:mod:`shared.planners.safe_interval_search`) is the judge: on random maps and
+The readable search (:mod:`chronofleet.shared.planners.safe_interval_search`) is the judge: on random maps and
 random histories of a reservation table (robots reserving, releasing, parking, being truncated
 and forgotten, the planned robot itself holding steps) the compiled search must return a path of
 the same cost, or fail as the readable one does, and every path it returns must be free in the
-table.  The table's sorted arrays (:mod:`shared.reservation_index`), which the compiled search
+table.  The table's sorted arrays (:mod:`chronofleet.shared.reservation_index`), which the compiled search
 reads, are kept up to date by those changes and must say what the table's dicts say.
 """
 
@@ -15,11 +15,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared.costs import CostModel
-from shared.graph import Graph, grid_from_passable
-from shared.planners import compiled_search, reservation_dijkstra, safe_interval_search
-from shared.planners.problem import Agent, Problem
-from shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.planners import compiled_search, reservation_dijkstra, safe_interval_search
+from chronofleet.shared.planners.problem import Agent, Problem
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from tests.strategies import maps
 
 

@@ -20,12 +20,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from connection import DEFAULT_ENDPOINT, ConnectionSettings, Role, SessionError, add_connection_options, session_config
-from connection.config import config_value, endpoints_of
-from connection.zenoh_log import check_zenoh_log_spec
-from coordinator.local_fleet import open_when_ready, stop_process
-from coordinator.dispatcher import Dispatcher
-from shared.protocol import Keys
+from chronofleet.connection import DEFAULT_ENDPOINT, ConnectionSettings, Role, SessionError, add_connection_options, session_config
+from chronofleet.connection.config import config_value, endpoints_of
+from chronofleet.connection.zenoh_log import check_zenoh_log_spec
+from chronofleet.coordinator.local_fleet import open_when_ready, stop_process
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.shared.protocol import Keys
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
@@ -38,7 +38,7 @@ def free_endpoint() -> str:
 
 
 def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
 
 
 def parse(role: Role, *argv: str) -> ConnectionSettings:
@@ -201,7 +201,7 @@ with their role and whether they host robots (a ``{robot}`` pattern in ``--confi
 
 
 def test_every_command_that_talks_zenoh_takes_the_same_connection_options():
-    from coordinator.cli import build_parser
+    from chronofleet.coordinator.cli import build_parser
 
     commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
     for name, (role, per_robot) in ZENOH_COMMANDS.items():

@@ -1,6 +1,6 @@
 """The coordinator daemon as it is deployed: a subprocess serving real Zenoh on loopback.
 
-Each test starts ``python -m coordinator.cli coordinator`` on a free 127.0.0.1 port with
+Each test starts ``python -m chronofleet.coordinator.cli coordinator`` on a free 127.0.0.1 port with
 ``--step-seconds 0.05`` and talks to it through one client session of its own, which plays the
 dispatcher (puts tasks, watches ``tasks/*/status``) and the robots (liveliness token, announce
 query, plans driven as far as they are released, progress every step).  Nothing is mocked: the codecs, the bridge into
@@ -29,11 +29,11 @@ import msgpack
 import pytest
 import zenoh
 
-from connection import session_config
-from files.maps import load_map
-from shared import protocol
-from shared.audit import audit_plan
-from shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,
+from chronofleet.connection import session_config
+from chronofleet.files.maps import load_map
+from chronofleet.shared import protocol
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.protocol import (MAX_PAYLOAD_BYTES, Announce, AnnounceReply, Clock, Keys, Progress, Release,
                              RobotPlan, TaskRequest, TaskStatus, encode)
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
@@ -89,7 +89,7 @@ class Daemon:
 
     def __init__(self, map_path: Path, endpoint: str | None, *extra: str):
         self.endpoint = endpoint
-        argv = [sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(map_path), "--fleet", FLEET,
+        argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(map_path), "--fleet", FLEET,
                 "--step-seconds", str(STEP), *extra]
         if endpoint is not None:
             argv += ["--listen", endpoint]
@@ -911,7 +911,7 @@ def test_sigterm_under_a_stream_of_progress_still_ends_the_daemon(islands_map: P
 def test_a_data_folder_of_another_map_is_refused_with_a_reason(islands_map: Path, tmp_path: Path):
     """Resuming from state made on another map would reserve nodes that do not exist: refuse."""
     data = tmp_path / "data"
-    first = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(islands_map),
+    first = subprocess.Popen([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(islands_map),
                               "--listen", free_endpoint(), "--data", str(data), "--step-seconds", "0.05"],
                              cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
@@ -920,7 +920,7 @@ def test_a_data_folder_of_another_map_is_refused_with_a_reason(islands_map: Path
     finally:
         first.terminate()
         first.wait(timeout=10)
-    other = subprocess.run([sys.executable, "-m", "coordinator.cli", "coordinator", "--map",
+    other = subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map",
                             str(REPO / "maps" / "warehouse-small.yaml"), "--listen", free_endpoint(),
                             "--data", str(data), "--step-seconds", "0.05"],
                            cwd=REPO, capture_output=True, text=True, timeout=60)

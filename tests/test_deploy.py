@@ -20,8 +20,8 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from connection.fleet_description import FleetDescriptionError, fleet_description_from, read_fleet_description
-from connection.deployment import Deployment
+from chronofleet.connection.fleet_description import FleetDescriptionError, fleet_description_from, read_fleet_description
+from chronofleet.connection.deployment import Deployment
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
@@ -40,7 +40,7 @@ FLEET = {
 
 def deploy(tmp_path: Path, doc: dict, *extra: str) -> subprocess.CompletedProcess:
     (tmp_path / "fleet.yaml").write_text(yaml.safe_dump(doc))
-    return subprocess.run([sys.executable, "-m", "coordinator.cli", "deploy", str(tmp_path / "fleet.yaml"),
+    return subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", "deploy", str(tmp_path / "fleet.yaml"),
                            "--out", str(tmp_path / "out"), *extra], cwd=REPO, capture_output=True, text=True,
                           timeout=60)
 

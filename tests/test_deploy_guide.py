@@ -48,7 +48,7 @@ def test_the_guide_gives_a_working_mutual_tls_fleet(tmp_path):
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     wrapper = bin_dir / "chronofleet"
-    wrapper.write_text(f'#!/bin/sh\nPYTHONPATH={REPO} exec {sys.executable} -m coordinator.cli "$@"\n')
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} -m chronofleet.coordinator.cli "$@"\n')
     wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
     work = tmp_path / "checkout"
     work.mkdir()

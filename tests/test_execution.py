@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.local_fleet import LocalFleet, chronofleet_command as cli
-from files.maps import load_map
-from shared.audit import audit_plan
+from chronofleet.coordinator.local_fleet import LocalFleet, chronofleet_command as cli
+from chronofleet.files.maps import load_map
+from chronofleet.shared.audit import audit_plan
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
@@ -52,9 +52,9 @@ def test_a_robot_that_hangs_mid_task_is_routed_around(tmp_path):
     """A robot hangs while driving (its token stays): after the timeout the coordinator holds it
     where it may be, re-routes whoever needed to pass, fails its task, and nobody collides."""
 
-    from coordinator.dispatcher import Dispatcher, random_tasks
-    from shared.instances import hop_distances
-    from shared.protocol import Keys, TaskRequest
+    from chronofleet.coordinator.dispatcher import Dispatcher, random_tasks
+    from chronofleet.shared.instances import hop_distances
+    from chronofleet.shared.protocol import Keys, TaskRequest
 
     record = tmp_path / "executed.json"
     graph = load_map(MAP)

@@ -17,11 +17,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from connection import session_config
-from coordinator import cli
-from coordinator.dispatcher import Patience, TaskWatch, counts_line, unfinished_lines
-from coordinator.local_fleet import stop_process
-from shared.protocol import TaskRequest
+from chronofleet.connection import session_config
+from chronofleet.coordinator import cli
+from chronofleet.coordinator.dispatcher import Patience, TaskWatch, counts_line, unfinished_lines
+from chronofleet.coordinator.local_fleet import stop_process
+from chronofleet.shared.protocol import TaskRequest
 from tests.test_daemon import free_endpoint
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
@@ -33,7 +33,7 @@ OFFICE = str(MAPS / "office-narrow.yaml")
 
 
 def chronofleet(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "coordinator.cli", *args], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", *args], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -49,15 +49,15 @@ def one_line_error(result: subprocess.CompletedProcess, command: str, *fragments
 
 
 def start_coordinator(endpoint: str, *options: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", "coordinator", "--map", SMALL,
+    return subprocess.Popen([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", SMALL,
                              "--listen", endpoint, *options], cwd=REPO, stderr=stderr, text=True)
 
 
 def wait_for_coordinator(endpoint: str, timeout: float = 30.0) -> None:
     """Until the coordinator answers its status query (it may still be importing)."""
-    from coordinator.local_fleet import open_when_ready
-    from coordinator.dispatcher import Dispatcher
-    from shared.protocol import Keys
+    from chronofleet.coordinator.local_fleet import open_when_ready
+    from chronofleet.coordinator.dispatcher import Dispatcher
+    from chronofleet.shared.protocol import Keys
 
     with open_when_ready(endpoint, timeout=timeout) as session:
         helper = Dispatcher(session, Keys())
@@ -111,7 +111,7 @@ def test_a_folder_where_a_file_is_due_is_one_line(tmp_path):
 
 def test_os_and_zenoh_errors_are_one_line(monkeypatch, capsys):
     """What the operating system or Zenoh refuses ends in one line, naming the file or the reason."""
-    from coordinator import render
+    from chronofleet.coordinator import render
 
     def denied(args):
         raise PermissionError(13, "Permission denied", "/srv/fleet/plan.json")
@@ -138,8 +138,8 @@ def test_a_bug_in_a_tool_keeps_its_traceback(monkeypatch, command):
     """A plain ValueError is a bug in every command (the bench modules aside): not a usage line."""
     import importlib
 
-    module = {"dispatch": "coordinator.dispatcher", "watch": "coordinator.watch", "render": "coordinator.render",
-              "demo": "coordinator.demo", "swarm": "robot_client.swarm"}[command[0]]
+    module = {"dispatch": "chronofleet.coordinator.dispatcher", "watch": "chronofleet.coordinator.watch", "render": "chronofleet.coordinator.render",
+              "demo": "chronofleet.coordinator.demo", "swarm": "chronofleet.robot_client.swarm"}[command[0]]
 
     def bug(args):
         raise ValueError("a bug, not the user's input")
@@ -267,7 +267,7 @@ def test_unfinished_lines_say_state_robot_and_planned_arrival():
 def test_watch_fits_80_columns_and_runs_until_told(coordinator_endpoint):
     from rich.console import Console
 
-    from coordinator.watch import status_table
+    from chronofleet.coordinator.watch import status_table
 
     status = {"fleet": "default", "map": "warehouse-10-20-10-2-1", "step": 123456,
               "robots": {f"robot-{i:03d}": {"node": "123,45", "idle": False, "alive": True, "silent": False,
@@ -290,7 +290,7 @@ def test_watch_fits_80_columns_and_runs_until_told(coordinator_endpoint):
 
 def test_watch_ends_quietly_on_ctrl_c(coordinator_endpoint):
     """Not a terminal, so rich draws only when the view ends: the drawing says it ran."""
-    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "watch", "--connect", coordinator_endpoint],
+    proc = subprocess.Popen([sys.executable, "-m", "chronofleet.coordinator.cli", "watch", "--connect", coordinator_endpoint],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         try:

@@ -9,12 +9,12 @@ import pytest
 
 import numpy as np
 
-from bench.fleet_sim import OrderViolation, simulate
-from files.maps import load_map
-from shared.audit import audit_plan
-from shared.fleet import ASIDE_PREFIX, RESEND_STEPS, SLOW_PACE, Fleet
-from shared.graph import Graph, grid_from_passable
-from shared.protocol import Release, RobotPlan, TaskRequest, TaskStatus
+from chronofleet.bench.fleet_sim import OrderViolation, simulate
+from chronofleet.files.maps import load_map
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.fleet import ASIDE_PREFIX, RESEND_STEPS, SLOW_PACE, Fleet
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.protocol import Release, RobotPlan, TaskRequest, TaskStatus
 
 MAPS = Path(__file__).resolve().parent.parent / "maps"
 EPOCH, DT = 1000.0, 1.0

@@ -5,11 +5,11 @@ coordinator restarts from its saved records (sometimes with the last batch of me
 published, as after a SIGKILL between commit and publish), robots that restart and announce where
 they physically stand, robots that hang (token gone after a lease, then back, catching up),
 forged progress naming a robot's order at its last index, and tasks all along.  Each robot is a
-:class:`~robot_client.follower.PlanFollower` on a :class:`~robot_client.driver.SimulatedDriver`,
+:class:`~chronofleet.robot_client.follower.PlanFollower` on a :class:`~chronofleet.robot_client.driver.SimulatedDriver`,
 the code real robots run.
 
 The judge is what the robots physically did: their positions step by step go through the
-independent audit (:func:`shared.audit.audit_plan`, ``planner: executed``); a task is done only
+independent audit (:func:`chronofleet.shared.audit.audit_plan`, ``planner: executed``); a task is done only
 when the robot it was given to stands on its goal; nothing is done twice; and once the faults are
 over, every accepted task gets done (no deadlock, no lost message, no task given up).
 """
@@ -24,13 +24,13 @@ from dataclasses import asdict, dataclass, field
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from robot_client.driver import Faults, SimulatedDriver
-from robot_client.follower import PlanFollower
-from shared.audit import audit_plan
-from shared.fleet import Fleet
-from shared.graph import Graph, grid_from_passable
-from shared.plan import is_edge_position
-from shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
+from chronofleet.robot_client.driver import Faults, SimulatedDriver
+from chronofleet.robot_client.follower import PlanFollower
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.plan import is_edge_position
+from chronofleet.shared.protocol import Message, Release, RobotPlan, TaskRequest, TaskStatus
 
 EPOCH, DT = 1000.0, 1.0
 

@@ -1,4 +1,4 @@
-"""The bounded fuzz benchmark (``python -m bench.fuzz --quick``) as a test: real daemon, real swarm
+"""The bounded fuzz benchmark (``python -m chronofleet.bench.fuzz --quick``) as a test: real daemon, real swarm
 of 20 robots, 2,000 hostile messages on every input, the recording audited.
 
 It takes about 40 s: the only test that needs the whole system under attack for that long.
@@ -11,8 +11,8 @@ import random
 
 import pytest
 
-from bench.fuzz import DoneEvent, FuzzSettings, early_dones, phantom_nodes, run
-from shared.graph import grid_from_passable
+from chronofleet.bench.fuzz import DoneEvent, FuzzSettings, early_dones, phantom_nodes, run
+from chronofleet.shared.graph import grid_from_passable
 
 
 # -- the benchmark's own judgement, on hand-made data ---------------------------------------

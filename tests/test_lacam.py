@@ -8,7 +8,7 @@
   search.
 * Every plan passes the independent audit, ``gap=1`` plans have no robot on a node the step
   after another, costs are recomputed from the paths, and every joint step of the search is
-  valid by the readable rules of :mod:`shared.planners.joint_steps`.
+  valid by the readable rules of :mod:`chronofleet.shared.planners.joint_steps`.
 * PIBT under random constraints only ever returns valid joint steps.
 """
 
@@ -23,13 +23,13 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from shared.audit import audit_plan, format_report
-from shared.costs import CostModel
-from shared.graph import Graph, grid_node_id
-from shared.planners import PLANNERS, Agent, Problem, lacam, reservation_dijkstra
-from shared.planners.lacam import LaCAM
-from shared.planners.retiming import RetimingError, retime
-from shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph, grid_node_id
+from chronofleet.shared.planners import PLANNERS, Agent, Problem, lacam, reservation_dijkstra
+from chronofleet.shared.planners.lacam import LaCAM
+from chronofleet.shared.planners.retiming import RetimingError, retime
+from chronofleet.shared.reservations import ReservationTable, TimedPath
 from tests.test_baselines import _largest_component, grid, joint_optimum, recomputed_cost
 from tests.test_reservation_dijkstra import following_moves
 

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.dispatcher import Dispatcher
-from coordinator.live_audit import RunRecorder
-from coordinator.local_fleet import LocalFleet, chronofleet_command as cli, free_port, stop_process
-from shared.audit import audit_plan
-from shared.graph import Graph
-from shared.protocol import Keys, Progress
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.coordinator.live_audit import RunRecorder
+from chronofleet.coordinator.local_fleet import LocalFleet, chronofleet_command as cli, free_port, stop_process
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import Keys, Progress
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"

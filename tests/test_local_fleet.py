@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.local_fleet import FleetProcessError, LocalFleet
+from chronofleet.coordinator.local_fleet import FleetProcessError, LocalFleet
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"

@@ -9,26 +9,24 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # the repo root, for `shared`, `coordinator` and `bench`
 
-from bench import lifelong  # noqa: E402
-from bench.lifelong import LorrDelays, LorrTaskFeed, run_lifelong  # noqa: E402
-from files.maps import load_lorr_problem  # noqa: E402
-from shared.mapformats import MapFormatError  # noqa: E402
-from shared.mapformats.lorr import (  # noqa: E402
+from chronofleet.bench import lifelong  # noqa: E402
+from chronofleet.bench.lifelong import LorrDelays, LorrTaskFeed, run_lifelong  # noqa: E402
+from chronofleet.files.maps import load_lorr_problem  # noqa: E402
+from chronofleet.shared.mapformats import MapFormatError  # noqa: E402
+from chronofleet.shared.mapformats.lorr import (  # noqa: E402
     DelayConfig,
     location_node,
     parse_lorr_map,
     parse_lorr_problem,
     parse_lorr_tasks,
 )
-from shared.protocol import TaskStatus  # noqa: E402
+from chronofleet.shared.protocol import TaskStatus  # noqa: E402
 
 LORR = ROOT / "maps" / "lorr"
 
@@ -241,7 +239,7 @@ def test_the_bench_reports_a_bad_problem_in_one_line(tmp_path, capsys):
 
 
 def test_load_map_reads_a_lorr_map_as_the_same_graph():
-    from files.maps import load_map
+    from chronofleet.files.maps import load_map
 
     path = LORR / "maps" / "warehouse_small.map"
     strict = parse_lorr_map(path.read_text(), path.name)

@@ -10,18 +10,16 @@ from __future__ import annotations
 import collections
 import math
 import random
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # the repo root, for `shared` and `coordinator`
 
-from files.maps import TaskSpec, load_map, load_scen, load_tasks, parse_tasks  # noqa: E402
-from shared.graph import Graph  # noqa: E402
-from shared.mapformats import (  # noqa: E402
+from chronofleet.files.maps import TaskSpec, load_map, load_scen, load_tasks, parse_tasks  # noqa: E402
+from chronofleet.shared.graph import Graph  # noqa: E402
+from chronofleet.shared.mapformats import (  # noqa: E402
     MapFormatError,
     check_scen_on_graph,
     parse_map,

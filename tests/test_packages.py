@@ -1,8 +1,9 @@
 """The packages' dependencies point one way (docs/architecture.md, "Packages").
 
-A robot that embeds :class:`robot_client.RobotClient` must not drag in the coordinator daemon's
-package, nor the daemon the robot's; what both need lives in :mod:`connection` (sessions),
-:mod:`files` (map and plan files, the event log) and :mod:`shared` (the pure core).  These tests
+A robot that embeds :class:`chronofleet.robot_client.RobotClient` must not drag in the coordinator
+daemon's package, nor the daemon the robot's; what both need lives in :mod:`chronofleet.connection`
+(sessions), :mod:`chronofleet.files` (map and plan files, the event log) and :mod:`chronofleet.shared`
+(the pure core).  And all of it is one package, ``chronofleet``: no generic top-level names.  These tests
 read every module's syntax tree, so an import anywhere in a module counts: at the top, inside a
 function, under ``TYPE_CHECKING``, or a literal ``importlib.import_module("...")``.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -23,7 +25,7 @@ def imported_modules(path: Path, package: str | None = None) -> set[str]:
     """Every module ``path`` imports, as absolute dotted names (relative imports resolved
     against ``package``, by default the one the file is in)."""
     if package is None:
-        package = ".".join(path.relative_to(REPO).with_suffix("").parts[:-1])
+        package = ".".join(("chronofleet",) + path.relative_to(REPO).with_suffix("").parts[:-1])
     names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
         if isinstance(node, ast.Import):
@@ -35,7 +37,7 @@ def imported_modules(path: Path, package: str | None = None) -> set[str]:
             else:
                 module = node.module or ""
             names.add(module)
-            names.update(f"{module}.{alias.name}" for alias in node.names)  # "from shared import protocol"
+            names.update(f"{module}.{alias.name}" for alias in node.names)  # "from chronofleet.shared import protocol"
         elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
                 and isinstance(node.args[0].value, str) and _is_dynamic_import(node.func):
             names.add(node.args[0].value)
@@ -54,7 +56,8 @@ def modules_of(package: str) -> list[Path]:
 
 
 def offending_imports(package: str, forbidden: tuple[str, ...]) -> list[str]:
-    """``file: module`` for every import in ``package`` of a module under one of ``forbidden``."""
+    """``file: module`` for every import in folder ``package`` of a module under one of ``forbidden``
+    (``chronofleet.``-names, e.g. ``chronofleet.coordinator``, or outside ones such as ``zenoh``)."""
     found = []
     for path in modules_of(package):
         for name in sorted(imported_modules(path)):
@@ -63,14 +66,22 @@ def offending_imports(package: str, forbidden: tuple[str, ...]) -> list[str]:
     return found
 
 
+OURS = ("shared", "connection", "files", "coordinator", "robot_client", "bench")
+"""The folders that are chronofleet's subpackages."""
+
+
+def ours(*folders: str) -> tuple[str, ...]:
+    return tuple(f"chronofleet.{folder}" for folder in folders)
+
+
 RULES = [
-    # (package, the top-level packages it must not import, why)
-    ("robot_client", ("coordinator",), "a robot embedding RobotClient must not need the daemon's package"),
-    ("coordinator", ("robot_client",), "the daemon must not need the robots' package"),
-    ("connection", ("coordinator", "robot_client", "files", "bench"), "both sides import it; it imports neither"),
-    ("files", ("coordinator", "robot_client", "connection", "bench", "zenoh"),
+    # (folder, the modules it must not import, why)
+    ("robot_client", ours("coordinator"), "a robot embedding RobotClient must not need the daemon's package"),
+    ("coordinator", ours("robot_client"), "the daemon must not need the robots' package"),
+    ("connection", ours("coordinator", "robot_client", "files", "bench"), "both sides import it; it imports neither"),
+    ("files", ours("coordinator", "robot_client", "connection", "bench") + ("zenoh",),
      "both sides import it; it imports neither, and has no network"),
-    ("shared", ("coordinator", "robot_client", "connection", "files", "bench", "zenoh"),
+    ("shared", ours("coordinator", "robot_client", "connection", "files", "bench") + ("zenoh",),
      "the core is pure: no I/O, no Zenoh"),
 ]
 
@@ -85,27 +96,29 @@ def test_the_import_reader_sees_every_kind_of_import(tmp_path: Path) -> None:
     source = tmp_path / "sample.py"
     source.write_text(
         "import zenoh\n"
-        "from shared import protocol\n"
+        "from chronofleet.shared import protocol\n"
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n"
-        "    from coordinator.daemon import Daemon\n"
+        "    from chronofleet.coordinator.daemon import Daemon\n"
         "def later():\n"
-        "    from robot_client.follower import PlanFollower\n"
+        "    from chronofleet.robot_client.follower import PlanFollower\n"
         "    import importlib\n"
         "    from .driver import Driver\n"
-        "    return importlib.import_module('files.maps')\n")
-    names = imported_modules(source, package="robot_client")
-    assert {"zenoh", "shared.protocol", "coordinator.daemon", "robot_client.follower", "robot_client.driver",
-            "files.maps"} <= names
+        "    return importlib.import_module('chronofleet.files.maps')\n")
+    names = imported_modules(source, package="chronofleet.robot_client")
+    assert {"zenoh", "chronofleet.shared.protocol", "chronofleet.coordinator.daemon",
+            "chronofleet.robot_client.follower", "chronofleet.robot_client.driver", "chronofleet.files.maps"} <= names
     # and on the real tree: robot_client's client imports its follower, the daemon its store
-    assert "robot_client.follower" in imported_modules(REPO / "robot_client" / "client.py")
-    assert "coordinator.store" in imported_modules(REPO / "coordinator" / "daemon.py")
+    assert "chronofleet.robot_client.follower" in imported_modules(REPO / "robot_client" / "client.py")
+    assert "chronofleet.coordinator.store" in imported_modules(REPO / "coordinator" / "daemon.py")
 
 
 @pytest.mark.parametrize("side, modules, other", [
-    ("robot_client", ["robot_client", "robot_client.swarm", "robot_client.swarm_state"], "coordinator"),
-    ("coordinator", ["coordinator.daemon", "coordinator.dispatcher", "coordinator.live_audit", "coordinator.watch",
-                     "coordinator.store", "coordinator.local_fleet"], "robot_client"),
+    ("robot_client", ["chronofleet.robot_client", "chronofleet.robot_client.swarm",
+                      "chronofleet.robot_client.swarm_state"], "chronofleet.coordinator"),
+    ("coordinator", ["chronofleet.coordinator.daemon", "chronofleet.coordinator.dispatcher",
+                     "chronofleet.coordinator.live_audit", "chronofleet.coordinator.watch",
+                     "chronofleet.coordinator.store", "chronofleet.coordinator.local_fleet"], "chronofleet.robot_client"),
 ])
 def test_importing_one_side_loads_nothing_of_the_other(side: str, modules: list[str], other: str) -> None:
     """The same rule as loaded in a fresh interpreter: nothing pulls the other side in on the way
@@ -115,3 +128,42 @@ def test_importing_one_side_loads_nothing_of_the_other(side: str, modules: list[
     result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]", f"importing {side} loaded {result.stdout.strip()}"
+
+
+def test_every_import_of_our_code_names_the_chronofleet_package() -> None:
+    """``import shared`` works from the checkout's root by accident (the folder is on the path) and
+    would load a second copy of every module beside ``chronofleet.shared``, with classes that are
+    not the same classes.  Nothing may import our folders by their bare names."""
+    found = []
+    for folder in OURS + ("tests",):
+        for path in sorted((REPO / folder).rglob("*.py")):
+            for name in sorted(imported_modules(path)):
+                if name.split(".")[0] in OURS:
+                    found.append(f"{path.relative_to(REPO)}: {name}")
+    assert found == []
+
+
+def test_the_distribution_lists_every_package_folder_and_ships_the_maps() -> None:
+    """pyproject.toml lists the packages by hand (the root is mapped to ``chronofleet``); a new
+    package folder missing from the list would be absent from an installed wheel."""
+    settings = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert settings["package-dir"] == {"chronofleet": "."}
+    folders = {"chronofleet"} | {
+        "chronofleet." + ".".join(init.parent.relative_to(REPO).parts)
+        for folder in OURS for init in (REPO / folder).rglob("__init__.py")}
+    maps = {"chronofleet.maps"} | {
+        "chronofleet." + ".".join(d.relative_to(REPO).parts) for d in (REPO / "maps").rglob("*") if d.is_dir()}
+    assert set(settings["packages"]) == folders | maps
+    assert "*.yaml" in settings["package-data"]["chronofleet.maps"]
+
+
+def test_the_command_line_is_the_installed_chronofleet_of_this_checkout() -> None:
+    """The tests run the code of this checkout: the ``chronofleet`` the interpreter imports is the
+    checkout's root (``make`` installs it editable into ``.venv``), and the maps are beside it."""
+    import chronofleet
+
+    assert Path(chronofleet.__file__).resolve().parent == REPO
+    script = "import chronofleet.coordinator.demo as d; print(d.REPO_MAPS)"
+    result = subprocess.run([sys.executable, "-c", script], cwd="/", capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert (Path(result.stdout.strip()) / "warehouse-small.yaml").exists()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.partitions import netns_unavailable
+from chronofleet.bench.partitions import netns_unavailable
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
@@ -38,7 +38,7 @@ def test_a_secured_fleet_survives_cuts_a_router_restart_and_a_partial_partition(
     why = netns_unavailable()
     if why:
         pytest.skip(f"network namespaces unavailable: {why}")
-    result = subprocess.run([sys.executable, "-m", "bench.partitions", "--quick", "--workdir", str(tmp_path)],
+    result = subprocess.run([sys.executable, "-m", "chronofleet.bench.partitions", "--quick", "--workdir", str(tmp_path)],
                             cwd=REPO, capture_output=True, text=True, timeout=300)
     report = result.stdout
     assert "## Safety and tasks" in report, result.stdout + result.stderr  # the lab ran to its report

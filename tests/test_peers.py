@@ -1,4 +1,4 @@
-"""``python -m bench.peers``: runs without the peers, audits every plan, reads the peers' output."""
+"""``python -m chronofleet.bench.peers``: runs without the peers, audits every plan, reads the peers' output."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from bench import peers
-from bench.movingai import scen_problem
-from files.maps import load_map
-from shared.costs import CostModel
+from chronofleet.bench import peers
+from chronofleet.bench.movingai import scen_problem
+from chronofleet.files.maps import load_map
+from chronofleet.shared.costs import CostModel
 
 REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"
@@ -24,7 +24,7 @@ def test_without_the_peers_chronofleet_runs_alone_and_says_so(tmp_path):
     empty = tmp_path / "shared"
     empty.mkdir()
     out = tmp_path / "results"
-    done = subprocess.run([sys.executable, "-m", "bench.peers", "--maps", "room-32-32-4", "--agents", "10,20",
+    done = subprocess.run([sys.executable, "-m", "chronofleet.bench.peers", "--maps", "room-32-32-4", "--agents", "10,20",
                            "--scens", "1,2", "--shared", str(empty), "--out", str(out), "--time-limit", "10"],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
@@ -36,7 +36,7 @@ def test_without_the_peers_chronofleet_runs_alone_and_says_so(tmp_path):
     assert "pypibt skipped" in report
     assert "| room-32-32-4 | 20 | lacam | 2/2 |" in report
     # a second run resumes: nothing is planned again
-    again = subprocess.run([sys.executable, "-m", "bench.peers", "--maps", "room-32-32-4", "--agents", "10,20",
+    again = subprocess.run([sys.executable, "-m", "chronofleet.bench.peers", "--maps", "room-32-32-4", "--agents", "10,20",
                             "--scens", "1,2", "--shared", str(empty), "--out", str(out), "--time-limit", "10"],
                            cwd=REPO, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "solved in" not in again.stdout

@@ -18,9 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared import protocol as P
-from shared.graph import grid_from_passable
-from shared.protocol import (DOCUMENT_LIMITS, MAX_ID_LENGTH, MAX_PAYLOAD_BYTES, MESSAGE_LIMITS, Announce,
+from chronofleet.shared import protocol as P
+from chronofleet.shared.graph import grid_from_passable
+from chronofleet.shared.protocol import (DOCUMENT_LIMITS, MAX_ID_LENGTH, MAX_PAYLOAD_BYTES, MESSAGE_LIMITS, Announce,
                              AnnounceReply, Clock, Keys, Message, PlanNode, Progress, ProtocolError, Release,
                              RobotPlan, TaskRequest, TaskStatus, check_key_chunk, decode, decode_document,
                              decode_task, encode, task_id_of)

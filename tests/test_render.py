@@ -11,15 +11,15 @@ import msgpack
 import pytest
 from PIL import Image
 
-from coordinator.cli import main
-from coordinator.render import build_scene, frame_steps, path_points, render_run_png
-from files.maps import load_map
-from files.plans import write_plan
-from shared.graph import Graph
-from shared.instances import random_agents
-from shared.plan import Plan, RobotPlan
-from shared.planners.problem import Problem
-from shared.planners.reservation_dijkstra import plan as reservation_plan
+from chronofleet.coordinator.cli import main
+from chronofleet.coordinator.render import build_scene, frame_steps, path_points, render_run_png
+from chronofleet.files.maps import load_map
+from chronofleet.files.plans import write_plan
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.instances import random_agents
+from chronofleet.shared.plan import Plan, RobotPlan
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.reservation_dijkstra import plan as reservation_plan
 
 REPO = Path(__file__).resolve().parent.parent
 MAPS = REPO / "maps"
@@ -27,7 +27,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def chronofleet(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "coordinator.cli", *args], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", *args], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
 
 
@@ -214,7 +214,7 @@ def visible_texts(fig) -> list[str]:
 
 
 def test_robots_and_their_goals_carry_the_same_label_until_they_arrive(warehouse_plan):
-    from coordinator.render import render_frames
+    from chronofleet.coordinator.render import render_frames
 
     graph = load_map(MAPS / "warehouse-small.yaml")
     doc = json.loads(warehouse_plan.read_text())
@@ -228,7 +228,7 @@ def test_robots_and_their_goals_carry_the_same_label_until_they_arrive(warehouse
 
 
 def test_long_ids_become_numbers_with_a_legend(warehouse_plan, tmp_path):
-    from coordinator.render import LEGEND_COLUMN_IN, robot_labels
+    from chronofleet.coordinator.render import LEGEND_COLUMN_IN, robot_labels
 
     graph = load_map(MAPS / "warehouse-small.yaml")
     long_ids = renamed(warehouse_plan, tmp_path, lambda i: f"amr-east-{i:03d}")
@@ -265,7 +265,7 @@ def test_size_and_dpi_set_the_picture_and_a_gif_reports_its_frames(warehouse_pla
 
 
 def test_the_demo_lists_only_the_picture_it_wrote(tmp_path, capsys):
-    from coordinator.demo import _picture
+    from chronofleet.coordinator.demo import _picture
 
     graph = load_map(MAPS / "figure1.yaml")
     doc = {"map": "warehouse-small", "robots": [{"id": "0", "start": "3,3", "goal": "3,3", "path": ["3,3"]}]}

@@ -9,11 +9,11 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from files.maps import load_map, load_scen
-from shared.audit import audit_plan
-from shared.costs import CostModel
-from shared.graph import Graph, grid_from_passable
-from shared.planners import Agent, Problem, ProblemError, reservation_dijkstra
+from chronofleet.files.maps import load_map, load_scen
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.planners import Agent, Problem, ProblemError, reservation_dijkstra
 from tests.strategies import maps
 
 MAPS = Path(__file__).resolve().parent.parent / "maps"
@@ -195,9 +195,9 @@ def test_a_retry_that_keeps_paths_still_gives_every_robot_a_least_cost_path(seed
     """Retries re-plan only what changed: a robot that keeps its path from the attempt before
     still holds a least-cost path against the robots planned before it (as a fresh search
     finds), and robots that keep their paths are counted."""
-    from shared.planners.safe_interval_search import plan_robot
-    from shared.planners.sequential import plan_in_order
-    from shared.reservations import ReservationTable
+    from chronofleet.shared.planners.safe_interval_search import plan_robot
+    from chronofleet.shared.planners.sequential import plan_in_order
+    from chronofleet.shared.reservations import ReservationTable
 
     rng = np.random.default_rng(seed)
     graph = grid_from_passable((rng.random((5, 7)) > 0.25).tolist())

@@ -22,14 +22,14 @@ import msgpack
 import pytest
 import zenoh
 
-from coordinator.local_fleet import LocalFleet, stop_process
-from files.maps import load_map
-from robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
+from chronofleet.coordinator.local_fleet import LocalFleet, stop_process
+from chronofleet.files.maps import load_map
+from chronofleet.robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
                           SimulatedDriver, fetch_map)
-from robot_client.swarm import choose_starts
-from shared.audit import audit_plan, format_report
-from shared.graph import Graph, grid_from_passable
-from shared.protocol import Keys, RobotPlan
+from chronofleet.robot_client.swarm import choose_starts
+from chronofleet.shared.audit import audit_plan, format_report
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.protocol import Keys, RobotPlan
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = REPO / "maps" / "warehouse-small.yaml"
@@ -272,7 +272,7 @@ def test_an_announce_on_a_held_node_gets_the_coordinators_refusal_as_a_clear_err
             assert f"robot a reports that it stands on {node}" in str(refused.value)
             assert str(refused.value).startswith(f"robot b: announce at node {node} refused by the coordinator")
             # the same through the command line: exit code 2 and the reason, at once
-            result = subprocess.run([sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL),
+            result = subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", "swarm", "--map", str(SMALL),
                                      "--connect", local.endpoint, "--fleet", fleet, "--count", "1", "--seed", "7",
                                      "--id-prefix", "b", "--duration", "5"],
                                     cwd=REPO, capture_output=True, text=True, timeout=60)

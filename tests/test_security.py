@@ -35,11 +35,11 @@ import pytest
 import yaml
 import zenoh
 
-from connection import ConnectionSettings, SessionError
-from coordinator.local_fleet import stop_process
-from coordinator.dispatcher import Dispatcher
-from shared import protocol
-from shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids
+from chronofleet.connection import ConnectionSettings, SessionError
+from chronofleet.coordinator.local_fleet import stop_process
+from chronofleet.coordinator.dispatcher import Dispatcher
+from chronofleet.shared import protocol
+from chronofleet.shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
@@ -62,7 +62,7 @@ def free_port() -> int:
 
 
 def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", *args]
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
 
 
 def deploy(folder: Path, auth: str, coordinator_port: int, site_port: int | None = None,

@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from shared.costs import CostModel
-from shared.graph import Graph, grid_from_passable
-from shared.planners import compiled_search, safe_interval_search, space_time_search
-from shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.planners import compiled_search, safe_interval_search, space_time_search
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from tests.strategies import maps
 
 SEARCHES = {"time-expanded": space_time_search.plan_robot, "safe-interval": safe_interval_search.plan_robot,

@@ -1,4 +1,4 @@
-"""The bounded crash soak (``python -m bench.soak --quick``) end to end, and the pieces it rests on.
+"""The bounded crash soak (``python -m chronofleet.bench.soak --quick``) end to end, and the pieces it rests on.
 
 The soak itself runs the real daemon and two real swarms, kills and pauses them, and audits what
 the robots reported.  Its promise -- no executed conflict, no accepted task lost -- is issue 10's
@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from bench.soak import (SoakRecorder, SoakSpec, fault_schedule, merged_tracks, sat_where_it_reappeared,
+from chronofleet.bench.soak import (SoakRecorder, SoakSpec, fault_schedule, merged_tracks, sat_where_it_reappeared,
                         task_outcomes, audit_executed, initial_starts, write_scen)
-from files.maps import load_map, load_scen
-from shared.protocol import Keys, Progress
+from chronofleet.files.maps import load_map, load_scen
+from chronofleet.shared.protocol import Keys, Progress
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "warehouse-small.yaml"
@@ -28,7 +28,7 @@ MAP = REPO / "maps" / "warehouse-small.yaml"
 
 @pytest.mark.slow
 def test_the_quick_soak_has_no_executed_conflict_and_loses_no_task(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "bench.soak", "--quick", "--out", str(tmp_path)],
+    run = subprocess.run([sys.executable, "-m", "chronofleet.bench.soak", "--quick", "--out", str(tmp_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=85)
     result = json.loads((tmp_path / "soak-quick.json").read_text())
     assert not result["error"], run.stdout[-3000:]

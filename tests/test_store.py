@@ -25,10 +25,10 @@ from typing import Any, Callable
 
 import pytest
 
-from coordinator.store import (DB_NAME, GENERATION_NAME, SHM_NAME, WAL_NAME, DamagedState, GenerationFile,
+from chronofleet.coordinator.store import (DB_NAME, GENERATION_NAME, SHM_NAME, WAL_NAME, DamagedState, GenerationFile,
                                StateMismatch, Store, StoreError, check_record, conforms)
-from files.maps import load_map
-from shared.fleet import RobotRecord, TaskRecord
+from chronofleet.files.maps import load_map
+from chronofleet.shared.fleet import RobotRecord, TaskRecord
 from tests.test_daemon import Client, Daemon, free_endpoint, wait_until
 
 REPO = Path(__file__).resolve().parent.parent
@@ -41,10 +41,10 @@ TASKS = 12
 
 WRITER = """
 import os, sys
-from coordinator.store import Store
-from files.maps import load_map
-from shared.fleet import Fleet
-from shared.protocol import TaskRequest
+from chronofleet.coordinator.store import Store
+from chronofleet.files.maps import load_map
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.protocol import TaskRequest
 
 data, ending = sys.argv[1], sys.argv[2]
 graph = load_map({map!r})
@@ -425,7 +425,7 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
     os.truncate(wal, wal.stat().st_size // 2)
     before = fingerprint(data)
 
-    argv = [sys.executable, "-m", "coordinator.cli", "coordinator", "--map", str(MAP), "--fleet", "test",
+    argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(MAP), "--fleet", "test",
             "--step-seconds", "0.05", "--listen", free_endpoint(), "--data", str(data)]
     refused_start = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert refused_start.returncode == 2
@@ -454,7 +454,7 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
 
 @pytest.mark.slow
 def test_the_store_benchmark_measures_every_variant(tmp_path: Path):
-    from bench import store as bench_store
+    from chronofleet.bench import store as bench_store
 
     out = tmp_path / "store.md"
     assert bench_store.main(["--saves", "20", "--tasks", "50", "--dir", str(tmp_path), "--out", str(out)]) == 0

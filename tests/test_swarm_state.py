@@ -22,17 +22,17 @@ from pathlib import Path
 import msgpack
 import pytest
 
-import robot_client.swarm_state as swarm_state
-from coordinator.local_fleet import LocalFleet
-from files.maps import load_map
-from robot_client import PlanFollower, SimulatedDriver
-from robot_client.driver import StoppingPoint
-from robot_client.swarm import choose_starts, place_robots
-from robot_client.swarm_state import (StateError, StateLock, StateRecorder, lay_out, read_state, read_state_file,
+import chronofleet.robot_client.swarm_state as swarm_state
+from chronofleet.coordinator.local_fleet import LocalFleet
+from chronofleet.files.maps import load_map
+from chronofleet.robot_client import PlanFollower, SimulatedDriver
+from chronofleet.robot_client.driver import StoppingPoint
+from chronofleet.robot_client.swarm import choose_starts, place_robots
+from chronofleet.robot_client.swarm_state import (StateError, StateLock, StateRecorder, lay_out, read_state, read_state_file,
                                       state_document, worker_file, write_state_file)
-from shared.graph import Graph
-from shared.plan import is_edge_position, split_edge_position
-from shared.protocol import Keys, RobotPlan
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.plan import is_edge_position, split_edge_position
+from chronofleet.shared.protocol import Keys, RobotPlan
 from tests.test_robot_client import corridor, wait_until
 
 REPO = Path(__file__).resolve().parent.parent
@@ -236,7 +236,7 @@ def test_two_swarms_cannot_use_one_folder(tmp_path):
 # -- the command line on damaged folders (no coordinator needed: the state is read first) ----
 
 def swarm_command(state: Path, *extra: str, endpoint: str = "tcp/127.0.0.1:9") -> list[str]:
-    return [sys.executable, "-m", "coordinator.cli", "swarm", "--map", str(SMALL), "--count", "4",
+    return [sys.executable, "-m", "chronofleet.coordinator.cli", "swarm", "--map", str(SMALL), "--count", "4",
             "--processes", "2", "--connect", endpoint, "--state", str(state), *extra]
 
 

@@ -7,7 +7,7 @@ makes every rule here testable in microseconds, and the daemon a thin shell.
 The package
 -----------
 :class:`Fleet` is a facade: the whole public API, and nothing else.  What a fleet knows lives in
-one :class:`~shared.fleet.state.FleetState` (the reservation table, robots, tasks, claims), and
+one :class:`~chronofleet.shared.fleet.state.FleetState` (the reservation table, robots, tasks, claims), and
 each module below is one component that reads and writes it for one purpose (rmf_traffic's cut
 of one database and components around it).  Each module imports only those above it here:
 
@@ -64,26 +64,26 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from shared.compiled import CompiledGraph
-from shared.costs import CostModel
-from shared.fleet.assignment import Assignment
-from shared.fleet.deadlocks import DeadlockBreaker
-from shared.fleet.faults import FaultPolicy
-from shared.fleet.history import History
-from shared.fleet.planning import RobotPlanner
-from shared.fleet.presence import Presence
-from shared.fleet.progress import ProgressReports
-from shared.fleet.records import (ASIDE_PREFIX, DEADLOCK_STEPS, FUTURE_STEPS, IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH,
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.fleet.assignment import Assignment
+from chronofleet.shared.fleet.deadlocks import DeadlockBreaker
+from chronofleet.shared.fleet.faults import FaultPolicy
+from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.planning import RobotPlanner
+from chronofleet.shared.fleet.presence import Presence
+from chronofleet.shared.fleet.progress import ProgressReports
+from chronofleet.shared.fleet.records import (ASIDE_PREFIX, DEADLOCK_STEPS, FUTURE_STEPS, IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH,
                                   MAX_DWELL, PACE_SMOOTHING, RESEND_STEPS, SLOW_PACE, STALE_STEPS, FleetCounters,
                                   RobotRecord, TaskRecord)
-from shared.fleet.release_gate import ReleaseGate
-from shared.fleet.restore import Restore
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.graph import Graph
-from shared.protocol import AnnounceReply, Message, TaskRequest
-from shared.reservations import ReservationTable
-from shared.search_space import SearchSpace
+from chronofleet.shared.fleet.release_gate import ReleaseGate
+from chronofleet.shared.fleet.restore import Restore
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import AnnounceReply, Message, TaskRequest
+from chronofleet.shared.reservations import ReservationTable
+from chronofleet.shared.search_space import SearchSpace
 
 __all__ = [
     "ASIDE_PREFIX", "DEADLOCK_STEPS", "FUTURE_STEPS", "IMPLAUSIBLE_LIMIT", "MAX_ASIDE_DEPTH", "MAX_DWELL",

@@ -16,11 +16,11 @@ from typing import Callable
 
 import numpy as np
 
-from shared.fleet.planning import RobotPlanner
-from shared.fleet.records import RobotRecord, TaskRecord
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.protocol import Message
+from chronofleet.shared.fleet.planning import RobotPlanner
+from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.protocol import Message
 
 
 class Assignment:

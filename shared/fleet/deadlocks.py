@@ -1,10 +1,10 @@
 """Deadlocks at the release gate: robots that wait for each other for ever, planned again together.
 
-Plans made together never deadlock at the gate (:mod:`shared.fleet.release_gate`): every robot
+Plans made together never deadlock at the gate (:mod:`chronofleet.shared.fleet.release_gate`): every robot
 waits only for robots planned earlier on the same spot, and the earliest of them waits for
 nobody.  Facts the plans did not know can close a cycle all the same:
 
-* a robot announces on a node others are planned through (a *claim*, :mod:`shared.fleet.presence`),
+* a robot announces on a node others are planned through (a *claim*, :mod:`chronofleet.shared.fleet.presence`),
   the robots behind it cannot be routed around it because they box each other in, and the
   claimer may not move while they are planned through it;
 * robots that came back from a restart late, queued behind each other and behind a claimer.
@@ -23,13 +23,13 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from shared.fleet.planning import RobotPlanner, TableSnapshot
-from shared.fleet.records import ASIDE_PREFIX, DEADLOCK_RETRY_STEPS, DEADLOCK_STEPS, RobotRecord
-from shared.fleet.release_gate import ReleaseGate
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.protocol import Message, RobotPlan
-from shared.reservations import ReservationConflict, TimedPath
+from chronofleet.shared.fleet.planning import RobotPlanner, TableSnapshot
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, DEADLOCK_RETRY_STEPS, DEADLOCK_STEPS, RobotRecord
+from chronofleet.shared.fleet.release_gate import ReleaseGate
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.protocol import Message, RobotPlan
+from chronofleet.shared.reservations import ReservationConflict, TimedPath
 
 
 class DeadlockBreaker:

@@ -13,20 +13,20 @@ safe, not live).  Two phases of a tick deal with that, each all of it or nothing
   more than ``replan_delay_steps`` behind is re-planned at its pace, and the robots that would
   wait for it are routed around its stretch.
 
-Whether a robot is lost or silent is :mod:`shared.fleet.presence`'s (and the progress checks')
+Whether a robot is lost or silent is :mod:`chronofleet.shared.fleet.presence`'s (and the progress checks')
 call; this module decides what follows from it.
 """
 
 from __future__ import annotations
 
-from shared.fleet.history import History
-from shared.fleet.planning import RobotPlanner
-from shared.fleet.presence import Presence
-from shared.fleet.records import SLOW_PACE, RobotRecord
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.protocol import Message, Release, RobotPlan
-from shared.reservations import ReservationConflict
+from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.planning import RobotPlanner
+from chronofleet.shared.fleet.presence import Presence
+from chronofleet.shared.fleet.records import SLOW_PACE, RobotRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.protocol import Message, Release, RobotPlan
+from chronofleet.shared.reservations import ReservationConflict
 
 
 class FaultPolicy:

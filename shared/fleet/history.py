@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from shared.fleet.records import RobotRecord
-from shared.fleet.state import FleetState
-from shared.protocol import Message
+from chronofleet.shared.fleet.records import RobotRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.protocol import Message
 
 
 class History:

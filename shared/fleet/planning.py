@@ -1,7 +1,7 @@
 """Planning one robot against the table: a new order, a plan continued, a robot moved aside.
 
 Every plan the fleet sends is made here, with the single-robot search of the paper's method
-(:func:`shared.planners.safe_interval_search.default_search`: compiled, unless
+(:func:`chronofleet.shared.planners.safe_interval_search.default_search`: compiled, unless
 ``CHRONOFLEET_SEARCH=readable``) against everything else in the
 reservation table, and reserved at once:
 
@@ -15,7 +15,7 @@ reservation table, and reserved at once:
   stand on a goal or a route to the nearest free node (:meth:`RobotPlanner.free_spot`).
 
 A robot known to be slow is planned at its pace (:meth:`RobotPlanner.dwell_of`).  Which robot
-takes which task is :mod:`shared.fleet.assignment`'s question, not this module's.
+takes which task is :mod:`chronofleet.shared.fleet.assignment`'s question, not this module's.
 """
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ from collections import deque
 from dataclasses import fields
 from collections.abc import Set as AbstractSet
 
-from shared.fleet.history import History
-from shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
-from shared.fleet.release_gate import ReleaseGate
-from shared.fleet.state import FleetState
-from shared.planners.safe_interval_search import default_search
-from shared.protocol import Message, RobotPlan
-from shared.reservations import ReservationConflict, TimedPath
-from shared.search_space import INF
+from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
+from chronofleet.shared.fleet.release_gate import ReleaseGate
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.planners.safe_interval_search import default_search
+from chronofleet.shared.protocol import Message, RobotPlan
+from chronofleet.shared.reservations import ReservationConflict, TimedPath
+from chronofleet.shared.search_space import INF
 
 TableSnapshot = tuple[TimedPath | None, tuple[int, int] | None, list[tuple[int, int]]]
 """What :meth:`ReservationTable.snapshot` returns for one robot, and ``put_back`` takes."""

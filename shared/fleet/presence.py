@@ -8,20 +8,20 @@ keeps everyone out of it, and every tick routes the robots planned through it of
 the claimer, has the claimer step aside first.  Whether a robot is there at all is told by its
 liveliness token (:meth:`Presence.set_alive`) and by whether it still reports
 (:meth:`Presence.silent_robots`); what the fleet does about a robot that is gone mid-plan is
-:mod:`shared.fleet.faults`'s business.
+:mod:`chronofleet.shared.fleet.faults`'s business.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
-from shared.fleet.history import History
-from shared.fleet.planning import RobotPlanner
-from shared.fleet.records import ASIDE_PREFIX, RobotRecord
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.protocol import AnnounceReply, Message, RobotPlan
-from shared.reservations import ReservationConflict
+from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.planning import RobotPlanner
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, RobotRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.protocol import AnnounceReply, Message, RobotPlan
+from chronofleet.shared.reservations import ReservationConflict
 
 
 class Presence:

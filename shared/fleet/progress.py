@@ -13,12 +13,12 @@ that missed a message is sent its order and release again (:meth:`ProgressReport
 
 from __future__ import annotations
 
-from shared.fleet.faults import FaultPolicy
-from shared.fleet.records import (FUTURE_STEPS, IMPLAUSIBLE_LIMIT, PACE_SMOOTHING, RESEND_STEPS, STALE_STEPS,
+from chronofleet.shared.fleet.faults import FaultPolicy
+from chronofleet.shared.fleet.records import (FUTURE_STEPS, IMPLAUSIBLE_LIMIT, PACE_SMOOTHING, RESEND_STEPS, STALE_STEPS,
                                   RobotRecord)
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.protocol import Message, Release, RobotPlan
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.protocol import Message, Release, RobotPlan
 
 
 class ProgressReports:

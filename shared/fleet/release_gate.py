@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
-from shared.fleet.records import RobotRecord
-from shared.fleet.state import FleetState
-from shared.protocol import Message, Release
+from chronofleet.shared.fleet.records import RobotRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.protocol import Message, Release
 
 
 class ReleaseGate:

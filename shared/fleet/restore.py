@@ -13,12 +13,12 @@ import itertools
 from dataclasses import asdict
 from typing import Any
 
-from shared.fleet.history import History
-from shared.fleet.presence import Presence
-from shared.fleet.records import ASIDE_PREFIX, RobotRecord, TaskRecord
-from shared.fleet.state import FleetState
-from shared.fleet.tasks import TaskQueue
-from shared.reservations import ReservationConflict, TimedPath
+from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.presence import Presence
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, RobotRecord, TaskRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.reservations import ReservationConflict, TimedPath
 
 
 class Restore:

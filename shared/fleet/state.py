@@ -17,13 +17,13 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
-from shared.compiled import CompiledGraph
-from shared.costs import CostModel
-from shared.fleet.records import FleetCounters, RobotRecord, TaskRecord
-from shared.graph import Graph
-from shared.protocol import Message
-from shared.reservations import ReservationTable
-from shared.search_space import INF, SearchSpace
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.fleet.records import FleetCounters, RobotRecord, TaskRecord
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.protocol import Message
+from chronofleet.shared.reservations import ReservationTable
+from chronofleet.shared.search_space import INF, SearchSpace
 
 
 class FleetState:

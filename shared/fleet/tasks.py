@@ -5,7 +5,7 @@ can reach), then queued by priority and arrival.  Whatever happens to the robot 
 it later (it restarts, it is lost, it is boxed in, its goal is taken), the task comes back here
 the one same way (:meth:`TaskQueue.hand_back`): queued again, or failed with the reason if it
 named that robot.  Every change of a task's state leaves through :meth:`TaskQueue.status`,
-which also marks it for the store.  Who takes a queued task is :mod:`shared.fleet.assignment`'s
+which also marks it for the store.  Who takes a queued task is :mod:`chronofleet.shared.fleet.assignment`'s
 business.
 """
 
@@ -15,11 +15,11 @@ import numpy as np
 from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
 from scipy.sparse.csgraph import connected_components  # type: ignore[import-untyped]
 
-from shared.compiled import CompiledGraph
-from shared.fleet.records import ASIDE_PREFIX, RobotRecord, TaskRecord
-from shared.fleet.state import FleetState
-from shared.protocol import Message, TaskRequest, TaskStatus
-from shared.search_space import INF
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, RobotRecord, TaskRecord
+from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.protocol import Message, TaskRequest, TaskStatus
+from chronofleet.shared.search_space import INF
 
 
 class TaskQueue:

@@ -1,4 +1,4 @@
-"""Map file formats: pure parsers that turn a file's text into a :class:`~shared.graph.Graph`.
+"""Map file formats: pure parsers that turn a file's text into a :class:`~chronofleet.shared.graph.Graph`.
 
 Parsers take the text and a ``source`` name (usually the file name) and never touch the file
 system, so the planning core stays free of I/O and tests can feed them strings.  Every malformed
@@ -7,11 +7,11 @@ has lines to point at) and what is wrong, because a person fixing a map by hand 
 
 Formats (see docs/formats.md, section "Maps"):
 
-* MovingAI ``.map`` grids and ``.scen`` scenarios (:mod:`shared.mapformats.movingai`);
-* Open-RMF navigation graph YAML (:mod:`shared.mapformats.rmf`);
-* chronofleet's own YAML, graph form or ASCII grid form (:mod:`shared.mapformats.native`);
+* MovingAI ``.map`` grids and ``.scen`` scenarios (:mod:`chronofleet.shared.mapformats.movingai`);
+* Open-RMF navigation graph YAML (:mod:`chronofleet.shared.mapformats.rmf`);
+* chronofleet's own YAML, graph form or ASCII grid form (:mod:`chronofleet.shared.mapformats.native`);
 * League of Robot Runners problems: ``.json`` + map + ``.agents`` + ``.tasks``
-  (:mod:`shared.mapformats.lorr`; its maps have MovingAI's header, and :func:`parse_map` reads
+  (:mod:`chronofleet.shared.mapformats.lorr`; its maps have MovingAI's header, and :func:`parse_map` reads
   them too, since MovingAI's reader takes LoRR's emitter cell ``E`` as free).
 
 :func:`parse_map` picks the parser from the file suffix.
@@ -158,22 +158,22 @@ def _reject_duplicate_keys(root: yaml.Node, source: str) -> None:
 # The parsers import MapFormatError and the YAML helpers from this module, so they are imported
 # only after those are defined.
 
-from shared.graph import Graph  # noqa: E402
-from shared.mapformats.movingai import (  # noqa: E402
+from chronofleet.shared.graph import Graph  # noqa: E402
+from chronofleet.shared.mapformats.movingai import (  # noqa: E402
     ScenAgent,
     check_scen_on_graph,
     parse_movingai_map,
     parse_scen,
 )
-from shared.mapformats.lorr import (  # noqa: E402
+from chronofleet.shared.mapformats.lorr import (  # noqa: E402
     LorrInstance,
     LorrProblem,
     build_lorr_instance,
     parse_lorr_map,
     parse_lorr_problem,
 )
-from shared.mapformats.native import parse_native  # noqa: E402
-from shared.mapformats.rmf import parse_rmf  # noqa: E402
+from chronofleet.shared.mapformats.native import parse_native  # noqa: E402
+from chronofleet.shared.mapformats.rmf import parse_rmf  # noqa: E402
 
 MAP_SUFFIXES = (".map", ".yaml", ".yml")
 

@@ -28,7 +28,7 @@ with probability ``pDelay``, or a Poisson number with mean ``teamSize * pDelay``
 a duration drawn between ``minDelay`` and ``maxDelay``.
 
 The parsers are pure (text in); :func:`build_lorr_instance` checks the parts against each
-other.  Every problem raises :class:`~shared.mapformats.MapFormatError` naming the file and
+other.  Every problem raises :class:`~chronofleet.shared.mapformats.MapFormatError` naming the file and
 line, because a person who edits one of four files by hand needs to know which.
 """
 
@@ -40,9 +40,9 @@ from dataclasses import dataclass
 from pathlib import PurePath
 from typing import Any
 
-from shared.graph import Graph, grid_from_passable, grid_node_id
-from shared.mapformats import MapFormatError
-from shared.mapformats.movingai import parse_movingai_passable
+from chronofleet.shared.graph import Graph, grid_from_passable, grid_node_id
+from chronofleet.shared.mapformats import MapFormatError
+from chronofleet.shared.mapformats.movingai import parse_movingai_passable
 
 PASSABLE = frozenset(".ES")
 BLOCKED = frozenset("@T")

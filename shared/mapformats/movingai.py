@@ -27,8 +27,8 @@ import math
 from dataclasses import dataclass
 from pathlib import PurePath
 
-from shared.graph import Graph, grid_from_passable, grid_node_id
-from shared.mapformats import MapFormatError
+from chronofleet.shared.graph import Graph, grid_from_passable, grid_node_id
+from chronofleet.shared.mapformats import MapFormatError
 
 PASSABLE = frozenset(".GSE")
 BLOCKED = frozenset("@TOW")
@@ -57,7 +57,7 @@ def parse_movingai_passable(text: str, source: str, *, passable: frozenset[str] 
     Kept separate from :func:`parse_movingai_map` so callers that want the raw grid (pictures,
     generators) need not rebuild it from the graph.  ``passable`` and ``blocked`` are the cell
     characters of the dialect: the League of Robot Runners writes the same header but its own
-    cell letters (:mod:`shared.mapformats.lorr`).
+    cell letters (:mod:`chronofleet.shared.mapformats.lorr`).
     """
     lines = text.splitlines()
     if not lines or lines[0].split() != ["type", "octile"]:

@@ -32,8 +32,8 @@ import math
 from pathlib import PurePath
 from typing import Any
 
-from shared.graph import Graph, GraphError, grid_from_passable
-from shared.mapformats import MapFormatError, PathKey, YamlDocument, load_yaml
+from chronofleet.shared.graph import Graph, GraphError, grid_from_passable
+from chronofleet.shared.mapformats import MapFormatError, PathKey, YamlDocument, load_yaml
 
 GRID_FREE = frozenset(".")
 GRID_BLOCKED = frozenset("@#")

@@ -27,8 +27,8 @@ import math
 from pathlib import PurePath
 from typing import Any
 
-from shared.graph import Graph, GraphError
-from shared.mapformats import MapFormatError, YamlDocument, load_yaml
+from chronofleet.shared.graph import Graph, GraphError
+from chronofleet.shared.mapformats import MapFormatError, YamlDocument, load_yaml
 
 
 def _is_number(value: Any) -> bool:

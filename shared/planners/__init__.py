@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-from shared.plan import Plan
-from shared.planners import cbs, lacam, prioritized, reservation_dijkstra, whca
-from shared.planners.problem import Agent, Problem, ProblemError
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners import cbs, lacam, prioritized, reservation_dijkstra, whca
+from chronofleet.shared.planners.problem import Agent, Problem, ProblemError
 
 
 class Planner(Protocol):

@@ -1,6 +1,6 @@
 """The safe-interval search compiled: the same search as the readable one, on arrays, under numba.
 
-:mod:`shared.planners.safe_interval_search` is the model and the judge: this module does exactly
+:mod:`chronofleet.shared.planners.safe_interval_search` is the model and the judge: this module does exactly
 what it does, step for step, so that it returns the same path (the property tests in
 tests/test_compiled_search.py check cost and conflict-freedom against it on random maps and
 tables).  Only the data layout differs, because that is where the time went (issue 11: 95 % of
@@ -18,7 +18,7 @@ planning in the readable search's Python dicts, closures and tuples):
 The search runs under numba's ``@njit(cache=True)``: compiled to machine code on the first call
 (a few seconds) and cached on disk next to this file, so later processes load it in well under a
 second.  Set ``CHRONOFLEET_SEARCH=readable`` to make the planners use the readable search instead
-(:func:`shared.planners.safe_interval_search.default_search`), e.g. to check a result against
+(:func:`chronofleet.shared.planners.safe_interval_search.default_search`), e.g. to check a result against
 the model.
 """
 
@@ -52,11 +52,11 @@ if _fallback_cache is not None:
 
 from numba import njit  # noqa: E402  (after the cache folder is settled: numba reads it on import)
 
-from shared.planners.safe_interval_search import FOREVER, least_step_cost_at_pace
-from shared.reservation_index import first_at_or_after
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
-from shared.reservations import ReservationTable, TimedPath
-from shared.search_space import INF, SearchSpace
+from chronofleet.shared.planners.safe_interval_search import FOREVER, least_step_cost_at_pace
+from chronofleet.shared.reservation_index import first_at_or_after
+from chronofleet.shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
+from chronofleet.shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.search_space import INF, SearchSpace
 
 FOUND, BUDGET_EXHAUSTED, NO_PATH, OUT_OF_ROOM = 0, 1, 2, 3
 
@@ -83,7 +83,7 @@ def plan_robot(
     dwell: int = 0,
 ) -> SearchResult:
     """Least-cost timed path for ``robot``: the contract, and the answer, of the readable
-    :func:`shared.planners.safe_interval_search.plan_robot`."""
+    :func:`chronofleet.shared.planners.safe_interval_search.plan_robot`."""
     if dwell < 0:
         raise ValueError(f"dwell must be >= 0 steps, got {dwell}")
     setup = prepare(space, table, robot, start, goal, start_step, start_heading, horizon, park_at_goal)

@@ -3,7 +3,7 @@
 Sequential planners place whole timed paths in a reservation table.  Configuration-based planners
 (PIBT, LaCAM) instead build the plan step by step: from the *configuration* at step t (where
 every robot is) they choose where every robot is at step t + 1.  This module is the model those
-planners share, written against the same :class:`~shared.search_space.SearchSpace` and the same
+planners share, written against the same :class:`~chronofleet.shared.search_space.SearchSpace` and the same
 reservation rules (shared/reservations.py), so that a plan made of such steps is exactly what the
 table and the audit accept.
 
@@ -27,7 +27,7 @@ out-edge, or go on along the lane.  It records what the robot holds during and a
 These are the reservation rules with ``gap=0``: a robot may follow another onto the node it
 leaves.  With ``rings=False`` robots may still follow each other in a chain, but not in a closed
 ring where each one moves onto the node the next one leaves; such plans can be stretched in time
-into ``gap=1`` plans where nobody follows anybody (:mod:`shared.planners.retiming`).
+into ``gap=1`` plans where nobody follows anybody (:mod:`chronofleet.shared.planners.retiming`).
 
 **Claims are this model's one restriction of the reservation rules.**  The table only asks that
 nobody else holds the end node at the arrival step.
@@ -39,7 +39,7 @@ robot on a node stands still, every robot in a lane goes on" is always a valid j
 maps without long edges (grids) nothing is restricted.
 
 :meth:`JointSteps.valid` states when a joint step is safe; the planners' fast paths are checked
-against it in the tests.  Costs are the composite objective of :mod:`shared.costs`: a move costs
+against it in the tests.  Costs are the composite objective of :mod:`chronofleet.shared.costs`: a move costs
 ``wd * d + wp * P(turn)`` when the robot sets off, every step standing on a node costs
 ``w_wait`` (rotation steps included, as in the single-robot searches), and standing on the goal
 is free for the configuration search (the plan's cost is recomputed from the finished paths).
@@ -53,7 +53,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from shared.search_space import SearchSpace
+from chronofleet.shared.search_space import SearchSpace
 
 NONE = -1
 
@@ -184,7 +184,7 @@ class JointSteps:
         return NONE
 
     def path_position(self, position: int) -> int:
-        """A position as :class:`~shared.reservations.TimedPath` stores it: node, or ``V + edge``."""
+        """A position as :class:`~chronofleet.shared.reservations.TimedPath` stores it: node, or ``V + edge``."""
         if position < self.node_count:
             return position
         return self.node_count + self.inside_edge[position - self.node_count]

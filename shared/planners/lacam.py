@@ -6,13 +6,13 @@ Okumura, "LaCAM: Search-Based Algorithm for Quick Multi-Agent Pathfinding" (AAAI
 Prioritized planners route robots one at a time and can box a robot in for good; this planner
 searches the joint moves of all robots at once, step by step, so it finds a plan wherever one
 exists.  A node of the search is a *configuration*: every robot's situation at one step
-(:mod:`shared.planners.joint_steps`).  Its successors are found lazily:
+(:mod:`chronofleet.shared.planners.joint_steps`).  Its successors are found lazily:
 
 * **Lazy constraints.**  Each configuration keeps a queue of *constraints*, partial choices
   "robot i takes step s, robot j takes step s', ..." for the first robots in its priority order,
   grown one robot deeper (every option of that robot) each time one is taken from the queue.
 * **PIBT as the generator.**  The constraint taken from the queue is handed to PIBT
-  (:mod:`shared.planners.pibt`), which places every other robot; if the result is new, it is
+  (:mod:`chronofleet.shared.planners.pibt`), which places every other robot; if the result is new, it is
   the next configuration searched (depth first).  So the first successor tried is plain PIBT's
   step, which is usually good, and only where PIBT gets stuck does the search widen.
 * **Completeness.**  Once a configuration's queue reaches constraints that fix every robot, it
@@ -25,7 +25,7 @@ exists.  A node of the search is a *configuration*: every robot's situation at o
   cost-to-go cannot beat the best solution are dropped.  If the search space is exhausted, the
   solution is optimal for the search's objective (below).
 
-**The cost model.**  Steps are priced as in :mod:`shared.planners.joint_steps`: every move
+**The cost model.**  Steps are priced as in :mod:`chronofleet.shared.planners.joint_steps`: every move
 ``wd * d + wp * P(turn)`` with the robot's heading, every stand ``w_wait``, except that a robot
 standing on its goal costs nothing to the search (LaCAM*'s "sum of loss"; the costs in the plan
 are recomputed exactly from the paths, where waiting on the goal before leaving it again is
@@ -45,7 +45,7 @@ Dijkstra over every (node, heading) state per robot).
 * *Long edges.*  A robot inside a lane cannot stop, so a configuration could have no valid
   successor (the robot arrives at a node nobody can clear in time), and LaCAM would have to try
   every combination of the others' moves to find that out.  So a robot on a long lane claims the
-  node at its end from the step after it sets off (:mod:`shared.planners.joint_steps`): "all
+  node at its end from the step after it sets off (:mod:`chronofleet.shared.planners.joint_steps`): "all
   stand, those in lanes go on" is then always a valid step.  This is stricter than the
   reservation rules, so on maps with long edges "no solution" means none in which robots keep
   the ends of their lanes free; on maps without them (grids) it is exact.
@@ -54,7 +54,7 @@ Dijkstra over every (node, heading) state per robot).
   one behind the other, which is following).  On warehouse-10-20-10-2-1 such a search found no
   plan for 200 robots in 60 s.  So the search uses the ``gap=0`` rules without closed rings of
   robots following each other, and the plan found is stretched in time so that nobody follows
-  (:mod:`shared.planners.retiming`: same routes, same order on every node and lane, moves
+  (:mod:`chronofleet.shared.planners.retiming`: same routes, same order on every node and lane, moves
   delayed).  Every ``gap=1`` plan is such a plan already, so nothing is lost: "no solution"
   still means none exists (with the lane-end claims above).
 """
@@ -67,14 +67,14 @@ import time
 from collections import deque
 from typing import Any
 
-from shared.plan import Plan
-from shared.planners.joint_steps import JointSteps, Step
-from shared.planners.pibt import PIBT, RobotGuide
-from shared.planners.problem import Problem
-from shared.planners.results import build_plan
-from shared.planners.retiming import retime
-from shared.reservations import ReservationConflict, ReservationTable, TimedPath
-from shared.search_space import INF
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners.joint_steps import JointSteps, Step
+from chronofleet.shared.planners.pibt import PIBT, RobotGuide
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.results import build_plan
+from chronofleet.shared.planners.retiming import retime
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from chronofleet.shared.search_space import INF
 
 NAME = "lacam"
 
@@ -148,7 +148,7 @@ def plan(
     ``time_limit`` bounds the whole call (seconds; None: no limit, only for instances known to
     be small); ``refine_time`` bounds the improvement after the first solution (None: until
     the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
-    ``order`` is how PIBT ranks a robot's options (:data:`shared.planners.pibt.ORDERS`).
+    ``order`` is how PIBT ranks a robot's options (:data:`chronofleet.shared.planners.pibt.ORDERS`).
     """
     began = time.perf_counter()
     search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order)
@@ -341,7 +341,7 @@ class LaCAM:
         """Every robot's timed path to the goal configuration and its exact cost.
 
         With ``gap=1`` the ring-free ``gap=0`` plan found is stretched in time so that nobody
-        follows anybody (:mod:`shared.planners.retiming`), then checked against a ``gap=1``
+        follows anybody (:mod:`chronofleet.shared.planners.retiming`), then checked against a ``gap=1``
         reservation table, which refuses anything unsafe.
         """
         chain = self.configurations()

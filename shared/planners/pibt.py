@@ -6,9 +6,9 @@ that wants a node another robot stands on *lends it its priority*, and that robo
 a place of its own first; if it cannot, the first robot tries its next option (backtracking).  A
 robot whose options are all taken stands still.  One call costs a few operations per robot, so
 PIBT alone runs fleets of thousands; it is not complete (it can go round in circles), which is
-what LaCAM's search on top of it is for (:mod:`shared.planners.lacam`).
+what LaCAM's search on top of it is for (:mod:`chronofleet.shared.planners.lacam`).
 
-Options, what they hold and the safety rules come from :mod:`shared.planners.joint_steps`; the
+Options, what they hold and the safety rules come from :mod:`chronofleet.shared.planners.joint_steps`; the
 checks here are those rules applied as robots are placed, so every joint step returned is valid.
 LaCAM asks for configurations under *constraints*: some robots' next steps are fixed beforehand.
 
@@ -41,8 +41,8 @@ from typing import Sequence
 
 import numpy as np
 
-from shared.planners.joint_steps import NONE, JointSteps, Step
-from shared.search_space import INF
+from chronofleet.shared.planners.joint_steps import NONE, JointSteps, Step
+from chronofleet.shared.search_space import INF
 
 NOBODY = -1
 TIE = 1e-6

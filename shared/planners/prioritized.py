@@ -2,7 +2,7 @@
 
 Static priorities by robot order (input order, which is id order for generated instances): each
 robot in turn takes its least-cost timed path with the classic time-expanded space-time A*
-(:func:`shared.planners.space_time_search.plan_robot`) against a reservation table holding the
+(:func:`chronofleet.shared.planners.space_time_search.plan_robot`) against a reservation table holding the
 paths of every higher-priority robot, then reserves it.  Lower-priority robots treat higher ones
 as moving obstacles; nobody ever yields to a lower-priority robot.
 
@@ -25,11 +25,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from shared.plan import Plan
-from shared.planners.problem import Problem
-from shared.planners.results import build_plan
-from shared.planners.sequential import plan_in_order
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, plan_robot
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.results import build_plan
+from chronofleet.shared.planners.sequential import plan_in_order
+from chronofleet.shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, plan_robot
 
 STARVED = "starved by higher-priority robots: "
 

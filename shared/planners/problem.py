@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from shared.costs import CostModel
-from shared.graph import Graph
-from shared.search_space import SearchSpace
+from chronofleet.shared.costs import CostModel
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.search_space import SearchSpace
 
 
 class ProblemError(ValueError):

@@ -1,9 +1,9 @@
 """``reservation-dijkstra``: the paper's method, a central coordinator over one reservation table.
 
 Algorithm 3 of the paper plans the robots one after another; each robot takes the least-cost
-timed path that is free in the table (:func:`~shared.planners.space_time_search.plan_robot`) and
+timed path that is free in the table (:func:`~chronofleet.shared.planners.space_time_search.plan_robot`) and
 reserves it.  The search that finds it is the safe-interval search, compiled
-(:mod:`shared.planners.compiled_search`; ``CHRONOFLEET_SEARCH=readable`` runs the readable one,
+(:mod:`chronofleet.shared.planners.compiled_search`; ``CHRONOFLEET_SEARCH=readable`` runs the readable one,
 with the same result).  The paper leaves open what happens when a robot finds no free path; its
 "least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
 
@@ -11,7 +11,7 @@ with the same result).  The paper leaves open what happens when a robot finds no
    robots first (they are usually boxed in by someone who passed their start), up to
    ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
    other robots keep their paths from the attempt before, in order, for as long as those are
-   still free and so still least-cost (:func:`~shared.planners.sequential.plan_in_order`).  With completion, the retries stop as soon as
+   still free and so still least-cost (:func:`~chronofleet.shared.planners.sequential.plan_in_order`).  With completion, the retries stop as soon as
    one plans no more robots than the best attempt before it: at densities where robots remain,
    further retries measured noisy (room-32-32-4 with 150 robots: 136, 142, 138, 148, 148, 145,
    149, ... robots in 7 s), while lacam plans them all in 0.1 s.
@@ -24,7 +24,7 @@ with the same result).  The paper leaves open what happens when a robot finds no
    the robots in the way are re-planned, so the rest of the best attempt is kept.
 3. **Completion** (``completion=True``, the default).  Prioritized planning is incomplete: at high
    density a robot held on its start blocks others, and no order plans them all.  If robots are
-   still unplanned, the whole instance goes to ``lacam`` (:mod:`shared.planners.lacam`), which
+   still unplanned, the whole instance goes to ``lacam`` (:mod:`chronofleet.shared.planners.lacam`), which
    plans all robots jointly and is complete; its plan is taken if it plans everyone in the time
    left.  ``completion=False`` keeps the paper's method alone (``bench paper``).
 
@@ -38,15 +38,15 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from shared.plan import Plan
-from shared.planners import lacam
-from shared.planners.problem import Agent, Problem
-from shared.planners.results import build_plan
-from shared.planners.safe_interval_search import default_search
-from shared.planners.sequential import Pass, Search, plan_in_order
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
-from shared.reservations import ReservationConflict, ReservationTable
-from shared.search_space import SearchSpace
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners import lacam
+from chronofleet.shared.planners.problem import Agent, Problem
+from chronofleet.shared.planners.results import build_plan
+from chronofleet.shared.planners.safe_interval_search import default_search
+from chronofleet.shared.planners.sequential import Pass, Search, plan_in_order
+from chronofleet.shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable
+from chronofleet.shared.search_space import SearchSpace
 
 NAME = "reservation-dijkstra"
 
@@ -70,7 +70,7 @@ def plan(
 ) -> Plan:
     """Plan every robot of ``problem``; see the module docstring for the recovery rules.
 
-    ``gap=1`` forbids following (see :class:`~shared.reservations.ReservationTable`), which the
+    ``gap=1`` forbids following (see :class:`~chronofleet.shared.reservations.ReservationTable`), which the
     coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
     None) bounds the whole call: robots not planned by then are unplanned.  With completion the
     paper's method stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.

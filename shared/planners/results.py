@@ -1,12 +1,12 @@
-"""Turning what a planner found into a :class:`~shared.plan.Plan`, the same way for every planner."""
+"""Turning what a planner found into a :class:`~chronofleet.shared.plan.Plan`, the same way for every planner."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from shared.plan import Plan, RobotPlan, Unplanned
-from shared.planners.problem import Problem
-from shared.reservations import TimedPath
+from chronofleet.shared.plan import Plan, RobotPlan, Unplanned
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.reservations import TimedPath
 
 
 def position_names(problem: Problem, path: TimedPath) -> list[str]:

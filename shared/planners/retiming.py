@@ -26,8 +26,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-from shared.compiled import CompiledGraph
-from shared.reservations import TimedPath
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.reservations import TimedPath
 
 
 class RetimingError(ValueError):

@@ -1,6 +1,6 @@
 """The fast single-robot search: the same optimum as the time-expanded search, over safe intervals.
 
-:mod:`shared.planners.space_time_search` is the readable model: one state per (node, heading,
+:mod:`chronofleet.shared.planners.space_time_search` is the readable model: one state per (node, heading,
 step).  When other robots force a detour, it expands the same state at step after step, once for
 every way of waiting somewhere on the way.  This module finds the same least-cost path (tests
 check it against the model) while collapsing those steps, after Phillips & Likhachev's SIPP
@@ -39,10 +39,10 @@ import heapq
 import os
 from bisect import bisect_left
 
-from shared.planners.problem import ProblemError
-from shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
-from shared.reservations import ReservationTable, TimedPath
-from shared.search_space import INF, SearchSpace
+from chronofleet.shared.planners.problem import ProblemError
+from chronofleet.shared.planners.space_time_search import DEFAULT_EXPANSION_BUDGET, SearchResult, prepare
+from chronofleet.shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.search_space import INF, SearchSpace
 
 FOREVER = 1 << 60
 """End step of a safe interval that never closes."""
@@ -57,7 +57,7 @@ class SearchChoiceError(ProblemError):
 
 def default_search():
     """The safe-interval search the planners use: this one compiled
-    (:mod:`shared.planners.compiled_search`), unless ``CHRONOFLEET_SEARCH=readable`` asks for
+    (:mod:`chronofleet.shared.planners.compiled_search`), unless ``CHRONOFLEET_SEARCH=readable`` asks for
     this readable one.  Both return the same paths; the compiled one is imported only here, so
     that numba is loaded only by code that plans.
     """
@@ -65,7 +65,7 @@ def default_search():
     if choice == "readable":
         return plan_robot
     if choice in ("", "compiled"):
-        from shared.planners import compiled_search
+        from chronofleet.shared.planners import compiled_search
 
         return compiled_search.plan_robot
     raise SearchChoiceError(f"{SEARCH_ENV} must be 'compiled' or 'readable', got {choice!r}")
@@ -80,8 +80,8 @@ def warm_up() -> float:
     """
     import time
 
-    from shared.costs import CostModel
-    from shared.graph import grid_from_passable
+    from chronofleet.shared.costs import CostModel
+    from chronofleet.shared.graph import grid_from_passable
 
     compiled = grid_from_passable([[True, True]], name="warm-up").compile()
     began = time.perf_counter()

@@ -13,10 +13,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from shared.planners.problem import Problem
-from shared.planners.space_time_search import SearchResult
-from shared.reservations import ReservationConflict, ReservationTable, TimedPath
-from shared.search_space import SearchSpace
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.space_time_search import SearchResult
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from chronofleet.shared.search_space import SearchSpace
 
 Search = Callable[..., SearchResult]
 """A single-robot search with the contract of ``space_time_search.plan_robot``."""

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.reservations import ReservationTable, TimedPath
-from shared.search_space import INF, SearchSpace
+from chronofleet.shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.search_space import INF, SearchSpace
 
 DEFAULT_EXPANSION_BUDGET = 200_000
 

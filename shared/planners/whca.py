@@ -5,7 +5,7 @@ another against a shared reservation table, as in prioritized planning, but each
 the others' reservations only ``window`` (W) steps ahead:
 
 * **Windowed search.**  At replanning step ``T`` a robot searches space-time (states
-  ``(node, heading)`` of the :class:`~shared.search_space.SearchSpace`, plus the step) from where
+  ``(node, heading)`` of the :class:`~chronofleet.shared.search_space.SearchSpace`, plus the step) from where
   it is, honouring every reservation, until step ``T + W``.  A state at or beyond the window's
   end is terminal and is priced ``g + h``, with ``h`` the true single-robot cost-to-go on the
   empty map (:meth:`SearchSpace.cost_to_go`, Silver's "true distance heuristic" that his RRA*
@@ -67,12 +67,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from shared.plan import Plan
-from shared.planners.problem import Problem
-from shared.planners.results import build_plan
-from shared.planners.space_time_search import rebuild_steps
-from shared.reservations import ReservationConflict, ReservationTable, TimedPath
-from shared.search_space import INF, SearchSpace
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.results import build_plan
+from chronofleet.shared.planners.space_time_search import rebuild_steps
+from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
+from chronofleet.shared.search_space import INF, SearchSpace
 
 NAME = "whca"
 DEFAULT_WINDOW = 16
@@ -84,8 +84,8 @@ WINDOW_EXPANSION_BUDGET = 200_000
 class WindowPath:
     """What one windowed search found: positions and search states from ``start_step`` on.
 
-    ``positions`` use the :class:`~shared.reservations.TimedPath` encoding; ``states[k]`` is the
-    search state at ``positions[k]`` (:data:`shared.planners.space_time_search.ON_EDGE` on a long edge; while a robot stands to
+    ``positions`` use the :class:`~chronofleet.shared.reservations.TimedPath` encoding; ``states[k]`` is the
+    search state at ``positions[k]`` (:data:`chronofleet.shared.planners.space_time_search.ON_EDGE` on a long edge; while a robot stands to
     rotate, the state it had before the move).  ``estimate`` is the windowed objective: cost
     inside the window plus the true distance from where the window ends.
     """

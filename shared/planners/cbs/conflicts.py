@@ -2,7 +2,7 @@
 
 A *conflict* is two robots holding one resource (a node, or a lane: the pair ``u->v`` /
 ``v->u`` of one edge) at one step; a *constraint* forbids one robot one resource at one step.
-Both are defined by :meth:`shared.reservations.ReservationTable.occupancy`, the one definition
+Both are defined by :meth:`chronofleet.shared.reservations.ReservationTable.occupancy`, the one definition
 of what a timed path holds, so a conflict-free CBS plan is exactly a plan the reservation table
 accepts: robots following each other on one edge and head-on swaps are lane conflicts, on unit
 edges and on long ones alike, and an arrived robot holds its goal at every later step.
@@ -16,10 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Iterator, Sequence
 
-from shared.reservations import ReservationTable, TimedPath
+from chronofleet.shared.reservations import ReservationTable, TimedPath
 
 if TYPE_CHECKING:
-    from shared.planners.cbs.mdd import OptimalPaths
+    from chronofleet.shared.planners.cbs.mdd import OptimalPaths
 
 
 @dataclass(frozen=True)

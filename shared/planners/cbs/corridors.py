@@ -15,10 +15,10 @@ from __future__ import annotations
 import heapq
 from dataclasses import dataclass
 
-from shared.compiled import CompiledGraph
-from shared.planners.cbs.conflicts import Conflict, Constraint
-from shared.reservations import TimedPath
-from shared.search_space import INF
+from chronofleet.shared.compiled import CompiledGraph
+from chronofleet.shared.planners.cbs.conflicts import Conflict, Constraint
+from chronofleet.shared.reservations import TimedPath
+from chronofleet.shared.search_space import INF
 
 
 @dataclass(frozen=True)

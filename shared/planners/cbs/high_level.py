@@ -1,7 +1,7 @@
 """The CBS high level: a best-first search over a tree of constraint sets, and ``plan``.
 
 A node holds one path per robot, each optimal under that robot's constraints, and every conflict
-between them (:mod:`shared.planners.cbs.conflicts`).  Nodes are expanded in order of ``cost +
+between them (:mod:`chronofleet.shared.planners.cbs.conflicts`).  Nodes are expanded in order of ``cost +
 h``, ties broken by fewer conflicts.  One conflict is split into two children, each forbidding
 the contested resource at that step to one of the two robots: a *vertex* constraint ``(robot,
 node, step)`` or a *lane* constraint ``(robot, lane, step)``.  Any conflict-free solution obeys
@@ -11,7 +11,7 @@ found, never its cost:
 
 - **Conflict prioritization** (Boyarski et al., IJCAI 2015): a conflict is *cardinal* for a
   robot if every one of its optimal paths holds the contested resource at that step
-  (:mod:`shared.planners.cbs.mdd`), so that forbidding it raises the robot's cost.  A node
+  (:mod:`chronofleet.shared.planners.cbs.mdd`), so that forbidding it raises the robot's cost.  A node
   splits its earliest conflict cardinal for both robots, else one cardinal for one
   (semi-cardinal), else its earliest conflict.  Which conflict is split never matters for
   optimality.
@@ -28,7 +28,7 @@ found, never its cost:
   the open list unsplit.  The new path obeys the node's constraints (it obeys one more) and
   costs the optimum under them, so the node is still a valid constraint-tree node with the same
   cost.
-- **Corridor reasoning** (:mod:`shared.planners.cbs.corridors`): robots meeting head-on in a
+- **Corridor reasoning** (:mod:`chronofleet.shared.planners.cbs.corridors`): robots meeting head-on in a
   corridor are split once, over ranges of steps, instead of once per step.
 
 ``plan(problem, improvements=False)`` runs plain CBS (earliest conflict, single-step splits, no
@@ -45,15 +45,15 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from shared.plan import Plan
-from shared.planners.cbs.conflicts import Conflict, Constraint, Route, find_conflicts
-from shared.planners.cbs.corridors import Corridors, corridor_split
-from shared.planners.cbs.integer_costs import SCALE, integer_costs
-from shared.planners.cbs.low_level import AvoidanceTable, OutOfTime, Robot, RobotConstraints, low_level
-from shared.planners.cbs.mdd import OptimalPaths, optimal_paths
-from shared.planners.problem import Problem
-from shared.planners.results import build_plan
-from shared.reservations import ReservationTable
+from chronofleet.shared.plan import Plan
+from chronofleet.shared.planners.cbs.conflicts import Conflict, Constraint, Route, find_conflicts
+from chronofleet.shared.planners.cbs.corridors import Corridors, corridor_split
+from chronofleet.shared.planners.cbs.integer_costs import SCALE, integer_costs
+from chronofleet.shared.planners.cbs.low_level import AvoidanceTable, OutOfTime, Robot, RobotConstraints, low_level
+from chronofleet.shared.planners.cbs.mdd import OptimalPaths, optimal_paths
+from chronofleet.shared.planners.problem import Problem
+from chronofleet.shared.planners.results import build_plan
+from chronofleet.shared.reservations import ReservationTable
 
 NAME = "cbs"
 DEFAULT_TIME_LIMIT = 60.0

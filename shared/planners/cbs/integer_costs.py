@@ -6,7 +6,7 @@ replanned path costs what the old one did (a bypass), whether a conflict raises 
 Rounded once to integers, every sum and every comparison is exact and ties are real ties.  The
 cost-to-go tables built here are the low level's heuristic, consistent with the moves to the
 last unit, and :meth:`IntegerCosts.steps_bound` is the exact low-level horizon (see
-:mod:`shared.planners.cbs.low_level`).
+:mod:`chronofleet.shared.planners.cbs.low_level`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from shared.search_space import INF, Move, SearchSpace
+from chronofleet.shared.search_space import INF, Move, SearchSpace
 
 SCALE = 10**9
 """Costs are searched as integers in units of ``1 / SCALE``: exact sums, exact ties."""

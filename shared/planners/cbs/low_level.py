@@ -12,7 +12,7 @@ The horizon is exact, not a guess: after the robot's last constrained step ``T``
 optimal path can be replaced by a free optimal path, whose length in steps is at most its cost
 divided by the cheapest cost of one step.  So ``T + 1 + max cost-to-go / min step cost`` (plus
 one move, :meth:`IntegerCosts.steps_bound`) never cuts off an optimum; in fact no optimal path
-is longer, so the MDDs (:mod:`shared.planners.cbs.mdd`), built within the same horizon, hold
+is longer, so the MDDs (:mod:`chronofleet.shared.planners.cbs.mdd`), built within the same horizon, hold
 every optimal path.
 
 This module also defines the robot's fixed search data (:class:`Robot`) and its constraints as
@@ -27,11 +27,11 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from shared.planners.cbs.conflicts import Constraint, Route
-from shared.planners.cbs.integer_costs import IntegerCosts
-from shared.planners.space_time_search import rebuild_steps
-from shared.reservations import TimedPath
-from shared.search_space import INF, Move
+from chronofleet.shared.planners.cbs.conflicts import Constraint, Route
+from chronofleet.shared.planners.cbs.integer_costs import IntegerCosts
+from chronofleet.shared.planners.space_time_search import rebuild_steps
+from chronofleet.shared.reservations import TimedPath
+from chronofleet.shared.search_space import INF, Move
 
 DEADLINE_CHECK_EVERY = 1024
 """Searches look at the clock once per this many expansions (the clock is not free)."""

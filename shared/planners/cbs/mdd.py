@@ -5,7 +5,7 @@ constraints.  The high level needs one question answered from it: does every opt
 this node or lane at this step?  If so, a conflict there is *cardinal* for the robot: forbidding
 the resource raises its cost.  Cardinal conflicts are split first (conflict prioritization,
 Boyarski et al., IJCAI 2015) and give the CG heuristic (Felner et al., ICAPS 2018); see
-:mod:`shared.planners.cbs.high_level`.  Only the intersection is kept
+:mod:`chronofleet.shared.planners.cbs.high_level`.  Only the intersection is kept
 (:class:`OptimalPaths`), not the diagram itself.
 """
 
@@ -14,8 +14,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from shared.planners.cbs.low_level import DEADLINE_CHECK_EVERY, OutOfTime, Robot, RobotConstraints
-from shared.search_space import INF
+from chronofleet.shared.planners.cbs.low_level import DEADLINE_CHECK_EVERY, OutOfTime, Robot, RobotConstraints
+from chronofleet.shared.search_space import INF
 
 
 @dataclass
