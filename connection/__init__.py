@@ -2,7 +2,7 @@
 
 This package sits beside ``coordinator`` and ``robot_client`` rather than inside either: the
 coordinator, the robots and every tool open sessions the same way, and a robot that embeds
-:class:`robot_client.RobotClient` must not drag in the daemon's package (nor the daemon the
+:class:`chronofleet.robot_client.RobotClient` must not drag in the daemon's package (nor the daemon the
 robot's).  ``shared`` is no place for it either: the core there is pure and holds no Zenoh code.
 So both sides import this package, and it imports neither of them.
 

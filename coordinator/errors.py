@@ -4,7 +4,7 @@
 command's name and exits with code 2.  The message says what is wrong and what to do about it.
 Anything else that escapes a command is a bug and keeps its traceback, so that it is reported
 rather than mistaken for bad input.  Why a Zenoh session could not be opened is said by
-:class:`connection.SessionError`, which the CLI reports the same way.
+:class:`chronofleet.connection.SessionError`, which the CLI reports the same way.
 
 This lives apart from :mod:`chronofleet.coordinator.cli` because the commands raise these errors and the CLI
 imports the commands: run as ``python -m chronofleet.coordinator.cli``, a command importing the CLI back would
