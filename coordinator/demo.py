@@ -19,13 +19,16 @@ from pathlib import Path
 
 from chronofleet.coordinator.errors import UsageError
 from chronofleet.coordinator.dispatcher import Dispatcher, random_tasks, summarize
-from chronofleet.coordinator.local_fleet import LocalFleet
+from chronofleet.coordinator.local_fleet import FleetProcessError, LocalFleet
 from chronofleet.files.maps import load_map
 from chronofleet.files.plans import read_plan_document, write_plan
 from chronofleet.shared.audit import audit_plan, format_report
 from chronofleet.shared.protocol import Keys
 
 REPO_MAPS = Path(__file__).resolve().parent.parent / "maps"
+COORDINATOR_START_S = 60.0
+"""How long the coordinator may take to answer: a fresh checkout's first start compiles the search
+(a few seconds, longer on a busy machine) before it serves."""
 
 
 def add_arguments(parser) -> None:
@@ -91,7 +94,11 @@ def run_live(args) -> int:
         swarm = fleet.start_swarm(args.robots, "--delay-prob", str(args.delay_prob), "--seed", str(args.seed),
                                   "--duration", str(args.timeout + 30), "--record", str(record),
                                   "--report", str(swarm_report), log="swarm.log")
-        with fleet.session(timeout=20.0) as session:
+        try:
+            session = fleet.session(timeout=COORDINATOR_START_S)
+        except FleetProcessError as exc:  # not the demo's bug: the machine's (a port, a slow start)
+            raise UsageError(f"the demo's coordinator did not start: {exc}") from None
+        with session:
             dispatcher = Dispatcher(session, keys)
             try:
                 announced = dispatcher.wait_for_robots(args.robots, timeout=30.0)

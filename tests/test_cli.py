@@ -267,7 +267,7 @@ def test_plan_options_that_do_not_apply_are_one_line_and_exit_2(tmp_path, option
     assert message in result.stderr
 
 
-def test_a_long_plan_shows_its_time_against_the_limit_and_a_quick_one_shows_nothing():
+def test_a_long_plan_shows_its_time_against_the_limit():
     """`plan --planner cbs` used to be a minute of silence: past a couple of seconds, the time
     spent of --time-limit is shown on stderr (lines here, a bar on a terminal); stdout keeps the result."""
     slow = chronofleet("plan", "--map", str(MAPS / "room-32-32-4.map"), "--random", "40", "--seed", "1",
@@ -275,5 +275,4 @@ def test_a_long_plan_shows_its_time_against_the_limit_and_a_quick_one_shows_noth
     lines = [line for line in slow.stderr.splitlines() if line.startswith("planning: ")]
     assert lines and lines[-1].startswith("planning: 3/3 s of --time-limit: 40 robot(s), cbs"), slow.stderr
     assert "planning:" not in slow.stdout and "planner cbs on room-32-32-4" in slow.stdout
-    quick = chronofleet("plan", "--map", str(MAPS / "figure1.yaml"), "--random", "2", "--min-distance", "2")
-    assert quick.returncode == 0 and quick.stderr == "", quick.stderr
+    # that quick work shows nothing is tests/test_progress.py's (here it would depend on the machine's load)
