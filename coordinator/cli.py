@@ -16,30 +16,46 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from chronofleet.connection import Role, SessionError, add_connection_options
-from chronofleet.connection.deployment import DeploymentError, FleetDescriptionError
+from chronofleet.connection import Role, add_connection_options
 from chronofleet.coordinator.errors import UsageError
 from chronofleet.files.maps import load_map, load_scen, load_tasks
-from chronofleet.files.plans import PlanFileError, read_plan_document, write_plan
+from chronofleet.files.plans import read_plan_document, write_plan
 from chronofleet.shared.audit import audit_plan, format_report
 from chronofleet.shared.costs import CostModel, TurnPenalty
-from chronofleet.shared.graph import Graph, GraphError
-from chronofleet.shared.instances import random_agents
-from chronofleet.shared.mapformats import MapFormatError, check_scen_on_graph
+from chronofleet.shared.graph import Graph
+from chronofleet.shared.mapformats import check_scen_on_graph
 from chronofleet.shared.plan import Plan
-from chronofleet.shared.protocol import ProtocolError
-from chronofleet.shared.planners import PLANNERS, Agent, Problem, ProblemError, get_planner
+from chronofleet.shared.planners import PLANNER_MODULES
+
+if TYPE_CHECKING:
+    from chronofleet.shared.planners import Agent
 
 DEFAULT_PLANNER = "reservation-dijkstra"
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (UsageError, MapFormatError, ProblemError, SessionError,
-                                             FleetDescriptionError, DeploymentError, PlanFileError,
-                                             ProtocolError, GraphError)
-"""What a command raises for input the user can fix (``chronofleet.coordinator.store.StoreError`` is a UsageError, and
-so are the swarm's ``SwarmOptionError`` and ``StateError``;
-a SessionError is a Zenoh session that could not be configured or opened; a ProtocolError here is an
-id given on the command line that cannot be a key, such as ``--fleet a/b``)."""
+INPUT_ERRORS: tuple[tuple[str, str], ...] = (
+    ("chronofleet.shared.errors", "UsageError"),
+    ("chronofleet.shared.mapformats", "MapFormatError"),
+    ("chronofleet.shared.planners.problem", "ProblemError"),
+    ("chronofleet.connection", "SessionError"),
+    ("chronofleet.connection.fleet_description", "FleetDescriptionError"),
+    ("chronofleet.connection.deployment", "DeploymentError"),
+    ("chronofleet.files.plans", "PlanFileError"),
+    ("chronofleet.shared.protocol", "ProtocolError"),
+    ("chronofleet.shared.graph", "GraphError"),
+)
+"""What a command raises for input the user can fix, as (module, class): ``chronofleet.coordinator.store.StoreError``
+is a UsageError, and so are the swarm's ``SwarmOptionError`` and ``StateError``; a SessionError is a
+Zenoh session that could not be configured or opened; a ProtocolError here is an id given on the
+command line that cannot be a key, such as ``--fleet a/b``.  Named, not imported: a command imports
+only what it uses (:func:`build_parser`), and an error can only be of a class whose module is loaded."""
+
+
+def is_input_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is one of :data:`INPUT_ERRORS`, looking only at the modules already loaded."""
+    loaded = tuple(getattr(sys.modules[module], name) for module, name in INPUT_ERRORS if module in sys.modules)
+    return isinstance(exc, loaded)
 
 PLAIN_ERROR_COMMANDS = frozenset({"bench"})
 """Commands whose modules still report some bad input as a plain ValueError, FileNotFoundError or
@@ -82,6 +98,9 @@ def load_map_from(args: argparse.Namespace) -> Graph:
 # -- plan -----------------------------------------------------------------------------------
 
 def agents_from(args: argparse.Namespace, graph: Graph) -> list[Agent]:
+    from chronofleet.shared.instances import random_agents
+    from chronofleet.shared.planners import Agent
+
     if args.scen:
         if args.agents is None:
             raise UsageError("--scen needs --agents K (the first K rows are the robots)")
@@ -115,6 +134,8 @@ DEFAULT_TIME_LIMIT = 60.0
 def planner_options_from(args: argparse.Namespace) -> dict:
     """The planner's keyword options from ``plan``'s command line, refusing those it does not take."""
     import inspect
+
+    from chronofleet.shared.planners import PLANNERS, get_planner
 
     accepted = set(inspect.signature(get_planner(args.planner)).parameters)
     if args.time_limit <= 0:
@@ -184,6 +205,8 @@ def plan_progress(robots: int, planner: str, time_limit: float):
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    from chronofleet.shared.planners import Problem, get_planner
+
     graph = load_map_from(args)
     agents = agents_from(args, graph)
     problem = Problem(graph, agents, cost_model_from(args))
@@ -302,7 +325,18 @@ SHELL_COMMANDS = [
      "the plans and what the robots did, and draw the run. --offline only plans and audits."),
 ]
 
-def build_parser() -> argparse.ArgumentParser:
+EVERY_COMMAND = "*"
+
+
+def build_parser(command: str = EVERY_COMMAND) -> argparse.ArgumentParser:
+    """The whole command line, ready to parse a run of ``command``.
+
+    The shell commands define their options in their own modules, and importing a module is most
+    of a command's start-up (the daemon's search, the deployment's cryptography, render's
+    matplotlib).  So only ``command``'s module is imported and given its options; the others are
+    listed with their help line alone, which is all ``chronofleet --help`` shows of them.  The
+    default, every command, is for tests and documentation that look at all the options.
+    """
     parser = argparse.ArgumentParser(prog="chronofleet", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -316,7 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, metavar="K", help="with --scen: plan the first K rows")
     p.add_argument("--seed", type=int, default=0, help="random seed for --random (default 0)")
     p.add_argument("--min-distance", type=int, default=15, help="--random: minimum start-goal hops (default 15)")
-    p.add_argument("--planner", default=DEFAULT_PLANNER, choices=sorted(PLANNERS), help="planner (default %(default)s)")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, choices=sorted(PLANNER_MODULES),
+                   help="planner (default %(default)s)")
     p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, metavar="SECONDS",
                    help="the longest any planner may take (default %(default)g s); robots it has not planned "
                         "by then are reported as unplanned")
@@ -351,10 +386,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     # the commands whose options live in their own module: (name, module, help, description)
     for name, module_name, short, long in SHELL_COMMANDS:
-        module = importlib.import_module(module_name)
-        command = sub.add_parser(name, help=short, description=long)
-        module.add_arguments(command)
-        command.set_defaults(func=module.run_from_args)
+        shell = sub.add_parser(name, help=short, description=long)
+        if command in (name, EVERY_COMMAND):
+            module = importlib.import_module(module_name)
+            module.add_arguments(shell)
+            shell.set_defaults(func=module.run_from_args)
 
     b = sub.add_parser("bench", help="run the paper's benchmark protocol or a MovingAI scenario",
                        description="Benchmarks (bench/). Options: chronofleet bench paper --help, "
@@ -378,27 +414,37 @@ def main(argv: list[str] | None = None) -> int:
     folder that is missing, not readable or not writable) and an error from Zenoh that
     :mod:`connection` did not already explain.  Ctrl-C ends a command quietly with code 130.
     """
-    import zenoh
-
-    args = build_parser().parse_args(argv)
+    words = sys.argv[1:] if argv is None else argv
+    command = next((word for word in words if not word.startswith("-")), "")
+    args = build_parser(command).parse_args(argv)
     try:
         return args.func(args)
-    except INPUT_ERRORS as exc:
-        return report_input_error(args.command, exc)
-    except OSError as exc:
-        return report_input_error(args.command, os_error_line(exc))
-    except zenoh.ZError as exc:
-        from chronofleet.connection.opening import zenoh_reason
-
-        return report_input_error(args.command, f"Zenoh: {zenoh_reason(exc)}; check the connection options "
-                                                "(--connect, --listen, --config) and that the coordinator runs")
-    except (ValueError, TimeoutError) as exc:
-        if args.command not in PLAIN_ERROR_COMMANDS:
-            raise
-        return report_input_error(args.command, exc)
     except KeyboardInterrupt:
         print(f"chronofleet {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        line = input_error_line(args.command, exc)
+        if line is None:
+            raise  # a bug: keep its traceback
+        return report_input_error(args.command, line)
+
+
+def input_error_line(command: str, exc: Exception) -> str | None:
+    """The one line for a failure the user can fix or the world caused, None for a bug."""
+    import zenoh
+
+    if is_input_error(exc):
+        return str(exc)
+    if isinstance(exc, OSError):
+        return os_error_line(exc)
+    if isinstance(exc, zenoh.ZError):
+        from chronofleet.connection.opening import zenoh_reason
+
+        return (f"Zenoh: {zenoh_reason(exc)}; check the connection options "
+                "(--connect, --listen, --config) and that the coordinator runs")
+    if isinstance(exc, (ValueError, TimeoutError)) and command in PLAIN_ERROR_COMMANDS:
+        return str(exc)
+    return None
 
 
 def os_error_line(exc: OSError) -> str:

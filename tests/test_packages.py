@@ -167,3 +167,35 @@ def test_the_command_line_is_the_installed_chronofleet_of_this_checkout() -> Non
     result = subprocess.run([sys.executable, "-c", script], cwd="/", capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert (Path(result.stdout.strip()) / "warehouse-small.yaml").exists()
+
+
+def test_planners_are_imported_when_first_looked_up_and_each_is_registered_under_its_own_name() -> None:
+    """The daemon needs no multi-robot planner and the command line one: importing the registry
+    loads none, looking one up loads that one, and each module's NAME is the name it is listed by."""
+    script = ("import sys\n"
+              "from chronofleet.shared.planners import PLANNERS, PLANNER_MODULES\n"
+              "before = sorted(m for m in sys.modules if m.rsplit('.', 1)[-1] in PLANNER_MODULES.values())\n"
+              "PLANNERS['cbs']\n"
+              "after = sorted(m for m in sys.modules if m.rsplit('.', 1)[-1] in PLANNER_MODULES.values())\n"
+              "print(before, after)")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[] ['chronofleet.shared.planners.cbs']"
+    import importlib
+
+    from chronofleet.shared.planners import PLANNER_MODULES
+
+    for name, module in PLANNER_MODULES.items():
+        assert importlib.import_module(f"chronofleet.shared.planners.{module}").NAME == name
+
+
+def test_a_command_imports_only_its_own_module() -> None:
+    """Building the parser for one command imports that command's module and no other's (each
+    costs start-up: the daemon's search, the deployment's cryptography, render's matplotlib)."""
+    script = ("import sys\n"
+              "from chronofleet.coordinator.cli import SHELL_COMMANDS, build_parser\n"
+              "build_parser('swarm')\n"
+              "print(sorted(m for _, m, _, _ in SHELL_COMMANDS if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "['chronofleet.robot_client.swarm']"
