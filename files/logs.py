@@ -92,3 +92,27 @@ def text_line(ts: float, level: str, event: str, fields: dict[str, Any]) -> str:
         parts.append(f"{key}={text}")
     line = f"{clock} {level:<7} {event}" + (f"  {' '.join(parts)}" if parts else "")
     return "\n".join([line, *below]) + "\n"
+
+
+UNSTRUCTURED = "unstructured"
+"""The event name :func:`parse_event_line` gives a line that is not a JSON event (a traceback, a
+library's own output), so that a reader counts it instead of losing it."""
+
+
+def parse_event_line(line: str) -> dict[str, Any]:
+    """One line of a JSON event log back as the record it was written from.
+
+    A line that is not a JSON object becomes ``{"event": "unstructured", "text": line}``.
+    """
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError:
+        record = None
+    if not isinstance(record, dict):
+        return {"event": UNSTRUCTURED, "text": line.rstrip("\n")}
+    return record
+
+
+def read_events(text: str) -> list[dict[str, Any]]:
+    """Every line of a JSON event log (:func:`parse_event_line`); a blank line too is unstructured."""
+    return [parse_event_line(line) for line in text.splitlines()]
