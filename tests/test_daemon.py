@@ -6,8 +6,10 @@ dispatcher (puts tasks, watches ``tasks/*/status``) and the robots (liveliness t
 query, plans driven as far as they are released, progress every step).  Nothing is mocked: the codecs, the bridge into
 the event loop, SQLite and the signal handling are the ones a user runs.
 
-Every wait is bounded and every daemon is killed in a ``finally``, so a broken daemon fails a
-test in seconds instead of hanging the suite.
+The daemon is started with :class:`chronofleet.coordinator.local_fleet.LocalFleet`, as the demo and
+the benchmarks start theirs: its JSON log in a file of the test's folder, waited on event by
+event.  Every wait is bounded and every daemon is stopped when its ``with`` ends, so a broken
+daemon fails a test in seconds instead of hanging the suite.
 """
 
 from __future__ import annotations
@@ -16,12 +18,10 @@ import json
 import queue
 import re
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -30,6 +30,8 @@ import pytest
 import zenoh
 
 from chronofleet.connection import session_config
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet, free_endpoint
+from chronofleet.files.logs import UNSTRUCTURED
 from chronofleet.files.maps import load_map
 from chronofleet.shared import protocol
 from chronofleet.shared.audit import audit_plan
@@ -61,13 +63,6 @@ grid:
 
 # -- helpers --------------------------------------------------------------------------------
 
-def free_endpoint() -> str:
-    """A loopback TCP endpoint on a port the kernel just handed out (bind to port 0)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def wait_until(condition: Callable[[], Any], timeout: float = WAIT,
                what: str | Callable[[], str] = "condition") -> Any:
     """Poll ``condition`` until it is truthy (and return it), failing the test after ``timeout``.
@@ -84,64 +79,10 @@ def wait_until(condition: Callable[[], Any], timeout: float = WAIT,
         time.sleep(0.01)
 
 
-class Daemon:
-    """One coordinator subprocess; its JSON log lines (stderr) are collected as they come."""
-
-    def __init__(self, map_path: Path, endpoint: str | None, *extra: str):
-        self.endpoint = endpoint
-        argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(map_path), "--fleet", FLEET,
-                "--step-seconds", str(STEP), *extra]
-        if endpoint is not None:
-            argv += ["--listen", endpoint]
-        self.proc = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, text=True)
-        self.logs: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read, name="daemon-log", daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                record = {"event": "unstructured", "text": line.rstrip()}
-            with self._lock:
-                self.logs.append(record)
-
-    def find_log(self, event: str, **fields: Any) -> dict[str, Any] | None:
-        with self._lock:
-            for record in self.logs:
-                if record.get("event") == event and all(record.get(k) == v for k, v in fields.items()):
-                    return record
-        return None
-
-    def wait_log(self, event: str, timeout: float = WAIT, **fields: Any) -> dict[str, Any]:
-        def found() -> dict[str, Any] | None:
-            record = self.find_log(event, **fields)
-            if record is None and self.proc.poll() is not None and not self._reader.is_alive():
-                pytest.fail(f"daemon exited ({self.proc.returncode}) before logging {event}:\n{self.log_text()}")
-            return record
-        return wait_until(found, timeout, f"log event {event} {fields}")
-
-    def log_text(self) -> str:
-        with self._lock:
-            return "\n".join(json.dumps(r) for r in self.logs[-40:])
-
-    def signal(self, sig: int, timeout: float = 5.0) -> int:
-        """Send ``sig`` and wait for the exit code (the process is killed if it does not end)."""
-        self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            self.kill()
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=5)
-        self._reader.join(timeout=5)
+def local_fleet(map_path: Path, folder: Path, endpoint: str | None = None) -> LocalFleet:
+    """The test's fleet: its coordinators run on ``map_path`` with the test's fleet name and step,
+    their logs in ``folder``."""
+    return LocalFleet(map_path, folder, fleet=FLEET, step_seconds=STEP, endpoint=endpoint)
 
 
 class Client:
@@ -238,6 +179,12 @@ class Client:
         for d in self._declared:
             d.undeclare()
         self.session.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class SimRobot:
@@ -347,25 +294,19 @@ def islands_map(tmp_path: Path) -> Path:
 
 
 @contextmanager
-def serving(map_path: Path, *extra: str) -> Iterator[tuple[Daemon, Client]]:
+def serving(map_path: Path, folder: Path, *extra: str) -> Iterator[tuple[FleetProcess, Client]]:
     """A daemon on ``map_path`` and a client connected to it; both gone afterwards, whatever happens."""
-    daemon = Daemon(map_path, free_endpoint(), *extra)
-    client = None
-    try:
-        daemon.wait_log("serving")
-        assert daemon.endpoint is not None
-        client = Client(daemon.endpoint)
-        yield daemon, client
-    finally:
-        if client is not None:
-            client.close()
-        daemon.kill()
+    with local_fleet(map_path, folder) as fleet:
+        daemon = fleet.start_coordinator(*extra)
+        daemon.wait_event("serving")
+        with Client(fleet.endpoint) as client:
+            yield daemon, client
 
 
 @pytest.fixture
-def served(islands_map: Path) -> Iterator[tuple[Daemon, Client]]:
+def served(islands_map: Path, tmp_path: Path) -> Iterator[tuple[FleetProcess, Client]]:
     """A daemon on the two-island map and a client connected to it."""
-    with serving(islands_map) as pair:
+    with serving(islands_map, tmp_path) as pair:
         yield pair
 
 
@@ -401,17 +342,11 @@ def test_daemon_serves_with_the_deploy_config_on_its_listen_endpoint(islands_map
     text = (DEPLOY / "coordinator.json5").read_text().replace("tcp/127.0.0.1:7447", endpoint)
     config = tmp_path / "coordinator.json5"
     config.write_text(text)
-    daemon = Daemon(islands_map, None, "--config", str(config))
-    client = None
-    try:
-        daemon.wait_log("serving")
-        client = Client(endpoint)
-        clock = protocol.decode(Clock, client.query(KEYS.clock))
-        assert isinstance(clock, Clock) and clock.step_seconds == STEP
-    finally:
-        if client is not None:
-            client.close()
-        daemon.kill()
+    with local_fleet(islands_map, tmp_path, endpoint) as fleet:
+        fleet.start_coordinator("--config", str(config), listen=False).wait_event("serving")
+        with Client(endpoint) as client:
+            clock = protocol.decode(Clock, client.query(KEYS.clock))
+            assert isinstance(clock, Clock) and clock.step_seconds == STEP
 
 
 def _uncomment_auth(text: str) -> str:
@@ -431,9 +366,8 @@ def test_the_guides_user_password_setup_lets_in_only_the_right_robot(islands_map
     coordinator = coordinator.replace("/etc/chronofleet/credentials.txt", str(credentials))
     (tmp_path / "coordinator.json5").write_text(coordinator.replace("tcp/127.0.0.1:7447", endpoint))
     robot = _uncomment_auth((DEPLOY / "robot.json5").read_text()).replace("tcp/coordinator.example.net:7447", endpoint)
-    daemon = Daemon(islands_map, None, "--config", str(tmp_path / "coordinator.json5"))
-    try:
-        daemon.wait_log("serving")
+    with local_fleet(islands_map, tmp_path, endpoint) as fleet:
+        fleet.start_coordinator("--config", str(tmp_path / "coordinator.json5"), listen=False).wait_event("serving")
         for password, allowed in (("s3cret", True), ("wrong", False)):
             config = zenoh.Config.from_json5(robot.replace('"change-me"', json.dumps(password)))
             if not allowed:
@@ -444,8 +378,6 @@ def test_the_guides_user_password_setup_lets_in_only_the_right_robot(islands_map
                 assert len(list(session.get(KEYS.clock, timeout=5))) == 1
         with pytest.raises(zenoh.ZError):  # no credentials at all
             zenoh.open(session_config(mode="client", connect=[endpoint])).close()
-    finally:
-        daemon.kill()
 
 
 # -- tasking --------------------------------------------------------------------------------
@@ -511,7 +443,7 @@ def test_a_task_blocked_behind_a_busy_robot_fails_after_moving_the_idle_one_asid
     the task must end ``failed``, not stay ``accepted`` with nobody retrying it."""
     corridor = tmp_path / "corridor.yaml"
     corridor.write_text(CORRIDOR)
-    with serving(corridor) as (daemon, client):
+    with serving(corridor, tmp_path) as (daemon, client):
         stuck, worker, sleeper = (client.robot("stuck", "3,0", paused=True), client.robot("worker", "0,0"),
                                   client.robot("sleeper", "5,0"))
         assert stuck.announce().ok and worker.announce().ok and sleeper.announce().ok
@@ -527,24 +459,19 @@ def test_a_task_blocked_behind_a_busy_robot_fails_after_moving_the_idle_one_asid
         assert status["tasks"] == {"planned": 1, "failed": 1}
 
 
-def test_daemon_joins_an_existing_network_with_connect(islands_map: Path):
+def test_daemon_joins_an_existing_network_with_connect(islands_map: Path, tmp_path: Path):
     """``--connect``: the daemon is a client of someone else's router (here the test's own)."""
     endpoint = free_endpoint()
     router = zenoh.open(session_config(mode="router", listen=[endpoint]))
-    daemon = client = None
     try:
-        daemon = Daemon(islands_map, None, "--connect", endpoint)
-        daemon.wait_log("serving")
-        client = Client(endpoint)
-        robot = client.robot("c1", "0,0")
-        assert wait_until(lambda: _try_announce(robot), what="announce through the router").ok
-        client.put_task({"id": "t-c", "goal": "2,1"})
-        client.wait_state("t-c", "done")
+        with local_fleet(islands_map, tmp_path, endpoint) as fleet:
+            fleet.start_coordinator("--connect", endpoint, listen=False).wait_event("serving")
+            with Client(endpoint) as client:
+                robot = client.robot("c1", "0,0")
+                assert wait_until(lambda: _try_announce(robot), what="announce through the router").ok
+                client.put_task({"id": "t-c", "goal": "2,1"})
+                client.wait_state("t-c", "done")
     finally:
-        if client is not None:
-            client.close()
-        if daemon is not None:
-            daemon.kill()
         router.close()
 
 
@@ -579,12 +506,12 @@ def test_a_robot_whose_token_vanishes_and_comes_back_gets_tasks_again(served):
     daemon, client = served
     robot = client.robot("late", "2,2")
     assert robot.announce().ok
-    daemon.wait_log("robot-alive", robot="late")
+    daemon.wait_event("robot-alive", robot="late")
     client.put_task({"id": "t-late", "goal": "2,0"})
     client.wait_state("t-late", "done")
     # and a vanished token makes it unavailable until it comes back
     robot.token.undeclare()
-    daemon.wait_log("robot-lost", robot="late")
+    daemon.wait_event("robot-lost", robot="late")
     wait_until(lambda: not client.status()["robots"]["late"]["alive"], what="robot marked lost")
     client.put_task({"id": "t-while-lost", "goal": "3,3", "robot": "late"})
     client.wait_state("t-while-lost", "accepted")
@@ -656,11 +583,11 @@ def test_every_bad_task_is_rejected_with_its_reason_and_the_daemon_carries_on(se
     assert status["tasks"]["done"] == 2
     # inputs without a usable task id are logged with their reason
     for code in ("undecodable", "too-large", "bad-id"):
-        record = daemon.find_log("task-rejected", reason=code, task=None)
+        record = daemon.find_event("task-rejected", reason=code, task=None)
         assert record is not None and record["level"] == "warning" and record["detail"], code
-    big = daemon.find_log("task-rejected", reason="too-large")
+    big = daemon.find_event("task-rejected", reason="too-large")
     assert f"exceeds the limit of {MAX_PAYLOAD_BYTES}" in big["detail"]
-    assert daemon.proc.poll() is None
+    assert daemon.alive()
 
 
 def test_bad_progress_is_counted_not_fatal(served):
@@ -678,13 +605,13 @@ def test_bad_progress_is_counted_not_fatal(served):
     client.wait_state("t-p", "done")
 
 
-def test_announce_refusals_say_why_and_an_announce_on_a_planned_path_is_a_fact(islands_map: Path):
+def test_announce_refusals_say_why_and_an_announce_on_a_planned_path_is_a_fact(islands_map: Path, tmp_path: Path):
     # a long lead keeps a1's planned path in the future long enough to announce onto it
-    with serving(islands_map, "--lead-steps", "40") as (daemon, client):
+    with serving(islands_map, tmp_path, "--lead-steps", "40") as (daemon, client):
         _check_announce_refusals(daemon, client)
 
 
-def _check_announce_refusals(daemon: Daemon, client: Client) -> None:
+def _check_announce_refusals(daemon: FleetProcess, client: Client) -> None:
     r1 = client.robot("a1", "0,0", paused=True)
     assert r1.announce().ok
     nowhere = client.robot("a2", "0,0").announce(node="42,42")
@@ -711,7 +638,7 @@ def _check_announce_refusals(daemon: Daemon, client: Client) -> None:
     rejected = client.status()["rejected"]
     assert rejected == {"unknown-node": 1, "node-contradiction": 1, "wrong-robot": 1, "undecodable": 1}
     assert sorted(client.status()["robots"]) == ["a1", "a4"]
-    assert daemon.find_log("announce-refused", robot="a3")["reason"] == taken.reason
+    assert daemon.find_event("announce-refused", robot="a3")["reason"] == taken.reason
 
 
 # -- queryables -----------------------------------------------------------------------------
@@ -771,18 +698,17 @@ def test_queryables_timeline_status_map_clock(served, islands_map: Path):
 
 def test_sigkill_and_restart_loses_no_accepted_task(islands_map: Path, tmp_path: Path):
     data = tmp_path / "data"
-    endpoint = free_endpoint()
     graph = load_map(islands_map)
-    daemon = Daemon(islands_map, endpoint, "--data", str(data))
-    client = doomed = None
-    try:
-        daemon.wait_log("serving")
-        client = Client(endpoint)
+    with local_fleet(islands_map, tmp_path) as fleet, ExitStack() as clients:
+        endpoint = fleet.endpoint
+        daemon = fleet.start_coordinator("--data", str(data))
+        daemon.wait_event("serving")
+        client = clients.enter_context(Client(endpoint))
         busy = client.robot("busy", "0,0", paused=True)
         free = client.robot("free", "0,3")
         assert busy.announce().ok and free.announce().ok
         # a robot on its own session that dies while the coordinator is down
-        doomed = Client(endpoint)
+        doomed = clients.enter_context(Client(endpoint))
         assert doomed.robot("doomed", "3,3").announce().ok
         client.put_task({"id": "d-done", "goal": "5,3", "robot": "free"})
         client.wait_state("d-done", "done")
@@ -798,12 +724,10 @@ def test_sigkill_and_restart_loses_no_accepted_task(islands_map: Path, tmp_path:
         before = client.status()
         assert before["tasks"] == {"done": 1, "planned": 1, "accepted": 3, "rejected": 1}
 
-        daemon.proc.kill()  # SIGKILL: no chance to flush anything
-        daemon.proc.wait(timeout=5)
-        daemon.kill()
+        daemon.kill()  # SIGKILL: no chance to flush anything
         doomed.close()
-        daemon = Daemon(islands_map, endpoint, "--data", str(data))
-        restored = daemon.wait_log("restored")
+        daemon.start()  # the same command, on the same data folder and endpoint
+        restored = daemon.wait_event("restored")
         assert restored["tasks"] == 6 and restored["robots"] == 3 and restored["queued"] == 3
         # the client session reconnects by itself (retry 1 s) and re-declares its tokens
         # (both robots' tokens: they come back one after the other)
@@ -828,11 +752,6 @@ def test_sigkill_and_restart_loses_no_accepted_task(islands_map: Path, tmp_path:
         final = client.status()
         assert final["tasks"] == {"done": 5, "rejected": 1}
         assert audit_plan(graph, client.query_doc(KEYS.timeline)).ok
-    finally:
-        for c in (client, doomed):
-            if c is not None:
-                c.close()
-        daemon.kill()
 
 
 def _try_status(client: Client) -> dict[str, Any] | None:
@@ -852,77 +771,58 @@ def _all_statuses(client: Client) -> list[TaskStatus]:
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_ends_the_daemon_cleanly(islands_map: Path, tmp_path: Path, sig: int):
-    endpoint = free_endpoint()
-    daemon = Daemon(islands_map, endpoint, "--data", str(tmp_path / "data"))
-    client = None
-    try:
-        daemon.wait_log("serving")
-        client = Client(endpoint)  # a connected robot must not keep the daemon alive
-        assert client.robot("s1", "0,0").announce().ok
-        began = time.monotonic()
-        assert daemon.signal(sig, timeout=5) == 0, daemon.log_text()
-        assert time.monotonic() - began < 5
-        daemon.wait_log("stopped", timeout=2)
-    finally:
-        if client is not None:
-            client.close()
-        daemon.kill()
+    with local_fleet(islands_map, tmp_path) as fleet:
+        daemon = fleet.start_coordinator("--data", str(tmp_path / "data"))
+        daemon.wait_event("serving")
+        with Client(fleet.endpoint) as client:  # a connected robot must not keep the daemon alive
+            assert client.robot("s1", "0,0").announce().ok
+            began = time.monotonic()
+            assert daemon.stop(timeout=5, sig=sig) == 0, daemon.log_tail()
+            assert time.monotonic() - began < 5
+            daemon.wait_event("stopped", timeout=2)
 
 
 def test_sigterm_under_a_stream_of_progress_still_ends_the_daemon(islands_map: Path, tmp_path: Path):
     """A durable daemon flooded with progress: SIGTERM must not be lost in the loop's full
     wakeup pipe, nor wait behind a backlog of batches (it used to wait until the flood ended)."""
-    endpoint = free_endpoint()
-    daemon = Daemon(islands_map, endpoint, "--data", str(tmp_path / "data"))
-    client = None
-    stop = threading.Event()
-    flood = None
-    try:
-        daemon.wait_log("serving")
-        client = Client(endpoint)
-        robots = [client.robot(f"f{i}", node) for i, node in enumerate(["0,0", "1,1", "2,2", "3,3"])]
-        assert all(r.announce().ok for r in robots)
+    with local_fleet(islands_map, tmp_path) as fleet:
+        daemon = fleet.start_coordinator("--data", str(tmp_path / "data"))
+        daemon.wait_event("serving")
+        with Client(fleet.endpoint) as client:
+            robots = [client.robot(f"f{i}", node) for i, node in enumerate(["0,0", "1,1", "2,2", "3,3"])]
+            assert all(r.announce().ok for r in robots)
+            stop = threading.Event()
 
-        def publish() -> None:
-            i = 0
-            while not stop.is_set():
-                r = robots[i % len(robots)]
-                client.session.put(KEYS.robot(r.id, "progress"), encode(Progress(robot=r.id, step=i, node=r.node)))
-                i += 1
-                if i % 20 == 0:
-                    time.sleep(0.001)
+            def publish() -> None:
+                i = 0
+                while not stop.is_set():
+                    r = robots[i % len(robots)]
+                    client.session.put(KEYS.robot(r.id, "progress"), encode(Progress(robot=r.id, step=i, node=r.node)))
+                    i += 1
+                    if i % 20 == 0:
+                        time.sleep(0.001)
 
-        flood = threading.Thread(target=publish, daemon=True)
-        flood.start()
-        time.sleep(1.5)
-        began = time.monotonic()
-        assert daemon.signal(signal.SIGTERM, timeout=5) == 0, daemon.log_text()
-        assert time.monotonic() - began < 5
-        assert not [r for r in daemon.logs if r.get("event") == "unstructured"], daemon.log_text()
-    finally:
-        stop.set()
-        if flood is not None:
-            flood.join(timeout=5)
-        if client is not None:
-            client.close()
-        daemon.kill()
+            flood = threading.Thread(target=publish, daemon=True)
+            flood.start()
+            try:
+                time.sleep(1.5)
+                began = time.monotonic()
+                assert daemon.stop(timeout=5) == 0, daemon.log_tail()
+                assert time.monotonic() - began < 5
+                assert not [r for r in daemon.events() if r.get("event") == UNSTRUCTURED], daemon.log_tail()
+            finally:
+                stop.set()  # before the client's session closes under it
+                flood.join(timeout=5)
 
 
 def test_a_data_folder_of_another_map_is_refused_with_a_reason(islands_map: Path, tmp_path: Path):
     """Resuming from state made on another map would reserve nodes that do not exist: refuse."""
     data = tmp_path / "data"
-    first = subprocess.Popen([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(islands_map),
-                              "--listen", free_endpoint(), "--data", str(data), "--step-seconds", "0.05"],
-                             cwd=REPO, stderr=subprocess.PIPE, text=True)
-    try:
+    with local_fleet(islands_map, tmp_path) as fleet:
+        fleet.start_coordinator("--data", str(data))
         wait_until(lambda: (data / "coordinator.sqlite").exists(), timeout=WAIT)
         time.sleep(0.5)
-    finally:
-        first.terminate()
-        first.wait(timeout=10)
-    other = subprocess.run([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map",
-                            str(REPO / "maps" / "warehouse-small.yaml"), "--listen", free_endpoint(),
-                            "--data", str(data), "--step-seconds", "0.05"],
-                           cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert other.returncode == 2
-    assert "holds the state of a coordinator on map" in other.stderr and "Traceback" not in other.stderr
+    other = local_fleet(REPO / "maps" / "warehouse-small.yaml", tmp_path).coordinator_command("--data", str(data))
+    refused = subprocess.run(other, cwd=REPO, capture_output=True, text=True, timeout=60)  # stderr alone
+    assert refused.returncode == 2
+    assert "holds the state of a coordinator on map" in refused.stderr and "Traceback" not in refused.stderr

@@ -29,7 +29,7 @@ from chronofleet.coordinator.store import (DB_NAME, GENERATION_NAME, SHM_NAME, W
                                StateMismatch, Store, StoreError, check_record, conforms)
 from chronofleet.files.maps import load_map
 from chronofleet.shared.fleet import RobotRecord, TaskRecord
-from tests.test_daemon import Client, Daemon, free_endpoint, wait_until
+from tests.test_daemon import Client, local_fleet, wait_until
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "maps" / "figure1.yaml"
@@ -405,51 +405,37 @@ def test_a_coordinator_killed_and_its_wal_cut_refuses_to_start_until_reset(tmp_p
     """Tasks accepted over Zenoh, SIGKILL, half the WAL lost: the restart exits 2 with one line
     naming the WAL; ``--reset-state`` starts afresh with the old files kept aside."""
     data = tmp_path / "data"
-    endpoint = free_endpoint()
-    daemon = Daemon(MAP, endpoint, "--data", str(data))
-    client = None
-    try:
-        daemon.wait_log("serving")
-        client = Client(endpoint)
-        for i in range(8):
-            client.put_task({"id": f"k{i}", "goal": GOALS[i % len(GOALS)]})
-        for i in range(8):
-            client.wait_state(f"k{i}", "accepted")
-        daemon.proc.send_signal(signal.SIGKILL)
-        daemon.proc.wait(timeout=5)
-    finally:
-        if client is not None:
-            client.close()
-        daemon.kill()
+    with local_fleet(MAP, tmp_path) as fleet:
+        daemon = fleet.start_coordinator("--data", str(data))
+        daemon.wait_event("serving")
+        with Client(fleet.endpoint) as client:
+            for i in range(8):
+                client.put_task({"id": f"k{i}", "goal": GOALS[i % len(GOALS)]})
+            for i in range(8):
+                client.wait_state(f"k{i}", "accepted")
+            daemon.kill()
     wal = data / WAL_NAME
     os.truncate(wal, wal.stat().st_size // 2)
     before = fingerprint(data)
 
-    argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(MAP), "--fleet", "test",
-            "--step-seconds", "0.05", "--listen", free_endpoint(), "--data", str(data)]
-    refused_start = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert refused_start.returncode == 2
-    lines = refused_start.stderr.strip().splitlines()
-    assert len(lines) == 1, refused_start.stderr
-    assert lines[0].startswith(f"chronofleet coordinator: error: {wal}: ends before the last commits")
-    assert "--reset-state" in lines[0]
-    assert fingerprint(data) == before
+    with local_fleet(MAP, tmp_path / "after-the-cut") as fleet:
+        refused_start = subprocess.run(fleet.coordinator_command("--data", str(data)), cwd=REPO,
+                                       capture_output=True, text=True, timeout=60)  # its stderr alone
+        assert refused_start.returncode == 2
+        lines = refused_start.stderr.strip().splitlines()
+        assert len(lines) == 1, refused_start.stderr
+        assert lines[0].startswith(f"chronofleet coordinator: error: {wal}: ends before the last commits")
+        assert "--reset-state" in lines[0]
+        assert fingerprint(data) == before
 
-    endpoint = free_endpoint()
-    daemon = Daemon(MAP, endpoint, "--data", str(data), "--reset-state")
-    client = None
-    try:
-        reset = daemon.wait_log("state-reset")
-        daemon.wait_log("serving")
+        daemon = fleet.start_coordinator("--data", str(data), "--reset-state")
+        reset = daemon.wait_event("state-reset")
+        daemon.wait_event("serving")
         assert fingerprint(Path(reset["moved_to"])) == before
-        client = Client(endpoint)
-        status = wait_until(lambda: client.status(), what="the status of the fresh coordinator")
-        assert status["tasks"] == {}
-        assert daemon.signal(signal.SIGTERM) == 0
-    finally:
-        if client is not None:
-            client.close()
-        daemon.kill()
+        with Client(fleet.endpoint) as client:
+            status = wait_until(lambda: client.status(), what="the status of the fresh coordinator")
+            assert status["tasks"] == {}
+            assert daemon.stop(timeout=5, sig=signal.SIGTERM) == 0
 
 
 @pytest.mark.slow
