@@ -1,9 +1,10 @@
 """``python -m chronofleet.bench.soak [--quick]``: the crash soak of issue 10, run for real and audited from outside.
 
 The fleet's first promise is that robots never meet, and a promise about crashes can only be
-checked by crashing things.  So this starts the real processes on a free 127.0.0.1 port -- the
-coordinator daemon (durable: ``--data``), two ``chronofleet swarm`` processes (robots ``a..``
-and ``b..``) -- keeps a lifelong stream of random tasks open, and meanwhile, at seeded random
+checked by crashing things.  So this starts the real processes on a free 127.0.0.1 port (with
+:class:`chronofleet.coordinator.local_fleet.LocalFleet`, whose processes are killed, paused and
+started again as below) -- the coordinator daemon (durable: ``--data``), two ``chronofleet swarm``
+processes (robots ``a..`` and ``b..``) -- keeps a lifelong stream of random tasks open, and meanwhile, at seeded random
 moments:
 
 * SIGKILLs the coordinator and starts it again with the same command (``--coordinator-kills``,
@@ -61,12 +62,9 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import os
 import random
 import shlex
 import shutil
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -78,12 +76,13 @@ from typing import Any, Iterable
 import numpy as np
 import zenoh
 
-from chronofleet.bench import MAPS_DIR, REPO_ROOT, RESULTS_DIR, machine_description, markdown_table
+from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
 from chronofleet.bench.execution import LifelongFeeder
+from chronofleet.files.logs import UNSTRUCTURED, read_events
 from chronofleet.files.maps import load_map
 from chronofleet.files.plans import read_plan_document
 from chronofleet.robot_client.swarm import robot_ids
-from chronofleet.coordinator.local_fleet import free_port, open_when_ready
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet
 from chronofleet.coordinator.dispatcher import Dispatcher
 from chronofleet.coordinator.live_audit import RunRecorder, run_document, write_run
 from chronofleet.connection import session_config
@@ -197,109 +196,6 @@ def initial_starts(graph: Graph, counts: list[int], seed: int) -> list[list[str]
     return out
 
 
-# -- the processes --------------------------------------------------------------------------
-
-@dataclass
-class Incarnation:
-    """One start of a process: when, how it ended, its log."""
-
-    number: int
-    started_at: float
-    log: str
-    ended_at: float | None = None
-    ended_by: str = ""           # killed, stopped, exited
-    exit_code: int | None = None
-
-
-class ManagedProcess:
-    """A child started in its own process group, so that a signal reaches all of it.
-
-    A swarm is a parent and its worker processes: SIGKILL of the parent alone lets the workers
-    notice and close cleanly (no crash at all), and SIGSTOP of the parent alone stops nothing
-    that drives.  Signalling the group is what a host crash or a hung host does.
-    """
-
-    def __init__(self, name: str, argv: list[str], folder: Path, env: dict[str, str]):
-        self.name = name
-        self.argv = argv
-        self.folder = folder
-        self.env = env
-        self.proc: subprocess.Popen | None = None
-        self.incarnations: list[Incarnation] = []
-        self.paused = False
-        self._log = None
-
-    def start(self) -> None:
-        number = len(self.incarnations)
-        log_path = self.folder / f"{self.name}-{number:02d}.log"
-        self._log = open(log_path, "w")
-        self.proc = subprocess.Popen(self.argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
-        self.incarnations.append(Incarnation(number, time.time(), log_path.name))
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def _ended(self, how: str) -> None:
-        current = self.incarnations[-1]
-        if current.ended_at is None:
-            current.ended_at, current.ended_by = time.time(), how
-            current.exit_code = None if self.proc is None else self.proc.returncode
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-
-    def signal_group(self, sig: int) -> None:
-        if self.proc is not None:
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def kill(self) -> None:
-        self.signal_group(signal.SIGKILL)
-        if self.proc is not None:
-            self.proc.wait()
-        self.paused = False
-        self._ended("killed")
-
-    def pause(self) -> None:
-        self.signal_group(signal.SIGSTOP)
-        self.paused = True
-
-    def resume(self) -> None:
-        self.signal_group(signal.SIGCONT)
-        self.paused = False
-
-    def check_exited(self) -> bool:
-        """True (once) if it ended by itself since the last look."""
-        if self.proc is not None and self.proc.poll() is not None and self.incarnations[-1].ended_at is None:
-            self._ended("exited")
-            return True
-        return False
-
-    def stop(self, timeout: float) -> None:
-        """SIGTERM to the process (not the group: a swarm's parent stops its workers and writes its
-        recording), SIGKILL to the group if it does not end in time."""
-        if self.proc is None or self.incarnations[-1].ended_at is not None:
-            return
-        if self.paused:
-            self.resume()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=timeout)
-            how = "stopped"
-        except subprocess.TimeoutExpired:
-            self.signal_group(signal.SIGKILL)
-            self.proc.wait()
-            how = "stopped (SIGKILL after SIGTERM timed out)"
-        self._ended(how)
-
-
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "chronofleet.coordinator.cli", *args]
-
-
 # -- tasks and what is heard --------------------------------------------------------------
 
 class SoakFeeder(LifelongFeeder):
@@ -398,33 +294,33 @@ class Soak:
         self.rng = random.Random(spec.seed)
         self.result = SoakResult(spec={**asdict(spec), "kill_gap": list(spec.kill_gap)})
         self.began = time.monotonic()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
         counts = [spec.robots - spec.robots // 2, spec.robots // 2]
         self.starts = dict(zip(SWARM_NAMES, initial_starts(self.graph, counts, spec.seed)))
         self.ids = {name: robot_ids(count, name) for name, count in zip(SWARM_NAMES, counts)}
         scens = [write_scen(self.graph, self.starts[name], files / f"starts-{name}.scen") for name in SWARM_NAMES]
-        port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        if spec.topology == "separate-router":
-            where = ["--connect", self.endpoint]
-        elif spec.topology == "coordinator-router":
-            where = ["--listen", self.endpoint]
-        else:
+        if spec.topology not in ("coordinator-router", "separate-router"):
             raise ValueError(f"--topology must be coordinator-router or separate-router, not {spec.topology!r}")
-        coordinator = _cli("coordinator", "--map", spec.map, "--data", str(files / "data"), *where,
-                           "--fleet", FLEET, "--step-seconds", str(spec.step_seconds), "--log-level", "info",
-                           *shlex.split(spec.coordinator_args))
-        self.coordinator = ManagedProcess("coordinator", coordinator, files, env)
-        self.swarms: dict[str, ManagedProcess] = {}
+        # the processes: every start of each writes a log of its own (coordinator-00.log, ...)
+        self.fleet = LocalFleet(spec.map, files, fleet=FLEET, step_seconds=spec.step_seconds)
+        self.endpoint = self.fleet.endpoint
+        self.coordinator_listens = spec.topology == "coordinator-router"
+        self.coordinator_args = ("--data", str(files / "data"),
+                                 *(() if self.coordinator_listens else ("--connect", self.endpoint)),
+                                 "--log-level", "info", *shlex.split(spec.coordinator_args))
+        self.swarm_args: dict[str, tuple[int, tuple[str, ...]]] = {}
         for index, (name, count, scen) in enumerate(zip(SWARM_NAMES, counts, scens)):
             extra = shlex.split(spec.swarm_args.format(state=files / f"swarm-{name}.state", swarm=name, files=files))
             if spec.restart_at == "state":  # the swarm keeps its robots' positions itself
                 extra += ["--state", str(files / f"swarm-{name}.state")]
-            argv = _cli("swarm", "--count", str(count), "--map", spec.map, "--connect", self.endpoint,
-                        "--fleet", FLEET, "--id-prefix", name, "--starts", str(scen), "--seed", str(spec.seed + index),
-                        "--announce-timeout", "30", "--record", str(files / f"swarm-{name}-record.json"), *extra)
-            self.swarms[name] = ManagedProcess(f"swarm-{name}", argv, files, env)
-        self.result.commands = {p.name: " ".join(p.argv[1:]) for p in [self.coordinator, *self.swarms.values()]}
+            self.swarm_args[name] = (count, ("--id-prefix", name, "--starts", str(scen), "--seed", str(spec.seed + index),
+                                             "--announce-timeout", "30",
+                                             "--record", str(files / f"swarm-{name}-record.json"), *extra))
+        commands = {"coordinator": self.fleet.coordinator_command(*self.coordinator_args, listen=self.coordinator_listens)}
+        commands |= {f"swarm-{name}": self.fleet.swarm_command(count, *args)
+                     for name, (count, args) in self.swarm_args.items()}
+        self.result.commands = {name: " ".join(argv[1:]) for name, argv in commands.items()}
+        self.coordinator: FleetProcess | None = None   # each started in run()
+        self.swarms: dict[str, FleetProcess] = {}
         self.recorder = SoakRecorder(self.keys)
         self.map_doc: dict[str, Any] | None = None
         self.timeline_doc: dict[str, Any] | None = None
@@ -438,11 +334,12 @@ class Soak:
     def run(self) -> SoakResult:
         session = None
         try:
-            if self.spec.topology == "separate-router":
+            if not self.coordinator_listens:
                 session = zenoh.open(session_config(mode="router", listen=[self.endpoint]))
-            self.coordinator.start()
+            self.coordinator = self.fleet.start_coordinator(*self.coordinator_args, log="coordinator-{n:02d}.log",
+                                                            listen=self.coordinator_listens)
             if session is None:
-                session = open_when_ready(self.endpoint, timeout=60.0)
+                session = self.fleet.session(timeout=60.0)
             self._serve(session)
         except Exception as exc:  # a failed run is still reported, with what it saw
             self.result.error = f"{type(exc).__name__}: {exc}"
@@ -450,12 +347,14 @@ class Soak:
         finally:
             for swarm in self.swarms.values():
                 swarm.stop(timeout=60.0)
-            self.coordinator.stop(timeout=20.0)
+            if self.coordinator is not None:
+                self.coordinator.stop(timeout=20.0)
             if session is not None:
                 session.close()
         self.result.wall_seconds = round(time.monotonic() - self.began, 1)
-        self.result.incarnations = {p.name: [asdict(i) for i in p.incarnations]
-                                    for p in [self.coordinator, *self.swarms.values()]}
+        processes = {"coordinator": self.coordinator, **{f"swarm-{name}": p for name, p in self.swarms.items()}}
+        self.result.incarnations = {name: [asdict(i) for i in p.incarnations]
+                                    for name, p in processes.items() if p is not None}
         self.save()
         return self.result
 
@@ -479,8 +378,8 @@ class Soak:
         timeline = None
         try:
             self.map_doc = dispatcher.query_with_retries(self.keys.map, attempts=30, timeout=2.0)
-            for swarm in self.swarms.values():
-                swarm.start()
+            for name in SWARM_NAMES:
+                self._launch_swarm(name)
             known = dispatcher.wait_for_robots(self.spec.robots, timeout=120.0)
             if known < self.spec.robots:
                 raise RuntimeError(f"only {known} of {self.spec.robots} robots announced within 120 s")
@@ -518,6 +417,7 @@ class Soak:
     def _run_faults(self, schedule: list[Fault], dispatcher: Dispatcher, feeder: SoakFeeder) -> None:
         """Work through the schedule; meanwhile restart what ended by itself and resume feeding
         when a restarted coordinator answers again."""
+        assert self.coordinator is not None
         t0 = time.monotonic()
         pending: list[tuple[float, int, str, str]] = []  # (due, order, action, target)
         order = 0
@@ -534,24 +434,25 @@ class Soak:
                 continue
             if feeder.paused.is_set() and self._coordinator_answers(dispatcher):
                 feeder.paused.clear()
-                self.note("coordinator-answers", incarnation=len(self.coordinator.incarnations) - 1)
+                self.note("coordinator-answers", incarnation=self.coordinator.incarnation.number)
             self._watch_processes(feeder)
             wait = 0.3 if not pending else min(0.3, max(0.0, pending[0][0] - time.monotonic()))
             time.sleep(wait)
 
     def _act(self, action: str, target: str, feeder: SoakFeeder) -> list[tuple[float, str, str]]:
         """Carry out one action; returns follow-up actions (seconds from now, action, target)."""
+        assert self.coordinator is not None
         if action == "coordinator-kill":
             feeder.paused.set()
             self.coordinator.kill()
-            self.note("coordinator-killed", incarnation=len(self.coordinator.incarnations) - 1)
+            self.note("coordinator-killed", incarnation=self.coordinator.incarnation.number)
             self.coordinator.start()
-            self.note("coordinator-started", incarnation=len(self.coordinator.incarnations) - 1)
+            self.note("coordinator-started", incarnation=self.coordinator.incarnation.number)
             return []
         swarm = self.swarms[target]
         if action == "swarm-kill":
             swarm.kill()
-            self.note("swarm-killed", swarm=target, incarnation=len(swarm.incarnations) - 1)
+            self.note("swarm-killed", swarm=target, incarnation=swarm.incarnation.number)
             return [(self.spec.swarm_down_seconds, "swarm-start", target)]
         if action == "swarm-start":
             self._start_swarm(target)
@@ -567,7 +468,8 @@ class Soak:
         raise ValueError(f"unknown action {action}")
 
     def _coordinator_answers(self, dispatcher: Dispatcher) -> bool:
-        if time.time() - self.coordinator.incarnations[-1].started_at > COORDINATOR_BACK_S:
+        assert self.coordinator is not None
+        if time.time() - self.coordinator.incarnation.started_at > COORDINATOR_BACK_S:
             raise RuntimeError(f"the coordinator did not answer within {COORDINATOR_BACK_S:g} s of a restart")
         try:
             dispatcher.query(self.keys.status, timeout=1.0)
@@ -582,17 +484,18 @@ class Soak:
         swarm gives up on all its robots then); it is tried again every ``SWARM_RETRY_S``, as a
         robot host that keeps trying to rejoin would.
         """
-        if self.coordinator.check_exited():
-            inc = self.coordinator.incarnations[-1]
+        assert self.coordinator is not None
+        if self.coordinator.noticed_exit():
+            inc = self.coordinator.incarnation
             self.note("coordinator-exited", incarnation=inc.number, exit_code=inc.exit_code)
             feeder.paused.set()
             self.coordinator.start()
         for name, swarm in self.swarms.items():
-            if swarm.check_exited():
-                inc = swarm.incarnations[-1]
+            if swarm.noticed_exit():
+                inc = swarm.incarnation
                 self.note("swarm-exited", swarm=name, incarnation=inc.number, exit_code=inc.exit_code)
-            ended = swarm.incarnations[-1].ended_at
-            if not swarm.alive() and ended is not None and swarm.incarnations[-1].ended_by == "exited" \
+            ended = swarm.incarnation.ended_at
+            if not swarm.alive() and ended is not None and swarm.incarnation.ended_by == "exited" \
                     and time.time() - ended >= SWARM_RETRY_S:
                 self._start_swarm(name)
 
@@ -604,9 +507,18 @@ class Soak:
             last = self.recorder.last_nodes()
             nodes = [last.get(rid, start) for rid, start in zip(self.ids[name], self.starts[name])]
             write_scen(self.graph, nodes, self.files / f"starts-{name}.scen")
-        swarm = self.swarms[name]
-        swarm.start()
-        self.note("swarm-started", swarm=name, incarnation=len(swarm.incarnations) - 1, starts=self.spec.restart_at)
+        swarm = self._launch_swarm(name)
+        self.note("swarm-started", swarm=name, incarnation=swarm.incarnation.number, starts=self.spec.restart_at)
+
+    def _launch_swarm(self, name: str) -> FleetProcess:
+        """Start a swarm's command (again), in a process group of its own: a kill or a pause then
+        reaches its workers too, as a host's crash or hang would."""
+        if name in self.swarms:
+            return self.swarms[name].start()
+        count, args = self.swarm_args[name]
+        self.swarms[name] = self.fleet.start_swarm(count, *args, log=f"swarm-{name}-{{n:02d}}.log",
+                                                   start_new_session=True)
+        return self.swarms[name]
 
     def _drain(self, dispatcher: Dispatcher, feeder: SoakFeeder) -> None:
         """No new tasks; wait (bounded) until every task the coordinator accepted has ended."""
@@ -624,19 +536,6 @@ class Soak:
 
 
 # -- analysis -------------------------------------------------------------------------------
-
-def read_log(path: Path) -> list[dict[str, Any]]:
-    """A coordinator's JSON log lines (lines that are not JSON, e.g. a traceback, as ``raw``)."""
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            record = {"event": "raw", "text": line[:500]}
-        if isinstance(record, dict):
-            out.append(record)
-    return out
-
 
 def task_outcomes(heard: list[dict[str, Any]], logs: list[list[dict[str, Any]]],
                   put: Iterable[str]) -> dict[str, Any]:
@@ -714,7 +613,7 @@ def log_event_counts(logs: list[list[dict[str, Any]]]) -> dict[str, Any]:
     for log in logs:
         counts: Counter = Counter()
         for r in log:
-            if r.get("level") in ("warning", "error") or r.get("event") == "raw":
+            if r.get("level") in ("warning", "error") or r.get("event") == UNSTRUCTURED:
                 name = r.get("event", "?")
                 counts[name] += 1
                 samples.setdefault(name, json.dumps(r)[:400])
@@ -904,7 +803,8 @@ def analyse(files: Path) -> tuple[SoakSpec, SoakResult]:
     ``run.json`` and ``conflicts.md``."""
     spec, result, raw, recorder = load_run(files)
     graph = protocol.graph_from_document(raw["map"]) if raw.get("map") else load_map(spec.map)
-    logs = [read_log(files / inc["log"]) for inc in result.incarnations.get("coordinator", [])]
+    logs = [read_events((files / inc["log"]).read_text(errors="replace"))
+            for inc in result.incarnations.get("coordinator", [])]
     plans, heard, dropped = recorder.messages()
     result.tasks = task_outcomes(heard, logs, result.tasks_put)
     result.recovery = recovery_times(result.incarnations.get("coordinator", []), logs)

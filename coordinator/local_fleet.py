@@ -57,7 +57,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import msgpack
 import zenoh
@@ -65,6 +65,8 @@ import zenoh
 from chronofleet.connection import session_config
 from chronofleet.files.logs import parse_event_line
 from chronofleet.shared.protocol import Keys
+
+T = TypeVar("T")
 
 
 def free_port() -> int:
@@ -327,17 +329,27 @@ class FleetProcess:
     def wait_event(self, event: str, timeout: float = 20.0, **fields: Any) -> dict[str, Any]:
         """Wait until :meth:`find_event` finds ``event``; fails at once, with the log's tail, if the
         process ends before it logged it, and after ``timeout`` s otherwise."""
+        return self._wait_for(lambda: self.find_event(event, **fields), f"{event} {fields}", timeout)
+
+    def wait_line(self, text: str, timeout: float = 20.0) -> str:
+        """The first line of its output that holds ``text``, once there is one (a log in text
+        format, a command's own words); fails as :meth:`wait_event` does."""
+        def found() -> str | None:
+            return next((line for line in self.output().splitlines() if text in line), None)
+        return self._wait_for(found, f"a line with {text!r}", timeout)
+
+    def _wait_for(self, found: Callable[[], T | None], what: str, timeout: float) -> T:
         deadline = time.monotonic() + timeout
         while True:
-            ended = self.proc is not None and self.proc.poll() is not None  # before the last read
-            record = self.find_event(event, **fields)
-            if record is not None:
-                return record
+            ended = self._proc().poll() is not None  # looked at before the last read of the log
+            value = found()
+            if value is not None:
+                return value
             if ended:
                 raise FleetProcessError(f"{self.name} exited with status {self._proc().returncode} before it "
-                                        f"logged {event} {fields}" + self.log_tail())
+                                        f"logged {what}" + self.log_tail())
             if time.monotonic() > deadline:
-                raise FleetProcessError(f"{self.name} logged no {event} {fields} within {timeout} s" + self.log_tail())
+                raise FleetProcessError(f"{self.name} logged no {what} within {timeout} s" + self.log_tail())
             time.sleep(0.01)
 
 

@@ -23,7 +23,7 @@ import zenoh
 from chronofleet.connection import DEFAULT_ENDPOINT, ConnectionSettings, Role, SessionError, add_connection_options, session_config
 from chronofleet.connection.config import config_value, endpoints_of
 from chronofleet.connection.zenoh_log import check_zenoh_log_spec
-from chronofleet.coordinator.local_fleet import open_when_ready, stop_process
+from chronofleet.coordinator.local_fleet import LocalFleet, open_when_ready, stop_process
 from chronofleet.coordinator.dispatcher import Dispatcher
 from chronofleet.shared.protocol import Keys
 
@@ -163,9 +163,8 @@ def test_every_tool_reaches_the_coordinator_its_config_file_names(tmp_path):
     endpoint = free_endpoint()
     coordinator_file = write_config(tmp_path / "coordinator.json5", "router", listen=[endpoint])
     client_file = write_config(tmp_path / "client.json5", "client", connect=[endpoint])
-    daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--config", str(coordinator_file),
-                                  "--step-seconds", "0.1"), cwd=REPO, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+    fleet = LocalFleet(MAP, tmp_path, step_seconds=0.1, endpoint=endpoint)
+    fleet.start_coordinator("--config", str(coordinator_file), listen=False)  # the file says where it listens
     swarm = None
     try:
         swarm = subprocess.Popen(cli("swarm", "--count", "3", "--map", str(MAP), "--config", str(client_file),
@@ -188,7 +187,7 @@ def test_every_tool_reaches_the_coordinator_its_config_file_names(tmp_path):
         assert "r0" in watch.stdout and "r2" in watch.stdout
     finally:
         stop_process(swarm)
-        stop_process(daemon)
+        fleet.stop()
 
 
 # -- one definition of the options -----------------------------------------------------------

@@ -20,9 +20,8 @@ import zenoh
 from chronofleet.connection import session_config
 from chronofleet.coordinator import cli
 from chronofleet.coordinator.dispatcher import Patience, TaskWatch, counts_line, unfinished_lines
-from chronofleet.coordinator.local_fleet import stop_process
+from chronofleet.coordinator.local_fleet import LocalFleet, free_endpoint, stop_process
 from chronofleet.shared.protocol import TaskRequest
-from tests.test_daemon import free_endpoint
 
 pytestmark = pytest.mark.slow  # every test here starts real processes (the `slow` marker, pyproject.toml)
 
@@ -48,35 +47,13 @@ def one_line_error(result: subprocess.CompletedProcess, command: str, *fragments
     return lines[0]
 
 
-def start_coordinator(endpoint: str, *options: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", SMALL,
-                             "--listen", endpoint, *options], cwd=REPO, stderr=stderr, text=True)
-
-
-def wait_for_coordinator(endpoint: str, timeout: float = 30.0) -> None:
-    """Until the coordinator answers its status query (it may still be importing)."""
-    from chronofleet.coordinator.local_fleet import open_when_ready
-    from chronofleet.coordinator.dispatcher import Dispatcher
-    from chronofleet.shared.protocol import Keys
-
-    with open_when_ready(endpoint, timeout=timeout) as session:
-        helper = Dispatcher(session, Keys())
-        try:
-            helper.query_with_retries(Keys().status, attempts=int(timeout))
-        finally:
-            helper.close()
-
-
 @pytest.fixture(scope="module")
-def coordinator_endpoint():
+def coordinator_endpoint(tmp_path_factory):
     """A coordinator with no robots, on 0.2 s steps: tasks it accepts wait for a robot forever."""
-    endpoint = free_endpoint()
-    daemon = start_coordinator(endpoint, "--step-seconds", "0.2", "--log-level", "warning")
-    try:
-        wait_for_coordinator(endpoint)
-        yield endpoint
-    finally:
-        stop_process(daemon)
+    with LocalFleet(SMALL, tmp_path_factory.mktemp("coordinator"), step_seconds=0.2) as fleet:
+        fleet.start_coordinator("--log-level", "warning")
+        fleet.session(timeout=30.0).close()  # it answers its status query
+        yield fleet.endpoint
 
 
 # -- 1. one line, saying what to do ----------------------------------------------------------
@@ -175,34 +152,17 @@ def test_audit_against_the_wrong_map_is_one_line(tmp_path):
 
 # -- 2. long work explains itself --------------------------------------------------------------
 
-def read_until(stream, marker: str, limit: int = 200) -> list[str]:
-    """Lines of a child's stderr up to the first one holding ``marker`` (bounded in count)."""
-    lines = []
-    for _ in range(limit):
-        line = stream.readline()
-        if not line:
-            break
-        lines.append(line)
-        if marker in line:
-            return lines
-    raise AssertionError(f"no {marker!r} in {''.join(lines)!r}")
-
-
 @pytest.mark.parametrize("log_format", ["text", None])
-def test_coordinator_log_is_text_or_json_and_names_its_endpoint(log_format):
-    endpoint = free_endpoint()
+def test_coordinator_log_is_text_or_json_and_names_its_endpoint(log_format, tmp_path):
     options = ("--log-format", log_format) if log_format else ()
-    daemon = start_coordinator(endpoint, *options, stderr=subprocess.PIPE)
-    try:
-        serving = read_until(daemon.stderr, "serving")[-1]
-    finally:
-        daemon.send_signal(signal.SIGTERM)
-        daemon.communicate(timeout=20)
+    with LocalFleet(SMALL, tmp_path) as fleet:
+        endpoint = fleet.endpoint
+        serving = fleet.start_coordinator(*options).wait_line("serving", timeout=30)
     if log_format == "text":  # HH:MM:SS.mmm info    serving  fleet=default ...
         assert not serving.startswith("{"), serving
         assert " info    serving  fleet=default map=warehouse-small" in serving
         assert f"listening_on={endpoint}" in serving
-    else:  # stderr is a pipe here, not a terminal: JSON by default
+    else:  # stderr is a file here, not a terminal: JSON by default
         record = json.loads(serving)
         assert record["event"] == "serving" and record["listening_on"] == endpoint
 
