@@ -3,8 +3,9 @@
 What a deployment cares about is not the planner alone but the whole loop: a dispatcher puts a
 task, and how long until the robot *holds its plan*?  This runs that loop for real, on loopback:
 
-* the daemon is a subprocess (``python -m chronofleet.coordinator.cli coordinator``) on a free 127.0.0.1
-  port, in router mode, durable (``--data`` in a temporary directory) unless ``--no-data``;
+* the daemon is a subprocess (``python -m chronofleet.coordinator.cli coordinator``, started with
+  :class:`chronofleet.coordinator.local_fleet.LocalFleet`) on a free 127.0.0.1 port, in router mode,
+  durable (``--data`` in a temporary directory) unless ``--no-data``;
 * ``--robots`` robots (default 100) live in a second process (multiprocessing "spawn": Zenoh
   sessions must not be forked), one client session each.  Every robot keeps a liveliness token,
   announces itself on a distinct node, subscribes to its own ``robots/<id>/plan`` and
@@ -41,9 +42,6 @@ import multiprocessing as mp
 import os
 import queue
 import random
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -58,11 +56,11 @@ import zenoh
 
 from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
 from chronofleet.connection import session_config
+from chronofleet.coordinator.local_fleet import LocalFleet
 from chronofleet.files.maps import load_map
 from chronofleet.shared import protocol
 from chronofleet.shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, RobotPlan, TaskRequest, encode
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 FLEET = "bench"
 
 
@@ -86,12 +84,6 @@ def _loadavg() -> str:
         return " / ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "unknown"
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 # -- the robots (a separate process) ----------------------------------------------------------
@@ -379,19 +371,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rng = random.Random(args.seed)
     starts = rng.sample(nodes, args.robots)
     robots = [(f"r{i:03d}", node) for i, node in enumerate(starts)]
-    endpoint = free_endpoint()
     keys = Keys(FLEET)
     tmp = tempfile.TemporaryDirectory(prefix="chronofleet-bench-")
-    log_path = Path(tmp.name) / "daemon.log"
-    argv = [sys.executable, "-m", "chronofleet.coordinator.cli", "coordinator", "--map", str(args.map), "--fleet", FLEET,
-            "--listen", endpoint, "--step-seconds", str(args.step_seconds)]
-    if not args.no_data:
-        argv += ["--data", str(Path(tmp.name) / "data")]
+    fleet = LocalFleet(args.map, tmp.name, fleet=FLEET, step_seconds=args.step_seconds)
+    endpoint = fleet.endpoint
     result: dict[str, Any] = {"load_before": _loadavg(), "map": graph.name, "nodes": len(graph), "robots": args.robots,
                               "step_seconds": args.step_seconds, "durable": not args.no_data, "endpoint": endpoint}
-    log_file = open(log_path, "w")
-    daemon = subprocess.Popen(argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                              stderr=log_file)
+    daemon = fleet.start_coordinator(*(() if args.no_data else ("--data", str(Path(tmp.name) / "data"))),
+                                     log="daemon.log")
+    log_path = daemon.log_path
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     host = None
@@ -402,7 +390,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         def daemon_up() -> bool:
             nonlocal session
             if daemon.poll() is not None:
-                raise RuntimeError(f"daemon exited with {daemon.returncode}: {log_path.read_text()[-2000:]}")
+                raise RuntimeError(f"daemon exited with {daemon.returncode}{daemon.log_tail()}")
             try:
                 if session is None:
                     session = zenoh.open(session_config(mode="client", connect=[endpoint]))
@@ -465,17 +453,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             dispatcher.close()
         if session is not None:
             session.close()
-        if daemon.poll() is None:
-            daemon.send_signal(signal.SIGTERM)
+        if daemon.alive():
             term_sent = time.monotonic()
-            try:
-                result["daemon_exit"] = daemon.wait(timeout=10)
+            code = daemon.stop(timeout=10)
+            if daemon.incarnation.ended_by == "stopped":
+                result["daemon_exit"] = code
                 result["daemon_stop_s"] = time.monotonic() - term_sent
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.wait(timeout=5)
+            else:
                 result["daemon_exit"] = "killed after SIGTERM time-out"
-        log_file.close()
         if args.keep_log is not None:
             args.keep_log.write_bytes(log_path.read_bytes())
         result["daemon_errors"] = sum(1 for line in log_path.read_text().splitlines() if '"level": "error"' in line)

@@ -22,7 +22,7 @@ import msgpack
 import pytest
 import zenoh
 
-from chronofleet.coordinator.local_fleet import LocalFleet, stop_process
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet, stop_process
 from chronofleet.files.maps import load_map
 from chronofleet.robot_client import (AnnounceRefused, DriverError, ExecutedTrack, Faults, PlanFollower, RobotClient,
                           SimulatedDriver, fetch_map)
@@ -182,7 +182,7 @@ def coordinator(tmp_path: Path, fleet: str) -> Iterator[tuple[LocalFleet, zenoh.
             yield local, session
 
 
-def swarm(local: LocalFleet, count: int, *args: str) -> subprocess.Popen:
+def swarm(local: LocalFleet, count: int, *args: str) -> FleetProcess:
     return local.start_swarm(count, "--announce-timeout", "10", *args, log="swarm.log")
 
 

@@ -23,7 +23,7 @@ import msgpack
 import pytest
 
 import chronofleet.robot_client.swarm_state as swarm_state
-from chronofleet.coordinator.local_fleet import LocalFleet
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet
 from chronofleet.files.maps import load_map
 from chronofleet.robot_client import PlanFollower, SimulatedDriver
 from chronofleet.robot_client.driver import StoppingPoint
@@ -323,7 +323,7 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
     session = swarm = progress = None
     logs = []
 
-    def start_swarm() -> subprocess.Popen:
+    def start_swarm() -> FleetProcess:
         started = local.start_swarm(count, "--processes", "2", "--state", str(state), "--seed", "5",
                                     "--log-level", "info",
                                     start_new_session=True)  # its own process group: one killpg kills all of it
@@ -360,7 +360,7 @@ def test_a_swarm_killed_mid_run_comes_back_exactly_where_its_robots_stood(tmp_pa
 
             wait_until(mid_step, 10, "a moment between two steps")
             if kill == "the whole swarm":
-                os.killpg(swarm.pid, signal.SIGKILL)  # parent and workers at once, as a crashed host
+                swarm.kill()  # SIGKILL to its process group: parent and workers at once, as a crashed host
             else:
                 swarm.send_signal(signal.SIGKILL)  # its workers notice within a step and stop the robots
             swarm.wait(timeout=10)
