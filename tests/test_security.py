@@ -36,7 +36,7 @@ import yaml
 import zenoh
 
 from chronofleet.connection import ConnectionSettings, SessionError
-from chronofleet.coordinator.local_fleet import stop_process
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet, stop_process
 from chronofleet.coordinator.dispatcher import Dispatcher
 from chronofleet.shared import protocol
 from chronofleet.shared.protocol import Announce, Keys, TaskRequest, encode, numbered_ids
@@ -136,7 +136,7 @@ class Collector:
 class SecureFleet:
     out: Path
     endpoint: str
-    daemon: subprocess.Popen
+    daemon: FleetProcess
     router: subprocess.Popen
     swarm: subprocess.Popen
     record: Path
@@ -151,22 +151,21 @@ def fleet(tmp_path_factory) -> Iterator[SecureFleet]:
     folder = tmp_path_factory.mktemp("secure")
     port, site_port = free_port(), free_port()
     out = deploy(folder / "mtls", "mtls", port, site_port)
-    zenoh_log = folder / "coordinator-zenoh.log"
     record = folder / "run.json"
+    local = LocalFleet(MAP, folder, fleet=FLEET, step_seconds=float(STEP), endpoint=f"tls/127.0.0.1:{port}")
     daemon = router = swarm = None
     try:
-        with open(zenoh_log, "w") as log:
-            daemon = subprocess.Popen(cli("coordinator", "--map", str(MAP), "--fleet", FLEET, "--step-seconds", STEP,
-                                          "--config", str(out / "coordinator" / "coordinator.json5"),
-                                          "--zenoh-log", "refusals"),
-                                      cwd=REPO, stdout=log, stderr=subprocess.DEVNULL)
+        # where it listens, and how, is in its config file; its log holds Zenoh's refusals
+        daemon = local.start_coordinator("--config", str(out / "coordinator" / "coordinator.json5"),
+                                         "--zenoh-log", "refusals", log="coordinator-zenoh.log", listen=False)
+        zenoh_log = daemon.log_path
         router = subprocess.Popen(cli("router", "--config", str(out / "routers" / "site-b" / "router.json5")),
                                   cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         swarm = subprocess.Popen(cli("swarm", "--count", str(RUNNING), "--processes", "2", "--map", str(MAP),
                                      "--fleet", FLEET, "--config", str(out / "robots" / "{robot}" / "robot.json5"),
                                      "--announce-timeout", "30", "--record", str(record)),
                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        running = SecureFleet(out, f"tls/127.0.0.1:{port}", daemon, router, swarm, record, zenoh_log)
+        running = SecureFleet(out, local.endpoint, daemon, router, swarm, record, zenoh_log)
         with session(running.config("observers", "ops"), timeout=30) as observer:
             reader = Dispatcher(observer, KEYS)
             try:
