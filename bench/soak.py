@@ -337,7 +337,7 @@ class Soak:
             if not self.coordinator_listens:
                 session = zenoh.open(session_config(mode="router", listen=[self.endpoint]))
             self.coordinator = self.fleet.start_coordinator(*self.coordinator_args, log="coordinator-{n:02d}.log",
-                                                            listen=self.coordinator_listens)
+                                                            listen=self.coordinator_listens, start_new_session=True)
             if session is None:
                 session = self.fleet.session(timeout=60.0)
             self._serve(session)
@@ -511,8 +511,9 @@ class Soak:
         self.note("swarm-started", swarm=name, incarnation=swarm.incarnation.number, starts=self.spec.restart_at)
 
     def _launch_swarm(self, name: str) -> FleetProcess:
-        """Start a swarm's command (again), in a process group of its own: a kill or a pause then
-        reaches its workers too, as a host's crash or hang would."""
+        """Start a swarm's command (again), in a process group of its own (as every process here,
+        the coordinator too): a kill or a pause then reaches its workers too, as a host's crash or
+        hang would, and a Ctrl-C at this terminal reaches only this process, which stops them."""
         if name in self.swarms:
             return self.swarms[name].start()
         count, args = self.swarm_args[name]

@@ -383,17 +383,19 @@ class LocalFleet:
         return chronofleet_command("swarm", "--count", str(count), "--map", self.map, "--connect", self.endpoint,
                                    "--fleet", self.keys.fleet, *extra)
 
-    def start_coordinator(self, *extra: str, log: str = "coordinator.log", listen: bool = True) -> FleetProcess:
+    def start_coordinator(self, *extra: str, log: str = "coordinator.log", listen: bool = True,
+                          **popen: Any) -> FleetProcess:
         """Start the coordinator with the extra options; not yet ready (:meth:`session` waits).
 
         It is the router on ``endpoint``; with ``listen=False`` it gets no ``--listen``, for a
         coordinator that joins a router of the caller's on ``endpoint`` (``--connect``) or whose
         ``--config`` file says where it listens.  A coordinator killed on purpose is started again
         with its own :meth:`FleetProcess.start`; this starts a new command, once the last one ended.
+        ``popen``: more :class:`subprocess.Popen` arguments, as for :meth:`start_swarm`.
         """
         if self.coordinator is not None and self.coordinator.alive():
             raise FleetProcessError("a coordinator of this fleet is already running")
-        self.coordinator = self._start("coordinator", self.coordinator_command(*extra, listen=listen), log)
+        self.coordinator = self._start("coordinator", self.coordinator_command(*extra, listen=listen), log, **popen)
         return self.coordinator
 
     def start_swarm(self, count: int, *extra: str, log: str | None = None, **popen: Any) -> FleetProcess:
