@@ -14,9 +14,11 @@ What each kind of session may do, with the keys of :class:`chronofleet.shared.pr
   plans and releases, the clock and the replies to its own queries.  So robot ``r1`` cannot
   publish ``r2``'s progress, hold ``r2``'s token, announce as ``r2``, read ``r2``'s plans, read
   the timeline (everyone's plans) or put tasks.
-* **a dispatcher**: put tasks, follow ``tasks/*/status``, ask for the map, status and timeline.
+* **a dispatcher**: put tasks, follow ``tasks/*/status`` and ask for a task's status, ask for the
+  map, status and timeline.
 * **an observer** (``watch``, ``audit --live``): only reads -- subscribes to progress, plans,
-  releases, task statuses and the clock, asks for the map, status and timeline, watches tokens.
+  releases, task statuses and the clock, asks for the map, status, timeline and a task's status,
+  watches tokens.
 * **a router at another site**, seen from the coordinator: all that its robots may do (it
   forwards for them); its own list pins each of its robots to its keys.  Seen from that site
   router, the coordinator (known by its certificate) may do anything under the fleet's prefix.
@@ -77,7 +79,7 @@ def every_robot_grants(keys: Keys) -> list[Grant]:
 
 
 def dispatcher_grants(keys: Keys) -> list[Grant]:
-    documents = (keys.map, keys.status, keys.timeline)
+    documents = (keys.map, keys.status, keys.timeline, keys.all_task_status)
     return [
         Grant(INGRESS, ("put",), (keys.tasks,)),
         Grant(INGRESS, ("declare_subscriber",), (keys.all_task_status,)),
@@ -90,7 +92,7 @@ def dispatcher_grants(keys: Keys) -> list[Grant]:
 
 
 def observer_grants(keys: Keys) -> list[Grant]:
-    documents = (keys.map, keys.status, keys.timeline)
+    documents = (keys.map, keys.status, keys.timeline, keys.all_task_status)
     streams = (keys.all_robots("progress"), keys.all_robots("plan"), keys.all_robots("release"),
                keys.all_task_status, keys.clock)
     alive = keys.all_robots("alive")

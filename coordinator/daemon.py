@@ -199,6 +199,7 @@ class Coordinator:
                     session.declare_queryable(k.status, bridge.query_callback("status")),
                     session.declare_queryable(k.map, bridge.query_callback("map")),
                     session.declare_queryable(k.clock, bridge.query_callback("clock")),
+                    session.declare_queryable(k.all_task_status, bridge.query_callback("task_status")),
                 ]
                 mode = config_value(self.config, "mode") or "peer"
                 endpoints = endpoints_of(self.config, "connect/endpoints" if mode == "client" else "listen/endpoints",
@@ -466,6 +467,22 @@ class Coordinator:
 
     def _on_status(self, item: Incoming) -> list[Message]:
         reply(item.query, item.key, encode(self.status_document()))
+        return []
+
+    def _on_task_status(self, item: Incoming) -> list[Message]:
+        """A task's status as it is now, for a dispatcher that may have missed a put.
+
+        Statuses are published after they are committed; a coordinator killed between the two
+        has the new state on disk and never said it, and a dispatcher whose session was down for
+        a moment missed what was said meanwhile.  Asking is how either catches up.
+        """
+        task_id = self.keys.task_of(item.key)
+        status = None if task_id is None else self.fleet.task_status(task_id)
+        if status is None:
+            what = f"no task {task_id!r}" if task_id is not None else "ask for one task: tasks/<id>/status"
+            reply_error(item.query, what.encode())
+        else:
+            reply(item.query, item.key, encode(status))
         return []
 
     def _on_map(self, item: Incoming) -> list[Message]:

@@ -29,6 +29,12 @@ from chronofleet.shared.protocol import Keys, TaskRequest, TaskStatus
 
 FINAL_STATES = ("done", "failed", "rejected")
 
+ASK_AFTER_S = 5.0
+"""Seconds without any status after which a following dispatcher asks for its unfinished tasks'."""
+ASK_AT_MOST = 64
+"""Tasks asked about at a time (a question each), so that a large dispatch does not flood the coordinator."""
+ASK_TIMEOUT_S = 2.0
+
 
 @dataclass
 class TaskWatch:
@@ -104,11 +110,15 @@ class Dispatcher:
         self._sub.undeclare()
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        now = time.perf_counter()
         try:
             status = protocol.decode(TaskStatus, sample.payload.to_bytes())
         except protocol.ProtocolError:
             return
+        self._take(status)
+
+    def _take(self, status: TaskStatus) -> None:
+        """What a status says of a watched task, heard on the key or asked for."""
+        now = time.perf_counter()
         with self._changed:
             watch = self.watches.get(status.task_id)
             if watch is None:
@@ -181,27 +191,55 @@ class Dispatcher:
 
     def wait(self, timeout: float) -> bool:
         """Block until every task has ended or ``timeout`` seconds pass; True if all ended."""
-        deadline = time.perf_counter() + timeout
-        with self._changed:
-            while not all(w.final for w in self.watches.values()):
-                left = deadline - time.perf_counter()
-                if left <= 0:
-                    return False
-                self._changed.wait(min(left, 0.5))
-        return True
+        end = time.time() + timeout
+        return self.follow(lambda watches, last_change: end)
 
     def follow(self, deadline: Callable[[list[TaskWatch], float], float]) -> bool:
         """Block until every task has ended or the deadline has passed; True if all ended.
 
         ``deadline(watches, last_change)`` gives it in unix time and is asked again each time
-        round, so it may move as statuses come in (:meth:`Patience.deadline`)."""
-        with self._changed:
-            while not all(w.final for w in self.watches.values()):
+        round, so it may move as statuses come in (:meth:`Patience.deadline`).  After
+        :data:`ASK_AFTER_S` without any status, the unfinished tasks' statuses are asked for
+        (:meth:`ask_unfinished`): a put can be missed, an answer to a question cannot."""
+        asked = time.time()
+        while True:
+            with self._changed:
+                if all(w.final for w in self.watches.values()):
+                    return True
                 left = deadline(list(self.watches.values()), self.last_change) - time.time()
                 if left <= 0:
                     return False
                 self._changed.wait(min(left, 0.5))
-        return True
+                quiet = time.time() - max(self.last_change, asked)
+            if quiet >= ASK_AFTER_S:  # outside the lock: the answers' callbacks take it
+                self.ask_unfinished()
+                asked = time.time()
+
+    def ask_unfinished(self, limit: int = ASK_AT_MOST) -> int:
+        """Ask the coordinator for the status of up to ``limit`` unfinished tasks; how many it answered.
+
+        A dispatcher misses a status when its session was down as it went out (the coordinator's
+        router restarting) or when the coordinator was killed between committing a state and
+        publishing it: then the state is on disk and nobody heard it.  The coordinator answers
+        ``tasks/<id>/status`` with the task's state as it is now.
+        """
+        with self._lock:
+            unfinished = [w.request.id for w in self.watches.values() if not w.final][:limit]
+        answered = 0
+        for task_id in unfinished:
+            try:
+                replies = list(self.session.get(self.keys.task_status(task_id), timeout=ASK_TIMEOUT_S))
+            except zenoh.ZError:
+                return answered  # the session is down: ask again next time
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    self._take(protocol.decode(TaskStatus, reply.ok.payload.to_bytes()))
+                    answered += 1
+                except protocol.ProtocolError:
+                    pass
+        return answered
 
     def counts(self) -> dict[str, int]:
         """How many tasks are in each state now ("sent": put, no status heard yet)."""

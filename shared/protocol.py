@@ -204,6 +204,14 @@ class Keys:
     def clock(self) -> str:
         return f"{self.prefix}/clock"
 
+    def task_of(self, key: str) -> str | None:
+        """The task id in ``chronofleet/<fleet>/tasks/<id>/status``, or None (a wildcard, another key)."""
+        parts = key.split("/")
+        if len(parts) == 5 and parts[0] == "chronofleet" and parts[1] == self.fleet and parts[2] == "tasks" \
+                and parts[4] == "status" and is_key_chunk(parts[3]):
+            return parts[3]
+        return None
+
     def robot_of(self, key: str) -> str | None:
         """The robot id in ``chronofleet/<fleet>/robots/<id>/<leaf>``, or None.
 

@@ -826,3 +826,28 @@ def test_a_data_folder_of_another_map_is_refused_with_a_reason(islands_map: Path
     refused = subprocess.run(other, cwd=REPO, capture_output=True, text=True, timeout=60)  # stderr alone
     assert refused.returncode == 2
     assert "holds the state of a coordinator on map" in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_a_dispatcher_that_missed_a_status_asks_for_it(islands_map: Path, tmp_path: Path, monkeypatch):
+    """Statuses are put after they are committed: a coordinator killed between the two, or a
+    dispatcher whose session was down, leaves a state nobody heard.  The coordinator answers
+    ``tasks/<id>/status`` with the task's state now, and a following dispatcher asks after a
+    quiet spell (here a tenth of its usual 5 s)."""
+    from chronofleet.coordinator import dispatcher as dispatching
+    from chronofleet.shared.protocol import TaskRequest
+
+    with serving(islands_map, tmp_path) as (daemon, client):
+        client.put_task({"id": "gone-by", "goal": "nowhere"})
+        client.wait_state("gone-by", "rejected")
+        late = dispatching.Dispatcher(client.session, KEYS)  # subscribed after the status went out
+        try:
+            late.watches["gone-by"] = dispatching.TaskWatch(TaskRequest(id="gone-by", goal="nowhere"))
+            monkeypatch.setattr(dispatching, "ASK_AFTER_S", 0.5)
+            assert late.follow(lambda watches, last_change: time.time() + 20)
+            assert late.watches["gone-by"].state == "rejected"
+            assert "nowhere" in late.watches["gone-by"].reason
+        finally:
+            late.close()
+        unknown = list(client.session.get(KEYS.task_status("never-put"), timeout=5))
+        assert unknown and unknown[0].err is not None
+        assert b"no task 'never-put'" in unknown[0].err.payload.to_bytes()

@@ -81,7 +81,7 @@ from chronofleet.shared.fleet.restore import Restore
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
 from chronofleet.shared.graph import Graph
-from chronofleet.shared.protocol import AnnounceReply, Message, TaskRequest
+from chronofleet.shared.protocol import AnnounceReply, Message, TaskRequest, TaskStatus
 from chronofleet.shared.reservations import ReservationTable
 from chronofleet.shared.search_space import SearchSpace
 
@@ -154,6 +154,11 @@ class Fleet:
     def task_counts(self) -> dict[str, int]:
         """How many tasks are in each state."""
         return self.task_queue.task_counts()
+
+    def task_status(self, task_id: str) -> TaskStatus | None:
+        """The status of task ``task_id`` as it is now, or None for a task never accepted or rejected."""
+        task = self.state.tasks.get(task_id)
+        return None if task is None else self.task_queue.current_status(task)
 
     # -- the clock ----------------------------------------------------------------------
     def tick(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,

@@ -32,6 +32,11 @@ class TaskQueue:
     def status(self, task: TaskRecord) -> TaskStatus:
         """The status message of ``task`` as it is now (and a note for the store to save it)."""
         self.state.dirty_tasks.add(task.id)
+        return self.current_status(task)
+
+    @staticmethod
+    def current_status(task: TaskRecord) -> TaskStatus:
+        """The status message of ``task`` as it is now, for whoever asks (nothing changed: nothing to save)."""
         several = len(task.goals) > 1
         return TaskStatus(task_id=task.id, state=task.state, reason=task.reason, robot=task.assigned,
                           goal=task.goal, planned_arrival_step=task.planned_arrival,
