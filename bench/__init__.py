@@ -118,14 +118,9 @@ def prepare(problem: Problem) -> None:
 
 
 def forget_heuristics(problem: Problem) -> None:
-    """Empty the per-goal heuristic cache, so each planner computes the heuristics it uses.
-
-    The cache is a private attribute of :class:`~chronofleet.shared.search_space.SearchSpace`; if it ever
-    goes away this does nothing, and planners that run later on an instance may be a bit faster.
-    """
-    cache = getattr(problem.space, "_cost_to_go", None)
-    if hasattr(cache, "clear"):
-        cache.clear()
+    """Empty the per-goal heuristic caches, so each planner computes the heuristics it uses
+    (and pays for them), whichever planner ran on the map before."""
+    problem.space.forget_heuristics()
 
 
 @dataclass

@@ -145,7 +145,7 @@ def report(args: argparse.Namespace, passes: dict[str, list[PassTimes]], compile
         "",
         f"- **speed-up of the search, whole pass: {speedup_total:.1f}x**; "
         f"with reserving (the compiled search's table upkeep included): {with_upkeep:.1f}x",
-        f"- the heuristic tables of the {args.agents} goals (cost-to-go and excess, SciPy's Dijkstra, the same for "
+        f"- the heuristic tables of the {args.agents} goals (cost-to-go and excess, Dial's buckets, the same for "
         f"both searches, computed once per goal and cached): {heuristics_s:.3f} s; search and tables together: "
         f"{with_tables:.1f}x",
         f"- per robot (readable / compiled): median {statistics.median(per_robot):.1f}x, "

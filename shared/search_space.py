@@ -23,6 +23,7 @@ import heapq
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -31,7 +32,16 @@ from scipy.sparse.csgraph import dijkstra
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
 
+if TYPE_CHECKING:
+    from chronofleet.shared.bucket_dijkstra import QuantizedGraph
+
 INF = math.inf
+HEURISTIC_CACHE_BYTES = 192 * 2**20
+"""What each per-goal cache of heuristic tables may hold (at least :data:`MIN_CACHED_TABLES`
+tables): enough for every goal of 1,000 robots on the MovingAI warehouse, whose retries
+otherwise computed every table again in each attempt (512 tables, 600 robots: 2,400 tables
+for 600 goals)."""
+MIN_CACHED_TABLES = 512
 _ZERO_WEIGHT = 1e-12  # SciPy treats stored zeros as missing edges; real zero costs become this
 
 
@@ -51,7 +61,7 @@ class Move:
 class SearchSpace:
     """States, moves and heuristics of one compiled graph under one cost model."""
 
-    def __init__(self, graph: CompiledGraph, cost_model: CostModel, heuristic_cache: int = 512):
+    def __init__(self, graph: CompiledGraph, cost_model: CostModel, heuristic_cache: int | None = None):
         self.graph = graph
         self.cost_model = cost_model
         free = graph.free_heading
@@ -77,8 +87,10 @@ class SearchSpace:
             lambda m: max(0.0, m.cost - self.min_step_cost * (m.rotation + m.tau)))
         self._cost_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
         self._excess_to_go: OrderedDict[int, np.ndarray] = OrderedDict()
-        self._cache_size = heuristic_cache
+        self._cache_size = heuristic_cache if heuristic_cache is not None else max(
+            MIN_CACHED_TABLES, HEURISTIC_CACHE_BYTES // (8 * max(1, self.state_count)))
         self._move_arrays: MoveArrays | None = None
+        self._quantized: dict[int, "QuantizedGraph | None"] = {}
 
     # -- states ---------------------------------------------------------------------------
     @property
@@ -184,14 +196,34 @@ class SearchSpace:
         if cached is not None:
             cache.move_to_end(goal)
             return cached
-        dist = dijkstra(matrix, directed=True, indices=self.states_at[goal], min_only=True)
-        # undo the tiny weight given to zero-cost moves, staying admissible
+        fast = self._bucket_graph(matrix)
+        dist = None if fast is None else fast.distances(self.states_at[goal])
+        if dist is None:
+            dist = dijkstra(matrix, directed=True, indices=self.states_at[goal], min_only=True)
+        # undo the tiny weight given to zero-cost moves (the buckets add it up as SciPy does, so
+        # both give the searches the same values, bit for bit), staying admissible
         dist = np.maximum(dist - _ZERO_WEIGHT * self.state_count, 0.0)
         dist.setflags(write=False)
         cache[goal] = dist
         if len(cache) > self._cache_size:
             cache.popitem(last=False)
         return dist
+
+    def _bucket_graph(self, matrix: csr_matrix) -> "QuantizedGraph | None":
+        """``matrix`` for Dial's buckets (:mod:`chronofleet.shared.bucket_dijkstra`) if its costs are whole
+        quanta, as the default cost model's are; else None, and SciPy's Dijkstra runs."""
+        key = id(matrix)
+        if key not in self._quantized:
+            from chronofleet.shared.bucket_dijkstra import QuantizedGraph  # numba loads on first use only
+
+            self._quantized[key] = QuantizedGraph.of(matrix.indptr, matrix.indices, matrix.data)
+        return self._quantized[key]
+
+    def forget_heuristics(self) -> None:
+        """Empty the per-goal caches of :meth:`cost_to_go` and :meth:`excess_to_go` (benchmarks:
+        so that every planner call pays for the tables it uses)."""
+        self._cost_to_go.clear()
+        self._excess_to_go.clear()
 
     def cost_to_go_reference(self, goal: int) -> list[float]:
         """The same as :meth:`cost_to_go`, as a plain backward Dijkstra (readable model)."""

@@ -400,3 +400,62 @@ def test_the_cost_order_and_gap_1_plans_are_sound(instance):
     plan = lacam.plan(prob, time_limit=2, refine_time=0.2, gap=1, order="cost")
     event(plan.stats["outcome"])
     assert_plan_is_sound(prob, plan, 1)
+
+
+# -- suggested routes (LaCAM3's "scatter") ---------------------------------------------------
+def random_routes(prob: Problem, rng: random.Random) -> list[list[int] | None]:
+    """Random walks from each robot's start (or None): suggestions that may be arbitrarily bad."""
+    graph = prob.graph.compile()
+    routes: list[list[int] | None] = []
+    for agent in prob.agents:
+        if rng.random() < 0.2:
+            routes.append(None)
+            continue
+        walk = [graph.node_index[agent.start]]
+        for _ in range(rng.randint(0, 12)):
+            out = graph.out_edges[walk[-1]]
+            if not out:
+                break
+            walk.append(int(graph.edge_target[rng.choice(list(out))]))
+        routes.append(walk)
+    return routes
+
+
+@given(small_instances(long_lanes=False), st.integers(0, 2**32 - 1))
+@settings(deadline=None, max_examples=30, suppress_health_check=[HealthCheck.too_slow])
+def test_suggested_routes_leave_lacam_sound_and_complete(instance, seed):
+    """Routes only reorder what PIBT tries first: plans stay sound, and whatever lacam solves from
+    scratch (a joint plan exists) it still solves with any suggestions."""
+    prob, gap = instance
+    plain = lacam.plan(prob, time_limit=5, refine_time=0, gap=gap)
+    assume(plain.stats["outcome"] != "timed out")
+    suggested = lacam.plan(prob, time_limit=20, refine_time=0, gap=gap,
+                           routes=random_routes(prob, random.Random(seed)))
+    assert_plan_is_sound(prob, suggested, gap)
+    if not plain.unplanned:
+        assert not suggested.unplanned, suggested.stats["outcome"]
+    if plain.stats["outcome"] == "exhausted":
+        assert suggested.stats["outcome"] == "exhausted"
+
+
+def test_a_suggested_route_is_tried_first_except_on_the_goal():
+    from chronofleet.shared.planners.joint_steps import JointSteps
+    from chronofleet.shared.planners.pibt import RobotGuide
+
+    g = grid(["....", "...."])
+    c = g.compile()
+    idx = c.node_index
+    model = JointSteps(c.search_space(CostModel()))
+    goal = idx[grid_node_id(3, 0)]
+    # from 0,0 the best options lead right; the route goes down first, and passes the goal
+    route = [idx[grid_node_id(0, 0)], idx[grid_node_id(0, 1)], idx[grid_node_id(1, 1)],
+             idx[grid_node_id(3, 0)], idx[grid_node_id(3, 1)]]
+    guide = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0), route=route)
+    at_start = model.situation(c.search_space(CostModel()).state(idx[grid_node_id(0, 0)]))
+    for _ in range(5):
+        first = guide.options(at_start)[0]
+        assert first.moves and first.node == idx[grid_node_id(0, 1)]
+    on_goal = model.situation(c.search_space(CostModel()).state(goal))
+    assert not guide.options(on_goal)[0].moves  # parks on its goal: no suggestion from there
+    plain = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0))
+    assert plain.options(at_start)[0].node == idx[grid_node_id(1, 0)]

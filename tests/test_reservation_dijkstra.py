@@ -106,9 +106,68 @@ def test_reordering_rescues_a_robot_boxed_in_by_an_earlier_one():
     passable = [[True, True, True, True, True], [False, False, True, False, False]]
     graph = grid_from_passable(passable)
     agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0")]
-    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)), completion=False)
     assert {r.id for r in plan.robots} == {"0", "1"}
     assert plan.stats["attempts"] == 2
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def test_with_completion_a_few_failed_robots_are_rescued_by_a_retry():
+    """At most RETRY_FAILED_SHARE of the robots failed (here one of two): the ordered retry runs
+    before any hand-over, and plans them all."""
+    passable = [[True, True, True, True, True], [False, False, True, False, False]]
+    graph = grid_from_passable(passable)
+    agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
+    assert {r.id for r in plan.robots} == {"0", "1"} and not plan.unplanned
+    assert plan.stats["attempts"] == 2 and "completed_by" not in plan.stats
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def two_pockets_and_a_far_robot() -> Problem:
+    """Two copies of :func:`pocket_problem` side by side and one robot far away: the first
+    attempt fails one robot in each pocket (two failures: more than 1 % of 5 robots)."""
+    rows = [[True, True, True, True, False, True, True, True, True, False, True, True, True],
+            [True, False, True, False, False, True, False, True, False, False, True, True, True]]
+    graph = grid_from_passable(rows)
+    return Problem(graph, [Agent("0", "2,1", "0,0"), Agent("1", "1,0", "2,0"),
+                           Agent("2", "7,1", "5,0"), Agent("3", "6,0", "7,0"), Agent("far", "10,0", "12,1")])
+
+
+def test_with_completion_too_many_failures_hand_over_to_lacam_at_once():
+    """The hand-over rule: once more than RETRY_FAILED_SHARE of the robots failed, the first
+    attempt gives up on the rest (the far robot is never searched for) and lacam plans everyone,
+    with no ordered retry."""
+    problem = two_pockets_and_a_far_robot()
+    plan = reservation_dijkstra.plan(problem)
+    assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
+    assert plan.stats["attempts"] == 1
+    assert plan.stats["first_attempt_gave_up_on"] == 1
+    assert plan.stats["completion"]["suggested_routes"] == 0  # 2 routes of 5 robots: from scratch
+    assert audit_plan(problem.graph, plan.to_dict()).ok
+
+
+def test_lacam_is_suggested_the_routes_found_when_few_robots_failed(monkeypatch):
+    problem = two_pockets_and_a_far_robot()
+    monkeypatch.setattr(reservation_dijkstra, "SUGGEST_ROUTES_FROM", 0.4)
+    plan = reservation_dijkstra.plan(problem)
+    assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
+    assert plan.stats["completion"]["suggested_routes"] == 2
+    assert audit_plan(problem.graph, plan.to_dict()).ok
+
+
+def test_when_lacam_fails_the_ordered_retries_still_keep_every_robot_they_can():
+    """A reorder-rescue corridor (robots 0 and 1) beside an impossible swap (a and b): lacam proves
+    there is no joint plan, then the retries rescue robot 1 and the repair parks only a and b."""
+    passable = [[True, True, True, True, True, False, True, True, True],
+                [False, False, True, False, False, False, False, False, False]]
+    graph = grid_from_passable(passable)
+    agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0"), Agent("a", "6,0", "8,0"), Agent("b", "8,0", "6,0")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
+    assert plan.stats["completion"]["outcome"] == "exhausted"
+    assert plan.stats["attempts"] > 1
+    assert {r.id for r in plan.robots} == {"0", "1"}
+    assert {u.id for u in plan.unplanned} == {"a", "b"}
     assert audit_plan(graph, plan.to_dict()).ok
 
 

@@ -24,33 +24,16 @@ the model.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import threading
 import weakref
-from pathlib import Path
 
 import numpy as np
 
+from chronofleet.shared import numba_cache
 
-def _cache_folder_for(module_file: str) -> str | None:
-    """Where numba may keep the compiled code when it cannot next to this file (a coordinator run
-    by a service user that may not write the installation): a folder of this user's in the temp
-    directory.  None when the default place is writable or ``NUMBA_CACHE_DIR`` is set already.
+numba_cache.settle(__file__)  # before numba is imported: it reads NUMBA_CACHE_DIR on import
 
-    Without a writable place numba refuses to compile a cached function at all (``cannot cache
-    function ...: no locator available``), so this must be decided before numba is imported.
-    """
-    if os.environ.get("NUMBA_CACHE_DIR") or os.access(Path(module_file).parent, os.W_OK):
-        return None
-    return str(Path(tempfile.gettempdir()) / f"chronofleet-numba-{os.getuid()}")
-
-
-_fallback_cache = _cache_folder_for(__file__)
-if _fallback_cache is not None:
-    os.environ["NUMBA_CACHE_DIR"] = _fallback_cache
-
-from numba import njit  # noqa: E402  (after the cache folder is settled: numba reads it on import)
+from numba import njit  # noqa: E402
 
 from chronofleet.shared.planners.safe_interval_search import FOREVER, least_step_cost_at_pace
 from chronofleet.shared.reservation_index import first_at_or_after

@@ -53,6 +53,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from chronofleet.shared.bucket_dijkstra import QuantizedGraph
 from chronofleet.shared.search_space import SearchSpace
 
 NONE = -1
@@ -115,6 +116,7 @@ class JointSteps:
         self._node_codes = self.state_count * self._standing_span
         self._steps: dict[int, tuple[Step, ...]] = {}
         self._reverse_steps: csr_matrix | None = None
+        self._bucket_steps: QuantizedGraph | None = None
 
     # -- situations -----------------------------------------------------------------------
     @property
@@ -151,6 +153,11 @@ class JointSteps:
             V = graph.node_count
             self._reverse_steps = csr_matrix((graph.edge_tau.astype(np.float64), (graph.edge_target, graph.edge_source)),
                                              shape=(V, V))
+            self._bucket_steps = QuantizedGraph.of(self._reverse_steps.indptr, self._reverse_steps.indices,
+                                                   self._reverse_steps.data)
+        found = None if self._bucket_steps is None else self._bucket_steps.distances([goal])
+        if found is not None:  # whole steps: Dial's buckets, no heap
+            return found
         return dijkstra(self._reverse_steps, directed=True, indices=goal)
 
     def decode(self, code: int) -> tuple[int, int]:

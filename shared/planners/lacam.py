@@ -142,6 +142,7 @@ def plan(
     seed: int = 0,
     swap: bool = True,
     order: str = "steps",
+    routes: list[list[int] | None] | None = None,
 ) -> Plan:
     """Plan every robot of ``problem`` together (see the module docstring).
 
@@ -149,9 +150,11 @@ def plan(
     be small); ``refine_time`` bounds the improvement after the first solution (None: until
     the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
     ``order`` is how PIBT ranks a robot's options (:data:`chronofleet.shared.planners.pibt.ORDERS`).
+    ``routes`` suggests each robot a route (node indices, or None): from a node of its route, the
+    move to the route's next node is tried first (LaCAM3's "scatter"; the search stays complete).
     """
     began = time.perf_counter()
-    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order)
+    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes)
     outcome = search.run(began, time_limit, refine_time)
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
@@ -175,7 +178,8 @@ def plan(
 class LaCAM:
     """One LaCAM* search over one problem (the state of :func:`plan`)."""
 
-    def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps"):
+    def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps",
+                 routes: list[list[int] | None] | None = None):
         self.problem = problem
         space = problem.space
         if gap not in (0, 1):
@@ -185,7 +189,9 @@ class LaCAM:
         self.rng = random.Random(seed)
         self.goals = [problem.goal_index(a) for a in problem.agents]
         self.goal_positions = tuple(self.goals)
-        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.rng, order) for goal in self.goals]
+        routes = routes or [None] * len(self.goals)
+        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.rng, order, route)
+                       for goal, route in zip(self.goals, routes)]
         self.exact_bound = order == "cost"
         """Whether configurations are bounded by the heading-aware cost-to-go (else by the steps
         to go times the cheapest step, a weaker bound that costs no Dijkstra over the states)."""

@@ -66,7 +66,7 @@ class RobotGuide:
     """
 
     def __init__(self, model: JointSteps, goal: int, steps_to_go: np.ndarray, rng: random.Random,
-                 order: str = "steps"):
+                 order: str = "steps", route: list[int] | None = None):
         if order not in ORDERS:
             raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
         self.model = model
@@ -80,6 +80,14 @@ class RobotGuide:
         self._ordered: dict[int, tuple] = {}
         self._costs: dict[int, float] = {}
         self._steps_left: dict[int, float] = {}
+        self.suggested: dict[int, int] = {}
+        """node -> the node this robot's suggested route goes to next from there (LaCAM3's
+        "scatter" data): that move is tried first, before the ranked options."""
+        if route:
+            nodes = [v for k, v in enumerate(route) if k == 0 or v != route[k - 1]]
+            for here, there in zip(nodes, nodes[1:]):
+                if here != goal:  # on its goal a robot parks, whatever the route did before
+                    self.suggested[here] = there
 
     @property
     def h(self) -> np.ndarray:
@@ -120,8 +128,23 @@ class RobotGuide:
         repeat the same dance for ever)."""
         entry = self._ordered.get(code) or self.entry(code)
         ties = entry[1]
+        if self.suggested:
+            there = self.suggested.get(self.model.position(code), -1)
+            if there != -1:
+                options = self._shuffled(entry) if ties else list(entry[0])
+                for k, step in enumerate(options):
+                    if step.moves and step.node == there:
+                        if k:
+                            options.insert(0, options.pop(k))
+                        break
+                return options
         if not ties:
             return entry[0]
+        return self._shuffled(entry)
+
+    def _shuffled(self, entry: tuple[tuple[Step, ...], tuple[tuple[int, int], ...]]) -> list[Step]:
+        """The options of ``entry`` with each run of equally good ones in a new random order."""
+        ties = entry[1]
         options = list(entry[0])
         rng = self.rng.random
         for first, last in ties:

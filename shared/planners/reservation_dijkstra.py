@@ -11,22 +11,29 @@ with the same result).  The paper leaves open what happens when a robot finds no
    robots first (they are usually boxed in by someone who passed their start), up to
    ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
    other robots keep their paths from the attempt before, in order, for as long as those are
-   still free and so still least-cost (:func:`~chronofleet.shared.planners.sequential.plan_in_order`).  With completion, the retries stop as soon as
-   one plans no more robots than the best attempt before it: at densities where robots remain,
-   further retries measured noisy (room-32-32-4 with 150 robots: 136, 142, 138, 148, 148, 145,
-   149, ... robots in 7 s), while lacam plans them all in 0.1 s.
-2. **Robots that are left stay put, and only the robots they are in the way of plan again**
+   still free and so still least-cost (:func:`~chronofleet.shared.planners.sequential.plan_in_order`).
+2. **Completion** (``completion=True``, the default).  Prioritized planning is incomplete: at high
+   density a robot held on its start blocks others, and no order plans them all.  So with
+   completion the instance is handed to ``lacam`` (:mod:`chronofleet.shared.planners.lacam`), which plans all
+   robots jointly and is complete; its plan is taken if it plans everyone in the time left.
+   The hand-over rule: the ordered retries run only while few robots fail (at most
+   :data:`RETRY_FAILED_SHARE` of them, at least one) and each retry plans more robots than the
+   best before it; a pass that has failed more robots than that gives up on the rest (they would
+   cost a whole pass, and lacam plans them anyway).  Measured, one retry rescues the one to three
+   robots that fail among 200-400 on the MovingAI warehouse in a fraction of lacam's time, while
+   where more fail a retry is nearly a whole pass again (the failed robots go first, so most
+   robots after them search again) and converges slower than lacam plans everyone, or not at all.
+   lacam is suggested the routes found (LaCAM3's "scatter") when they are at least
+   :data:`SUGGEST_ROUTES_FROM` of the robots.  After a failed completion the retries run without
+   the rule, in half of the time left.  ``completion=False`` keeps the paper's method alone
+   (``bench paper``): retries, then step 3.
+3. **Robots that are left stay put, and only the robots they are in the way of plan again**
    (without completion, or when the completion fails).
    The robots that still fail are parked on their starts from step 0.  Every path of the best
    attempt that runs into one of those starts is dropped and that robot alone is planned again
    around the others; anyone who now fails joins the parked robots, until nobody new fails.  The
    result is conflict-free by construction: unplanned robots stand still on reserved nodes.  Only
    the robots in the way are re-planned, so the rest of the best attempt is kept.
-3. **Completion** (``completion=True``, the default).  Prioritized planning is incomplete: at high
-   density a robot held on its start blocks others, and no order plans them all.  If robots are
-   still unplanned, the whole instance goes to ``lacam`` (:mod:`chronofleet.shared.planners.lacam`), which
-   plans all robots jointly and is complete; its plan is taken if it plans everyone in the time
-   left.  ``completion=False`` keeps the paper's method alone (``bench paper``).
 
 Each unplanned robot is reported with the reason its last search gave, and, as the paper's
 fallback would have done, how many reservations its free-map optimal path would violate: a
@@ -52,10 +59,27 @@ NAME = "reservation-dijkstra"
 
 DEFAULT_TIME_LIMIT = 60.0
 SEQUENTIAL_SHARE = 0.5
-REPAIR_RESERVE = 0.25
-"""The most of the time limit kept back from lacam for the repair, should lacam fail."""
-"""With completion, the share of the time limit the paper's method may use before handing over:
-at high density its retries would otherwise use it all and leave lacam nothing."""
+"""With completion, the share of the time limit the first attempt may use before handing over:
+at high density a pass of the fleet is slow and would otherwise leave lacam nothing."""
+REPAIR_RESERVE = 0.1
+"""The most of the time limit kept back from lacam for the retries and the repair, should lacam
+fail (half of what lacam leaves goes to the retries, the rest to the repair)."""
+RETRY_FAILED_SHARE = 0.01
+"""With completion, the ordered retries run only while at most this share of the robots (at least
+one) failed, and a pass gives up once more have failed: lacam then plans everyone.  Measured
+(MovingAI warehouse-10-20-10-2-1, random scens): where 1-3 of 200-400 robots fail, one retry
+plans them all in a fraction of what lacam takes for the whole fleet, and keeps the paper's
+costs; where more fail (600 robots: 13; 1,000: 60) the retries converge slower than lacam plans
+everyone, or not at all, and the rest of a first pass costs as much as lacam (failed searches
+spend their whole expansion budget)."""
+SUGGEST_ROUTES_FROM = 0.5
+"""lacam is suggested the routes found if they are at least this share of the robots.  Measured
+(SOC/LB with the routes -> from scratch; robots with routes): warehouse-10-20-10-2-1, 600 robots,
+scen 1: 1.81 -> 2.22 (587 of 600, a whole first pass); scen 2: 1.93 -> 2.36, in fewer
+configurations (278 -> 368); 1,000 robots, scen 1: 2.54 -> 3.19 (940 of 1,000).  Where the first
+pass gave up early, the routes are those of the first robots, planned around robots that then
+never moved: room-32-32-4, 200 robots, scen 1: 2.70 -> 2.51 (83 of 200); scen 2: 2.81 -> 2.71;
+random-32-32-20, 400 robots: 3.68 -> 3.32; maze-32-32-2, 200 robots: 2.64 -> 2.65 (40 of 200)."""
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
 
 
@@ -73,52 +97,51 @@ def plan(
     ``gap=1`` forbids following (see :class:`~chronofleet.shared.reservations.ReservationTable`), which the
     coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
     None) bounds the whole call: robots not planned by then are unplanned.  With completion the
-    paper's method stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
+    first attempt stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
     own_deadline = deadline if time_limit is None or not completion else began + SEQUENTIAL_SHARE * time_limit
     space = problem.space
     plan_robot = default_search()
-    order = list(range(len(problem.agents)))
-    best: Pass | None = None
-    attempt: Pass | None = None
-    attempts = 0
-    expansions = reused = 0
-    while True:
-        attempts += 1
-        attempt = plan_in_order(problem, space, order, set(), plan_robot, expansion_budget, gap,
-                                deadline=own_deadline, failure_prefix="", previous=attempt)
-        expansions += attempt.expansions
-        reused += attempt.reused
-        improved = best is None or len(attempt.found) > len(best.found)
-        if best is None or attempt.better_than(best):
-            best = attempt
-        if not attempt.failed or attempts > max_retries:
-            break
-        if completion and not improved:
-            break  # the retries have stopped paying: lacam will do better than more of them
-        if own_deadline is not None and time.perf_counter() > own_deadline:
-            break
-        failed_first = [i for i in order if i in attempt.failed]
-        order = failed_first + [i for i in order if i not in attempt.failed]
-    best_count = len(best.found)
-    stats: dict[str, Any] = {"gap": gap, "attempts": attempts, "best_attempt_planned": best_count,
-                             "retries_kept_paths": reused}
+    n = len(problem.agents)
+    few = max(1, int(RETRY_FAILED_SHARE * n)) if completion else None
+    first = plan_in_order(problem, space, list(range(n)), set(), plan_robot, expansion_budget,
+                          gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
+    tried = _Attempts(first)
     note = ""
-    if best.failed and completion:
-        # lacam first: if it plans everyone the repair is not needed; keep some time for it
+    stats: dict[str, Any] = {"gap": gap, "first_attempt_gave_up_on": first.untried}
+    if completion and first.failed and few is not None and len(first.failed) <= few:
+        # few robots failed: the ordered retries, while each one gains
+        tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
+                    give_up_after=few, while_gaining=True)
+    if tried.best.failed and completion:
+        # hand over: lacam plans every robot, suggested the routes found (see above); keep some
+        # time back for more retries and the repair, should lacam fail
         now = time.perf_counter()
         left = None if time_limit is None else max(0.0, began + time_limit - now - min(
-            REPAIR_RESERVE * time_limit, 2.0 * (now - began) / attempts))
-        completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap)
+            REPAIR_RESERVE * time_limit, 2.0 * (now - began) / tried.count))
+        routes = _suggested_routes(problem, tried.best)
+        completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap, routes=routes)
         stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
+        stats["completion"]["suggested_routes"] = sum(r is not None for r in routes or [])
         if not completed.unplanned:
             completed.planner = NAME
-            completed.stats = {**completed.stats, **stats, "expansions": expansions, "completed_by": lacam.NAME,
-                               "planning_time_s": round(time.perf_counter() - began, 6)}
+            completed.stats = {**completed.stats, **stats, **tried.stats(), "expansions": tried.expansions,
+                               "completed_by": lacam.NAME, "planning_time_s": round(time.perf_counter() - began, 6)}
             return completed
         note = f"; lacam could not complete the plan either ({completed.stats['outcome']})"
+        if deadline is not None:  # what lacam left: half for more retries, half for the repair
+            now = time.perf_counter()
+            tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries,
+                        now + 0.5 * max(0.0, deadline - now))
+        else:
+            tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, None)
+    elif tried.best.failed:
+        tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, deadline)
+    best = tried.best
+    expansions = tried.expansions
+    stats.update(tried.stats())
     final = best
     repaired = 0
     if best.failed:
@@ -135,6 +158,56 @@ def plan(
     found = {problem.agents[i].id: pc for i, pc in final.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
     return build_plan(problem, NAME, found, failed, stats)
+
+
+def _suggested_routes(problem: Problem, best: Pass) -> list[list[int] | None] | None:
+    """The routes found, for lacam to try first (LaCAM3's "scatter"), if they are at least
+    :data:`SUGGEST_ROUTES_FROM` of the robots; else None (lacam from scratch)."""
+    if not best.found or len(best.found) < SUGGEST_ROUTES_FROM * len(problem.agents):
+        return None
+    V = problem.space.graph.node_count
+    return [[v for v in best.found[i][0].positions if v < V] if i in best.found else None
+            for i in range(len(problem.agents))]
+
+
+class _Attempts:
+    """Step 1 of the module docstring: the ordered retries after a first attempt, and the best so far."""
+
+    def __init__(self, first: Pass):
+        self.best = first
+        self.last = first
+        self.count = 1
+        self.expansions = first.expansions
+        self.reused = 0
+
+    def retry(self, problem: Problem, space: SearchSpace, plan_robot: Search, budget: int, gap: int,
+              max_retries: int, deadline: float | None, give_up_after: int | None = None,
+              while_gaining: bool = False) -> None:
+        """Failed robots first, then the others in their order, until nobody fails, ``max_retries``
+        retries were made or ``deadline`` passed; the best attempt is kept.  ``while_gaining``
+        also stops at the first retry that plans no more robots than the best attempt before it,
+        and ``give_up_after`` ends a retry once more robots than that failed in it."""
+        order = self.last.order
+        while self.last.failed and self.count <= max_retries:
+            if deadline is not None and time.perf_counter() > deadline:
+                break
+            failed = self.last.failed
+            order = [i for i in order if i in failed] + [i for i in order if i not in failed]
+            attempt = plan_in_order(problem, space, order, set(), plan_robot, budget, gap, deadline=deadline,
+                                    failure_prefix="", previous=self.last, give_up_after=give_up_after)
+            self.count += 1
+            self.expansions += attempt.expansions
+            self.reused += attempt.reused
+            gained = attempt.better_than(self.best) and len(attempt.found) > len(self.best.found)
+            if attempt.better_than(self.best):
+                self.best = attempt
+            self.last = attempt
+            if while_gaining and (not gained or attempt.untried):
+                break
+
+    def stats(self) -> dict[str, Any]:
+        return {"attempts": self.count, "best_attempt_planned": len(self.best.found),
+                "retries_kept_paths": self.reused}
 
 
 def _repair(problem: Problem, space: SearchSpace, best: Pass, plan_robot: Search, budget: int, gap: int,

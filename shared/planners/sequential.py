@@ -18,6 +18,8 @@ from chronofleet.shared.planners.space_time_search import SearchResult
 from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from chronofleet.shared.search_space import SearchSpace
 
+GAVE_UP_REASON = "not searched for: the pass gave up after too many robots had failed"
+
 Search = Callable[..., SearchResult]
 """A single-robot search with the contract of ``space_time_search.plan_robot``."""
 
@@ -33,6 +35,12 @@ class Pass:
     expansions: int = 0
     reused: int = 0
     """Robots that kept their path from the pass before (see :func:`plan_in_order`)."""
+    untried: int = 0
+    """Robots never searched for because the pass gave up (``give_up_after``); among ``failed``."""
+
+    @property
+    def tried(self) -> int:
+        return len(self.found) + len(self.failed) - self.untried
 
     def better_than(self, other: "Pass") -> bool:
         """More robots planned, then a lower sum of costs."""
@@ -43,11 +51,14 @@ class Pass:
 
 def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck: set[int], search: Search,
                   budget: int, gap: int = 0, deadline: float | None = None,
-                  failure_prefix: str = "", previous: Pass | None = None) -> Pass:
+                  failure_prefix: str = "", previous: Pass | None = None,
+                  give_up_after: int | None = None) -> Pass:
     """Plan every robot of ``order`` not in ``stuck``, in turn, around the stuck ones.
 
     ``deadline`` (a ``time.perf_counter()`` value) ends the pass early: the robots not planned
-    by then fail with that reason.
+    by then fail with that reason.  So does ``give_up_after``: once more robots than that have
+    failed, the others are not searched for (a caller that hands the instance to a complete
+    planner then need not pay for the rest of a pass it will not use).
 
     ``previous`` is the pass before, when this one only moves robots that failed there to the
     front (the other robots in their previous order): then a robot keeps its previous path
@@ -71,6 +82,10 @@ def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck:
             continue
         if deadline is not None and time.perf_counter() > deadline:
             result.failed[i] = "time limit reached before this robot was planned"
+            continue
+        if give_up_after is not None and len(result.failed) - result.untried > give_up_after:
+            result.failed[i] = GAVE_UP_REASON
+            result.untried += 1
             continue
         agent = problem.agents[i]
         if superset and previous is not None and i in previous.found:
