@@ -26,13 +26,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
 
 if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
+
     from chronofleet.shared.bucket_dijkstra import QuantizedGraph
 
 INF = math.inf
@@ -161,6 +161,8 @@ class SearchSpace:
     # -- heuristic ------------------------------------------------------------------------
     def _reverse_matrix(self, weight) -> csr_matrix:
         """The state graph reversed (to search back from a goal), with ``weight(move)`` on arcs."""
+        from scipy.sparse import csr_matrix  # here, not at import: half a second that `audit` or `swarm` never needs
+
         rows, cols, data = [], [], []
         best: dict[tuple[int, int], float] = {}
         for s, moves in enumerate(self.moves):
@@ -199,6 +201,8 @@ class SearchSpace:
         fast = self._bucket_graph(matrix)
         dist = None if fast is None else fast.distances(self.states_at[goal])
         if dist is None:
+            from scipy.sparse.csgraph import dijkstra
+
             dist = dijkstra(matrix, directed=True, indices=self.states_at[goal], min_only=True)
         # undo the tiny weight given to zero-cost moves (the buckets add it up as SciPy does, so
         # both give the searches the same values, bit for bit), staying admissible
