@@ -11,7 +11,9 @@ them (the daemon's clock and the robots' ticker both start the step at the same 
 1. random tasks are submitted and the fleet ticks (plans, order updates, releases); what it
    sends is on its way;
 2. every robot takes its step (reads its driver, moves its plan on, commands the next entry)
-   and reports its progress, to which the fleet answers (releases above all);
+   and reports its progress, to which the fleet answers; then the fleet extends the releases
+   those reports unlock (:meth:`Fleet.extend_releases`), as the daemon does after each batch of
+   progress;
 3. half a step later everything sent has arrived and every robot looks again
    (:meth:`PlanFollower.retry`), as the robot client's ticker does.
 
@@ -169,6 +171,11 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
                 coordinator += time.perf_counter() - began
                 tell(out, step)
                 wire.send(out)
+        # as the daemon does after each batch of progress: robots that waited may go on now
+        began = time.perf_counter()
+        unlocked = fleet.extend_releases(step)
+        coordinator += time.perf_counter() - began
+        wire.send(unlocked)
         wire.arrive()
         for follower in followers.values():
             follower.retry(step)

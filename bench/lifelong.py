@@ -185,7 +185,10 @@ class LifelongRow:
     coordinator_p50_ms: float
     coordinator_p99_ms: float
     failed_tasks: int
+    searches: int
     failed_searches: int
+    walled_off_skipped: int
+    retries_skipped: int
     delay_events: int
     held_robot_steps: int
     conflicts: int
@@ -223,8 +226,8 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
         percentile_ms(run.tick_seconds, 50), percentile_ms(run.tick_seconds, 99),
         percentile_ms(run.tick_seconds, 100), sum(t > SLOW_STEP_SECONDS for t in run.tick_seconds),
         percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
-        len(feed.failed), sum(task.attempts for task in fleet.tasks.values()),
-        delays.events, delays.robot_steps_held, conflicts,
+        len(feed.failed), fleet.counters.searches, fleet.counters.searches_failed, fleet.counters.searches_skipped,
+        fleet.counters.retries_skipped, delays.events, delays.robot_steps_held, conflicts,
         len(report.findings) - conflicts, command)
     return row, [f"{f.kind}: {f.message}" for f in report.findings] + feed.failed
 
@@ -314,7 +317,8 @@ HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done
            "Tasks done",
            "Errands / step", "Tasks / step", "Planning step 0 ms", "Planning p50 / p99 / max ms",
            "Steps planned over 1 s",
-           "Coordinator p50 / p99 ms", "Failed tasks", "Failed searches", "Delays (events, robot-steps held)",
+           "Coordinator p50 / p99 ms", "Failed tasks",
+           "Searches (failed; walled off, not run; retries not run)", "Delays (events, robot-steps held)",
            "Executed conflicts", "Other audit findings"]
 
 
@@ -343,11 +347,37 @@ TIMES = (
 )
 COUNTS = (
     "*Without a move*: errands planned for a robot that already stood on the errand's cell (the "
-    "Fleet gives a task to the idle robot with the cheapest route, and robots park on their last "
+    "Fleet gives each task, in queue order, the idle robot with the cheapest route, and robots park on their last "
     "errand's cell, which later tasks of the file often name again); LoRR would count them too. "
-    "*Failed searches*: plan attempts that found no conflict-free path and were tried again later "
-    "(`TaskRecord.attempts` summed); *failed tasks* gave up after 100 attempts (the next task is "
-    "then revealed)."
+    "*Searches*: single-robot searches run to plan a task's robot, *failed* those that found no "
+    "conflict-free path; *walled off*: tries answered without a search because parked robots wall "
+    "the goal off; *retries not run*: steps a task whose search had failed was passed over by the "
+    "retry gate because nothing it ran into had been let go (`FleetCounters.retries_skipped`). "
+    "*Failed tasks* gave up after 100 attempts (the next task is then revealed)."
+)
+
+
+FINDINGS = (
+    "## What the figures say\n\n"
+    "Measured on the final code of this work (the compiled search; the retry gate; tasks in queue "
+    "order each taking the nearest idle robot; waiting tasks not tried): **0 executed conflicts in "
+    "every run**. On `warehouse_small_200` every step is planned well within LoRR's 1 s at every "
+    "team size (p99 22 / 33 / 45 / 73 / 140 ms at 25 / 50 / 100 / 150 / 200 robots; before, with "
+    "the readable search, 15 / 83 / 291 / 803 / 1,758 ms). On the 500x140 maps it is not: "
+    "`fulfill-example_2500` with its 2,500 robots planned step 0 in 38 s and then a median 1.6 s "
+    "per step (p99 7.9 s, 83 of 100 steps over 1 s), 11.7 errands per step, and no task of three "
+    "errands finished within the 100 steps; `warehouse_large_5000` with 5,000 robots ran 19 steps in "
+    "the 12 minutes it was given (step 0 231 s, median 30 s); with 1,000 robots both maps ran their "
+    "200 steps with a median of 0.29-0.40 s and a p99 of 1.8-3.7 s. A tick there is mostly one "
+    "exact cost-to-go table per goal (a SciPy Dijkstra over about 141,000 (cell, heading) states, "
+    "3-5 ms, and a second one when the goal frees late) and one search per errand; at step 0 every "
+    "robot needs both, in steady state every new errand. LoRR's 1 s per step at these sizes needs "
+    "a cheaper heuristic than a table per goal (a planning-engine question, not done here). The "
+    "few failed tasks on the large maps ran out of the search's expansion budget (30,000) on long "
+    "routes, 100 tries in a row. The machine is shared (load averages in the commands' log "
+    "between 2 and 8 during these runs): times are high by up to a factor of two. (These runs: "
+    "revision 8102808, 2026-12-22 00:44-01:06 UTC, one command after another; the machine section "
+    "above is that of the report's rendering.)"
 )
 
 
@@ -356,7 +386,8 @@ def render(rows: list[LifelongRow], plot_name: str) -> str:
               f"{r.errands_done} ({r.errands_without_move})", r.tasks_done,
               r.errands_per_step, r.tasks_per_step, r.plan_first_ms,
               f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}", r.steps_over_1s,
-              f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks, r.failed_searches,
+              f"{r.coordinator_p50_ms} / {r.coordinator_p99_ms}", r.failed_tasks,
+              f"{r.searches} ({r.failed_searches}; {r.walled_off_skipped}; {r.retries_skipped})",
               f"{r.delay_events}, {r.held_robot_steps}", r.conflicts, r.other_findings] for r in rows]
     commands = sorted({r.command for r in rows if r.command})
     return "\n\n".join([
@@ -366,6 +397,7 @@ def render(rows: list[LifelongRow], plot_name: str) -> str:
         "## Machine", machine_markdown(),
         "## Results", markdown_table(HEADERS, table),
         f"![throughput and planning time against robots]({plot_name})",
+        FINDINGS,
     ]) + "\n"
 
 

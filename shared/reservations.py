@@ -22,8 +22,12 @@ step from its first step: a node index ``n`` (``0 <= n < V``) or ``V + e`` for "
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
 
 from chronofleet.shared.compiled import CompiledGraph
 
@@ -69,6 +73,15 @@ class ReservationTable:
         self.lane_steps: dict[int, dict[int, str]] = {}
         self._last_step: int | None = -1  # see last_step; None: to be found again
         self._index: ReservationIndex | None = None  # the same node-steps and lane-steps as arrays, once asked for
+        # The journal of frees, for the fleet's retry gate (shared/fleet/assignment.py): a search that
+        # failed can only succeed once something it ran into is let go, so the table notes, per node,
+        # the number of the last release that freed anything on it (a parking spot, a held node, or
+        # a node-step or lane-step from ``journal_from`` on: the past cannot change a new plan).
+        self.journal_from = 0
+        self.free_events = 0
+        self.freed_at = np.zeros(graph.node_count, dtype=np.int64)
+        self.moving_freed = 0  # the number of the last free of node-steps or lane-steps (not of parks)
+        self._quiet = 0
 
     def index(self) -> ReservationIndex:
         """This table's node-steps and lane-steps as sorted arrays (:mod:`chronofleet.shared.reservation_index`).
@@ -218,11 +231,51 @@ class ReservationTable:
         if self._index is not None:
             self._index.add(robot, path.first_step, path.positions)
 
+    # -- the journal of frees ------------------------------------------------------------
+    def journal(self, nodes: Iterable[int], moving: bool = False) -> None:
+        """Note that something on ``nodes`` was let go (one event, numbered ``free_events``):
+        node-steps or lane-steps of a path (``moving``), or parking spots and held nodes."""
+        if self._quiet:
+            return
+        marked = np.fromiter(nodes, dtype=np.int64)
+        if len(marked):
+            self.free_events += 1
+            self.freed_at[marked] = self.free_events
+            if moving:
+                self.moving_freed = self.free_events
+
+    def freed_since(self, nodes: np.ndarray | None, event: int) -> bool:
+        """Was anything on ``nodes`` (None: anywhere) let go after free event number ``event``?"""
+        if nodes is None:
+            return self.free_events > event
+        return bool(len(nodes)) and int(self.freed_at[nodes].max()) > event
+
+    @contextmanager
+    def quietly(self) -> Iterator[None]:
+        """Changes that are not frees (a release put back at once) leave the journal alone."""
+        self._quiet += 1
+        try:
+            yield
+        finally:
+            self._quiet -= 1
+
+    def _path_nodes_from(self, path: TimedPath, step: int) -> Iterator[int]:
+        """The nodes ``path`` holds from ``step`` on (a lane counts for both its ends)."""
+        V, g = self._nodes_n, self.graph
+        for p in path.positions[max(0, step - path.first_step):]:
+            if p < V:
+                yield p
+            else:
+                yield int(g.edge_source[p - V])
+                yield int(g.edge_target[p - V])
+
     def release(self, robot: str) -> None:
         """Drop every reservation of ``robot``, its parking spot included."""
         path = self._paths.pop(robot, None)
         if path is not None:
             self._last_step = None
+            if not self._quiet and path.last_step >= self.journal_from:
+                self.journal(self._path_nodes_from(path, self.journal_from), moving=True)
             if self._index is not None:
                 self._index.remove(robot, path.first_step, path.positions)
             V, L = self._nodes_n, self.lane_count
@@ -239,12 +292,16 @@ class ReservationTable:
         self.unpark(robot)
 
     def unpark(self, robot: str) -> None:
+        freed = []
         node = self._parked_node.pop(robot, None)
         if node is not None and self.parked.get(node, (0, None))[1] == robot:
             del self.parked[node]
+            freed.append(node)
         for held in self._held_nodes.pop(robot, ()):
             if self.parked.get(held, (0, None))[1] == robot:
                 del self.parked[held]
+                freed.append(held)
+        self.journal(freed)
 
     def hold(self, robot: str, node: int, from_step: int) -> None:
         """Block ``node`` for ``robot`` from ``from_step`` on, like parking, besides its parking spot.
@@ -306,6 +363,7 @@ class ReservationTable:
         park = self.parked.pop(node, None)
         if park is None:
             return None
+        self.journal([node])
         robot = park[1]
         if self._parked_node.get(robot) == node:
             del self._parked_node[robot]

@@ -384,11 +384,13 @@ def test_pace_counts_only_the_moves_a_robot_knew_it_could_make():
     assert stand_still(lambda coordinator, move: None) == 1.0  # it does not say: not judged
 
 
-@pytest.mark.parametrize("backoff, attempts", [(1, 32), (8, 7)])
-def test_a_task_that_keeps_failing_is_tried_less_and_less_often(backoff, attempts):
-    """Its goal is held by a lost robot: every search fails.  With --retry-backoff 8 it is tried
-    at steps 0, 1, 3, 7, 15, 23, 31 instead of every step, so failing searches leave the
-    coordinator's time to the tasks that can be planned."""
+@pytest.mark.parametrize("backoff, attempts, skipped", [(1, 32, 30), (8, 7, 5)])
+def test_a_task_that_keeps_failing_is_tried_less_and_less_often(backoff, attempts, skipped):
+    """Its goal is held by a lost robot: every try fails.  With --retry-backoff 8 it is tried
+    at steps 0, 1, 3, 7, 15, 23, 31 instead of every step.  Nothing it runs into changes, so the
+    retry gate answers most tries without planning (it plans at step 0 and again 16 steps later:
+    at 16 with backoff 1, at 23 with backoff 8); each try counts towards the task's attempts all
+    the same, so it fails after as many steps as before."""
     fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), retry_backoff_steps=backoff)
     fleet.announce("lost", "5,0", None, 0)
     fleet.announce("r1", "0,0", None, 0)
@@ -397,6 +399,7 @@ def test_a_task_that_keeps_failing_is_tried_less_and_less_often(backoff, attempt
     for step in range(32):
         fleet.tick(step, EPOCH, DT)
     assert fleet.tasks["t"].attempts == attempts and fleet.tasks["t"].state == "accepted"
+    assert fleet.counters.retries_skipped == skipped
 
 
 def test_a_robot_bound_for_where_a_lost_robot_may_be_stops_short_and_its_task_is_queued_again():

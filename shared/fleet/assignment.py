@@ -1,26 +1,83 @@
 """Assignment: which idle robot takes which queued task, and the planning of it.
 
 Once per tick (the ``assign`` phase, and again whenever the daemon has time) the queue is taken
-in order of priority, then arrival.  A task gets the robot it names when that robot is idle,
-otherwise the idle robot with the cheapest route to the goal.  An idle robot parked on the goal
-is moved aside first; a busy robot that will park on it is waited for (not a failure).  A task
-that cannot be planned is tried again after 1, 2, 4, ... steps (at most
-``retry_backoff_steps``) and fails after ``max_plan_attempts``, with the reason of the last
-search.
+in order of priority, then arrival, in three passes:
+
+1. **Which tasks may be tried now.**  A task whose search failed is not searched again every
+   step: it is *gated* (:class:`RetryGate`) until something that could change the answer has
+   changed.  The planner says, when a search fails, on which nodes a reservation let go could
+   make a path (:meth:`RobotPlanner.failure_region`: the parks that wall the robot in, or all it
+   can reach), and the reservation table numbers every release and notes it on the nodes it
+   frees (``ReservationTable.freed_at``).  The gate opens when a node of its region was freed
+   since, when an idle robot it has not failed with is there (a robot that finished elsewhere:
+   another question, if it can reach the goal around the walls), or after
+   :data:`RETRY_FALLBACK_STEPS` at the latest (liveness does not hang on the journal being
+   complete).  A step a task is passed over is counted (``retries_skipped``) and is a try whose
+   answer is known: it backs off, and fails after ``max_plan_attempts`` tries, as a searched one.
+2. **Who takes which task**, in one pass over the queue with the round's list of idle robots: a
+   task that names a robot gets it when it is idle; the others, in queue order, each take the
+   idle robot nearest to the goal by the exact cost-to-go tables (one vectorised look-up over
+   the idle robots per task); a robot whose try failed stays free for the next task of the
+   round.  Only the first :data:`ASSIGNMENT_WINDOW` times as many tasks as there are idle
+   robots are looked at in a round (each costs its goal's cost-to-go table, a Dijkstra of a few
+   milliseconds on a large map; on fulfill-example_2500 with 500 robots, looking at the whole
+   queue every round took half of all planning time).  A robot the task failed with is passed over (``TaskRecord.tried``) until every idle
+   robot has had its go.  Two batched rules are there to be measured against it
+   (``Assignment.method``): ``"min-cost"``, a minimum-cost assignment (SciPy's
+   ``linear_sum_assignment``) over the cost-to-go, priority level by priority level, in windows
+   of the queue :data:`ASSIGNMENT_WINDOW` times as long as there are idle robots (at most
+   :data:`MATCH_BATCH` tasks, each window planned before the next is matched), a task's waiting
+   steps counted as driving steps (``aging``) so that the far ones do not starve; and
+   ``"nearest"``, the cheapest pair of a window first, then the cheapest of the rest.  Measured
+   (docs/planning.md): min-cost does about as many random tasks on warehouse-large (within the
+   quarter single runs vary by), and half as many on the League of Robot Runners'
+   warehouse_small_200, where many errands name the
+   cell a robot already stands on and taking the queue in order serves them at once; so the
+   queue's order is the default.
+3. **Planning** the pairs in queue order, each robot against the table.  An idle robot parked on
+   the goal is moved aside first; a busy robot that will park on it is waited for (not a
+   failure).  A task that cannot be planned is gated, and tried again at the soonest after 1, 2,
+   4, ... steps (at most ``retry_backoff_steps``); it fails after ``max_plan_attempts`` tries,
+   with the reason of the last search.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Iterator
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
 
-from chronofleet.shared.fleet.planning import RobotPlanner
-from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
+from chronofleet.shared.fleet.planning import FailureRegion, RobotPlanner
+from chronofleet.shared.fleet.records import ASSIGNMENT_WINDOW, MATCH_BATCH, RETRY_FALLBACK_STEPS, RobotRecord, TaskRecord
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
 from chronofleet.shared.protocol import Message
+from chronofleet.shared.search_space import INF
+
+UNASSIGNABLE = 1e18
+"""The cost of a pair that must not be matched (a robot the task failed with, an unreachable goal)."""
+
+
+@dataclass
+class RetryGate:
+    """Why a task that failed is not searched again yet.
+
+    ``since`` is the reservation table's free-event number when the gate was set (the first
+    failure of this round); ``region`` the nodes where a free could change the answer (None:
+    anywhere), ``reach`` where an idle robot would be another question (None: anywhere but
+    the robots it tried), ``slips`` whether a path let go anywhere could change it too; from
+    ``deadline`` on it is tried anyway.
+    """
+
+    since: int
+    region: np.ndarray | None
+    reach: np.ndarray | None
+    slips: bool
+    deadline: int
+    counted_step: int = -1  # the last step its skip was counted (assign may run several times a step)
 
 
 class Assignment:
@@ -30,6 +87,12 @@ class Assignment:
         self.state = state
         self.task_queue = task_queue
         self.planner = planner
+        self.method = "in-order"  # or "min-cost", "nearest": see the module doc
+        self.gating = True  # False: a failed task is tried again every step (to measure the gate against)
+        self.aging = 1.0  # weight of a task's waiting steps, in cheapest steps of driving
+        self.gates: dict[str, RetryGate] = {}  # task -> its gate, while its last search failed
+        self.failure_region: FailureRegion | None = None  # of the last failed try (None: anywhere)
+        self._reach: dict[str, np.ndarray] = {}  # this round: tasks open only to robots that can reach the goal
         self._state_cache: dict[tuple[str, float | None], int] = {}  # (node, heading) -> search state
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
@@ -43,45 +106,220 @@ class Assignment:
         """
         out: list[Message] = []
         began = time.perf_counter()
-        self.state.more_to_assign = False
-        self.state.queue.sort(key=lambda t: (-self.state.tasks[t].priority, self.state.tasks[t].sequence))
-        named = {self.state.tasks[t].robot for t in self.state.queue}  # kept for the tasks that name them
-        idle = [r for r in self.state.robots.values()
-                if r.idle and r.available and not self.state.claiming(r.id) and r.id not in named]
-        for task_id in list(self.state.queue):
+        state = self.state
+        state.more_to_assign = False
+        state.table.journal_from = step + state.lead_steps  # what is let go before that is the past
+        state.queue.sort(key=lambda t: (-state.tasks[t].priority, state.tasks[t].sequence))
+        named = {state.tasks[t].robot for t in state.queue}  # kept for the tasks that name them
+        idle = [r for r in state.robots.values()
+                if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
+        ready = self._ready(step, idle, out)
+        for task, robot in self._pairs(ready, idle, step):
             if budget_s is not None and time.perf_counter() - began > budget_s:
-                self.state.more_to_assign = True
+                state.more_to_assign = True
                 break
             if clock is not None:
                 step = clock()
+            if task.robot is None and not robot.idle:  # it was moved aside for a task before this one
+                other = self._pick_robot(task, idle)
+                if other is None:
+                    continue
+                robot = other
+            out += self._try(task, robot, step, epoch, step_seconds)
+        return out
+
+    def _ready(self, step: int, idle: list[RobotRecord], out: list[Message]) -> list[TaskRecord]:
+        """The queued tasks that may be tried now, in queue order (pass 1 of the module's doc);
+        the statuses of tasks that fail meanwhile go to ``out``."""
+        ready = []
+        self._reach.clear()
+        idle_at = {r.id: self.state.index(r.node) for r in idle}
+        for task_id in self.state.queue:
             task = self.state.tasks[task_id]
             if task.last_attempt_step == step or step < task.next_attempt_step:
                 continue  # it failed this step already, or is backing off after failing again and again
             if task.robot is None and not idle:
                 continue  # nobody free for it this round
-            robot = self._pick_robot(task, idle)
-            if robot is None:
-                continue
-            task.waiting_for = None
-            messages = self._plan_task(task, robot, step, epoch, step_seconds)
-            out += messages or []  # move-aside plans are reserved, so sent, even if the task is not planned
-            if task.state != "planned":
-                task.last_attempt_step = step
-                if task.waiting_for is not None:
+            if self._still_waiting(task):
+                continue  # for the busy robot that will park on its goal: nothing to try before it is done
+            gate = self.gates.get(task_id)
+            if gate is not None:
+                if self._gate_open(gate, task, idle_at, step):
+                    del self.gates[task_id]
+                    if self._freed(gate) or step >= gate.deadline:
+                        task.tried = []  # the table changed: every robot is a new question
+                    elif gate.reach is not None:
+                        self._reach[task_id] = gate.reach  # only a robot that can reach the goal
+                else:
+                    if gate.counted_step != step:
+                        gate.counted_step = step
+                        self.state.counters.retries_skipped += 1
+                        # a try whose answer is known: it counts as one, and the task still fails
+                        # after ``max_plan_attempts`` of them (and backs off as after a search)
+                        out += self._failed_try(task, *self.state.last_failure_of.get(task_id, ("?", "")), step)
                     continue
-                if task.robot is None and robot.id not in task.tried:
-                    task.tried.append(robot.id)
-                task.attempts += 1
-                task.next_attempt_step = step + min(2 ** (task.attempts - 1), self.state.retry_backoff_steps)
-                if task.attempts >= self.state.max_plan_attempts:
-                    self.state.queue.remove(task_id)
-                    task.state, task.reason = "failed", (
-                        f"no conflict-free path for robot {robot.id} to {task.goal} after {task.attempts} attempts"
-                        + (f" (last search: {self.state.last_failure})" if self.state.last_failure else ""))
-                    out.append(self.task_queue.status(task))
+            ready.append(task)
+        return ready
+
+    def _failed_try(self, task: TaskRecord, robot: str, reason: str, step: int) -> list[Message]:
+        """Count a failed try of ``task`` (with ``robot``, for ``reason``): back off, and fail it at
+        ``max_plan_attempts``."""
+        state = self.state
+        task.last_attempt_step = step
+        task.attempts += 1
+        task.next_attempt_step = step + min(2 ** (task.attempts - 1), state.retry_backoff_steps)
+        if task.attempts < state.max_plan_attempts:
+            return []
+        state.queue.remove(task.id)
+        self.gates.pop(task.id, None)
+        state.last_failure_of.pop(task.id, None)
+        task.state, task.reason = "failed", (
+            f"no conflict-free path for robot {robot} to {task.goal} after {task.attempts} attempts"
+            + (f" (last search: {reason})" if reason else ""))
+        return [self.task_queue.status(task)]
+
+    def _still_waiting(self, task: TaskRecord) -> bool:
+        """Is ``task`` waiting for a busy robot that will park on its goal, and still busy?  (Such
+        a task is not a failure, and a try would only find the same robot in the way: on a large
+        map each try costs the goal's cost-to-go table, and thousands of such tasks cost seconds
+        per round.)"""
+        if task.waiting_for is None:
+            return False
+        blocker = self.state.robots.get(task.waiting_for)
+        park = self.state.table.parked.get(self.state.index(task.goal))
+        return blocker is not None and not blocker.idle and blocker.available and park is not None \
+            and park[1] == blocker.id
+
+    def _freed(self, gate: RetryGate) -> bool:
+        table = self.state.table
+        return table.freed_since(gate.region, gate.since) or gate.slips and table.moving_freed > gate.since
+
+    def _gate_open(self, gate: RetryGate, task: TaskRecord, idle_at: dict[str, int], step: int) -> bool:
+        """Could a search for ``task`` now find what the last ones did not?"""
+        if step >= gate.deadline or self._freed(gate):
+            return True
+        if task.robot is not None:
+            return False
+        # an idle robot it has not failed with (one that finished a task elsewhere) is a new
+        # question, if it can reach the goal around the walls
+        tried = task.tried
+        return any(rid not in tried and (gate.reach is None or gate.reach[node]) for rid, node in idle_at.items())
+
+    def _pairs(self, ready: list[TaskRecord], idle: list[RobotRecord],
+               step: int) -> Iterator[tuple[TaskRecord, RobotRecord]]:
+        """Who takes which of the ``ready`` tasks (pass 2 of the module's doc), as the planning
+        goes: tasks that name their robot at once, then the others window by window (the pairs of
+        one window are planned before the next is matched, with the robots still idle then)."""
+        for task in ready:
+            if task.robot is not None:
+                r = self.state.robots.get(task.robot)
+                if r is not None and r.idle and r.available:
+                    yield task, r
+        unnamed = [t for t in ready if t.robot is None]
+        free = list(idle)
+        if self.method == "in-order":
+            # the first tasks of the queue, ASSIGNMENT_WINDOW times as many as robots are idle: a
+            # long queue on a large map would otherwise cost one cost-to-go table per task, per round
+            for task in unnamed[: ASSIGNMENT_WINDOW * len(free)]:
+                robot = self._pick_robot(task, free)  # (a robot that failed a task may take the next)
+                if robot is not None:
+                    yield task, robot
+            return
+        for priority in sorted({t.priority for t in unnamed}, reverse=True):
+            level = [t for t in unnamed if t.priority == priority]
+            while level:
+                free = [r for r in free if r.idle]  # some were moved aside meanwhile
+                if not free:
+                    return
+                size = min(ASSIGNMENT_WINDOW * len(free), MATCH_BATCH)
+                window, level = level[:size], level[size:]
+                yield from self._match(window, free, step)  # a robot that failed one may take the next window's
+
+    def _match(self, tasks: list[TaskRecord], robots: list[RobotRecord],
+               step: int) -> list[tuple[TaskRecord, RobotRecord]]:
+        """A minimum-cost assignment of ``robots`` to ``tasks`` (each robot at most one task, each
+        task at most one robot, as many pairs as possible), over the cost-to-go tables."""
+        if not tasks or not robots:
+            return []
+        space = self.state.space
+        states = np.fromiter((self._search_state(r) for r in robots), dtype=np.int64, count=len(robots))
+        nodes = np.fromiter((self.state.index(r.node) for r in robots), dtype=np.int64, count=len(robots))
+        cost = np.empty((len(tasks), len(robots)))
+        ids = [r.id for r in robots]
+        for i, task in enumerate(tasks):
+            row = space.cost_to_go(self.state.index(task.goal))[states]
+            row = np.where(row == INF, UNASSIGNABLE, row)
+            reach = self._reach.get(task.id)
+            if reach is not None:  # walled off from the others: they would fail the same way
+                row = np.where(reach[nodes], row, UNASSIGNABLE)
+            if task.tried:
+                tried = set(task.tried)
+                mask = np.fromiter((rid in tried for rid in ids), dtype=bool, count=len(ids))
+                if not mask.all():  # passed over until every idle robot has had its go
+                    row = np.where(mask, UNASSIGNABLE, row)
+                else:
+                    task.tried = []  # every idle robot failed it: a new round
+            # waiting counts as driving (one cheapest step per step): the old are not left behind
+            cost[i] = row - self.aging * space.min_step_cost * (step - task.accepted_step)
+        if self.method == "nearest":
+            return self._nearest_first(tasks, robots, cost)
+        rows, cols = linear_sum_assignment(cost)
+        return [(tasks[i], robots[j]) for i, j in zip(rows, cols) if cost[i, j] < UNASSIGNABLE / 2]
+
+    @staticmethod
+    def _nearest_first(tasks: list[TaskRecord], robots: list[RobotRecord],
+                       cost: np.ndarray) -> list[tuple[TaskRecord, RobotRecord]]:
+        """The cheapest pair of all, then the cheapest of what is left, and so on."""
+        order = np.argsort(cost, axis=None, kind="stable")
+        used_rows, used_cols = np.zeros(len(tasks), dtype=bool), np.zeros(len(robots), dtype=bool)
+        pairs = []
+        for flat in order:
+            i, j = divmod(int(flat), len(robots))
+            if used_rows[i] or used_cols[j] or cost[i, j] >= UNASSIGNABLE / 2:
                 continue
-            self.state.queue.remove(task_id)
+            used_rows[i] = used_cols[j] = True
+            pairs.append((tasks[i], robots[j]))
+            if len(pairs) == min(len(tasks), len(robots)):
+                break
+        return pairs
+
+    def _try(self, task: TaskRecord, robot: RobotRecord, step: int, epoch: float,
+             step_seconds: float) -> list[Message]:
+        """Plan ``robot`` for ``task``; on failure, count it, gate it, and fail it at the limit."""
+        state = self.state
+        task.waiting_for = None
+        since = state.table.free_events  # frees from now on may change this try's answer
+        messages = self._plan_task(task, robot, step, epoch, step_seconds)
+        out = list(messages or [])  # move-aside plans are reserved, so sent, even if the task is not planned
+        if task.state == "planned":
+            state.queue.remove(task.id)
+            self.gates.pop(task.id, None)
+            state.last_failure_of.pop(task.id, None)
+            return out
+        task.last_attempt_step = step
+        if task.waiting_for is not None:
+            return out
+        if task.robot is None and robot.id not in task.tried:
+            task.tried.append(robot.id)
+        state.last_failure_of[task.id] = (robot.id, state.last_failure)
+        failed = self._failed_try(task, robot.id, state.last_failure, step)
+        if failed:
+            return out + failed
+        if self.gating:
+            self._gate(task, robot, since, step)
         return out
+
+    def _gate(self, task: TaskRecord, robot: RobotRecord, since: int, step: int) -> None:
+        """Gate ``task`` after a failed try with ``robot``: until its region sees a free (pass 1)."""
+        found = self.failure_region
+        gate = RetryGate(since, None, None, False, step + RETRY_FALLBACK_STEPS) if found is None else \
+            RetryGate(since, found.nodes, found.reach, found.slips, step + RETRY_FALLBACK_STEPS)
+        old = self.gates.get(task.id)
+        if old is not None:  # another robot of the same round: any change either could use opens it
+            gate.since, gate.deadline, gate.slips = old.since, old.deadline, old.slips or gate.slips
+            gate.region = None if old.region is None or gate.region is None else np.union1d(old.region, gate.region)
+            gate.reach = None if old.reach is None or gate.reach is None else old.reach | gate.reach
+        self.gates[task.id] = gate
 
     def _pick_robot(self, task: TaskRecord, idle: list[RobotRecord]) -> RobotRecord | None:
         """The robot the task names, if idle; else the idle robot with the cheapest route, among
@@ -127,6 +365,7 @@ class Assignment:
         """
         out: list[Message] = []
         goal = self.state.index(task.goal)
+        self.failure_region = None  # where a free could change a failure's answer (None: anywhere)
         parked = self.state.table.parked_by_other(goal, robot.id)
         if parked is not None:
             blocker = self.state.robots.get(parked[1])
@@ -135,10 +374,11 @@ class Assignment:
                 return None
             if blocker is None or not blocker.idle or not blocker.available:
                 self.state.last_failure = f"goal {task.goal} is held by robot {parked[1]}, which is lost or silent"
+                self.failure_region = FailureRegion(np.array([goal], dtype=np.int64), None, False)  # until it leaves
                 return None  # a lost robot cannot be sent anywhere
             aside = self.planner.move_aside(blocker, step, epoch, step_seconds, avoid={goal}, keep={robot.id})
             if aside is None:
-                return None
+                return None  # no free spot for the blocker: one may open anywhere
             out += aside
         plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
                                             check_walls=task.attempts > 0)
@@ -148,6 +388,11 @@ class Assignment:
             # the same search on the same table fails the same way: search again only if robots moved
             plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds) if moved else None
             if plan is None:
+                if robot.idle and not self.state.claiming(robot.id):  # a search ran (or was walled off)
+                    here = self.state.table.parked_node_of(robot.id)
+                    self.failure_region = self.planner.failure_region(
+                        robot.id, here if here is not None else self.state.index(robot.node), goal,
+                        step + self.state.lead_steps, any_robot=task.robot is None)
                 return out or None
         task.state, task.assigned, task.tried = "planned", robot.id, []
         task.planned_arrival = plan.start_step + len(plan.path) - 1

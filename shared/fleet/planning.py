@@ -21,8 +21,12 @@ takes which task is :mod:`chronofleet.shared.fleet.assignment`'s question, not t
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from collections.abc import Set as AbstractSet
+
+import numpy as np
+from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
+from scipy.sparse.csgraph import breadth_first_order  # type: ignore[import-untyped]
 
 from chronofleet.shared.fleet.history import History
 from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
@@ -32,6 +36,26 @@ from chronofleet.shared.planners.safe_interval_search import default_search
 from chronofleet.shared.protocol import Message, RobotPlan
 from chronofleet.shared.reservations import ReservationConflict, TimedPath
 from chronofleet.shared.search_space import INF
+
+def _walk(V: int, heads: np.ndarray, tails: np.ndarray, keep: np.ndarray, source: int) -> np.ndarray:
+    """The nodes a breadth-first walk from ``source`` reaches over the edges ``heads[i] -> tails[i]``
+    for which ``keep[i]`` (SciPy's compiled walk)."""
+    matrix = csr_matrix((np.ones(int(keep.sum()), dtype=np.int8), (heads[keep], tails[keep])), shape=(V, V))
+    return breadth_first_order(matrix, source, directed=True, return_predecessors=False).astype(np.int64)
+
+
+@dataclass
+class FailureRegion:
+    """What could change the answer of a failed search (:meth:`RobotPlanner.failure_region`)."""
+
+    nodes: np.ndarray
+    """A reservation let go on one of these nodes could make a path."""
+    reach: np.ndarray | None
+    """Walled off, for a task any robot may take: the nodes from which the goal can be reached
+    (only a robot there is another question); None: a robot anywhere else is."""
+    slips: bool
+    """Some wall parks only later, so a path let go anywhere could let a robot slip through first."""
+
 
 TableSnapshot = tuple[TimedPath | None, tuple[int, int] | None, list[tuple[int, int]]]
 """What :meth:`ReservationTable.snapshot` returns for one robot, and ``put_back`` takes."""
@@ -78,14 +102,19 @@ class RobotPlanner:
             self.state.last_failure = (f"every way to {self.state.compiled.node_ids[goal]} is walled off by "
                                        f"robots parked on it")
             return None
-        saved = self.state.table.snapshot(robot.id)
-        self.state.table.release(robot.id)
+        table = self.state.table
+        saved = table.snapshot(robot.id)
+        with table.quietly():  # nothing is let go unless the search finds a way (see below)
+            table.release(robot.id)
         result = self.search(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
                             start_heading=robot.heading, expansion_budget=self.state.expansion_budget,
                             dwell=self.dwell_of(robot))
+        self.state.counters.searches += 1
         if result.path is None:  # the search failed (not result.ok)
+            self.state.counters.searches_failed += 1
             self.state.last_failure = result.reason
-            self.state.table.put_back(robot.id, *saved)
+            with table.quietly():
+                table.put_back(robot.id, *saved)
             return None
         path = TimedPath(step, [here] * self.state.lead_steps + result.path.positions)
         try:
@@ -93,11 +122,14 @@ class RobotPlanner:
         except ReservationConflict as exc:
             # the search starts at ``depart``; the steps before it, standing on ``here``, are only
             # checked here.  In a consistent table an idle robot's spot is its own: say so loudly
-            self.state.table.put_back(robot.id, *saved)
+            with table.quietly():
+                table.put_back(robot.id, *saved)
             self.state.last_failure = f"the reservation of the plan failed: {exc}"
             self.state.counters.reject("plan-reservation-failed")
             self.state.events.append(("plan-reservation-failed", {"robot": robot.id, "detail": str(exc)}))
             return None
+        # it leaves its spot (and any node held for it): let go, for the tasks that wait for that
+        table.journal([here] + ([saved[1][0]] if saved[1] else []) + [n for n, _ in saved[2]])
         names = [self.state.table.position_name(p) for p in path.positions]
         self.history.remember(robot, step)
         robot.task, robot.plan, robot.plan_start = order_id, names, step
@@ -135,6 +167,54 @@ class RobotPlanner:
                 if park is None or park[1] == robot or park[0] > depart:
                     frontier.append(v)
         return True
+
+    def failure_region(self, robot: str, start: int, goal: int, depart: int, *, any_robot: bool) -> FailureRegion:
+        """Where a reservation let go could turn a failed search for ``robot`` from ``start`` to
+        ``goal`` into a found path (the retry gate of :mod:`chronofleet.shared.fleet.assignment`).
+
+        Parked nodes are walls (a node where a robot *will* park counts: a path can end beyond
+        every reserved step, and then all parks hold).  Walk the map from ``start`` around them:
+        if the walk reaches the goal, what stopped the search can be anywhere it reached, and any
+        robot elsewhere is another question.  If it does not, the goal is walled off, and only
+        the walls matter, with ``start`` and ``goal``: for a task that names its robot
+        (``any_robot`` false) the walls the walk ran into that lead on to the goal without coming
+        back to the robot's side (a wall let go that only widens the robot's side opens the gate
+        once; the try then finds the new walls); for a task any robot may take, the walls around
+        the goal's side (the nodes from which the goal can be reached, and those walls: ``reach``),
+        since a robot from anywhere may be given it, and only a robot there is another question.
+        If some of those walls park only later, a path may still slip through before they do,
+        which a path let go anywhere could allow (``slips``).  Asked once per failed try, not per
+        step: a few compiled breadth-first walks (SciPy), milliseconds on 40,000 nodes.
+        """
+        graph, parked = self.state.compiled, self.state.table.parked
+        V, src, dst = graph.node_count, graph.edge_source, graph.edge_target
+        wall = np.zeros(V, dtype=bool)
+        later = np.zeros(V, dtype=bool)
+        for node, (since, holder) in parked.items():
+            if holder != robot:
+                wall[node] = True
+                later[node] = since > depart
+        wall[start] = False
+        reached = _walk(V, src, dst, ~wall[src], start)
+        if bool((reached == goal).any()):
+            return FailureRegion(reached, None, False)
+        ends = np.array([start, goal], dtype=np.int64)
+        if any_robot:
+            # the goal's side: nodes from which it can be reached around the walls; its walls
+            reach = np.zeros(V, dtype=bool)
+            reach[_walk(V, dst, src, ~wall[src], goal)] = True
+            walls = np.unique(src[wall[src] & reach[dst]])
+            reach[walls] = True  # a robot parked on one of them can drive in
+            return FailureRegion(np.union1d(walls, ends), reach, bool(later[walls].any()))
+        walls = reached[wall[reached]]
+        # of the walls, only those with a way on to the goal that does not come back matter: a robot
+        # parked in the open, with the robot's side all around it, walls off nothing
+        side = np.zeros(V, dtype=bool)
+        side[reached[~wall[reached]]] = True
+        to_goal = np.zeros(V, dtype=bool)
+        to_goal[_walk(V, dst, src, ~side[src] & ~side[dst], goal)] = True
+        walls = walls[to_goal[walls]]
+        return FailureRegion(np.union1d(walls, ends), None, bool(later[walls].any()))
 
     def _final_heading(self, names: list[str], heading: float | None) -> float | None:
         """The exit angle of the last lane in ``names`` (the heading the robot will park with)."""
@@ -199,10 +279,12 @@ class RobotPlanner:
                 setattr(record, f.name, getattr(saved[record.id], f.name))
             self.state.position_cache.pop(record.id, None)
 
-    def free_spot(self, start: int, step: int, avoid: AbstractSet[int]) -> int | None:
-        """Nearest node (in hops) where a robot could park from now on without bothering anyone."""
+    def free_spot(self, start: int, step: int, avoid: AbstractSet[int],
+                  blocked: AbstractSet[int] = frozenset()) -> int | None:
+        """Nearest node (in hops) where a robot could park from now on without bothering anyone;
+        not one of ``avoid``, and not reached through ``blocked`` (where a robot stands)."""
         goals = {self.state.index(self.state.tasks[t].goal) for t in self.state.queue}
-        seen = {start}
+        seen = {start} | set(blocked)
         frontier = deque([start])
         while frontier:
             n = frontier.popleft()

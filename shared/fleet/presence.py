@@ -231,9 +231,13 @@ class Presence:
         way = {p if p < V else int(self.state.compiled.edge_target[p - V]) for p in self.state.positions(r)[index:]}
         aside = names = None
         del self.state.claims[n]  # lets the claimer be planned; put back below either way
+        here = self.state.positions(r)[index]  # where the late robot waits, however long it has
         try:
             self.state.table.truncate(r.id, r.plan_start + index)
-            spot = self.planner.free_spot(n, step, avoid=way | {n})
+            # it stands there until it is planned again below: the claimer's way aside must not
+            # run through it (its kept reservations end at the step it was planned to be there)
+            self.state.table.park(r.id, here, r.plan_start + index)
+            spot = self.planner.free_spot(n, step, avoid=way | {n}, blocked={here})
             if spot is not None:
                 aside = self.planner.plan_idle_robot(c, f"{ASIDE_PREFIX}{next(self.state.aside_ids)}", spot, step,
                                                      epoch, step_seconds)

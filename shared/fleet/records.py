@@ -37,6 +37,19 @@ DEADLOCK_RETRY_STEPS = 5
 IMPLAUSIBLE_LIMIT = 5
 """This many implausible progress reports in a row and the robot is taken for silent (given no
 task, and stranded like a lost robot if it was driving)."""
+RETRY_FALLBACK_STEPS = 16
+"""A task whose search failed is tried again when something it ran into is let go (the retry gate,
+:mod:`chronofleet.shared.fleet.assignment`), or at the latest this many steps later: a few changes that are
+not frees can change a search's answer too (time moving on moves its horizon, a claim ends, new
+reservations prune a search that ran out of budget), and they are too rare to be worth tracking."""
+ASSIGNMENT_WINDOW = 4
+"""A round of assignment looks at the first (this many times the idle robots) tasks of the queue
+(a window, for the min-cost match), not all of it: every task gets its turn in queue order, and a
+long queue costs no more per round."""
+MATCH_BATCH = 128
+"""At most this many tasks are matched at once; their plans are made before the next are matched.
+A fleet of thousands that starts with every robot idle then never builds a matrix of millions of
+pairs, and the cost-to-go tables a batch needs are still cached when its searches run."""
 MAX_ASIDE_DEPTH = 3
 """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
 
@@ -121,7 +134,10 @@ class FleetCounters:
     retimed: int = 0
     deadlocks_broken: int = 0
     resent: int = 0
+    searches: int = 0                 # single-robot searches run to plan an idle robot for a task
+    searches_failed: int = 0          # ... of them, those that found no path
     searches_skipped: int = 0         # searches not run: the goal was walled off by parked robots
+    retries_skipped: int = 0          # a failed task passed over: nothing that could change its answer changed
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1

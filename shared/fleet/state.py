@@ -59,6 +59,7 @@ class FleetState:
         self.position_cache: dict[str, tuple[tuple[int, int], list[int]]] = {}
         self.more_to_assign = False
         self.last_failure = ""
+        self.last_failure_of: dict[str, tuple[str, str]] = {}  # queued task -> (robot, why) of its last failed try
         self.restore_problems: list[str] = []
         self.recent: dict[str, dict[int, str]] = {}  # robot -> step -> position, of replaced plans
         self.newly_stranded: list[str] = []  # for the shell to log; it empties the list
