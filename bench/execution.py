@@ -70,9 +70,15 @@ class RunSpec:
     delay_prob: float
     seed: int
     map: Path
+    open_tasks: int | None = None       # tasks kept unfinished (default: one per robot)
+    swarm_args: tuple[str, ...] = ()    # more options for the swarm (e.g. --lorr-delays FILE)
+    delays: str = ""                    # how robots are delayed, for the report (default: delay p)
+    warmup_s: float = 0.0               # before the window: wait up to this long for the first tasks to be planned
 
     def describe(self) -> str:
-        return (f"{self.name}: {self.robots} robots ({self.processes} swarm process(es)), delay p={self.delay_prob:g}, "
+        delays = self.delays or f"delay p={self.delay_prob:g}"
+        tasks = "" if self.open_tasks is None else f", {self.open_tasks} tasks kept open"
+        return (f"{self.name}: {self.robots} robots ({self.processes} swarm process(es)), {delays}{tasks}, "
                 f"{self.steps} steps of {self.step_seconds:g} s on {self.map.stem}, seed {self.seed}")
 
 
@@ -82,8 +88,13 @@ class RunResult:
 
     spec: RunSpec
     commands: list[str] = field(default_factory=list)
+    load_at_start: str = ""
     announced: int = 0
     announce_seconds: float = 0.0
+    coordinator_ready_s: float = 0.0
+    warmup_seconds: float = 0.0
+    planned_latency_s: dict[str, float | None] = field(default_factory=dict)
+    never_planned_in_window: int = 0
     window_steps: int = 0
     window_seconds: float = 0.0
     done_in_window: int = 0
@@ -228,6 +239,10 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
     """Start daemon and swarm, keep the fleet busy for ``spec.steps`` steps, stop, audit."""
     result = RunResult(spec)
     began_wall = time.monotonic()
+    try:
+        result.load_at_start = f"{spec.name}: " + " / ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        pass
     graph = load_map(spec.map)
     nodes = list(graph.nodes)
     keys = Keys(FLEET)
@@ -241,17 +256,23 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
     if profile:  # where the daemon's event loop spends its time: python -m pstats <workdir>/<run>/coordinator.prof
         daemon_args += ("--profile", str(out / "coordinator.prof"))
     swarm_args = ("--processes", str(spec.processes), "--delay-prob", str(spec.delay_prob),
-                  "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + 60)),
-                  "--announce-timeout", str(round(settle_s)), "--record", str(record), "--report", str(report))
+                  "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + spec.warmup_s + 60)),
+                  "--announce-timeout", str(round(settle_s)), "--record", str(record), "--report", str(report),
+                  *spec.swarm_args)
     result.commands = [" ".join(fleet.coordinator_command(*daemon_args)[3:]),
                        " ".join(fleet.swarm_command(spec.robots, *swarm_args)[3:])]
     daemon = swarm = None
     feeder = None
     timeline: dict[str, Any] | None = None
     try:
+        # the coordinator first (on a large map it builds its search space for a while), then the
+        # swarm: the announce time counts from the swarm's start
+        t_start = time.monotonic()
         daemon = fleet.start_coordinator(*daemon_args, log=log_path.name)
-        swarm = fleet.start_swarm(spec.robots, *swarm_args, log=swarm_log.name)
-        with fleet.session(timeout=30.0) as session:
+        with fleet.session(timeout=300.0) as session:
+            fleet.wait_ready(session, timeout=300.0)
+            result.coordinator_ready_s = time.monotonic() - t_start
+            swarm = fleet.start_swarm(spec.robots, *swarm_args, log=swarm_log.name)
             dispatcher = Dispatcher(session, keys)
             try:
                 t_announce = time.monotonic()
@@ -260,13 +281,26 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 if result.announced < spec.robots:
                     raise RuntimeError(f"only {result.announced} of {spec.robots} robots announced "
                                        f"within {settle_s:.0f} s")
-                feeder = LifelongFeeder(dispatcher, nodes, target=spec.robots,
-                                        max_tasks=spec.robots * 2 + spec.steps * spec.robots // 10,
+                open_tasks = spec.open_tasks or spec.robots
+                feeder = LifelongFeeder(dispatcher, nodes, target=open_tasks,
+                                        max_tasks=open_tasks * 2 + spec.steps * spec.robots // 10,
                                         seed=spec.seed, prefix=f"{spec.name}-")
+                if spec.warmup_s:  # the first burst of tasks (every robot idle) is not the steady state
+                    t_warm = time.monotonic()
+                    feeder.start()
+                    while time.monotonic() - t_warm < spec.warmup_s:
+                        time.sleep(1.0)
+                        try:
+                            if _status(dispatcher, keys, result.status_rtt_ms)["queued"] == 0:
+                                break
+                        except (TimeoutError, RuntimeError):
+                            pass
+                    result.warmup_seconds = time.monotonic() - t_warm
                 status = _status(dispatcher, keys, result.status_rtt_ms)
                 start_step, t0 = status["step"], time.perf_counter()
                 cpu0 = proc_cpu_seconds(daemon.pid)
-                feeder.start()
+                if not spec.warmup_s:
+                    feeder.start()
                 end_step = start_step + spec.steps
                 deadline = time.perf_counter() + window_s * 3 + 60  # a bound even if the clock misbehaves
                 step = start_step
@@ -293,6 +327,13 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 result.unfinished_at_end = len(unfinished)
                 if unfinished:
                     result.oldest_unfinished_s = round(t1 - min(w.put_at for w in unfinished), 1)
+                put_in_window = [w for w in watches if t0 <= w.put_at <= t1]
+                planned = [w.seen["planned"] - w.put_at for w in put_in_window if "planned" in w.seen]
+                result.never_planned_in_window = len(put_in_window) - len(planned)
+                if planned:
+                    p50, p99 = np.percentile(planned, [50, 99])
+                    result.planned_latency_s = {"p50": round(float(p50), 3), "p99": round(float(p99), 3),
+                                                "max": round(max(planned), 3), "count": len(planned)}
                 lat = [w.seen["done"] - w.put_at for w in watches if "done" in w.seen]
                 if lat:
                     p50, p99 = np.percentile(lat, [50, 99])
@@ -347,6 +388,13 @@ def _f(value: Any, digits: int = 2) -> str:
     return str(value)
 
 
+def _holds(holds: dict[str, dict[str, Any]]) -> str:
+    """The daemon's ``loop_holds``: how long each kind of work held its event loop in one go."""
+    if not holds:
+        return "-"
+    return "; ".join(f"{what} {_f(h.get('p99_ms'), 1)} / {_f(h.get('max_ms'), 1)} ms" for what, h in holds.items())
+
+
 def run_table(r: RunResult) -> str:
     """One run as a two-column markdown table (what, result)."""
     s = r.spec
@@ -357,11 +405,21 @@ def run_table(r: RunResult) -> str:
     rtt = r.status_rtt_ms
     daemon_share = (r.daemon_cpu_window_s / r.window_seconds) if r.daemon_cpu_window_s is not None and r.window_seconds else None
     rows = [
-        ("robots announced", f"{r.announced} of {s.robots} (in {r.announce_seconds:.1f} s, swarm processes: {s.processes})"),
+        ("coordinator ready (answers its status) after start", f"{r.coordinator_ready_s:.1f} s"),
+        ("robots that had the coordinator's answer to their announce (the swarm's count)",
+         f"{_f(r.swarm.get('announced'))} of {s.robots}" + (f" ({len(r.swarm.get('refused') or {})} refused or "
+                                                             "unanswered)" if r.swarm.get("refused") else "")),
+        ("robots the coordinator took in (its status)", f"{r.announced} of {s.robots} (in {r.announce_seconds:.1f} s from the swarm's start, "
+                             f"swarm processes: {s.processes})"),
+        ("first tasks planned before the window (warm-up)", f"{r.warmup_seconds:.1f} s" if s.warmup_s else "-"),
         ("measured window", f"{r.window_steps} coordinator steps = {r.window_seconds:.1f} s (step {s.step_seconds:g} s)"),
         ("**tasks done in the window**", str(r.done_in_window)),
         ("**tasks done per 100 steps**", _f(r.per_100_steps, 1)),
         ("tasks put / by final state", f"{r.tasks_put}: " + ", ".join(f"{n} {k}" for k, n in sorted(r.finals.items()))),
+        ("**task put -> planned** (tasks put in the window, dispatcher's clock), p50 / p99 / max / count",
+         " / ".join(f"{1000 * r.planned_latency_s[k]:.0f} ms" if r.planned_latency_s.get(k) is not None else "-"
+                    for k in ("p50", "p99", "max")) + f" / {r.planned_latency_s.get('count', 0)}"
+         + (f" ({r.never_planned_in_window} put in the window not planned by its end)" if r.never_planned_in_window else "")),
         ("task put -> done, p50 / p99 / max", " / ".join(f"{r.done_latency_s.get(k, '-')} s" for k in ("p50", "p99", "max"))),
         ("unfinished at the end of the window (oldest)", f"{r.unfinished_at_end} ({_f(r.oldest_unfinished_s, 1)} s)"),
         ("**executed conflicts** (audit of what the robots did)",
@@ -395,6 +453,10 @@ def run_table(r: RunResult) -> str:
          f"{_f(r.status_end.get('release_latency', {}).get('p50_ms'))} / "
          f"{_f(r.status_end.get('release_latency', {}).get('p99_ms'))} ms / "
          f"{_f(r.status_end.get('release_latency', {}).get('count'))}"),
+        ("daemon: longest holds of its event loop, p99 / max (messages, planning slices, tick phases)",
+         _holds(r.status_end.get("loop_holds", {}))),
+        ("daemon: the same holds in the loop thread's own CPU time, p99 / max",
+         _holds(r.status_end.get("loop_work", {}))),
         ("daemon log lines by level", ", ".join(f"{n} {k}" for k, n in sorted(r.daemon_log_levels.items())) or "-"),
         ("exit codes: swarm / daemon", f"{_f(r.swarm_exit)} / {_f(r.daemon_exit)}"),
         ("wall time of the run (setup, window, stop, audit)", f"{r.wall_seconds:.0f} s"),
@@ -402,19 +464,26 @@ def run_table(r: RunResult) -> str:
     return markdown_table(["what", "result"], rows)
 
 
-def render(results: list[RunResult], args: argparse.Namespace, total_s: float) -> str:
+def render(results: list[RunResult], args: argparse.Namespace, total_s: float,
+           title: str = "Execution under delays: lifelong tasks, executed conflicts, throughput, resources",
+           command: str = "python -m chronofleet.bench.execution") -> str:
     machine = machine_description()
     try:
         machine["load average at the end"] = " / ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         pass
-    lines = ["# Execution under delays: lifelong tasks, executed conflicts, throughput, resources", "",
-             f"Measured by `python -m chronofleet.bench.execution{' --quick' if args.quick else ''}` "
-             f"(bench/execution.py explains the method) in {total_s:.0f} s.", "",
+    loads = sorted({r.load_at_start for r in results if r.load_at_start})
+    if loads:
+        machine["load average at each run's start"] = "; ".join(loads)
+    module = command.split()[-1].replace(".", "/")
+    lines = [f"# {title}", "",
+             f"Measured by `{command}{' --quick' if args.quick else ''}` "
+             f"({module}.py explains the method) in {total_s:.0f} s.", "",
              "## Machine", "", "\n".join(f"- **{k}**: {v}" for k, v in machine.items()), "",
              "## Method", "",
              "Daemon, swarm and this dispatcher are separate processes on 127.0.0.1. The dispatcher keeps one "
-             "unfinished random task per robot (lifelong: a new goal whenever a task ends). The window is counted "
+             "unfinished random task per robot, or as many as the run says (lifelong: a new goal whenever a task "
+             "ends). The window is counted "
              "in coordinator steps, whose clock is wall time. *Executed conflicts* is the independent audit "
              "(`shared/audit.py`) of the swarm's recording of where every robot actually was at every step; the "
              "plan audit checks the coordinator's reservation timeline at the end. Swarm counters and resources "

@@ -7,7 +7,12 @@ It is a thin shell around :class:`chronofleet.shared.fleet.Fleet`:
    messages to publish (task statuses, robot plans).
 3. Changed records go to the SQLite store first (with ``--data``); only then are the messages
    published.  So ``accepted`` means "on disk".
-4. A clock task ticks every ``--step-seconds``: it plans queued tasks and publishes the clock.
+4. A clock task ticks every ``--step-seconds``: it runs the tick's phases and publishes the clock.
+5. A planning task plans queued tasks in short slices.
+
+The wire comes first (docs/architecture.md, "The event loop"): nothing the loop does holds it for
+more than a few milliseconds at a time, so progress, releases, announces and status replies never
+wait for planning.  The status document says how long each kind of work held the loop.
 
 Bad input never ends the daemon: each rejection is counted by reason, answered with a
 ``rejected`` status when the payload names a task id, and logged either way.
@@ -17,7 +22,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 import signal
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -44,6 +51,22 @@ from chronofleet.shared.protocol import (Announce, Clock, Keys, Message, Progres
 ANNOUNCE_TOKEN_WAIT_S = 2.0
 """How long an announce waits for its robot's liveliness token before it is refused."""
 
+SWITCH_INTERVAL_S = 0.001
+"""How often a thread holding the interpreter lock lets others (Zenoh's) have it (Python's default: 5 ms)."""
+
+WIRE_CHUNK = 64
+"""Messages handled before their releases are published (then the next chunk, within the slice)."""
+
+ROBOTS_PER_PART = 250
+"""Robots the tick's passes over every robot (forget, release) take before they let the wire in."""
+
+FORGET_EVERY_STEPS = 8
+"""The past is forgotten every this many steps (a pass costs about as much for one step as for
+eight), so the table holds up to ``history_steps`` + 7 steps of the past."""
+
+HEURISTIC_AHEAD = 4
+"""Goals' cost-to-go tables being computed (or waiting for the worker) at a time, in queue order."""
+
 
 @dataclass
 class DaemonSettings:
@@ -53,10 +76,16 @@ class DaemonSettings:
     history_steps: int = 32
     max_payload: int = protocol.MAX_PAYLOAD_BYTES
     progress_timeout_steps: int = 50
-    planning_slice_s: float = 0.05  # plan for at most this long before publishing and reading input
+    planning_slice_s: float = 0.005  # plan for at most this long before publishing and reading input
+    wire_slice_s: float = 0.05       # a backlog of messages is handled this long (in published chunks) before others' turns
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
+
+
+def _clock_in() -> tuple[float, float]:
+    """(wall clock, this thread's CPU clock) now: the start of a hold of the loop (``_held``)."""
+    return time.perf_counter(), time.thread_time()
 
 
 @dataclass
@@ -114,8 +143,18 @@ class Coordinator:
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
-        self._assign_scheduled = False
-        self._pending: list[Incoming] = []
+        self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
+        self._pending: list[Incoming] = []  # progress reports not handled yet
+        self._urgent: list[Incoming] = []   # everything else not handled yet: handled first (_on_batch)
+        # how long each kind of work held the event loop in one go (the wire waits that long)
+        self.loop_holds: dict[str, LatencyLog] = {}
+        self.loop_work: dict[str, LatencyLog] = {}  # the same, in the loop thread's CPU time
+        self._robot_of_key: dict[str, str | None] = {}  # key -> robot, for the keys every robot uses every step
+        # goals' cost-to-go tables are computed in one worker thread (the compiled Dijkstra lets go
+        # of the interpreter lock), and kept by the loop: 50-150 ms a goal on a large map
+        self._heuristics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cost-to-go")
+        self._computing: set[int] = set()
+        self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
@@ -180,6 +219,11 @@ class Coordinator:
                 signal.signal(sig, handler)
 
     async def _serve(self, loop: asyncio.AbstractEventLoop) -> None:
+        # Zenoh's threads need the interpreter lock for every sample and query they hand over; a
+        # thread that waits for it gets it when the holder lets go, every switch interval (5 ms by
+        # default). With thousands of robots that convoy, one message per interval per Zenoh
+        # thread, is slower than the messages come: 1 ms makes the wait five times shorter.
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         session = open_session(self.config)  # SessionError: the port is taken, no router at --connect, ...
         bridge: LoopBridge | None = None
         k = self.keys
@@ -187,7 +231,10 @@ class Coordinator:
             with session:
                 self.session = session
                 self._restore()  # only now: a start that failed on its endpoint has written nothing
-                self.log.info("search-ready", seconds=round(warm_up_search(), 3))  # compiled (or loaded) now, not mid-plan
+                began = time.perf_counter()
+                warm_up_search()  # compiled (or loaded) now, not mid-plan
+                self.fleet.space.move_arrays()  # this map's states as arrays (a second on a large map): now too
+                self.log.info("search-ready", seconds=round(time.perf_counter() - began, 3))
                 bridge = LoopBridge(loop, self._on_batch)
                 declared = [
                     session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
@@ -210,14 +257,17 @@ class Coordinator:
                               data=None if self.settings.data_dir is None else str(self.settings.data_dir),
                               step=self.step)
                 ticker = asyncio.create_task(self._tick_forever())
+                planner = asyncio.create_task(self._plan_forever())
                 await self._stopping.wait()
                 ticker.cancel()
+                planner.cancel()
                 for d in declared:
                     d.undeclare()
                 self.session = None
         finally:
             if bridge is not None:  # after the session: its callbacks can no longer fire
                 bridge.close()
+            self._heuristics.shutdown(wait=True, cancel_futures=True)
             if self.store is not None:
                 self.store.close()
                 self.store = None
@@ -230,20 +280,106 @@ class Coordinator:
         dt = self.settings.step_seconds
         while True:
             step = self.step
+            began = _clock_in()
             self._guarded("silent", lambda: self._mark_silent(step), step=step)
             self._guarded("announce-expiry", self._expire_announces, step=step)
+            self._held("tick:silent", began)
             # one phase at a time, each committed and published on its own: a bug in one (logged
-            # with its traceback) must not stop the others, releases above all, for everyone
+            # with its traceback) must not stop the others, releases above all, for everyone;
+            # between phases the loop handles what arrived meanwhile (the wire first)
             for name, phase in self.fleet.tick_phases(step, self.epoch, dt, clock=lambda: self.step,
                                                       budget_s=self.settings.planning_slice_s):
+                if name == "assign":
+                    self._planning_wanted.set()  # the planning task plans, in slices (_plan_forever)
+                    continue
+                if name in ("forget", "release"):  # a pass over every robot: in parts, the wire in between
+                    if name == "forget" and step % FORGET_EVERY_STEPS:
+                        continue
+                    part_of = self.fleet.forget_past if name == "forget" else self.fleet.extend_releases
+                    robots = list(self.fleet.robots)
+                    for first in range(0, len(robots), ROBOTS_PER_PART):
+                        part = robots[first:first + ROBOTS_PER_PART]
+                        began = _clock_in()
+                        self._guarded(name, lambda: self._commit_and_publish(part_of(step, part)), step=step)
+                        self._held(f"tick:{name}", began)
+                        await asyncio.sleep(0)
+                    continue
+                began = _clock_in()
                 self._guarded(name, lambda: self._commit_and_publish(phase()), step=step)
+                self._held(f"tick:{name}", began)
+                await asyncio.sleep(0)
             self._log_fleet_events()
-            if self.fleet.more_to_assign and not self._assign_scheduled:
-                self._assign_scheduled = True
-                asyncio.get_running_loop().call_soon(self._assign_more)
             self._guarded("clock", lambda: self._put(self.keys.clock, encode(self.clock())), step=step)
             next_start = self.epoch + (step + 1) * dt
             await asyncio.sleep(max(0.0, next_start - time.time()))
+
+    async def _plan_forever(self) -> None:
+        """Plan queued tasks whenever there may be something to plan, one short slice at a time.
+
+        Each slice (``planning_slice_s``; a slice ends after the task that passes it) is committed
+        and published on its own, then the loop runs whatever came meanwhile (messages, the tick)
+        before the next slice.  Woken by every tick, by accepted tasks and by robots that finished.
+        """
+        dt = self.settings.step_seconds
+        while True:
+            await self._planning_wanted.wait()
+            self._planning_wanted.clear()
+            while True:
+                self._guarded("cost-to-go", self._compute_heuristics_ahead)
+                began = _clock_in()
+                out = self._guarded("assign", lambda: self.fleet.assign(
+                    self.step, self.epoch, dt, clock=lambda: self.step, budget_s=self.settings.planning_slice_s))
+                self._guarded("assign", lambda: self._commit_and_publish(out or []))
+                self._log_fleet_events()
+                self._held("planning", began)
+                if not self.fleet.more_to_assign:
+                    break
+                await asyncio.sleep(0)  # the wire first: messages that came meanwhile are handled now
+
+    def _compute_heuristics_ahead(self) -> None:
+        """Start computing, in the worker thread, the cost-to-go tables of the goals of queued tasks
+        that lack one (in queue order, a few at a time); each is kept on the loop when done, and
+        wakes planning.
+
+        Assignment passes over a task whose table is not ready (``FleetState.heuristic_ready``),
+        so a new goal never holds the loop for the 50-150 ms its table takes on a large map.
+        """
+        space, loop = self.fleet.space, asyncio.get_running_loop()
+        for task_id in self.fleet.queue:
+            if len(self._computing) >= HEURISTIC_AHEAD:
+                break
+            task = self.fleet.tasks.get(task_id)
+            if task is None:
+                continue
+            goal = self.fleet.state.index(task.goal)
+            if goal in self._computing or space.has_cost_to_go(goal):
+                continue
+            self._computing.add(goal)
+            future = self._heuristics.submit(space.compute_cost_to_go, goal)
+            future.add_done_callback(lambda done, goal=goal: loop.call_soon_threadsafe(self._keep_heuristic, goal, done))
+
+    def _keep_heuristic(self, goal: int, done: Future) -> None:
+        self._computing.discard(goal)
+        if done.cancelled():
+            return
+        error = done.exception()
+        if error is not None:  # a bug: logged; the task's table is then made the usual way
+            self.fleet.state.heuristic_ready = None
+            self.log.error("cost-to-go-failed", goal=goal, error=repr(error))
+        else:
+            self.fleet.space.keep_cost_to_go(goal, done.result())
+        self._planning_wanted.set()
+
+    def _held(self, what: str, began: tuple[float, float]) -> None:
+        """Note that ``what`` held the event loop since ``began`` (:func:`_clock_in`): the wall time
+        (the status's ``loop_holds``) and the loop thread's CPU time in it (``loop_work``; on a
+        busy machine the two differ by the time the system gave to other processes)."""
+        for holds, spent in ((self.loop_holds, time.perf_counter() - began[0]),
+                             (self.loop_work, time.thread_time() - began[1])):
+            log = holds.get(what)
+            if log is None:
+                log = holds[what] = LatencyLog()
+            log.add(spent)
 
     def _mark_silent(self, step: int) -> None:
         for robot in self.fleet.silent_robots(step, self.settings.progress_timeout_steps):
@@ -281,22 +417,48 @@ class Coordinator:
         one.  Handled one by one they cost one fsync'd commit each, the loop falls behind, the
         backlog of callbacks grows without bound and even SIGTERM waits behind it.  Merged,
         whatever piled up while the loop was busy is handled with one commit.
+
+        Progress waits in its own line, behind everything else (announces and the liveliness
+        tokens they wait for, tasks, queries): those are few and each has someone waiting for an
+        answer with a time-out (a robot's announce, 2 s a try), while a backlog of progress from a
+        thousand robots, on a machine that gives the daemon little time, can be seconds long.
+        Within each line the order is kept.
         """
         if self._stopping.is_set():
             self._drop(batch)
             return
-        self._pending.extend(batch)
+        for item in batch:
+            (self._pending if item.kind == "progress" else self._urgent).append(item)
         if not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
 
     def _drain(self) -> None:
+        """Handle what is pending, in chunks each published on its own, for up to ``wire_slice_s``;
+        whatever is left is handled on the loop's next turn, after the others' work got its turn.
+
+        The wire's turn is ten times planning's (50 ms against 5): a robot that waits is waiting
+        for the release in a chunk, published as soon as the chunk is done, so a long turn costs
+        nobody latency, while short turns behind planning slices let a backlog of progress grow
+        (at 1,000 robots and 0.3 s steps on a starved daemon: releases 2 s late at the median).
+        Planning still gets a slice after every turn."""
         self._drain_scheduled = False
-        batch, self._pending = self._pending, []
         if self._stopping.is_set():
+            batch, self._pending, self._urgent = self._urgent + self._pending, [], []
             self._drop(batch)
             return
-        self._process(batch)
+        began = _clock_in()
+        while self._urgent or self._pending:  # at least one chunk a turn
+            line = self._urgent or self._pending
+            batch = line[:WIRE_CHUNK]
+            del line[:WIRE_CHUNK]
+            self._process(batch)
+            if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
+                break
+        self._held("wire", began)
+        if (self._urgent or self._pending) and not self._drain_scheduled:
+            self._drain_scheduled = True
+            asyncio.get_running_loop().call_soon(self._drain)
 
     @staticmethod
     def _drop(batch: list[Incoming]) -> None:
@@ -309,7 +471,8 @@ class Coordinator:
                     pass
 
     def _process(self, batch: list[Incoming]) -> None:
-        """Handle a batch: each message on its own, then plan and release, then one commit.
+        """Handle a batch: each message on its own, then the releases its progress unlocks, then
+        one commit.  Accepted tasks and finished robots wake the planning task.
 
         An exception in one message is counted and logged with its traceback; the others' messages
         are kept, committed and published as usual.
@@ -327,34 +490,28 @@ class Coordinator:
                     self._guarded("reply", lambda: reply_error(query, answer))
             outbox += self.fleet.outbox
             self.fleet.outbox = []
-        if any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox):
-            outbox += self._guarded("assign", self._assign) or []
-        reports = [item.received for item in batch if item.kind == "progress"]
+        if any(isinstance(m, TaskStatus) and m.state in ("accepted", "done") for m in outbox):
+            self._planning_wanted.set()  # a task to plan, or a robot free for one
+        reports = [item for item in batch if item.kind == "progress"]
         released = False
-        if reports:  # robots that waited may go on now
-            releases = self._guarded("release", lambda: self.fleet.extend_releases(self.step)) or []
+        if reports:  # robots that waited for these may go on now
+            movers = {robot for robot in (self._robot_of(item.key) for item in reports) if robot is not None}
+            releases = self._guarded("release", lambda: self.fleet.release_waiting_on(movers, self.step)) or []
             released = bool(releases)
             outbox += releases
         self._commit_and_publish(outbox)
         if released:
-            self.release_latency.add(time.perf_counter() - min(reports))
+            self.release_latency.add(time.perf_counter() - min(item.received for item in reports))
         self._log_fleet_events()
 
-    def _assign(self) -> list[Message]:
-        """Plan queued tasks for a slice of time; come back for the rest after publishing these."""
-        out = self.fleet.assign(self.step, self.epoch, self.settings.step_seconds,
-                                clock=lambda: self.step, budget_s=self.settings.planning_slice_s)
-        if self.fleet.more_to_assign and not self._assign_scheduled:
-            self._assign_scheduled = True
-            asyncio.get_running_loop().call_soon(self._assign_more)
-        return out
-
-    def _assign_more(self) -> None:
-        self._assign_scheduled = False
-        try:
-            self._commit_and_publish(self._assign())
-        except Exception as exc:
-            self.log.error("assign-failed", error=repr(exc))
+    def _robot_of(self, key: str) -> str | None:
+        """:meth:`Keys.robot_of`, remembered: every robot publishes on the same keys every step."""
+        if key in self._robot_of_key:
+            return self._robot_of_key[key]
+        if len(self._robot_of_key) > 1 << 17:
+            self._robot_of_key.clear()
+        robot = self._robot_of_key[key] = self.keys.robot_of(key)
+        return robot
 
     def _handle(self, item: Incoming) -> list[Message]:
         handler = getattr(self, f"_on_{item.kind}")
@@ -389,7 +546,7 @@ class Coordinator:
             self.fleet.reject_undecodable(err.code)
             self.log.warning("progress-rejected", key=item.key, reason=str(err))
             return []
-        robot = self.keys.robot_of(item.key)
+        robot = self._robot_of(item.key)
         if robot != msg.robot:
             self.fleet.reject_undecodable("wrong-robot")
             self.log.warning("progress-rejected", key=item.key, reason=f"message names robot {msg.robot!r}")
@@ -510,6 +667,10 @@ class Coordinator:
             "queued": len(f.queue),
             "planning_latency": self.latency.percentiles(),
             "release_latency": self.release_latency.percentiles(),
+            "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
+                           for what, log in sorted(self.loop_holds.items()) if log.samples},
+            "loop_work": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
+                          for what, log in sorted(self.loop_work.items()) if log.samples},
             "rejected": dict(f.counters.rejected),
             "plans_sent": f.counters.plans_sent,
             "aside_moves": f.counters.aside_moves,
@@ -574,6 +735,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--retry-backoff", type=int, default=1, metavar="STEPS",
                         help="a task that failed to plan is tried again after 1, 2, 4, ... steps, at most "
                              "STEPS (default 1: every step)")
+    parser.add_argument("--planning-slice", type=float, default=5.0, metavar="MS",
+                        help="plan for about this long at a time before handling what arrived meanwhile "
+                             "(default 5 ms; a slice ends after the task that passes it)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--log-format", choices=FORMATS, default=None,
                         help="text: one readable line an event; json: one JSON object a line, for tools "
@@ -592,7 +756,7 @@ def run_from_args(args) -> int:
         raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")
     for option, value, least in (("--lead-steps", args.lead_steps, 0), ("--progress-timeout", args.progress_timeout, 1),
                                  ("--strand-after", args.strand_after, 0), ("--replan-delay", args.replan_delay, 0),
-                                 ("--retry-backoff", args.retry_backoff, 1)):
+                                 ("--retry-backoff", args.retry_backoff, 1), ("--planning-slice", args.planning_slice, 0)):
         if not (value >= least and math.isfinite(value)):
             raise UsageError(f"{option} must be at least {least}, got {value}")
     if args.reset_state and not args.data:
@@ -606,7 +770,7 @@ def run_from_args(args) -> int:
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
-                              retry_backoff_steps=args.retry_backoff)
+                              retry_backoff_steps=args.retry_backoff, planning_slice_s=args.planning_slice / 1000.0)
     log = EventLog(args.log_level, format=args.log_format or default_format(), component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:

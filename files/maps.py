@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from chronofleet.shared.graph import Graph
 from chronofleet.shared.mapformats import (
+    DelayConfig,
     LorrInstance,
     MapFormatError,
     ScenAgent,
@@ -149,6 +150,13 @@ def load_tasks(path: str | os.PathLike[str]) -> list[TaskSpec]:
     """Load a YAML or JSON tasks file (see :func:`parse_tasks`)."""
     path = Path(path)
     return parse_tasks(_read_text(path), path.name)
+
+
+def load_lorr_delays(path: str | os.PathLike[str]) -> DelayConfig:
+    """The ``delayConfig`` of a League of Robot Runners problem ``.json`` (for a simulator's
+    robots: ``chronofleet swarm --lorr-delays``); its map, agents and tasks files are not read."""
+    path = Path(path)
+    return parse_lorr_problem(_read_text(path), path.name).delay
 
 
 def load_lorr_problem(path: str | os.PathLike[str]) -> LorrInstance:

@@ -447,12 +447,20 @@ def announce_all(clients: Iterable[RobotClient], timeout: float = 10.0,
     return outcome
 
 
+ZENOH_TIMEOUT = b"Timeout"
+"""The error reply Zenoh itself gives a query nobody answered within its timeout (eclipse-zenoh
+1.10): a busy coordinator, not a refusal, so the announce is sent again until its own deadline."""
+
+
 def _first_announce_reply(attempt: _Announcing) -> AnnounceReply | None:
     """The coordinator's decoded answer, None if the query ended unanswered."""
     robot = attempt.client.robot_id
     for reply in attempt.replies:
         if reply.ok is None:
-            message = reply.err.payload.to_bytes().decode("utf-8", "replace") if reply.err else "empty reply"
+            raw = reply.err.payload.to_bytes() if reply.err else b""
+            if raw == ZENOH_TIMEOUT:
+                return None  # Zenoh's own answer when nobody replied in time: unanswered, asked again
+            message = raw.decode("utf-8", "replace") if raw else "empty reply"
             raise AnnounceError(f"robot {robot}: the coordinator failed to handle the announce: {message}")
         try:
             answer = protocol.decode(AnnounceReply, reply.ok.payload.to_bytes())

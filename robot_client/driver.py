@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 from chronofleet.shared.graph import Graph
+from chronofleet.shared.mapformats.lorr import DelayConfig
 from chronofleet.shared.plan import is_edge_position, split_edge_position
 
 DIE_EXIT_CODE = 17
@@ -67,6 +68,10 @@ class Faults:
       it stalls: it stays put for the step and everything after shifts one step later.  (A step
       it is told to hold cannot be delayed: it is standing still anyway.)  This breaks the
       plan's timing on purpose.
+    * ``delay_model`` -- the League of Robot Runners' ``delayConfig`` instead: a stall starts with
+      its ``pDelay`` per move (``poisson`` is read as the same mean per robot) and lasts a number
+      of moves drawn as LoRR draws durations (uniform, or a rounded Gaussian, clipped to
+      ``minDelay..maxDelay``).
     * ``slow`` -- the robot moves only every other step it is told to move (half speed).
     * ``hang_after`` -- seconds after the robot starts, its software freezes: no more progress,
       no more driving, but its liveliness token stays (as with a deadlocked process).
@@ -74,11 +79,14 @@ class Faults:
     """
 
     delay_prob: float = 0.0
+    delay_model: DelayConfig | None = None
     slow: bool = False
     hang_after: float | None = None
     die_after: float | None = None
 
     def __post_init__(self) -> None:
+        if self.delay_model is not None:
+            self.delay_prob = self.delay_model.p_delay
         if not 0.0 <= self.delay_prob <= 1.0:
             raise ValueError(f"delay probability must be in [0, 1], got {self.delay_prob}")
         for name in ("hang_after", "die_after"):
@@ -151,6 +159,7 @@ class SimulatedDriver:
         self._under_way: str | None = None
         self._rng = random.Random(str(self.seed))
         self._slow_phase = False
+        self._stall_left = 0  # moves still to be held back by a stall of several (delay_model)
         self.stopped = False
 
     def position(self) -> tuple[str, float | None]:
@@ -214,10 +223,27 @@ class SimulatedDriver:
             if self._slow_phase:
                 self.counters.slow_skips += 1
                 return True
-        if self.faults.delay_prob and self._rng.random() < self.faults.delay_prob:
+        if self._stall_left > 0:
+            self._stall_left -= 1
             self.counters.stalls += 1
             return True
+        if self.faults.delay_prob and self._rng.random() < self.faults.delay_prob:
+            self.counters.stalls += 1
+            if self.faults.delay_model is not None:
+                self._stall_left = self._stall_length(self.faults.delay_model) - 1
+            return True
         return False
+
+    def _stall_length(self, model: DelayConfig) -> int:
+        """Moves a stall holds back, drawn as LoRR's DelayGenerator draws a delay's duration."""
+        low, high = model.min_delay, model.max_delay
+        if low == high:
+            return low
+        if model.duration_model == "uniform":
+            return self._rng.randint(low, high)
+        span = high - low
+        drawn = self._rng.gauss(low + span * model.gauss_mean_ratio, span * model.gauss_std_ratio)
+        return int(min(high, max(low, round(drawn))))
 
     def _check_reachable(self, target: str) -> None:
         """Refuse a target that is not one step away: the next entry of some lane from here."""

@@ -156,7 +156,7 @@ def default_processes(count: int) -> int:
 
 def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     """Check the command line and lay out robots and workers (raises ValueError on bad input)."""
-    from chronofleet.files.maps import load_map
+    from chronofleet.files.maps import load_lorr_delays, load_map
     from chronofleet.shared.protocol import Keys, check_key_chunk
 
     Keys(args.fleet)
@@ -171,8 +171,13 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     ids = robot_ids(args.count, args.id_prefix)
     connection = ConnectionSettings.from_args(args, Role.CLIENT)
     endpoint = ", ".join(connection.for_robot(ids[0]).endpoints())  # a bad --config: one line, before any worker
+    delay_model = None
+    if args.lorr_delays:
+        if args.delay_prob:
+            raise SwarmOptionError("--lorr-delays and --delay-prob: choose one delay model")
+        delay_model = load_lorr_delays(args.lorr_delays)
     try:
-        faults = {rid: Faults(delay_prob=args.delay_prob) for rid in ids}
+        faults = {rid: Faults(delay_prob=args.delay_prob, delay_model=delay_model) for rid in ids}
     except ValueError as exc:
         raise SwarmOptionError(f"--delay-prob: {exc}") from None
     for option, names in (("--slow", args.slow), ("--hang", args.hang), ("--kill", [args.kill] if args.kill else [])):
@@ -713,6 +718,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     faults = parser.add_argument_group("faults (they break the plans' timing on purpose)")
     faults.add_argument("--delay-prob", type=float, default=0.0, metavar="P",
                         help="every robot: on each step it should move, it stalls with probability P")
+    faults.add_argument("--lorr-delays", metavar="PROBLEM.json",
+                        help="every robot: the League of Robot Runners problem's delayConfig (stalls of "
+                             "minDelay..maxDelay moves, starting with pDelay per move)")
     faults.add_argument("--slow", action="append", metavar="ROBOT", help="this robot moves every other step; repeatable")
     faults.add_argument("--hang", action="append", metavar="ROBOT",
                         help="this robot stops driving and reporting (liveliness kept) after --hang-after; repeatable")

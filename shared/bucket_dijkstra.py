@@ -72,7 +72,7 @@ def quantize(weights: np.ndarray) -> tuple[float, np.ndarray] | None:
     return None
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: the daemon makes tables in a worker thread
 def distances_in_quanta(indptr: np.ndarray, indices: np.ndarray, units: np.ndarray, weights: np.ndarray,
                         sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least whole quanta, and the float sums a heap Dijkstra would give, from ``sources`` to every

@@ -738,8 +738,90 @@ def decode(cls: type[M], payload: bytes, *, allow_json: bool = False,
     """Bytes to message ``cls``, or :class:`ProtocolError` with a reason code (never anything else).
 
     Generic in ``cls``: ``decode(Progress, data)`` is typed as a :class:`Progress`.
+
+    A flat message in msgpack (every field a scalar: progress, releases, announces, the clock)
+    that is plainly good is taken by :func:`accept_flat` in one pass; anything else, good or
+    bad, goes the general way, which also explains what is wrong.
     """
+    if not allow_json:
+        message = accept_flat(cls, payload, limit)
+        if message is not None:
+            return message
     return from_document(cls, decode_document(payload, allow_json=allow_json, limit=limit, limits=cls.LIMITS))
+
+
+@functools.cache
+def _flat_rules(cls: type) -> tuple[dict[str, _FieldRule], int] | None:
+    """``cls``'s field rules by name and how many fields are required, if no field is a list."""
+    rules = field_rules(cls)
+    if any(rule.kind == "list" for rule in rules):
+        return None
+    return {rule.name: rule for rule in rules}, sum(rule.required for rule in rules)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _is_id(value: str) -> bool:
+    """:func:`is_key_chunk`, remembered: the same robot and order ids come in every step."""
+    return is_key_chunk(value)
+
+
+def accept_flat(cls: type[M], payload: bytes, limit: int = MAX_PAYLOAD_BYTES) -> M | None:
+    """The message if ``payload`` is a plainly good msgpack document of flat message ``cls``; else None.
+
+    Why: a coordinator decodes a progress report per robot per step (10,000 a second with 1,000
+    robots at 0.1 s steps), and the general path (:func:`decode_document`, then
+    :func:`from_document`) walks every value twice with a function call each.  This accepts only
+    what the general path accepts, with the same values (an int given for a float field becomes
+    a float), in one loop over the fields; on anything unusual it returns None and the caller
+    takes the general path, which gives the precise :class:`ProtocolError`.  ``tests/test_protocol``
+    checks that both agree.
+    """
+    flat = _flat_rules(cls)  # type: ignore[arg-type]
+    if flat is None or type(payload) is not bytes or not payload or len(payload) > limit:
+        return None
+    rules, required_count = flat
+    limits: DecodeLimits = cls.LIMITS  # type: ignore[attr-defined]
+    try:
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_str_len=4 * limits.max_string,
+                              max_bin_len=limits.max_string, max_ext_len=limits.max_string,
+                              max_array_len=limits.max_items, max_map_len=limits.max_fields)
+    except Exception:  # the general path says what is wrong
+        return None
+    if type(doc) is not dict or len(doc) > limits.max_fields:
+        return None
+    required = 0
+    values: dict[str, Any] = {}
+    for key, value in doc.items():
+        rule = rules.get(key)
+        if rule is None:
+            return None
+        kind = type(value)
+        if value is None:
+            if not rule.optional:
+                return None
+        elif rule.kind == "str":
+            if kind is not str or len(value) > limits.max_string or rule.id_of is not None and not _is_id(value):
+                return None
+        elif rule.kind == "int":
+            bounds = rule.bounds or INT64
+            if kind is not int or not bounds.low <= value <= bounds.high:
+                return None
+        elif rule.kind == "float":
+            if kind is int:
+                if not INT64.low <= value <= INT64.high:
+                    return None
+                value = float(value)
+            elif kind is not float:
+                return None
+            if not math.isfinite(value) or rule.bounds is not None and not rule.bounds.low <= value <= rule.bounds.high:
+                return None
+        elif kind is not bool:  # rule.kind == "bool"
+            return None
+        values[key] = value
+        required += rule.required
+    if required != required_count or values.get("version", SCHEMA_VERSION) != SCHEMA_VERSION:
+        return None
+    return cls(**values)
 
 
 def decode_task(payload: bytes, limit: int = MAX_PAYLOAD_BYTES) -> TaskRequest:

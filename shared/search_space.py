@@ -198,20 +198,49 @@ class SearchSpace:
         if cached is not None:
             cache.move_to_end(goal)
             return cached
+        dist = self._least_costs_to(goal, matrix)
+        self._keep(goal, dist, cache)
+        return dist
+
+    def _least_costs_to(self, goal: int, matrix: csr_matrix) -> np.ndarray:
+        """Least costs from every state to ``goal`` over ``matrix`` (no cache, no shared state).
+
+        Dial's buckets when the costs are whole quanta (the default cost model's are), else a
+        compiled Dijkstra; both let go of the interpreter lock, and both give SciPy's values bit
+        for bit (the searches' tie-breaks depend on them: tests/test_bucket_dijkstra.py).
+        """
         fast = self._bucket_graph(matrix)
         dist = None if fast is None else fast.distances(self.states_at[goal])
         if dist is None:
-            from scipy.sparse.csgraph import dijkstra
+            from chronofleet.shared.planners.compiled_search import least_costs_to  # numba: loaded by code that plans
 
-            dist = dijkstra(matrix, directed=True, indices=self.states_at[goal], min_only=True)
+            dist = least_costs_to(matrix.indptr, matrix.indices, matrix.data,
+                                  np.asarray(self.states_at[goal], dtype=np.int64), self.state_count)
         # undo the tiny weight given to zero-cost moves (the buckets add it up as SciPy does, so
         # both give the searches the same values, bit for bit), staying admissible
         dist = np.maximum(dist - _ZERO_WEIGHT * self.state_count, 0.0)
         dist.setflags(write=False)
+        return dist
+
+    def _keep(self, goal: int, dist: np.ndarray, cache: OrderedDict) -> None:
         cache[goal] = dist
         if len(cache) > self._cache_size:
             cache.popitem(last=False)
-        return dist
+
+    def has_cost_to_go(self, goal: int) -> bool:
+        """Is ``goal``'s cost-to-go table at hand (no computing needed)?"""
+        return goal in self._cost_to_go
+
+    def compute_cost_to_go(self, goal: int) -> np.ndarray:
+        """:meth:`cost_to_go` without the cache: safe to run in another thread (it reads only the
+        fixed state graph, and lets go of the interpreter lock while it runs), for
+        :meth:`keep_cost_to_go` to store in the owner's thread."""
+        return self._least_costs_to(goal, self._reverse)
+
+    def keep_cost_to_go(self, goal: int, dist: np.ndarray) -> None:
+        """Store a table :meth:`compute_cost_to_go` made (in the thread that plans)."""
+        if goal not in self._cost_to_go:
+            self._keep(goal, dist, self._cost_to_go)
 
     def _bucket_graph(self, matrix: csr_matrix) -> "QuantizedGraph | None":
         """``matrix`` for Dial's buckets (:mod:`chronofleet.shared.bucket_dijkstra`) if its costs are whole

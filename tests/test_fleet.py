@@ -730,3 +730,48 @@ def test_a_restart_between_two_errands_queues_the_task_for_the_robot_that_has_it
     assert again.queue == ["t"]
     (second,) = plans(again.tick(len(plan.path), EPOCH, DT))
     assert (second.robot, second.path[0], second.path[-1]) == ("r1", "3,0", "6,0")
+
+
+def _b_waits_for_a() -> Fleet:
+    """Robot b follows robot a down a corridor; a has not reported moving, so b's release stops
+    before the node a stands on."""
+    fleet = Fleet(grid_from_passable([[True] * 10], name="corridor"), lead_steps=2)
+    for robot, node in (("a", "1,0"), ("b", "0,0"), ("c", "9,0")):
+        assert fleet.announce(robot, node, None, 0).ok
+        fleet.progress(robot, 0, node, None, None, now=0)
+    fleet.submit(TaskRequest(id="ta", goal="8,0", robot="a"), 0)
+    fleet.tick(0, EPOCH, DT)
+    fleet.submit(TaskRequest(id="tb", goal="7,0", robot="b"), 0)
+    fleet.tick(0, EPOCH, DT)
+    for step in (1, 2, 3):
+        fleet.tick(step, EPOCH, DT)
+    b = fleet.robots["b"]
+    assert b.plan[b.released_index + 1] == "1,0" and fleet.gate.waits_for(b, b.released_index + 1) == {"a"}
+    return fleet
+
+
+def test_progress_releases_the_robots_that_waited_for_the_mover_as_the_full_pass_would():
+    fleet = _b_waits_for_a()
+    assert fleet.release_waiting_on({"c", "b"}, 3) == []  # nobody waits for c or b
+    fleet.progress("a", 3, "2,0", None, "ta", plan_index=3, now=3)
+    (release,) = fleet.release_waiting_on({"a"}, 3)
+    assert isinstance(release, Release) and release.robot == "b"
+    twin = _b_waits_for_a()
+    twin.progress("a", 3, "2,0", None, "ta", plan_index=3, now=3)
+    full = [m for m in twin.extend_releases(3) if m.robot == "b"]
+    assert [(m.robot, m.released_index) for m in full] == [(release.robot, release.released_index)]
+    assert fleet.release_waiting_on({"a"}, 3) == []  # said once
+
+
+def test_a_task_whose_goal_table_is_not_ready_is_passed_over_not_counted_as_a_failed_try():
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"))
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t1", goal="5,0"), 0)
+    ready: set[int] = set()
+    fleet.state.heuristic_ready = ready.__contains__
+    assert statuses(fleet.assign(0, EPOCH, DT)) == [] and fleet.tasks["t1"].attempts == 0
+    assert fleet.queue == ["t1"]
+    goal = fleet.compiled.node_index["5,0"]
+    fleet.space.keep_cost_to_go(goal, fleet.space.compute_cost_to_go(goal))  # as the daemon's worker does
+    ready.add(goal)
+    assert statuses(fleet.assign(0, EPOCH, DT)) == [("t1", "planned")]

@@ -483,3 +483,41 @@ def test_a_task_names_a_goal_or_a_list_of_goals_and_says_which_is_missing():
     missing = task_error(b'{"id": "t"}')
     assert missing.code == "missing-field" and "goal" in missing.detail and "goals" in missing.detail
     assert task_error(b'{"id": "t", "goals": "3,4"}').code == "wrong-type"
+
+
+def _general_decode(cls, payload):
+    """The general path alone (what ``decode`` did before the flat fast path)."""
+    try:
+        return P.from_document(cls, decode_document(payload, limits=cls.LIMITS))
+    except ProtocolError as err:
+        return err.code
+
+
+@FUZZ
+@given(st.data(), st.sampled_from([c for c in MESSAGES if P._flat_rules(c) is not None]))
+def test_the_flat_fast_path_accepts_only_what_the_general_path_accepts_with_the_same_values(data, cls):
+    doc = data.draw(st.one_of(st.just(dict(VALID[cls])), hostile_documents(cls)))
+    payload = _msgpack_bytes(doc)
+    if payload is None:
+        return
+    fast = P.accept_flat(cls, payload)
+    general = _general_decode(cls, payload)
+    if fast is not None:
+        assert isinstance(general, cls), f"fast path took what the general path refuses ({general})"
+        stamped = {"header_id", "timestamp"} - set(doc)  # made afresh for each message that lacks them
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in stamped]
+        assert [getattr(fast, n) for n in names] == [getattr(general, n) for n in names]
+        assert [type(getattr(fast, n)) for n in names] == [type(getattr(general, n)) for n in names]
+
+
+def test_the_flat_fast_path_takes_every_valid_flat_message_and_leaves_lists_to_the_general_path():
+    flat = [c for c in MESSAGES if P._flat_rules(c) is not None]
+    assert Progress in flat and Release in flat and Announce in flat and RobotPlan not in flat
+    for cls in flat:
+        payload = encode(cls(**VALID[cls]))
+        taken = P.accept_flat(cls, payload)
+        assert taken is not None and dataclasses.asdict(taken) == dataclasses.asdict(decode(cls, payload))
+    assert P.accept_flat(RobotPlan, encode(RobotPlan(**{**VALID[RobotPlan], "nodes": []}))) is None
+    # an int for a float field becomes a float, as the general path makes it
+    taken = P.accept_flat(Progress, encode({**VALID[Progress], "heading": 90}))
+    assert taken is not None and type(taken.heading) is float

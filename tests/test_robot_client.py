@@ -9,6 +9,7 @@ really did with the independent audit.  Every wait is bounded and every process 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import random
 import subprocess
@@ -91,6 +92,27 @@ def test_delay_shifts_everything_after_a_stall_and_slow_moves_every_other_step()
     slow.offer(plan(path, start=0))
     run(slow, range(0, 12))
     assert slow.track.path(0, 8) == ["0,0", "0,0", "1,0", "1,0", "2,0", "2,0", "3,0", "3,0", "4,0"]
+
+
+def test_lorr_delays_hold_a_robot_for_whole_stalls_of_the_models_lengths():
+    from chronofleet.files.maps import load_lorr_delays
+
+    lorr = load_lorr_delays(REPO / "maps" / "lorr" / "warehouse_large_5000.json")
+    assert (lorr.p_delay, lorr.min_delay, lorr.max_delay) == (0.001, 1, 10)
+    three = dataclasses.replace(lorr, p_delay=0.3, min_delay=3, max_delay=3)  # stalls of exactly 3 moves
+    path = ["0,0", "1,0", "2,0", "3,0", "4,0", "5,0"]
+    stalled = PlanFollower("r", SimulatedDriver(corridor(), "0,0", faults=Faults(delay_model=three), seed=5))
+    stalled.offer(plan(path, start=0))
+    run(stalled, range(0, 60))
+    executed = stalled.track.path(0, 59)
+    stalls = stalled.driver.counters.stalls
+    assert stalls > 0 and stalls % 3 == 0
+    assert executed.index("5,0") == 5 + stalls
+    runs = [len(r) for r in "".join("s" if a == b else "m" for a, b in zip(executed, executed[1:])
+                                    ).split("m") if r][:-1]  # the last run is the parked robot
+    assert runs and all(n % 3 == 0 for n in runs)
+    lengths = {SimulatedDriver(corridor(), "0,0", seed=i)._stall_length(lorr) for i in range(300)}
+    assert lengths <= set(range(1, 11)) and len(lengths) > 5
 
 
 def test_a_plan_that_does_not_start_at_the_robot_is_refused_and_the_robot_stays():
@@ -306,3 +328,40 @@ def test_a_hung_robot_keeps_its_token_and_a_killed_process_loses_its_robots(tmp_
         finally:
             stop_process(proc)
     assert "process 0 (robots r0 .. r1) died on purpose" in (tmp_path / "swarm.log").read_text()
+
+
+def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_given_up():
+    """Zenoh answers a query nobody replied to in time with an error reply ``Timeout``: a
+    coordinator busy for a moment, not a refusal.  The robot asks again until its own deadline
+    (with 3,000 robots, 1,343 announces once ended on that reply; issue 12)."""
+    from chronofleet.connection import session_config
+    from chronofleet.coordinator.local_fleet import free_port
+    from chronofleet.shared import protocol
+    from chronofleet.shared.protocol import AnnounceReply
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("late")
+    held: list[zenoh.Query] = []
+
+    def coordinator(query: zenoh.Query) -> None:
+        if not held:  # the first announce is left unanswered (its query times out at the robot)
+            held.append(query)
+            return
+        with query:
+            query.reply(str(query.key_expr), protocol.encode(AnnounceReply(robot="a", ok=True, epoch=time.time(),
+                                                                           step_seconds=STEP, step=3)))
+
+    with zenoh.open(session_config(mode="router", listen=[endpoint])) as router:
+        answering = router.declare_queryable(keys.robot("a", "announce"), coordinator)
+        try:
+            with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
+                client = RobotClient(session, keys, "a", SimulatedDriver(corridor(), "0,0"))
+                try:
+                    assert client.start(timeout=6.0).step == 3  # AnnounceError here if it gave up
+                    assert client.counters.announces == 2 and len(held) == 1
+                finally:
+                    client.close()
+        finally:
+            for query in held:
+                query.drop()
+            answering.undeclare()

@@ -62,7 +62,7 @@ Rules
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
@@ -187,9 +187,9 @@ class Fleet:
             ("release", lambda: self.extend_releases(step)),
         ]
 
-    def forget_past(self, step: int) -> list[Message]:
+    def forget_past(self, step: int, robots: Iterable[str] | None = None) -> list[Message]:
         """Drop reservations older than ``history_steps`` (:meth:`History.forget_past`)."""
-        return self.history.forget_past(step)
+        return self.history.forget_past(step, robots)
 
     def strand_lost_robots(self, step: int, epoch: float, step_seconds: float) -> list[Message]:
         """Deal with robots lost mid-plan (:meth:`FaultPolicy.strand_lost_robots`)."""
@@ -216,9 +216,15 @@ class Fleet:
         """True if ``record`` may drive on to ``plan[index]`` now (:meth:`ReleaseGate.may_enter`)."""
         return self.gate.may_enter(record, index)
 
-    def extend_releases(self, step: int) -> list[Message]:
-        """Release more of every plan as far as its dependencies allow; one message per change."""
-        return self.gate.extend_releases(step)
+    def extend_releases(self, step: int, robots: Iterable[str] | None = None) -> list[Message]:
+        """Release more of every plan (or of ``robots``' plans) as far as its dependencies allow;
+        one message per change."""
+        return self.gate.extend_releases(step, robots)
+
+    def release_waiting_on(self, robots: set[str], step: int) -> list[Message]:
+        """Release more of the plans that waited for ``robots``, which just reported progress
+        (:meth:`ReleaseGate.release_waiting_on`)."""
+        return self.gate.release_waiting_on(robots, step)
 
     # -- views and restart --------------------------------------------------------------
     def timeline_document(self, map_name: str, since: int) -> dict[str, Any]:

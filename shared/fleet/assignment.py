@@ -142,6 +142,8 @@ class Assignment:
                 continue  # nobody free for it this round
             if self._still_waiting(task):
                 continue  # for the busy robot that will park on its goal: nothing to try before it is done
+            if self.state.heuristic_ready is not None and not self.state.heuristic_ready(self.state.index(task.goal)):
+                continue  # its goal's cost-to-go table is being computed elsewhere (the daemon's worker): next round
             gate = self.gates.get(task_id)
             if gate is not None:
                 if self._gate_open(gate, task, idle_at, step):

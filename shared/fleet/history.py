@@ -10,6 +10,8 @@ announce) are what the timeline query shows; they are kept for the same time
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from typing import Any
 
 from chronofleet.shared.fleet.records import RobotRecord
@@ -23,16 +25,18 @@ class History:
     def __init__(self, state: FleetState):
         self.state = state
 
-    def forget_past(self, step: int) -> list[Message]:
-        """Drop reservations older than ``history_steps`` (never before their robot has driven them)."""
+    def forget_past(self, step: int, robots: Iterable[str] | None = None) -> list[Message]:
+        """Drop reservations older than ``history_steps`` (never before their robot has driven them),
+        of every robot or of ``robots`` (a caller may go through the fleet in parts)."""
         before = step - self.state.history_steps
-        for robot in self.state.table.robots:
+        for robot in self.state.table.robots if robots is None else robots:  # (an unknown robot holds nothing)
             # a late robot's past is not forgotten until it has driven it: others wait on it
             reached = self.state.progress_step(robot)
             self.state.table.forget_before(before if reached >= before else int(reached), robot)
-        for recent in self.state.recent.values():
-            for t in [t for t in recent if t < step - self.state.history_steps]:
-                del recent[t]
+        for robot in self.state.recent if robots is None else robots:
+            recent = self.state.recent.get(robot)
+            for t in [t for t in recent or () if t < before]:
+                del recent[t]  # type: ignore[union-attr]
         return []
 
     def remember(self, record: RobotRecord, until: int) -> None:

@@ -12,7 +12,7 @@ a tick is :meth:`ReleaseGate.extend_releases`, the last one.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
 from chronofleet.shared.fleet.records import RobotRecord
 from chronofleet.shared.fleet.state import FleetState
@@ -24,6 +24,10 @@ class ReleaseGate:
 
     def __init__(self, state: FleetState):
         self.state = state
+        # robot -> the robots whose release last stopped at a step it had not driven past yet:
+        # what its progress may unlock (:meth:`release_waiting_on`).  Derived, not saved: the
+        # tick's full pass (:meth:`extend_releases`) finds everything anyway.
+        self._waiting_on: dict[str, set[str]] = {}
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
         """True if ``record`` may drive on to ``plan[index]`` now.
@@ -62,14 +66,39 @@ class ReleaseGate:
                 if other != record.id and t < until and self.state.progress_step(other) <= t:
                     yield other
 
-    def extend_releases(self, step: int) -> list[Message]:
-        """Release more of every plan as far as its dependencies allow; one message per change.
+    def extend_releases(self, step: int, robots: Iterable[str] | None = None) -> list[Message]:
+        """Release more of every plan (or of the plans of ``robots``) as far as its dependencies
+        allow; one message per change.
 
         Nothing beyond ``step + lead_steps`` is released: plans made from now on only use steps
-        after that, and a robot must also wait for them if they come first.
+        after that, and a robot must also wait for them if they come first.  (Each robot's release
+        depends only on the table and the others' progress, so a caller may go through the fleet
+        in parts: the daemon does, to answer messages in between.)
         """
+        if robots is None:
+            return self._extend(self.state.robots.values(), step)
+        records = self.state.robots
+        return self._extend((records[r] for r in robots if r in records), step)
+
+    def release_waiting_on(self, robots: set[str], step: int) -> list[Message]:
+        """Release more of the plans that last waited for one of ``robots`` (which just reported
+        progress), by the same rule as :meth:`extend_releases`.
+
+        Why: a coordinator hears a progress report per robot per step, and a pass over every plan
+        after each batch costs more, with thousands of robots, than the reports themselves.
+        Progress only unlocks the robots that waited for the robot that moved; everything else
+        that can release more (time going on, plans replaced, claims settled) is the tick's full
+        pass.  A subset never releases more than the full pass would, so this is as safe.
+        """
+        waiting: set[str] = set()
+        for robot in robots:
+            waiting |= self._waiting_on.pop(robot, set())
+        records = self.state.robots
+        return self._extend((records[r] for r in sorted(waiting) if r in records), step)
+
+    def _extend(self, records: Iterable[RobotRecord], step: int) -> list[Message]:
         out: list[Message] = []
-        for record in self.state.robots.values():
+        for record in records:
             if record.task is None or not record.plan or record.stranded:
                 continue  # a stranded robot is released no further: the others were routed around it
             before = record.released_index
@@ -85,6 +114,10 @@ class ReleaseGate:
         """The furthest index of ``record``'s plan it may be released to at ``step``."""
         index = max(record.released_index, 0)
         limit = min(len(record.plan) - 1, step + self.state.lead_steps - record.plan_start)
-        while index < limit and self.may_enter(record, index + 1):
+        while index < limit:
+            blocker = next(self._waits_for(record, index + 1), None)
+            if blocker is not None:
+                self._waiting_on.setdefault(blocker, set()).add(record.id)
+                break
             index += 1
         return index

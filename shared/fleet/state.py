@@ -15,7 +15,7 @@ component asks them.
 from __future__ import annotations
 
 import itertools
-from typing import Any
+from typing import Any, Callable
 
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
@@ -74,6 +74,10 @@ class FleetState:
         self.claims: dict[int, tuple[str, int]] = {}
         # (epoch, step seconds) of the last tick: the clock of messages sent between ticks
         self.clock: tuple[float, float] | None = None
+        # set by a shell that computes goals' cost-to-go tables elsewhere (the daemon: in a worker
+        # thread): assignment then passes over a task whose goal's table is not ready yet, rather
+        # than compute it in the middle of its own work; None (the pure model): computed when asked
+        self.heuristic_ready: Callable[[int], bool] | None = None
 
     def index(self, node: str) -> int:
         """A node id as the table's node index."""

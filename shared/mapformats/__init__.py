@@ -166,6 +166,7 @@ from chronofleet.shared.mapformats.movingai import (  # noqa: E402
     parse_scen,
 )
 from chronofleet.shared.mapformats.lorr import (  # noqa: E402
+    DelayConfig,
     LorrInstance,
     LorrProblem,
     build_lorr_instance,
@@ -215,6 +216,7 @@ def parse_map(
 
 
 __all__ = [
+    "DelayConfig",
     "LorrInstance",
     "LorrProblem",
     "MAP_SUFFIXES",

@@ -169,8 +169,10 @@ def _rebuild(arrays, V: int, eid: int, entries: np.ndarray) -> TimedPath:
 # ``_nrt=False`` compiles without numba's reference counting of arrays (an option its type hints
 # do not list): the search allocates nothing, it only reads and writes the arrays it is given, and
 # the atomic counter updates measured as half of its time on this machine.  Helpers are inlined
-# into the search, where the same holds.
-_compiled = njit(cache=True, _nrt=False)  # type: ignore[call-overload]
+# into the search, where the same holds.  ``nogil``: the search touches no Python object, so it
+# lets go of the interpreter lock while it runs, and the coordinator's Zenoh threads keep taking
+# messages in meanwhile (a search of tens of milliseconds no longer holds up the session).
+_compiled = njit(cache=True, _nrt=False, nogil=True)  # type: ignore[call-overload]
 _inlined = njit(cache=True, inline="always", _nrt=False)  # type: ignore[call-overload]
 
 
@@ -499,3 +501,78 @@ def _search(ptr, m_next, m_target, m_lane, m_tau, m_rot, m_cost,
     for i in range(min(closed_used, len(closed_head))):
         closed_head[i] = -1
     return status, cost, expansions, last
+
+
+# -- the heuristic: least costs back from a goal ---------------------------------------------------
+
+@njit(cache=True, nogil=True)
+def least_costs_to(indptr, indices, weights, sources, n):  # pragma: no cover - compiled
+    """Dijkstra from ``sources`` over a CSR graph (``indptr``, ``indices``, ``weights``): the least
+    cost to reach every vertex (inf where none).  Run on the reversed state graph, that is the
+    exact cost-to-go of the search's heuristic (:meth:`SearchSpace.cost_to_go`).
+
+    Why here and compiled: on the League of Robot Runners' large warehouse (141,000 states) SciPy's
+    Dijkstra took 65 ms a goal and held the interpreter lock all along; this takes a fraction of
+    that and lets go of the lock (``nogil``), so a coordinator can compute a task's table in a
+    worker thread while its event loop goes on.  A binary heap with lazy deletion.
+    """
+    dist = np.full(n, np.inf)
+    size = len(indices) + len(sources) + 1
+    heap_cost = np.empty(size)
+    heap_vertex = np.empty(size, dtype=np.int64)
+    count = 0
+    for s in sources:
+        if dist[s] > 0.0:
+            dist[s] = 0.0
+            # push (0, s): sift up
+            i = count
+            count += 1
+            while i > 0:
+                parent = (i - 1) >> 1
+                if heap_cost[parent] <= 0.0:
+                    break
+                heap_cost[i] = heap_cost[parent]
+                heap_vertex[i] = heap_vertex[parent]
+                i = parent
+            heap_cost[i] = 0.0
+            heap_vertex[i] = s
+    while count > 0:
+        d = heap_cost[0]
+        u = heap_vertex[0]
+        # pop the root: move the last entry down from the top
+        count -= 1
+        last_cost = heap_cost[count]
+        last_vertex = heap_vertex[count]
+        i = 0
+        while True:
+            child = 2 * i + 1
+            if child >= count:
+                break
+            if child + 1 < count and heap_cost[child + 1] < heap_cost[child]:
+                child += 1
+            if heap_cost[child] >= last_cost:
+                break
+            heap_cost[i] = heap_cost[child]
+            heap_vertex[i] = heap_vertex[child]
+            i = child
+        heap_cost[i] = last_cost
+        heap_vertex[i] = last_vertex
+        if d > dist[u]:
+            continue  # a stale entry: u was reached more cheaply since
+        for k in range(indptr[u], indptr[u + 1]):
+            v = indices[k]
+            nd = d + weights[k]
+            if nd < dist[v]:
+                dist[v] = nd
+                i = count
+                count += 1
+                while i > 0:
+                    parent = (i - 1) >> 1
+                    if heap_cost[parent] <= nd:
+                        break
+                    heap_cost[i] = heap_cost[parent]
+                    heap_vertex[i] = heap_vertex[parent]
+                    i = parent
+                heap_cost[i] = nd
+                heap_vertex[i] = v
+    return dist

@@ -85,7 +85,11 @@ def warm_up() -> float:
 
     compiled = grid_from_passable([[True, True]], name="warm-up").compile()
     began = time.perf_counter()
-    default_search()(compiled.search_space(CostModel()), ReservationTable(compiled), "warm-up", 0, 1)
+    table = ReservationTable(compiled)
+    found = default_search()(compiled.search_space(CostModel()), table, "warm-up", 0, 1)
+    if found.path is not None:  # and the table's compiled index: reserving and releasing a path
+        table.reserve("warm-up", found.path)
+        table.release("warm-up")
     return time.perf_counter() - began
 
 

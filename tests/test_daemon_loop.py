@@ -1,0 +1,104 @@
+"""The daemon's event loop puts the wire first: messages that come while planning works are
+handled, and their releases published, before the planning pass ends.
+
+In-process (no subprocess, no network): a real :class:`Coordinator` with its real loop tasks
+(``_plan_forever``, the bridge's ``_on_batch``), publishing into a list instead of a session.
+The planning pass is made long on purpose (many slices, each of which blocks the loop for a
+moment, as searches do); what is checked is the order of events, not how fast anything is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import zenoh
+
+from chronofleet.coordinator.daemon import WIRE_CHUNK, Coordinator, DaemonSettings
+from chronofleet.coordinator.zenoh_io import Incoming
+from chronofleet.files.logs import EventLog
+from chronofleet.shared.graph import grid_from_passable
+from chronofleet.shared.protocol import Keys, Progress, Release, TaskRequest, decode, encode
+
+SLICES = 200  # slices in the long planning pass
+
+
+def _coordinator() -> Coordinator:
+    settings = DaemonSettings(step_seconds=3600.0)  # a frozen clock: every message is at step 3
+    coordinator = Coordinator(grid_from_passable([[True] * 10], name="corridor"), Keys("loop"), zenoh.Config(),
+                              settings, EventLog("error", component="test"))
+    coordinator.epoch = time.time() - 3 * settings.step_seconds - 1.0
+    fleet = coordinator.fleet
+    ready, fleet.state.heuristic_ready = fleet.state.heuristic_ready, None  # tables made as planned, here
+    for robot, node in (("a", "1,0"), ("b", "0,0")):
+        fleet.set_alive(robot, True, 0)
+        assert fleet.announce(robot, node, None, 0).ok
+        fleet.progress(robot, 0, node, None, None, now=0)
+    for task, goal, robot in (("ta", "8,0", "a"), ("tb", "7,0", "b")):
+        fleet.submit(TaskRequest(id=task, goal=goal, robot=robot), 0)
+        fleet.assign(0, coordinator.epoch, settings.step_seconds)
+    fleet.state.heuristic_ready = ready
+    for step in (1, 2, 3):
+        fleet.extend_releases(step)
+    b = fleet.robots["b"]
+    assert fleet.gate.waits_for(b, b.released_index + 1) == {"a"}  # b waits until a has moved on
+    return coordinator
+
+
+def test_a_release_is_published_while_a_long_planning_pass_is_still_running():
+    coordinator = _coordinator()
+    published: list[tuple[str, bytes, int]] = []  # (key, payload, planning slices run by then)
+    slices = 0
+
+    def long_planning_pass(*args, **kwargs):
+        nonlocal slices
+        slices += 1
+        time.sleep(0.002)  # a slice's searches hold the loop
+        coordinator.fleet.state.more_to_assign = slices < SLICES
+        return []
+
+    coordinator.fleet.assign = long_planning_pass  # type: ignore[method-assign]
+    coordinator._put = lambda key, payload: published.append((key, payload, slices))  # type: ignore[method-assign]
+
+    async def scenario() -> None:
+        planner = asyncio.create_task(coordinator._plan_forever())
+        coordinator._planning_wanted.set()
+        while slices < 5:  # the pass is under way
+            await asyncio.sleep(0)
+        report = Progress(robot="a", step=3, node="2,0", order_id="ta", plan_index=3,
+                          released_index=coordinator.fleet.robots["a"].released_index)
+        coordinator._on_batch([Incoming("progress", coordinator.keys.robot("a", "progress"), encode(report))])
+        while slices < SLICES:
+            await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        planner.cancel()
+
+    asyncio.run(scenario())
+    releases = [(decode(Release, payload), at) for key, payload, at in published if key.endswith("/release")]
+    assert [r.robot for r, _ in releases] == ["b"], published
+    release, at_slice = releases[0]
+    assert release.released_index > 3
+    assert at_slice < SLICES / 2, f"the release waited for {at_slice} of {SLICES} planning slices"
+    assert coordinator.release_latency.samples  # and it was timed, from the report's arrival
+
+
+def test_what_someone_waits_for_is_handled_before_a_backlog_of_progress():
+    """A task put (and likewise an announce, a liveliness token, a query) that arrives behind
+    a backlog of progress reports is handled in the wire's next turn, before the backlog."""
+    coordinator = _coordinator()
+    coordinator.settings.wire_slice_s = 0.0  # one chunk a turn: the turns can be counted
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    key = coordinator.keys.robot("a", "progress")
+    backlog = [Incoming("progress", key, encode(Progress(robot="a", step=3, node="1,0", order_id="ta")))
+               for _ in range(3 * WIRE_CHUNK)]
+    task = Incoming("task", coordinator.keys.tasks, encode(TaskRequest(id="late", goal="9,0")))
+
+    async def scenario() -> None:
+        coordinator._on_batch(backlog + [task])
+        coordinator._drain()  # one turn of the wire
+        assert "late" in coordinator.fleet.tasks
+        assert len(coordinator._pending) == 3 * WIRE_CHUNK  # before any of the backlog
+        while coordinator._pending:
+            coordinator._drain()
+
+    asyncio.run(scenario())
