@@ -27,7 +27,7 @@ import signal
 import sys
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -675,6 +675,7 @@ class Coordinator:
             "plans_sent": f.counters.plans_sent,
             "aside_moves": f.counters.aside_moves,
             "tasks_done": f.counters.tasks_done,
+            "counters": {name: value for name, value in asdict(f.counters).items() if name != "rejected"},
         }
 
     def _save(self) -> None:

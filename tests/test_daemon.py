@@ -406,6 +406,8 @@ def test_task_life_over_json_and_msgpack(served):
     status = client.status()
     assert status["tasks"] == {"done": 3}
     assert status["tasks_done"] == 3 and status["robots"]["r1"]["idle"]
+    assert status["counters"]["tasks_done"] == 3 and status["counters"]["searches"] >= 3
+    assert {"retries_skipped", "searches_failed", "resent", "deadlocks_broken"} <= set(status["counters"])
 
 
 def test_a_goal_held_by_a_lost_robot_fails_the_task_with_a_reason(served):
