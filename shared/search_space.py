@@ -13,7 +13,8 @@ price is ``wd * d + wp * P(turn) + w_wait * rotation_steps`` (see :mod:`chronofl
 The heuristic is the exact cost-to-go of a single robot on the empty map, from every state to a
 goal node, found by one backward Dijkstra over the state graph.  It is admissible and consistent,
 so a best-first search that adds it (A*) returns exactly the Dijkstra optimum while looking at far
-fewer states.  The hot path uses SciPy's compiled Dijkstra; :meth:`SearchSpace.cost_to_go_reference`
+fewer states.  The hot path uses a compiled Dijkstra (Dial's buckets where the costs are whole
+quanta, :mod:`chronofleet.shared.bucket_dijkstra`); :meth:`SearchSpace.cost_to_go_reference`
 is the same computation in plain Python, kept as the readable model and checked against it.
 """
 
@@ -244,7 +245,7 @@ class SearchSpace:
 
     def _bucket_graph(self, matrix: csr_matrix) -> "QuantizedGraph | None":
         """``matrix`` for Dial's buckets (:mod:`chronofleet.shared.bucket_dijkstra`) if its costs are whole
-        quanta, as the default cost model's are; else None, and SciPy's Dijkstra runs."""
+        quanta, as the default cost model's are; else None, and the compiled heap Dijkstra runs."""
         key = id(matrix)
         if key not in self._quantized:
             from chronofleet.shared.bucket_dijkstra import QuantizedGraph  # numba loads on first use only

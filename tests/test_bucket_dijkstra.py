@@ -149,3 +149,26 @@ def test_warehouse_tables_equal_scipys_bit_for_bit():
 def test_quantized_graph_marks_unreachable_nodes_inf():
     g = QuantizedGraph(np.array([0, 1, 1, 1]), np.array([1]), 0.5, np.array([3]))
     assert g.distances([0]).tolist() == [0.0, 1.5, math.inf]
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 30), arcs=st.lists(st.tuples(st.integers(0, 29), st.integers(0, 29),
+                                                     st.floats(1e-3, 10.0, allow_nan=False)), max_size=120),
+       sources=st.lists(st.integers(0, 29), min_size=1, max_size=3))
+def test_the_compiled_fallback_dijkstra_equals_scipys_where_there_is_no_quantum(n, arcs, sources):
+    """Costs that are not whole quanta (an Open-RMF graph's real distances) take the compiled
+    Dijkstra of compiled_search, which, unlike SciPy's, lets the daemon's worker thread run
+    beside the event loop; its distances are SciPy's."""
+    from chronofleet.shared.planners.compiled_search import least_costs_to
+
+    best: dict[tuple[int, int], float] = {}
+    for a, b, w in arcs:
+        best[(a % n, b % n)] = min(w, best.get((a % n, b % n), math.inf))
+    rows = [a for a, _ in best]
+    cols = [b for _, b in best]
+    matrix = csr_matrix((np.array(list(best.values()), dtype=float), (rows, cols)), shape=(n, n))
+    starts = np.array(sorted({s % n for s in sources}), dtype=np.int64)
+    ours = least_costs_to(matrix.indptr, matrix.indices, matrix.data, starts, n)
+    theirs = dijkstra(matrix, directed=True, indices=starts, min_only=True)
+    assert np.array_equal(np.isfinite(ours), np.isfinite(theirs))
+    assert np.allclose(ours[np.isfinite(ours)], theirs[np.isfinite(theirs)], rtol=0, atol=1e-9)
