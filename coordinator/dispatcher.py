@@ -225,12 +225,14 @@ class Dispatcher:
         """
         with self._lock:
             unfinished = [w.request.id for w in self.watches.values() if not w.final][:limit]
-        answered = 0
+        asked = []  # every question goes out before any answer is awaited: at most one time-out in all
         for task_id in unfinished:
             try:
-                replies = list(self.session.get(self.keys.task_status(task_id), timeout=ASK_TIMEOUT_S))
+                asked.append(self.session.get(self.keys.task_status(task_id), timeout=ASK_TIMEOUT_S))
             except zenoh.ZError:
-                return answered  # the session is down: ask again next time
+                break  # the session is down: ask the rest next time
+        answered = 0
+        for replies in asked:
             for reply in replies:
                 if reply.ok is None:
                     continue
