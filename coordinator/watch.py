@@ -9,6 +9,8 @@ with ``--once`` it prints one snapshot and exits (for scripts and for a quick lo
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from typing import Any
 
@@ -65,6 +67,24 @@ def status_table(status: dict[str, Any], max_robots: int):
     return Group(*header_lines(status), robots, more)
 
 
+def stop_on_ctrl_c() -> threading.Event:
+    """An event Ctrl-C sets, in place of a KeyboardInterrupt.
+
+    A KeyboardInterrupt is raised wherever the main thread happens to be: inside a Zenoh query, or
+    while the session is being closed, and a session left half-closed keeps the process alive
+    (a loaded machine showed it).  With the event the view ends at its next refresh and closes
+    its session on the normal path.  A second Ctrl-C interrupts at once, for a view that waits
+    on a coordinator that stopped answering."""
+    stop = threading.Event()
+
+    def first_ctrl_c(_signum, _frame) -> None:
+        stop.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    signal.signal(signal.SIGINT, first_ctrl_c)
+    return stop
+
+
 def run_from_args(args) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -72,6 +92,7 @@ def run_from_args(args) -> int:
     keys = Keys(args.fleet)
     console = Console()
     connection = ConnectionSettings.from_args(args, Role.CLIENT)
+    stop = stop_on_ctrl_c() if not args.once else threading.Event()
     with connection.open() as session:
         reader = Dispatcher(session, keys, where=", ".join(connection.endpoints()))
         try:
@@ -81,8 +102,9 @@ def run_from_args(args) -> int:
             first = reader.query(keys.status)  # no coordinator: one line on how to start one, before the display
             deadline = None if args.duration is None else time.monotonic() + args.duration
             with Live(status_table(first, args.robots), console=console, refresh_per_second=4, transient=False) as live:
-                while deadline is None or time.monotonic() < deadline:
-                    time.sleep(args.interval)
+                while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                    if stop.wait(args.interval):
+                        break
                     live.update(status_table(reader.query_with_retries(keys.status), args.robots))
         except KeyboardInterrupt:
             pass
