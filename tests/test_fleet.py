@@ -532,6 +532,35 @@ def test_a_stranded_robot_that_comes_back_drives_its_release_and_then_settles_wh
     assert new.path[0] == record.node  # planned from where it stands
 
 
+def test_the_timeline_shows_a_stranded_robot_stopping_where_its_release_ends():
+    """Its plan goes on past its release, to a goal it gave up: the timeline must not show it
+    driving there (and then jumping back to where it settled, along no lane: the partition lab
+    found that jump in the coordinator's timeline, tests/test_partitions.py)."""
+    fleet = Fleet(load_map(MAPS / "warehouse-small.yaml"), lead_steps=2, strand_after_steps=5)
+    assert fleet.announce("r1", "0,0", None, 0).ok
+    fleet.submit(TaskRequest(id="t1", goal="19,0"), 0)
+    (plan,) = plans(fleet.tick(0, EPOCH, DT))
+    record = fleet.robots["r1"]
+    for step in range(5):
+        fleet.tick(step, EPOCH, DT)
+        fleet.progress("r1", step, plan.path[min(step, record.released_index)].split("->")[0], None, "t1",
+                       plan_index=min(step, record.released_index), now=step)
+    fleet.set_alive("r1", False, 5)
+    for step in range(5, 14):
+        fleet.tick(step, EPOCH, DT)
+    reached, released = record.progress_index, record.released_index
+    assert record.stranded and released < len(plan.path) - 1  # the scene: a release short of the goal
+    fleet.set_alive("r1", True, 14)
+    fleet.tick(14, EPOCH, DT)
+    for i, step in zip(range(reached + 1, released + 1), range(15, 30)):
+        fleet.progress("r1", step, plan.path[i].split("->")[0], None, "t1", plan_index=i, now=step)
+    assert not record.stranded and record.node == plan.path[released].split("->")[0]
+    fleet.submit(TaskRequest(id="t2", goal="3,3"), 30)
+    assert plans(fleet.tick(30, EPOCH, DT))
+    timeline = audit_plan(fleet.graph, fleet.timeline_document("warehouse-small", 0))
+    assert timeline.ok, [f.message for f in timeline.findings]
+
+
 def test_a_restart_gives_back_exactly_what_the_table_held_for_each_robot():
     """A stranded robot's held stretch, a claim with a robot still planned through it, a cut
     plan: saved and restored, the table is the same (it used to reserve the full old plan of a

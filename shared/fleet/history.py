@@ -19,6 +19,19 @@ from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.protocol import Message
 
 
+def planned_index(record: RobotRecord, step: int) -> int:
+    """The entry of ``record``'s plan it is planned to be on at ``step``.
+
+    After its plan's end a robot stays on the last entry.  A stranded robot goes no further than
+    its release, whatever its plan says beyond: it stops there (and settles there, starting its
+    next plan from there), so the timeline shows it there and not on the way to a goal it gave up.
+    """
+    last = len(record.plan) - 1 if record.plan else 0
+    if record.stranded:
+        last = min(last, max(record.released_index, 0))
+    return max(0, min(step - record.plan_start, last))
+
+
 class History:
     """Forgets the table's old steps and remembers replaced plans, for the timeline query."""
 
@@ -46,7 +59,7 @@ class History:
             return
         recent = self.state.recent.setdefault(record.id, {})
         for t in range(max(record.plan_start, until - self.state.history_steps), until):
-            recent[t] = plan[min(t - record.plan_start, len(plan) - 1)]
+            recent[t] = plan[planned_index(record, t)]
 
     def timeline_document(self, map_name: str, since: int) -> dict[str, Any]:
         """Every robot's planned positions from step ``since`` on, in the plan-file format.
@@ -62,7 +75,7 @@ class History:
             plan = record.plan or [record.node]
             recent = self.state.recent.get(rid, {})
             end = max(since, record.plan_start + len(plan) - 1)
-            path = [recent.get(t, plan[0]) if t < record.plan_start else plan[min(t - record.plan_start, len(plan) - 1)]
+            path = [recent.get(t, plan[0]) if t < record.plan_start else plan[planned_index(record, t)]
                     for t in range(since, end + 1)]
             robots.append({"id": rid, "start": path[0], "goal": path[-1], "path": path, "cost": 0.0})
         return {"format": "chronofleet-plan", "version": 1, "map": map_name, "planner": "coordinator",
