@@ -38,11 +38,16 @@ answers its status every 0.2 s throughout, and an observer's session on the coor
 does not receive A's progress either: the reports stop between A's sessions and the coordinator's
 router (the site router, or the uplink it shares with B's traffic), starting when B's sessions
 are declared lost.  More Zenoh tx threads on the routers (4) or closing a blocked link after 1 s
-instead of 5 did not change it.  Not resolved.  There is never an executed conflict.  In about
-one quick run in four the coordinator's own timeline then holds a conflict (a robot planned
-along no lane, onto a node another robot holds: the run folder keeps ``timeline.json``), and
-some tasks stay active after the last was put: both are the coordinator's, open as well
-(tests/test_partitions.py expects them to fail until they are fixed).
+instead of 5 did not change it.  Not resolved.  There is never an executed conflict.  Some
+runs also left tasks active after the last was put, the coordinator's, open as well
+(tests/test_partitions.py expects both to fail until they are fixed).
+
+Found by this lab and mended: in about one quick run in four the coordinator's timeline held
+a conflict, a robot along no lane and onto a node another robot held (the run folder keeps
+``timeline.json``).  It was the timeline's drawing of a stranded robot: on along its old plan to
+the goal it gave up, then back at the end of its release, where it had stopped and settled.
+The timeline now shows it stopping there (``shared.fleet.history.planned_index``); 6 quick runs
+after the change, 0 timeline conflicts.
 """
 
 from __future__ import annotations

@@ -7,10 +7,11 @@ the others drive.  It must hold every time: no executed conflict (every robot's 
 position at every step, audited), every robot reports again after each event, and the
 coordinator notices the partition.  It needs root and ``ip netns``; elsewhere it is skipped.
 
-Three things the lab shows are still open and make the test an expected failure when they
+Two things the lab shows are still open and make the test an expected failure when they
 appear (bench/partitions.py, bench/results/partitions.md): the robots not cut off going ~10 s
-without progress at the coordinator, a conflict in the coordinator's timeline after the
-partition (a move along no lane), and tasks still active 30 s after the last was put.
+without progress at the coordinator, and tasks still active 30 s after the last was put.  A
+conflict in the coordinator's timeline is no longer among them: it was mended (a stranded
+robot's drawing, tests/test_fleet.py), so a timeline conflict fails the test.
 """
 
 from __future__ import annotations
@@ -54,9 +55,8 @@ def test_a_secured_fleet_survives_cuts_a_router_restart_and_a_partial_partition(
     open_issues = []
     if float(partition[3].removesuffix(" s")) > 2.0:
         open_issues.append(f"the robots not cut off went {partition[3]} without progress at the coordinator")
-    if safety[2] != "0":
-        open_issues.append(f"{safety[2]} timeline conflict(s): "
-                           + next((line for line in report.splitlines() if line.startswith("Timeline findings")), ""))
+    assert safety[2] == "0", "timeline conflicts: " + next(
+        (line for line in report.splitlines() if line.startswith("Timeline findings")), "")
     if "unfinished" in safety[3]:
         open_issues.append(f"tasks: {safety[3]}")
     if open_issues:
