@@ -38,7 +38,14 @@ answers its status every 0.2 s throughout, and an observer's session on the coor
 does not receive A's progress either: the reports stop between A's sessions and the coordinator's
 router (the site router, or the uplink it shares with B's traffic), starting when B's sessions
 are declared lost.  More Zenoh tx threads on the routers (4) or closing a blocked link after 1 s
-instead of 5 did not change it.  Not resolved.  There is never an executed conflict.  Some
+instead of 5 did not change it.  It matches an open Zenoh bug, eclipse-zenoh/zenoh#2718: a
+router stalls all its forwarding for ~10 s when it closes the link of a peer that vanished
+without a TCP close, at lease expiry, whatever the lease; 10 s is the SO_LINGER the TCP and TLS
+links set (``TCP_LINGER_TIMEOUT``/``TLS_LINGER_TIMEOUT`` in zenoh-link-tcp/-tls, fixed when the
+wheel is built: ``zconfigurable!`` reads it with ``option_env!``), and a dead link always has
+unsent bytes (keep-alives), so the close waits it out.  Not resolved here; a site that must
+not stall its healthy robots might give each group of robots a router of its own (not measured).  There is
+never an executed conflict.  Some
 runs also left tasks active after the last was put, the coordinator's, open as well
 (tests/test_partitions.py expects both to fail until they are fixed).
 
