@@ -92,7 +92,7 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
              epoch: float = 1000.0, step_seconds: float = 1.0, starts: dict[str, str] | None = None,
              tasks: dict[int, list[TaskRequest]] | None = None, feed: TaskFeed | None = None,
              held: Callable[[int], Collection[str]] | None = None,
-             time_limit: float | None = None) -> SimulationResult:
+             time_limit: float | None = None, budget_s: float | None = None) -> SimulationResult:
     """Run ``robots`` robots (``r0``, ``r1``, ...) on ``fleet`` for ``steps`` steps.
 
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
@@ -105,6 +105,8 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
       run goes (it hears every task status).
     * ``held(step)``: the robots held up at ``step`` (an execution-delay model): they make no
       move that step, on top of ``delay_prob``.
+    * ``budget_s``: the assignment of each tick stops planning after this many seconds
+      (:meth:`Fleet.assign`); what is left waits for the next step, as in the daemon.
     * ``time_limit``: stop after the step during which this many seconds of wall time have
       passed (``len(result.tick_seconds)`` says how many steps ran).
     """
@@ -152,7 +154,7 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
                                        step))
         coordinator = time.perf_counter() - began
         began = time.perf_counter()
-        messages = fleet.tick(step, epoch, step_seconds)
+        messages = fleet.tick(step, epoch, step_seconds, budget_s=budget_s)
         result.tick_seconds.append(time.perf_counter() - began)
         coordinator += result.tick_seconds[-1]
         tell(messages, step)

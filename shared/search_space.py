@@ -24,7 +24,7 @@ import heapq
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -44,6 +44,18 @@ otherwise computed every table again in each attempt (512 tables, 600 robots: 2,
 for 600 goals)."""
 MIN_CACHED_TABLES = 512
 _ZERO_WEIGHT = 1e-12  # SciPy treats stored zeros as missing edges; real zero costs become this
+
+
+class LowerBound(Protocol):
+    """Tables that bound a single robot's cost-to-go from below, made per goal on demand."""
+
+    def cost_to_go(self, goal: int) -> np.ndarray:
+        """A lower bound on the least cost from every state to node ``goal`` (inf: unreachable)."""
+        ...
+
+    def excess_to_go(self, goal: int) -> np.ndarray:
+        """A lower bound on the least cost above the cheapest step per step (:meth:`SearchSpace.excess_to_go`)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -92,6 +104,26 @@ class SearchSpace:
             MIN_CACHED_TABLES, HEURISTIC_CACHE_BYTES // (8 * max(1, self.state_count)))
         self._move_arrays: MoveArrays | None = None
         self._quantized: dict[int, "QuantizedGraph | None"] = {}
+        self.lower_bound: LowerBound | None = None
+        """Where :meth:`cost_to_go` and :meth:`excess_to_go` come from if not the exact Dijkstra
+        (:meth:`with_lower_bound`)."""
+
+    def with_lower_bound(self, bound: "LowerBound") -> "SearchSpace":
+        """This space with ``bound``'s tables in place of the exact cost-to-go and excess tables.
+
+        The copy shares the states, moves and their arrays (nothing is built again) and has
+        caches of its own, so other users of this space keep the exact tables.  ``bound`` must be
+        admissible and consistent (then the searches still return the optimum; they may look at
+        more states): the fleet's grid bound on large maps (:mod:`chronofleet.shared.fleet.heuristic`).
+        """
+        import copy
+
+        self.move_arrays()  # built once, shared
+        other = copy.copy(self)
+        other._cost_to_go = OrderedDict()
+        other._excess_to_go = OrderedDict()
+        other.lower_bound = bound
+        return other
 
     # -- states ---------------------------------------------------------------------------
     @property
@@ -210,6 +242,9 @@ class SearchSpace:
         compiled Dijkstra; both let go of the interpreter lock, and both give SciPy's values bit
         for bit (the searches' tie-breaks depend on them: tests/test_bucket_dijkstra.py).
         """
+        if self.lower_bound is not None:
+            return self.lower_bound.excess_to_go(goal) if matrix is self._reverse_excess \
+                else self.lower_bound.cost_to_go(goal)
         fast = self._bucket_graph(matrix)
         dist = None if fast is None else fast.distances(self.states_at[goal])
         if dist is None:

@@ -114,14 +114,15 @@ class Assignment:
         idle = [r for r in state.robots.values()
                 if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
         ready = self._ready(step, idle, out)
-        for task, robot in self._pairs(ready, idle, step):
+        pool = IdlePool(idle, self._search_state)
+        for task, robot in self._pairs(ready, idle, pool, step):
             if budget_s is not None and time.perf_counter() - began > budget_s:
                 state.more_to_assign = True
                 break
             if clock is not None:
                 step = clock()
             if task.robot is None and not robot.idle:  # it was moved aside for a task before this one
-                other = self._pick_robot(task, idle)
+                other = self._pick_robot(task, pool)
                 if other is None:
                     continue
                 robot = other
@@ -207,7 +208,7 @@ class Assignment:
         tried = task.tried
         return any(rid not in tried and (gate.reach is None or gate.reach[node]) for rid, node in idle_at.items())
 
-    def _pairs(self, ready: list[TaskRecord], idle: list[RobotRecord],
+    def _pairs(self, ready: list[TaskRecord], idle: list[RobotRecord], pool: "IdlePool",
                step: int) -> Iterator[tuple[TaskRecord, RobotRecord]]:
         """Who takes which of the ``ready`` tasks (pass 2 of the module's doc), as the planning
         goes: tasks that name their robot at once, then the others window by window (the pairs of
@@ -223,7 +224,7 @@ class Assignment:
             # the first tasks of the queue, ASSIGNMENT_WINDOW times as many as robots are idle: a
             # long queue on a large map would otherwise cost one cost-to-go table per task, per round
             for task in unnamed[: ASSIGNMENT_WINDOW * len(free)]:
-                robot = self._pick_robot(task, free)  # (a robot that failed a task may take the next)
+                robot = self._pick_robot(task, pool)  # (a robot that failed a task may take the next)
                 if robot is not None:
                     yield task, robot
             return
@@ -323,7 +324,7 @@ class Assignment:
             gate.reach = None if old.reach is None or gate.reach is None else old.reach | gate.reach
         self.gates[task.id] = gate
 
-    def _pick_robot(self, task: TaskRecord, idle: list[RobotRecord]) -> RobotRecord | None:
+    def _pick_robot(self, task: TaskRecord, idle: "IdlePool") -> RobotRecord | None:
         """The robot the task names, if idle; else the idle robot with the cheapest route, among
         those that have not failed it since it last failed with every idle robot.
 
@@ -331,23 +332,13 @@ class Assignment:
         end, by an idle robot that could only move out of its way through where it stands
         (while the next robot would have driven straight there).  So a robot the task failed
         with is passed over (``TaskRecord.tried``) until every idle robot has had its go.
-        ``idle`` is the round's list of idle robots (made once per round: a fleet of a thousand
-        robots with a thousand queued tasks must not rescan the fleet per task).
+        ``idle`` is the round's pool of idle robots (made once per round: a fleet of thousands
+        of robots with thousands of queued tasks must not rescan the fleet per task).
         """
         if task.robot is not None:
             r = self.state.robots.get(task.robot)
             return r if r is not None and r.idle and r.available else None
-        idle[:] = [r for r in idle if r.idle]  # some got orders earlier in this round
-        candidates = [r for r in idle if r.id not in task.tried] or idle
-        if not candidates:
-            return None
-        if len(candidates) == len(idle) and task.tried:
-            task.tried = []  # every idle robot failed it (or those that did are busy): a new round
-        h = self.state.space.cost_to_go(self.state.index(task.goal))
-        states = np.fromiter((self._search_state(r) for r in candidates), dtype=np.int64, count=len(candidates))
-        costs = h[states]
-        cheapest = costs.min()
-        return min((r for r, c in zip(candidates, costs) if c == cheapest), key=lambda r: r.id)
+        return idle.nearest(task, self.state.space.cost_to_go(self.state.index(task.goal)))
 
     def _search_state(self, robot: RobotRecord) -> int:
         """The (node, heading) search state a robot stands in, cached: asked per task per robot."""
@@ -401,3 +392,47 @@ class Assignment:
         out.append(plan)
         out.append(self.task_queue.status(task))
         return out
+
+
+class IdlePool:
+    """The idle robots of one round of assignment, as arrays: who is nearest to a goal is one
+    vectorised look-up in the goal's cost-to-go table.
+
+    Robots are kept in the order of their ids, so the first of the cheapest is the one the rule
+    picks on a tie.  A robot that gets an order during the round (a plan, or moved aside for
+    another task) is noticed when it would be picked and dropped then (``RobotRecord.idle``):
+    the pool is never rebuilt within the round.
+    """
+
+    def __init__(self, idle: list[RobotRecord], search_state: Callable[[RobotRecord], int]):
+        self.robots = sorted(idle, key=lambda r: r.id)
+        self.position = {r.id: i for i, r in enumerate(self.robots)}
+        self.states = np.fromiter((search_state(r) for r in self.robots), dtype=np.int64, count=len(self.robots))
+        self.alive = np.ones(len(self.robots), dtype=bool)
+
+    def _still_idle(self, i: int) -> bool:
+        if self.alive[i] and not self.robots[i].idle:
+            self.alive[i] = False
+        return bool(self.alive[i])
+
+    def nearest(self, task: TaskRecord, cost_to_go: np.ndarray) -> RobotRecord | None:
+        """The idle robot with the least ``cost_to_go``, passing over those ``task`` failed with
+        until every idle robot has (then ``task.tried`` starts again)."""
+        eligible = self.alive.copy()
+        idle_tried = [i for i in (self.position[rid] for rid in task.tried if rid in self.position)
+                      if self._still_idle(i)]
+        if task.tried and not idle_tried:
+            task.tried = []  # none of the robots it failed with is idle now: a new round
+        eligible[idle_tried] = False
+        while True:
+            candidates = np.flatnonzero(eligible)
+            if candidates.size == 0:
+                if task.tried and self.alive.any():
+                    eligible = self.alive.copy()  # every idle robot failed it: a new round
+                    task.tried = []
+                    continue
+                return None
+            i = int(candidates[np.argmin(cost_to_go[self.states[candidates]])])
+            if self._still_idle(i):
+                return self.robots[i]
+            eligible[i] = False

@@ -19,6 +19,7 @@ from typing import Any, Callable
 
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
+from chronofleet.shared.fleet.heuristic import GRID_BOUND_STATES, grid_bound
 from chronofleet.shared.fleet.records import FleetCounters, RobotRecord, TaskRecord
 from chronofleet.shared.graph import Graph
 from chronofleet.shared.protocol import Message
@@ -32,10 +33,23 @@ class FleetState:
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
-                 retry_backoff_steps: int = 1, require_presence: bool = False):
+                 retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto"):
         self.graph = graph
         self.compiled: CompiledGraph = graph.compile()
         self.space: SearchSpace = self.compiled.search_space(cost_model or CostModel())
+        self.heuristic = "exact"
+        """What the searches' cost-to-go tables are: ``"exact"`` (a Dijkstra over every state per
+        goal) or ``"grid-bound"`` (:mod:`chronofleet.shared.fleet.heuristic`)."""
+        if heuristic not in ("auto", "exact", "grid-bound"):
+            raise ValueError(f"heuristic must be auto, exact or grid-bound, got {heuristic!r}")
+        if heuristic == "grid-bound" or heuristic == "auto" and self.space.state_count >= GRID_BOUND_STATES:
+            bound = grid_bound(graph, self.space)
+            if bound is not None:
+                self.space = self.space.with_lower_bound(bound)
+                self.heuristic = "grid-bound"
+            elif heuristic == "grid-bound":
+                raise ValueError(f"map {graph.name!r} is not a grid of unit moves in four directions: "
+                                 "no grid bound (use the exact heuristic)")
         self.table = ReservationTable(self.compiled, gap=gap)
         self.lead_steps = lead_steps
         self.history_steps = history_steps
