@@ -202,14 +202,14 @@ def percentile_ms(values: list[float], q: float) -> float:
 
 def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int = 0,
                  time_limit: float | None = None, command: str = "", heuristic: str = "auto",
-                 step_budget: float | None = None) -> tuple[LifelongRow, list[str]]:
+                 heuristic_weight: float = 1.0, step_budget: float | None = None) -> tuple[LifelongRow, list[str]]:
     """Run ``robots`` robots of ``instance`` for ``steps`` steps (or until ``time_limit`` s);
     return the row and the audit's findings (as lines, for a report or a failing test)."""
     if not 1 <= robots <= len(instance.starts):
         raise MapFormatError(instance.name, f"asked for {robots} robots; the instance has "
                                             f"{len(instance.starts)} (teamSize)")
     began = time.perf_counter()
-    fleet = Fleet(instance.graph, strand_after_steps=10 ** 6, heuristic=heuristic)
+    fleet = Fleet(instance.graph, strand_after_steps=10 ** 6, heuristic=heuristic, heuristic_weight=heuristic_weight)
     starts = {f"r{i}": instance.starts[i] for i in range(robots)}
     feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots), fleet.lead_steps)
     delays = LorrDelays(instance.problem.delay, list(starts))

@@ -51,6 +51,47 @@ class TimedPath:
         return self.first_step + len(self.positions) - 1
 
 
+class ParkedNodes(dict[int, tuple[int, str]]):
+    """node -> (from_step, robot), the parked nodes, with the steps also kept as an array.
+
+    The compiled search needs, per node, the step from which another robot parks there
+    (``since``; :data:`NOT_PARKED` where nobody does).  Made from the dict for every search, that
+    was a Python loop over every parked robot: 2.5 ms a search with 5,000 robots, more than the
+    search.  Every change of the dict goes through ``__setitem__``, ``__delitem__`` or ``pop``,
+    which keep the array the same.
+    """
+
+    def __init__(self, node_count: int):
+        super().__init__()
+        self.since = np.full(node_count, NOT_PARKED, dtype=np.int64)
+
+    def __setitem__(self, node: int, value: tuple[int, str]) -> None:
+        super().__setitem__(node, value)
+        self.since[node] = value[0]
+
+    def __delitem__(self, node: int) -> None:
+        super().__delitem__(node)
+        self.since[node] = NOT_PARKED
+
+    def pop(self, node: int, *default):  # type: ignore[override]
+        value = super().pop(node, *default)
+        self.since[node] = NOT_PARKED
+        return value
+
+    def clear(self) -> None:
+        super().clear()
+        self.since[:] = NOT_PARKED
+
+    def setdefault(self, *args, **kwargs):  # type: ignore[override]
+        raise NotImplementedError("ParkedNodes keeps an array beside the dict: use parked[node] = ...")
+
+    update = popitem = setdefault  # type: ignore[assignment]
+
+
+NOT_PARKED = 1 << 60
+"""``ParkedNodes.since`` of a node nobody parks on (the searches' "for ever")."""
+
+
 class ReservationTable:
     """Node-steps, lane-steps and parked nodes, each with the robot that holds it."""
 
@@ -65,7 +106,7 @@ class ReservationTable:
         self.node_holder: dict[int, str] = {}
         self.lane_holder: dict[int, str] = {}
         # node -> (from_step, robot): held from that step on, for ever
-        self.parked: dict[int, tuple[int, str]] = {}
+        self.parked = ParkedNodes(graph.node_count)
         self._paths: dict[str, TimedPath] = {}
         self._parked_node: dict[str, int] = {}
         self._held_nodes: dict[str, set[int]] = {}

@@ -97,12 +97,14 @@ class Fleet:
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
-                 retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto"):
+                 retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto",
+                 heuristic_weight: float = 1.0):
         self.state = state = FleetState(
             graph, cost_model, lead_steps=lead_steps, history_steps=history_steps,
             max_plan_attempts=max_plan_attempts, gap=gap, expansion_budget=expansion_budget,
             strand_after_steps=strand_after_steps, replan_delay_steps=replan_delay_steps,
-            retry_backoff_steps=retry_backoff_steps, require_presence=require_presence, heuristic=heuristic)
+            retry_backoff_steps=retry_backoff_steps, require_presence=require_presence, heuristic=heuristic,
+            heuristic_weight=heuristic_weight)
         self.history = History(state)
         self.task_queue = TaskQueue(state)
         self.gate = ReleaseGate(state)

@@ -115,18 +115,22 @@ class Assignment:
                 if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
         ready = self._ready(step, idle, out)
         pool = IdlePool(idle, self._search_state)
-        for task, robot in self._pairs(ready, idle, pool, step):
-            if budget_s is not None and time.perf_counter() - began > budget_s:
-                state.more_to_assign = True
-                break
-            if clock is not None:
-                step = clock()
-            if task.robot is None and not robot.idle:  # it was moved aside for a task before this one
-                other = self._pick_robot(task, pool)
-                if other is None:
-                    continue
-                robot = other
-            out += self._try(task, robot, step, epoch, step_seconds)
+        self.planner.queued_goals = self.planner.goals_of_queue()
+        try:
+            for task, robot in self._pairs(ready, idle, pool, step):
+                if budget_s is not None and time.perf_counter() - began > budget_s:
+                    state.more_to_assign = True
+                    break
+                if clock is not None:
+                    step = clock()
+                if task.robot is None and not robot.idle:  # it was moved aside for a task before this one
+                    other = self._pick_robot(task, pool)
+                    if other is None:
+                        continue
+                    robot = other
+                out += self._try(task, robot, step, epoch, step_seconds)
+        finally:
+            self.planner.queued_goals = None
         return out
 
     def _ready(self, step: int, idle: list[RobotRecord], out: list[Message]) -> list[TaskRecord]:

@@ -88,14 +88,18 @@ class GridBound:
     step_excess: float
     quarter_excess: float
     reverse_excess: float
+    weight: float = 1.0
+    """The bound times this (weighted A*: a path within ``weight`` times the least cost; 1: the optimum)."""
 
     def cost_to_go(self, goal: int) -> np.ndarray:
         """The bound from every state to node ``goal`` (inf where the goal cannot be reached)."""
-        return self._table(goal, self.step_cost, self.quarter, self.reverse)
+        w = self.weight
+        return self._table(goal, w * self.step_cost, w * self.quarter, w * self.reverse)
 
     def excess_to_go(self, goal: int) -> np.ndarray:
         """The bound on the cost above the cheapest step per step (``SearchSpace.excess_to_go``)."""
-        return self._table(goal, self.step_excess, self.quarter_excess, self.reverse_excess)
+        w = self.weight
+        return self._table(goal, w * self.step_excess, w * self.quarter_excess, w * self.reverse_excess)
 
     def _table(self, goal: int, step: float, quarter: float, reverse: float) -> np.ndarray:
         out = np.empty(len(self.state_node), dtype=np.float64)
@@ -106,7 +110,7 @@ class GridBound:
         return out
 
 
-def grid_bound(graph: Graph, space: SearchSpace) -> GridBound | None:
+def grid_bound(graph: Graph, space: SearchSpace, *, weight: float = 1.0) -> GridBound | None:
     """The bound for ``space`` on ``graph`` if it is a grid of unit moves in four directions, else None.
 
     A grid here: every edge has distance 1 and takes one step, enters and leaves with the same
@@ -178,7 +182,7 @@ def grid_bound(graph: Graph, space: SearchSpace) -> GridBound | None:
         state_node=np.asarray(space.state_node, dtype=np.int64),
         state_heading=np.asarray(space.state_heading, dtype=np.int64), free_heading=free,
         step_cost=step, quarter=quarter, reverse=reverse,
-        step_excess=step_excess, quarter_excess=quarter_e, reverse_excess=reverse_e)
+        step_excess=step_excess, quarter_excess=quarter_e, reverse_excess=reverse_e, weight=weight)
 
 
 @njit(cache=True, nogil=True)  # nogil: the daemon makes tables in a worker thread

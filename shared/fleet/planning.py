@@ -32,6 +32,7 @@ from chronofleet.shared.fleet.history import History
 from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
 from chronofleet.shared.fleet.release_gate import ReleaseGate
 from chronofleet.shared.fleet.state import FleetState
+from chronofleet.shared.fleet.walk import NodeWalk
 from chronofleet.shared.planners.safe_interval_search import default_search
 from chronofleet.shared.protocol import Message, RobotPlan
 from chronofleet.shared.reservations import ReservationConflict, TimedPath
@@ -69,6 +70,12 @@ class RobotPlanner:
         self.history = history
         self.gate = gate
         self.search = default_search()  # the compiled safe-interval search (or the readable one, by choice)
+        self.walk = NodeWalk(state.compiled)
+        self.queued_goals: set[int] | None = None
+        """While a round of assignment runs: the queued tasks' goals when it began (tasks only
+        leave the queue during the round, so it is the same set or a little more); else None,
+        and :meth:`free_spot` reads the queue (with 7,500 queued tasks, reading it for every robot
+        moved aside cost 13 ms a time, 4 s in 10 steps of 5,000 robots)."""
 
     def dwell_of(self, record: RobotRecord) -> int:
         """Steps to stand before each move when planning ``record``: 0 for a robot that keeps up,
@@ -152,6 +159,16 @@ class RobotPlanner:
         fraction of the search's time.  (A node parked only from a later step is passable before
         it, so it is not a wall.)
         """
+        if start == goal:
+            return False
+        passable = np.ones(self.state.compiled.node_count, dtype=bool)
+        for node, (since, holder) in self.state.table.parked.items():
+            if holder != robot and since <= depart:
+                passable[node] = False
+        return not self.walk.reaches(start, goal, passable)
+
+    def walled_off_reference(self, robot: str, start: int, goal: int, depart: int) -> bool:
+        """:meth:`walled_off` as a plain breadth-first walk (the readable model it is tested against)."""
         graph, parked = self.state.compiled, self.state.table.parked
         seen, frontier = {start}, deque([start])
         while frontier:
@@ -279,11 +296,15 @@ class RobotPlanner:
                 setattr(record, f.name, getattr(saved[record.id], f.name))
             self.state.position_cache.pop(record.id, None)
 
+    def goals_of_queue(self) -> set[int]:
+        """The goals of the queued tasks (nodes a robot moved aside should not park on)."""
+        return {self.state.index(self.state.tasks[t].goal) for t in self.state.queue}
+
     def free_spot(self, start: int, step: int, avoid: AbstractSet[int],
                   blocked: AbstractSet[int] = frozenset()) -> int | None:
         """Nearest node (in hops) where a robot could park from now on without bothering anyone;
         not one of ``avoid``, and not reached through ``blocked`` (where a robot stands)."""
-        goals = {self.state.index(self.state.tasks[t].goal) for t in self.state.queue}
+        goals = self.queued_goals if self.queued_goals is not None else self.goals_of_queue()
         seen = {start} | set(blocked)
         frontier = deque([start])
         while frontier:
@@ -332,26 +353,40 @@ class RobotPlanner:
         keep_clear = set(avoid) | route | {self.state.index(robot.node)}
         keep = set(keep) | {robot.id}
         out: list[Message] = []
-        for other in list(self.state.robots.values()):
+        for other in self._idle_on(route):
             if other.id not in keep and other.idle and other.available and self.state.index(other.node) in route:
                 moved = self.move_aside(other, step, epoch, step_seconds, avoid=keep_clear, keep=keep, depth=depth)
                 if moved:
                     out += moved
         return out
 
+    def _idle_on(self, route: set[int]) -> list[RobotRecord]:
+        """The robots parked on ``route``'s nodes (every idle robot is parked where it stands), in
+        the fleet's order of robots: the route's few nodes are looked up, not the whole fleet."""
+        robots, parked = self.state.robots, self.state.table.parked
+        found = {park[1] for park in (parked.get(n) for n in route) if park is not None and park[1] in robots}
+        if not found:
+            return []
+        rank = self.state.robot_rank()
+        return sorted((robots[rid] for rid in found), key=lambda r: rank[r.id])
+
     def _free_route(self, robot: RobotRecord, goal: int) -> set[int]:
-        """The nodes of ``robot``'s cheapest route to ``goal`` on the empty map."""
+        """The nodes of ``robot``'s cheapest route to ``goal`` on the empty map (followed down the
+        cost-to-go; with a lower bound in place of the exact table, until it would come back to a
+        state it has been in)."""
         space = self.state.space
         h = space.cost_to_go(goal)
         at = space.heading_state(self.state.index(robot.node), robot.heading)
         route = {space.state_node[at]}
+        visited = {at}
         for _ in range(self.state.compiled.node_count):
             node = space.state_node[at]
             if node == goal or not space.moves[at]:
                 break
             move = min(space.moves[at], key=lambda m: m.cost + h[m.next_state])
-            if h[move.next_state] == INF:
+            if h[move.next_state] == INF or move.next_state in visited:
                 break
             at = move.next_state
+            visited.add(at)
             route.add(move.target)
         return route

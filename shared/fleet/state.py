@@ -33,7 +33,8 @@ class FleetState:
     def __init__(self, graph: Graph, cost_model: CostModel | None = None, *, lead_steps: int = 2,
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
-                 retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto"):
+                 retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto",
+                 heuristic_weight: float = 1.0):
         self.graph = graph
         self.compiled: CompiledGraph = graph.compile()
         self.space: SearchSpace = self.compiled.search_space(cost_model or CostModel())
@@ -42,8 +43,10 @@ class FleetState:
         goal) or ``"grid-bound"`` (:mod:`chronofleet.shared.fleet.heuristic`)."""
         if heuristic not in ("auto", "exact", "grid-bound"):
             raise ValueError(f"heuristic must be auto, exact or grid-bound, got {heuristic!r}")
+        if not heuristic_weight >= 1.0:
+            raise ValueError(f"heuristic_weight must be >= 1, got {heuristic_weight}")
         if heuristic == "grid-bound" or heuristic == "auto" and self.space.state_count >= GRID_BOUND_STATES:
-            bound = grid_bound(graph, self.space)
+            bound = grid_bound(graph, self.space, weight=heuristic_weight)
             if bound is not None:
                 self.space = self.space.with_lower_bound(bound)
                 self.heuristic = "grid-bound"
@@ -92,6 +95,7 @@ class FleetState:
         # thread): assignment then passes over a task whose goal's table is not ready yet, rather
         # than compute it in the middle of its own work; None (the pure model): computed when asked
         self.heuristic_ready: Callable[[int], bool] | None = None
+        self._rank: dict[str, int] | None = None
 
     def index(self, node: str) -> int:
         """A node id as the table's node index."""
@@ -118,6 +122,13 @@ class FleetState:
         if record is None or record.task is None:
             return INF
         return record.plan_start + record.progress_index
+
+    def robot_rank(self) -> dict[str, int]:
+        """Each robot's place in :attr:`robots` (the order robots were first heard of), cached
+        while no robot is added or removed."""
+        if self._rank is None or len(self._rank) != len(self.robots):
+            self._rank = {rid: i for i, rid in enumerate(self.robots)}
+        return self._rank
 
     def claiming(self, robot: str) -> bool:
         """Does ``robot`` stand on a node it claimed that others are still planned through?"""

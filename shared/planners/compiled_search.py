@@ -80,10 +80,7 @@ def plan_robot(
     arrays = space.move_arrays()
     index = table.index()
     gap = table.gap
-    park_from = np.full(space.graph.node_count, FOREVER, dtype=np.int64)
-    for node, (from_step, holder) in table.parked.items():
-        if holder != robot:
-            park_from[node] = from_step - gap
+    park_from = _park_from(table, robot, gap)
     excess = arrays.zeros if setup.excess is None else setup.excess
     nodes, lanes = index.nodes, index.lanes
     work = _workspace(space)
@@ -110,6 +107,20 @@ def plan_robot(
                             f"before reaching {node_ids[goal]} (horizon step {horizon})", int(expansions))
     return SearchResult(None, INF, f"no conflict-free path to {node_ids[goal]} within the horizon "
                         f"(step {horizon}); every way is held by other robots", int(expansions))
+
+
+def _park_from(table: ReservationTable, robot: str, gap: int) -> np.ndarray:
+    """Per node, the first step (less ``gap``) from which a robot other than ``robot`` is
+    parked there (:data:`FOREVER`: nobody is).  Read off the table's array of parking steps
+    (``ParkedNodes.since``) in one vector operation; a loop over the parked robots was 2.5 ms a
+    search with 5,000 robots."""
+    since = table.parked.since
+    park_from = np.where(since < FOREVER, since - gap, FOREVER) if gap else since.copy()
+    own = table.parked_node_of(robot)
+    for node in ([] if own is None else [own]) + [n for n, _ in table.held_nodes_of(robot)]:
+        if table.parked.get(node, (0, None))[1] == robot:
+            park_from[node] = FOREVER
+    return park_from
 
 
 class _Workspace:
