@@ -29,6 +29,7 @@ new order per step, and a new order starts where the robot stands.
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Collection, Protocol
@@ -92,7 +93,8 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
              epoch: float = 1000.0, step_seconds: float = 1.0, starts: dict[str, str] | None = None,
              tasks: dict[int, list[TaskRequest]] | None = None, feed: TaskFeed | None = None,
              held: Callable[[int], Collection[str]] | None = None,
-             time_limit: float | None = None, budget_s: float | None = None) -> SimulationResult:
+             time_limit: float | None = None, budget_s: float | None = None,
+             freeze_heap: bool = False) -> SimulationResult:
     """Run ``robots`` robots (``r0``, ``r1``, ...) on ``fleet`` for ``steps`` steps.
 
     * ``delay_prob``: every robot's stall probability per move; ``slow`` overrides it per robot.
@@ -107,6 +109,8 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
       move that step, on top of ``delay_prob``.
     * ``budget_s``: the assignment of each tick stops planning after this many seconds
       (:meth:`Fleet.assign`); what is left waits for the next step, as in the daemon.
+    * ``freeze_heap``: once the robots announced, move everything alive into the collector's
+      permanent generation (``gc.freeze``): a large fleet's full collections then skip it.
     * ``time_limit``: stop after the step during which this many seconds of wall time have
       passed (``len(result.tick_seconds)`` says how many steps ran).
     """
@@ -126,6 +130,9 @@ def simulate(fleet: Fleet, *, robots: int, steps: int, seed: int, delay_prob: fl
         followers[robot] = PlanFollower(robot, driver)
         followers[robot].announced(0)
     result = SimulationResult(fleet, {}, {r: 0 for r in followers}, followers)
+    if freeze_heap:
+        gc.collect()
+        gc.freeze()
     wire = _Wire(followers, starts, result, respect_releases)
 
     def tell(messages: list[Any], step: int) -> None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import shlex
 import sys
 import time
@@ -49,6 +50,15 @@ LORR_DIR = MAPS_DIR / "lorr"
 CONFLICT_KINDS = ("vertex", "edge", "swap")
 SLOW_STEP_SECONDS = 1.0
 """LoRR's planning time per step: the bar each step's planning is held against."""
+PLAN_BUDGET_S = 0.6
+"""Planning per step before the rest waits for the next step (``Fleet.tick(budget_s=...)``): the
+budget is looked at between two tasks' tries, and one try (a search that fails at its budget,
+robots moved aside, a second search) can take 0.1-0.4 s on the 500 x 140 maps, so 0.6 s of LoRR's
+1 s."""
+HEURISTIC_WEIGHT = 1.5
+"""The weight of the grid bound here (weighted A*: paths within 1.5 times the least cost).
+Measured on warehouse_large_5000 with 5,000 robots, 40 steps: 621 errands against 473 with
+weight 1 (optimal paths), the searches a third cheaper."""
 
 
 class LorrDelays:
@@ -194,6 +204,10 @@ class LifelongRow:
     conflicts: int
     other_findings: int
     command: str
+    heuristic: str = "exact"
+    """The searches' cost-to-go: ``exact`` tables, or ``grid-bound xW`` (weight W)."""
+    plan_budget_s: float = 0.0
+    """Seconds of planning per tick before what is left waits for the next step (0: none)."""
 
 
 def percentile_ms(values: list[float], q: float) -> float:
@@ -210,11 +224,19 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
                                             f"{len(instance.starts)} (teamSize)")
     began = time.perf_counter()
     fleet = Fleet(instance.graph, strand_after_steps=10 ** 6, heuristic=heuristic, heuristic_weight=heuristic_weight)
+    # a coordinator's heap is large and long-lived (the map's search space: 141,000 states and their
+    # moves on the large warehouses; the table, the robots): every full collection of the cyclic
+    # collector walks all of it, 12 of up to 1.1 s each in 40 steps of 5,000 robots.  So the heap
+    # built at start-up is frozen out of its way (``simulate(freeze_heap=True)``, after the robots
+    # announced) and full collections are ten times rarer than by default
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(700, 10, 100)
     starts = {f"r{i}": instance.starts[i] for i in range(robots)}
     feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots), fleet.lead_steps)
     delays = LorrDelays(instance.problem.delay, list(starts))
     run = simulate(fleet, robots=robots, steps=steps, seed=seed, starts=starts, feed=feed,
-                   held=delays.held, time_limit=time_limit, budget_s=step_budget)
+                   held=delays.held, time_limit=time_limit, budget_s=step_budget, freeze_heap=True)
     wall = time.perf_counter() - began
     report = audit_plan(instance.graph, run.trajectories())
     conflicts = sum(report.count(kind) for kind in CONFLICT_KINDS)
@@ -229,7 +251,9 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
         percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
         len(feed.failed), fleet.counters.searches, fleet.counters.searches_failed, fleet.counters.searches_skipped,
         fleet.counters.retries_skipped, delays.events, delays.robot_steps_held, conflicts,
-        len(report.findings) - conflicts, command)
+        len(report.findings) - conflicts, command,
+        fleet.state.heuristic + (f" x{heuristic_weight:g}" if fleet.state.heuristic != "exact" else ""),
+        step_budget or 0.0)
     return row, [f"{f.kind}: {f.message}" for f in report.findings] + feed.failed
 
 
@@ -246,7 +270,8 @@ def read_rows(path: Path) -> list[LifelongRow]:
     if not path.exists():
         return []
     with path.open(newline="") as handle:
-        return [LifelongRow(**{f.name: CASTS[str(f.type)](raw[f.name]) for f in fields(LifelongRow)})
+        return [LifelongRow(**{f.name: CASTS[str(f.type)](raw[f.name]) for f in fields(LifelongRow)
+                               if raw.get(f.name) not in (None, "")})  # rows of older runs lack the last columns
                 for raw in csv.DictReader(handle)]
 
 
@@ -314,7 +339,7 @@ def plot(rows: list[LifelongRow], path: Path) -> Path:
     return path
 
 
-HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done (of them without a move)",
+HEADERS = ["Instance", "Robots", "Cost-to-go; planning budget s", "Steps (run of asked)", "Wall s", "Errands done (of them without a move)",
            "Tasks done",
            "Errands / step", "Tasks / step", "Planning step 0 ms", "Planning p50 / p99 / max ms",
            "Steps planned over 1 s",
@@ -383,7 +408,7 @@ FINDINGS = (
 
 
 def render(rows: list[LifelongRow], plot_name: str) -> str:
-    table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s,
+    table = [[r.instance, r.robots, f"{r.heuristic}; {r.plan_budget_s or 'none'}", f"{r.steps_run} of {r.steps_asked}", r.wall_s,
               f"{r.errands_done} ({r.errands_without_move})", r.tasks_done,
               r.errands_per_step, r.tasks_per_step, r.plan_first_ms,
               f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}", r.steps_over_1s,
@@ -430,6 +455,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the run's own random draws")
     parser.add_argument("--time-limit", type=float, default=None,
                         help="stop a run after this many seconds of wall time (steps run are reported)")
+    parser.add_argument("--plan-budget", type=float, default=PLAN_BUDGET_S,
+                        help="seconds of planning per step; tasks not planned by then wait for the next "
+                             f"step, as in the daemon (default {PLAN_BUDGET_S}; 0: no limit)")
+    parser.add_argument("--heuristic", choices=["auto", "exact", "grid-bound"], default="auto",
+                        help="the searches' cost-to-go (Fleet(heuristic=...); auto: the grid bound on large grids)")
+    parser.add_argument("--heuristic-weight", type=float, default=HEURISTIC_WEIGHT,
+                        help=f"weight of the grid bound (weighted A*; default {HEURISTIC_WEIGHT}, 1: optimal paths)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "lifelong.md",
                         help="the report; the .csv and .png go beside it")
     parser.add_argument("--render", action="store_true",
@@ -448,7 +480,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for robots in counts:
             row, findings = run_lifelong(instance, robots, args.steps, seed=args.seed,
-                                         time_limit=args.time_limit, command=command)
+                                         time_limit=args.time_limit, command=command, heuristic=args.heuristic,
+                                         heuristic_weight=args.heuristic_weight,
+                                         step_budget=args.plan_budget if args.plan_budget > 0 else None)
             rows.append(row)
             print(" | ".join(f"{k}={v}" for k, v in asdict(row).items() if k != "command"), flush=True)
             for line in findings[:10]:

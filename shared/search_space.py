@@ -43,6 +43,11 @@ tables): enough for every goal of 1,000 robots on the MovingAI warehouse, whose 
 otherwise computed every table again in each attempt (512 tables, 600 robots: 2,400 tables
 for 600 goals)."""
 MIN_CACHED_TABLES = 512
+BOUND_CACHED_TABLES = 64
+"""Tables kept per cache for a space with a lower bound (:meth:`SearchSpace.with_lower_bound`):
+a bound is made again in about a millisecond, and every table kept is memory the process takes
+afresh (page faults made the first 170 tables of a LoRR warehouse cost 5.7 ms each, against
+1 ms once freed memory was reused)."""
 _ZERO_WEIGHT = 1e-12  # SciPy treats stored zeros as missing edges; real zero costs become this
 
 
@@ -122,6 +127,7 @@ class SearchSpace:
         other = copy.copy(self)
         other._cost_to_go = OrderedDict()
         other._excess_to_go = OrderedDict()
+        other._cache_size = min(self._cache_size, BOUND_CACHED_TABLES)
         other.lower_bound = bound
         return other
 

@@ -419,23 +419,27 @@ class IdlePool:
             self.alive[i] = False
         return bool(self.alive[i])
 
+    def _any_idle(self) -> bool:
+        """Is any robot of the pool still idle?  (Those found busy on the way are dropped.)"""
+        return any(self._still_idle(int(i)) for i in np.flatnonzero(self.alive))
+
     def nearest(self, task: TaskRecord, cost_to_go: np.ndarray) -> RobotRecord | None:
         """The idle robot with the least ``cost_to_go``, passing over those ``task`` failed with
         until every idle robot has (then ``task.tried`` starts again)."""
-        eligible = self.alive.copy()
         idle_tried = [i for i in (self.position[rid] for rid in task.tried if rid in self.position)
                       if self._still_idle(i)]
+        if not self._any_idle():
+            return None
         if task.tried and not idle_tried:
             task.tried = []  # none of the robots it failed with is idle now: a new round
+        eligible = self.alive.copy()
         eligible[idle_tried] = False
         while True:
             candidates = np.flatnonzero(eligible)
-            if candidates.size == 0:
-                if task.tried and self.alive.any():
-                    eligible = self.alive.copy()  # every idle robot failed it: a new round
-                    task.tried = []
-                    continue
-                return None
+            if candidates.size == 0:  # every idle robot failed it: a new round
+                eligible = self.alive.copy()
+                task.tried = []
+                continue
             i = int(candidates[np.argmin(cost_to_go[self.states[candidates]])])
             if self._still_idle(i):
                 return self.robots[i]

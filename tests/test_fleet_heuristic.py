@@ -1,0 +1,200 @@
+"""The fleet's cheap parts for thousands of robots, each against what it replaces.
+
+* the grid bound (:mod:`chronofleet.shared.fleet.heuristic`) against the exact cost-to-go and excess
+  tables: never above them (admissible), never dropping by more than a move costs
+  (consistent), and searches guided by it return the same optimum (weight 1) or a path within
+  the weight of it;
+* the compiled walk of ``RobotPlanner.walled_off`` against its readable breadth-first walk;
+* the table's array of parking steps (``ParkedNodes.since``) against its dict, through the
+  changes planners and the fleet make;
+* the round's pool of idle robots (``IdlePool.nearest``) against the rule it implements;
+* and a fleet on a grid with the bound, audited: zero executed conflicts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from chronofleet.bench.fleet_sim import simulate
+from chronofleet.shared.audit import audit_plan
+from chronofleet.shared.costs import CostModel, TurnPenalty
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.fleet.assignment import IdlePool
+from chronofleet.shared.fleet.heuristic import grid_bound
+from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
+from chronofleet.shared.graph import Graph, grid_from_passable
+from chronofleet.shared.mapformats.movingai import parse_movingai_map
+from chronofleet.shared.planners import compiled_search, safe_interval_search
+from chronofleet.shared.reservations import NOT_PARKED, ReservationTable
+from tests.strategies import grids, weighted_graphs
+from tests.test_compiled_search import assert_free_for, random_history
+
+COST_MODELS = st.builds(
+    CostModel, wd=st.sampled_from([0.2, 1.0]), wp=st.sampled_from([0.0, 0.8, 2.0]),
+    w_wait=st.sampled_from([None, 0.1, 0.5]), rotation_steps=st.sampled_from([0, 0, 1]),
+    penalty=st.sampled_from([TurnPenalty(), TurnPenalty(0.0, 1.0, 1.2), TurnPenalty(0.0, 1.0, 3.0)]))
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=grids(max_side=8), cost_model=COST_MODELS, seed=st.integers(0, 10_000))
+def test_the_grid_bound_is_admissible_and_consistent(graph: Graph, cost_model: CostModel, seed: int):
+    space = graph.compile().search_space(cost_model)
+    bound = grid_bound(graph, space)
+    if space.graph.edge_count == 0:
+        assert bound is None
+        return
+    assert bound is not None
+    rng = np.random.default_rng(seed)
+    for goal in rng.choice(space.graph.node_count, size=min(4, space.graph.node_count), replace=False):
+        goal = int(goal)
+        for exact, lower, price in (
+                (space.cost_to_go(goal), bound.cost_to_go(goal), lambda m: m.cost),
+                (space.excess_to_go(goal), bound.excess_to_go(goal),
+                 lambda m: max(0.0, m.cost - space.min_step_cost * (m.rotation + m.tau)))):
+            reachable = np.isfinite(exact)
+            assert np.array_equal(np.isfinite(lower), reachable)  # a grid's nodes reach in every heading
+            assert np.all(lower[reachable] <= exact[reachable] + 1e-9), "the bound is above the exact table"
+            assert np.all(lower[space.states_at[goal]] == 0.0)
+            for s, moves in enumerate(space.moves):
+                for m in moves:
+                    if np.isfinite(lower[s]):
+                        assert lower[s] <= price(m) + lower[m.next_state] + 1e-9, "the bound is not consistent"
+
+
+def test_the_grid_bound_is_only_for_grids_of_unit_moves():
+    eight = parse_movingai_map("type octile\nheight 3\nwidth 3\nmap\n...\n...\n...\n", "eight", eight_connected=True)
+    assert grid_bound(eight, eight.compile().search_space(CostModel())) is None
+    long_edges = Graph(name="long")
+    for i, (x, y) in enumerate([(0, 0), (2, 0), (2, 1)]):
+        long_edges.add_node(f"n{i}", x, y)
+    long_edges.add_edge("n0", "n1", 2.0)
+    long_edges.add_edge("n1", "n2", 1.0)
+    assert grid_bound(long_edges, long_edges.compile().search_space(CostModel())) is None
+    with pytest.raises(ValueError, match="not a grid"):
+        Fleet(long_edges, heuristic="grid-bound")
+    assert Fleet(long_edges).state.heuristic == "exact"  # auto: small, and no grid anyway
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=grids(max_side=8), seed=st.integers(0, 100_000), changes=st.integers(0, 25),
+       gap=st.sampled_from([0, 1]), rotation=st.sampled_from([0, 0, 1]), weight=st.sampled_from([1.0, 1.0, 1.5]))
+def test_searches_with_the_bound_find_the_optimum_or_within_its_weight(graph: Graph, seed: int, changes: int,
+                                                                        gap: int, rotation: int, weight: float):
+    compiled = graph.compile()
+    space = compiled.search_space(CostModel(rotation_steps=rotation))
+    found_bound = grid_bound(graph, space, weight=weight)
+    if found_bound is None:
+        return
+    bounded = space.with_lower_bound(found_bound)
+    rng = np.random.default_rng(seed)
+    table = ReservationTable(compiled, gap=gap)
+    random_history(space, table, rng, changes, me_holds=bool(rng.random() < 0.5))
+    V = compiled.node_count
+    for _ in range(3):
+        start, goal, start_step = int(rng.integers(V)), int(rng.integers(V)), int(rng.integers(0, 3))
+        options = dict(start_step=start_step, expansion_budget=50_000)
+        best = compiled_search.plan_robot(space, table, "me", start, goal, **options)
+        fast = compiled_search.plan_robot(bounded, table, "me", start, goal, **options)
+        model = safe_interval_search.plan_robot(bounded, table, "me", start, goal, **options)
+        assert fast.ok == best.ok == model.ok, (fast.reason, best.reason, model.reason)
+        if fast.ok:
+            assert fast.cost == pytest.approx(model.cost, abs=1e-9)  # the compiled search is the model's, still
+            if weight == 1.0:
+                assert fast.cost == pytest.approx(best.cost, abs=1e-9)
+            else:
+                assert best.cost - 1e-9 <= fast.cost <= weight * best.cost + 1e-9
+            assert_free_for(space, table, fast.path, "me", start, goal, start_step, park=True)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=st.one_of(grids(max_side=8), weighted_graphs()), seed=st.integers(0, 100_000),
+       changes=st.integers(0, 30))
+def test_walled_off_walks_as_its_readable_model(graph: Graph, seed: int, changes: int):
+    fleet = Fleet(graph)
+    space, table = fleet.state.space, fleet.state.table
+    rng = np.random.default_rng(seed)
+    random_history(space, table, rng, changes, me_holds=False)
+    V = fleet.state.compiled.node_count
+    for _ in range(6):
+        robot = f"r{int(rng.integers(6))}"
+        start, goal, depart = int(rng.integers(V)), int(rng.integers(V)), int(rng.integers(0, 12))
+        assert fleet.planner.walled_off(robot, start, goal, depart) == \
+            fleet.planner.walled_off_reference(robot, start, goal, depart)
+
+
+def _park_from_by_loop(table: ReservationTable, robot: str) -> np.ndarray:
+    """The compiled search's parking steps as it used to make them: a loop over the dict."""
+    park_from = np.full(table.graph.node_count, NOT_PARKED, dtype=np.int64)
+    for node, (from_step, holder) in table.parked.items():
+        if holder != robot:
+            park_from[node] = from_step - table.gap
+    return park_from
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph=st.one_of(grids(max_side=8), weighted_graphs()), seed=st.integers(0, 100_000),
+       changes=st.integers(0, 40), gap=st.sampled_from([0, 1]))
+def test_the_tables_parking_steps_follow_its_dict(graph: Graph, seed: int, changes: int, gap: int):
+    compiled = graph.compile()
+    space = compiled.search_space(CostModel())
+    table = ReservationTable(compiled, gap=gap)
+    rng = np.random.default_rng(seed)
+    random_history(space, table, rng, changes, me_holds=False)
+    expected = np.full(compiled.node_count, NOT_PARKED, dtype=np.int64)
+    for node, (since, _) in table.parked.items():
+        expected[node] = since
+    assert np.array_equal(table.parked.since, expected)
+    for robot in ("r0", "r1", "me"):
+        assert np.array_equal(compiled_search._park_from(table, robot, gap), _park_from_by_loop(table, robot))
+
+
+def _nearest_by_rule(task: TaskRecord, idle: list[RobotRecord], costs: dict[str, float]) -> RobotRecord | None:
+    """The rule as it was written before the pool: over the list of idle robots, per task."""
+    idle[:] = [r for r in idle if r.idle]
+    candidates = [r for r in idle if r.id not in task.tried] or idle
+    if not candidates:
+        return None
+    if len(candidates) == len(idle) and task.tried:
+        task.tried = []
+    cheapest = min(costs[r.id] for r in candidates)
+    return min((r for r in candidates if costs[r.id] == cheapest), key=lambda r: r.id)
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 100_000), robots=st.integers(0, 12), tasks=st.integers(1, 12))
+def test_the_pool_of_idle_robots_picks_as_the_rule(seed: int, robots: int, tasks: int):
+    rng = np.random.default_rng(seed)
+    ids = [f"r{i}" for i in range(robots)]
+    mine, theirs = ([RobotRecord(id=r, node="0,0") for r in ids] for _ in range(2))
+    states = {r: i for i, r in enumerate(ids)}
+    pool = IdlePool(list(mine), lambda r: states[r.id])
+    idle = list(theirs)
+    for t in range(tasks):
+        # few distinct costs, so that ties (broken by id) and unreachable robots (inf) happen
+        table = rng.choice([1.0, 2.0, np.inf], size=max(1, robots))
+        tried = [r for r in ids if rng.random() < 0.4]
+        a, b = TaskRecord(id=f"t{t}", goal="0,0", robot=None, priority=0, state="queued", tried=list(tried)), TaskRecord(id=f"t{t}", goal="0,0", robot=None, priority=0, state="queued", tried=list(tried))
+        picked = pool.nearest(a, table)
+        expected = _nearest_by_rule(b, idle, {r: float(table[states[r]]) for r in ids})
+        assert (picked and picked.id) == (expected and expected.id)
+        assert a.tried == b.tried
+        if picked is not None and rng.random() < 0.6:  # it got an order: busy from now on, in both worlds
+            for record in (picked, expected):
+                record.task = "busy"
+
+
+def test_a_fleet_planned_with_the_grid_bound_never_collides():
+    rng = np.random.default_rng(7)
+    passable = [[not (x % 4 == 2 and 1 <= y <= 7) and rng.random() > 0.05 for x in range(16)] for y in range(9)]
+    for row in passable:
+        row[0] = True
+    graph = grid_from_passable(passable, name="aisles")
+    fleet = Fleet(graph, heuristic="grid-bound", heuristic_weight=1.5)
+    assert fleet.state.heuristic == "grid-bound"
+    run = simulate(fleet, robots=12, steps=150, seed=3, delay_prob=0.15, tasks_per_step=1, every=2)
+    report = audit_plan(graph, run.trajectories())
+    assert [f for f in report.findings if f.kind in ("vertex", "edge", "swap")] == []
+    assert run.tasks_done > 10
