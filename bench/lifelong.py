@@ -50,11 +50,10 @@ LORR_DIR = MAPS_DIR / "lorr"
 CONFLICT_KINDS = ("vertex", "edge", "swap")
 SLOW_STEP_SECONDS = 1.0
 """LoRR's planning time per step: the bar each step's planning is held against."""
-PLAN_BUDGET_S = 0.6
-"""Planning per step before the rest waits for the next step (``Fleet.tick(budget_s=...)``): the
-budget is looked at between two tasks' tries, and one try (a search that fails at its budget,
-robots moved aside, a second search) can take 0.1-0.4 s on the 500 x 140 maps, so 0.6 s of LoRR's
-1 s."""
+PLAN_BUDGET_S = 0.75
+"""Planning per step before the rest waits for the next step (``Fleet.tick(budget_s=...)``): of
+LoRR's 1 s, what the other phases of a tick and the robots' reports leave.  The assignment
+starts no task's try that its longest try so far would carry past the budget."""
 HEURISTIC_WEIGHT = 1.5
 """The weight of the grid bound here (weighted A*: paths within 1.5 times the least cost).
 Measured on warehouse_large_5000 with 5,000 robots, 40 steps: 621 errands against 473 with

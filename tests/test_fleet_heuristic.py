@@ -28,6 +28,7 @@ from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
 from chronofleet.shared.graph import Graph, grid_from_passable
 from chronofleet.shared.mapformats.movingai import parse_movingai_map
 from chronofleet.shared.planners import compiled_search, safe_interval_search
+from chronofleet.shared.protocol import RobotPlan, TaskRequest
 from chronofleet.shared.reservations import NOT_PARKED, ReservationTable
 from tests.strategies import grids, weighted_graphs
 from tests.test_compiled_search import assert_free_for, random_history
@@ -198,3 +199,16 @@ def test_a_fleet_planned_with_the_grid_bound_never_collides():
     report = audit_plan(graph, run.trajectories())
     assert [f for f in report.findings if f.kind in ("vertex", "edge", "swap")] == []
     assert run.tasks_done > 10
+
+
+def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
+    graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
+    fleet = Fleet(graph)
+    for i in range(4):
+        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
+    for i in range(4):
+        fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    first = fleet.assign(0, 1000.0, 1.0, budget_s=1e-9)  # spent before it starts: one try all the same
+    assert sum(isinstance(m, RobotPlan) for m in first) == 1 and fleet.state.more_to_assign
+    rest = fleet.assign(0, 1000.0, 1.0)
+    assert sum(isinstance(m, RobotPlan) for m in rest) == 3 and not fleet.state.more_to_assign

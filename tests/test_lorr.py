@@ -225,7 +225,7 @@ def test_the_bench_drives_multi_errand_tasks_and_writes_its_report(tmp_path, cap
     assert len(rows) == 1 and rows[0].instance == "tiny" and rows[0].robots == 2
     assert rows[0].conflicts == 0 and rows[0].other_findings == 0
     assert rows[0].tasks_done >= 2 and rows[0].errands_done > rows[0].tasks_done
-    assert "| tiny | 2 | exact; 0.6 | 60 of 60 |" in out.read_text()
+    assert "| tiny | 2 | exact; 0.75 | 60 of 60 |" in out.read_text()
     assert out.with_suffix(".png").stat().st_size > 0
 
 

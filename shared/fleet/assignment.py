@@ -101,8 +101,12 @@ class Assignment:
 
         With ``clock`` each plan starts at the step it gives (planning many tasks takes time, and
         a plan stamped with a step already past would reach its robot late).  With ``budget_s``
-        planning stops after that many seconds, so the caller can publish what is ready and
-        come back (``more_to_assign`` says whether there is more).
+        planning stops within that many seconds, so the caller can publish what is ready and
+        come back (``more_to_assign`` says whether there is more): a task's try is not started
+        once the longest try of this call would no longer fit (one try, a search that fails at
+        its expansion budget, idle robots moved aside and a second search, took up to 0.4 s
+        on the League of Robot Runners' large warehouse with 5,000 robots, where most take a few
+        milliseconds).  The first try always runs.
         """
         out: list[Message] = []
         began = time.perf_counter()
@@ -116,9 +120,11 @@ class Assignment:
         ready = self._ready(step, idle, out)
         pool = IdlePool(idle, self._search_state)
         self.planner.queued_goals = self.planner.goals_of_queue()
+        longest = 0.0  # the longest try of this call: the next one may take as long
+        tries = 0
         try:
             for task, robot in self._pairs(ready, idle, pool, step):
-                if budget_s is not None and time.perf_counter() - began > budget_s:
+                if budget_s is not None and tries and time.perf_counter() - began + longest > budget_s:
                     state.more_to_assign = True
                     break
                 if clock is not None:
@@ -128,7 +134,10 @@ class Assignment:
                     if other is None:
                         continue
                     robot = other
+                tried = time.perf_counter()
                 out += self._try(task, robot, step, epoch, step_seconds)
+                longest = max(longest, time.perf_counter() - tried)
+                tries += 1
         finally:
             self.planner.queued_goals = None
         return out
