@@ -212,3 +212,15 @@ def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
     assert sum(isinstance(m, RobotPlan) for m in first) == 1 and fleet.state.more_to_assign
     rest = fleet.assign(0, 1000.0, 1.0)
     assert sum(isinstance(m, RobotPlan) for m in rest) == 3 and not fleet.state.more_to_assign
+
+
+def test_auto_takes_the_bound_on_large_grids_only():
+    from chronofleet.shared.fleet.heuristic import GRID_BOUND_STATES
+
+    large = grid_from_passable([[True] * 100 for _ in range(90)], name="large")
+    fleet = Fleet(large)
+    assert fleet.state.space.state_count >= GRID_BOUND_STATES and fleet.state.heuristic == "grid-bound"
+    assert fleet.state.space.lower_bound is not None
+    assert large.compile().search_space(CostModel()).lower_bound is None  # other users keep the exact tables
+    small = grid_from_passable([[True] * 10 for _ in range(10)], name="small")
+    assert Fleet(small).state.heuristic == "exact"
