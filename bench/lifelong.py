@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import shlex
 import sys
 import time
@@ -49,6 +50,14 @@ LORR_DIR = MAPS_DIR / "lorr"
 CONFLICT_KINDS = ("vertex", "edge", "swap")
 SLOW_STEP_SECONDS = 1.0
 """LoRR's planning time per step: the bar each step's planning is held against."""
+PLAN_BUDGET_S = 0.75
+"""Planning per step before the rest waits for the next step (``Fleet.tick(budget_s=...)``): of
+LoRR's 1 s, what the other phases of a tick and the robots' reports leave.  The assignment
+starts no task's try that its longest try so far would carry past the budget."""
+HEURISTIC_WEIGHT = 1.5
+"""The weight of the grid bound here (weighted A*: paths within 1.5 times the least cost).
+Measured on warehouse_large_5000 with 5,000 robots, 40 steps: 621 errands against 473 with
+weight 1 (optimal paths), the searches a third cheaper."""
 
 
 class LorrDelays:
@@ -194,6 +203,10 @@ class LifelongRow:
     conflicts: int
     other_findings: int
     command: str
+    heuristic: str = "exact"
+    """The searches' cost-to-go: ``exact`` tables, or ``grid-bound xW`` (weight W)."""
+    plan_budget_s: float = 0.0
+    """Seconds of planning per tick before what is left waits for the next step (0: none)."""
 
 
 def percentile_ms(values: list[float], q: float) -> float:
@@ -201,19 +214,28 @@ def percentile_ms(values: list[float], q: float) -> float:
 
 
 def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int = 0,
-                 time_limit: float | None = None, command: str = "") -> tuple[LifelongRow, list[str]]:
+                 time_limit: float | None = None, command: str = "", heuristic: str = "auto",
+                 heuristic_weight: float = 1.0, step_budget: float | None = None) -> tuple[LifelongRow, list[str]]:
     """Run ``robots`` robots of ``instance`` for ``steps`` steps (or until ``time_limit`` s);
     return the row and the audit's findings (as lines, for a report or a failing test)."""
     if not 1 <= robots <= len(instance.starts):
         raise MapFormatError(instance.name, f"asked for {robots} robots; the instance has "
                                             f"{len(instance.starts)} (teamSize)")
     began = time.perf_counter()
-    fleet = Fleet(instance.graph, strand_after_steps=10 ** 6)
+    fleet = Fleet(instance.graph, strand_after_steps=10 ** 6, heuristic=heuristic, heuristic_weight=heuristic_weight)
+    # a coordinator's heap is large and long-lived (the map's search space: 141,000 states and their
+    # moves on the large warehouses; the table, the robots): every full collection of the cyclic
+    # collector walks all of it, 12 of up to 1.1 s each in 40 steps of 5,000 robots.  So the heap
+    # built at start-up is frozen out of its way (``simulate(freeze_heap=True)``, after the robots
+    # announced) and full collections are ten times rarer than by default
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(700, 10, 100)
     starts = {f"r{i}": instance.starts[i] for i in range(robots)}
     feed = LorrTaskFeed(instance.tasks, instance.problem.tasks_revealed(robots), fleet.lead_steps)
     delays = LorrDelays(instance.problem.delay, list(starts))
     run = simulate(fleet, robots=robots, steps=steps, seed=seed, starts=starts, feed=feed,
-                   held=delays.held, time_limit=time_limit)
+                   held=delays.held, time_limit=time_limit, budget_s=step_budget, freeze_heap=True)
     wall = time.perf_counter() - began
     report = audit_plan(instance.graph, run.trajectories())
     conflicts = sum(report.count(kind) for kind in CONFLICT_KINDS)
@@ -228,7 +250,9 @@ def run_lifelong(instance: LorrInstance, robots: int, steps: int, *, seed: int =
         percentile_ms(run.coordinator_seconds, 50), percentile_ms(run.coordinator_seconds, 99),
         len(feed.failed), fleet.counters.searches, fleet.counters.searches_failed, fleet.counters.searches_skipped,
         fleet.counters.retries_skipped, delays.events, delays.robot_steps_held, conflicts,
-        len(report.findings) - conflicts, command)
+        len(report.findings) - conflicts, command,
+        fleet.state.heuristic + (f" x{heuristic_weight:g}" if fleet.state.heuristic != "exact" else ""),
+        step_budget or 0.0)
     return row, [f"{f.kind}: {f.message}" for f in report.findings] + feed.failed
 
 
@@ -245,7 +269,8 @@ def read_rows(path: Path) -> list[LifelongRow]:
     if not path.exists():
         return []
     with path.open(newline="") as handle:
-        return [LifelongRow(**{f.name: CASTS[str(f.type)](raw[f.name]) for f in fields(LifelongRow)})
+        return [LifelongRow(**{f.name: CASTS[str(f.type)](raw[f.name]) for f in fields(LifelongRow)
+                               if raw.get(f.name) not in (None, "")})  # rows of older runs lack the last columns
                 for raw in csv.DictReader(handle)]
 
 
@@ -313,7 +338,7 @@ def plot(rows: list[LifelongRow], path: Path) -> Path:
     return path
 
 
-HEADERS = ["Instance", "Robots", "Steps (run of asked)", "Wall s", "Errands done (of them without a move)",
+HEADERS = ["Instance", "Robots", "Cost-to-go; planning budget s", "Steps (run of asked)", "Wall s", "Errands done (of them without a move)",
            "Tasks done",
            "Errands / step", "Tasks / step", "Planning step 0 ms", "Planning p50 / p99 / max ms",
            "Steps planned over 1 s",
@@ -339,8 +364,12 @@ INTERIM = (
 )
 TIMES = (
     "*Planning* is the wall time of `Fleet.tick` per step (assignment, searches, order updates, "
-    "releases): step 0 alone (every robot planned at once), then p50 / p99 / max over all the steps "
-    "run, step 0 included; *steps planned over 1 s* held against LoRR's 1 s per step. *Coordinator* "
+    "releases): step 0 alone, then p50 / p99 / max over all the steps run, step 0 included; *steps "
+    "planned over 1 s* held against LoRR's 1 s per step. With a *planning budget* (`--plan-budget`, "
+    "0.75 s by default since revision ee0b639; older rows: none) a step's assignment stops there "
+    "and what it has not planned waits for the next step, as in the daemon; before, step 0 planned "
+    "every robot at once. *Cost-to-go*: exact tables, or the grid bound with its weight "
+    "(`--heuristic`, `--heuristic-weight`; docs/planning.md). *Coordinator* "
     "adds the submits and every robot's progress report of the step. Coordinator CPU share does not "
     "apply (no daemon here). A run stopped by `--time-limit` shows fewer steps run than asked; its "
     "per-step counts are those of its first few steps (start-up), so the plot leaves them out."
@@ -359,30 +388,45 @@ COUNTS = (
 
 FINDINGS = (
     "## What the figures say\n\n"
-    "Measured on the final code of this work (the compiled search; the retry gate; tasks in queue "
-    "order each taking the nearest idle robot; waiting tasks not tried): **0 executed conflicts in "
-    "every run**. On `warehouse_small_200` every step is planned well within LoRR's 1 s at every "
-    "team size (p99 22 / 33 / 45 / 73 / 140 ms at 25 / 50 / 100 / 150 / 200 robots; before, with "
-    "the readable search, 15 / 83 / 291 / 803 / 1,758 ms). On the 500x140 maps it is not: "
-    "`fulfill-example_2500` with its 2,500 robots planned step 0 in 38 s and then a median 1.6 s "
-    "per step (p99 7.9 s, 83 of 100 steps over 1 s), 11.7 errands per step, and no task of three "
-    "errands finished within the 100 steps; `warehouse_large_5000` with 5,000 robots ran 19 steps in "
-    "the 12 minutes it was given (step 0 231 s, median 30 s); with 1,000 robots both maps ran their "
-    "200 steps with a median of 0.29-0.40 s and a p99 of 1.8-3.7 s. A tick there is mostly one "
-    "exact cost-to-go table per goal (a SciPy Dijkstra over about 141,000 (cell, heading) states, "
-    "3-5 ms, and a second one when the goal frees late) and one search per errand; at step 0 every "
-    "robot needs both, in steady state every new errand. LoRR's 1 s per step at these sizes needs "
-    "a cheaper heuristic than a table per goal (a planning-engine question, not done here). The "
-    "few failed tasks on the large maps ran out of the search's expansion budget (30,000) on long "
-    "routes, 100 tries in a row. The machine is shared (load averages in the commands' log "
-    "between 2 and 8 during these runs): times are high by up to a factor of two. (These runs: "
-    "revision 8102808, 2026-12-22 00:44-01:06 UTC, one command after another; the machine section "
-    "above is that of the report's rendering.)"
+    "**0 executed conflicts in every run.** On the 500x140 maps every step is now planned within "
+    "LoRR's 1 s: `warehouse_large_5000` with all 5,000 robots ran its 100 steps at "
+    "a p50 / p99 / max of 741 / 908 / 1,009 ms (one step of 100 over 1 s) for 14.0 errands per step (before: 19 steps in 12 minutes, step 0 231 s, median 30 s); `fulfill-example_2500` with its 2,500 robots at a p50 / p99 / max of 567 / 789 / "
+    "867 ms (before: step 0 38 s, then p50 1.6 s, p99 7.9 s, 83 of 100 steps over 1 s) for 11.1 "
+    "errands per step (before 11.7); with 1,000 robots p50 / p99 133 / 748 ms on warehouse_large (before 404 / 3,730 ms) and 98 / 741 ms on fulfill (before 289 / 1,839 ms), 6.0 and 5.9 errands per step (before 6.3 and 6.1). "
+    "What a step cost before (cProfile, 1,000 robots on warehouse_large, 12 steps): exact "
+    "cost-to-go tables were 43 of 60 s of planning (1,602 Dijkstras over 141,000 (cell, heading) "
+    "states, 26 ms each), the searches themselves 2.6 s. What changed: (1) on these grids the "
+    "searches' cost-to-go is a bound made in about 1 ms (a breadth-first walk over the cells "
+    "plus the turns the goal's direction forces, admissible and consistent: "
+    "`shared/fleet/heuristic.py`), weighted by 1.5 here (weighted A*: paths within 1.5 times the "
+    "least cost; with 5,000 robots 621 errands in 40 steps against 473 with weight 1, the "
+    "searches a third cheaper); (2) each step plans for 0.75 s at most (`--plan-budget`, "
+    "`Fleet.tick(budget_s=...)`), and no task's try is started that the step's longest try "
+    "would carry past it: what is not planned waits for the next step, as in the daemon, so "
+    "step 0 no longer plans 5,000 robots at once but some 50-100 a step; (3) what grew with the "
+    "fleet: the nearest idle robot is one vectorised look-up over the round's pool, the "
+    "walled-off check before a retry is a compiled walk (it was 100-130 ms in Python), the "
+    "table keeps parking steps as an array for the search (a loop over 5,000 parked robots per "
+    "search before), moving a robot aside reads the queue's goals once per round (13 ms a time "
+    "with 7,500 queued tasks), and the run's start-up heap is frozen out of the cyclic "
+    "collector's way (12 full collections of up to 1.1 s each in 40 steps of 5,000 robots). "
+    "What limits these runs now: at 2,500-5,000 robots the planning budget, 38-60 searches a "
+    "step, of which one in six or seven fails at the expansion budget (30,000) on routes of "
+    "300 steps and more through a dense table and costs 25-45 ms (profiled: about half of all "
+    "planning time); with 5,000 robots and 7,500 open tasks, 100 steps of 60 searches are the "
+    "start-up, and the throughput per step is that of the start-up, not of a steady state. "
+    "On `warehouse_small_200` (exact tables: below 40,000 states) the runs did the same errands "
+    "as before step for step, with p99 12 / 9 / 22 / 30 / 72 ms at 25-200 robots (before 22 / 33 / "
+    "45 / 73 / 140 ms). Windowed planning (conflicts resolved within a window, replanned every few steps) "
+    "would cut both and is not done here. At 1,000 robots, where planning is not the limit, "
+    "weight 1.5 costs a little throughput: on fulfill-example_2500 with 1,000 robots weight 1 did 1,195 errands in 199 steps against 1,172 in 200 with weight 1.5 (a 55-second run outside the table), and the exact tables did 1,226 before. The machine is shared (load averages "
+    "between 2.2 and 6.3 at the start and end of these runs, `/proc/loadavg`): times are high by up to a "
+    "factor of two. (These runs: revisions ee0b639 and after, 2026-12-22 02:52-03:22 UTC, one command after another under the benchmark lock; warehouse_small_200 did the same errands as before, step for step, in less planning time; the machine section above is that of the report's rendering.)"
 )
 
 
 def render(rows: list[LifelongRow], plot_name: str) -> str:
-    table = [[r.instance, r.robots, f"{r.steps_run} of {r.steps_asked}", r.wall_s,
+    table = [[r.instance, r.robots, f"{r.heuristic}; {r.plan_budget_s or 'none'}", f"{r.steps_run} of {r.steps_asked}", r.wall_s,
               f"{r.errands_done} ({r.errands_without_move})", r.tasks_done,
               r.errands_per_step, r.tasks_per_step, r.plan_first_ms,
               f"{r.plan_p50_ms} / {r.plan_p99_ms} / {r.plan_max_ms}", r.steps_over_1s,
@@ -429,6 +473,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the run's own random draws")
     parser.add_argument("--time-limit", type=float, default=None,
                         help="stop a run after this many seconds of wall time (steps run are reported)")
+    parser.add_argument("--plan-budget", type=float, default=PLAN_BUDGET_S,
+                        help="seconds of planning per step; tasks not planned by then wait for the next "
+                             f"step, as in the daemon (default {PLAN_BUDGET_S}; 0: no limit)")
+    parser.add_argument("--heuristic", choices=["auto", "exact", "grid-bound"], default="auto",
+                        help="the searches' cost-to-go (Fleet(heuristic=...); auto: the grid bound on large grids)")
+    parser.add_argument("--heuristic-weight", type=float, default=HEURISTIC_WEIGHT,
+                        help=f"weight of the grid bound (weighted A*; default {HEURISTIC_WEIGHT}, 1: optimal paths)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "lifelong.md",
                         help="the report; the .csv and .png go beside it")
     parser.add_argument("--render", action="store_true",
@@ -447,7 +498,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for robots in counts:
             row, findings = run_lifelong(instance, robots, args.steps, seed=args.seed,
-                                         time_limit=args.time_limit, command=command)
+                                         time_limit=args.time_limit, command=command, heuristic=args.heuristic,
+                                         heuristic_weight=args.heuristic_weight,
+                                         step_budget=args.plan_budget if args.plan_budget > 0 else None)
             rows.append(row)
             print(" | ".join(f"{k}={v}" for k, v in asdict(row).items() if k != "command"), flush=True)
             for line in findings[:10]:
