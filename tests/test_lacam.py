@@ -440,7 +440,7 @@ def test_suggested_routes_leave_lacam_sound_and_complete(instance, seed):
 
 def test_a_suggested_route_is_tried_first_except_on_the_goal():
     from chronofleet.shared.planners.joint_steps import JointSteps
-    from chronofleet.shared.planners.pibt import RobotGuide
+    from chronofleet.shared.planners.pibt import RobotGuide, TieBreaker
 
     g = grid(["....", "...."])
     c = g.compile()
@@ -450,12 +450,12 @@ def test_a_suggested_route_is_tried_first_except_on_the_goal():
     # from 0,0 the best options lead right; the route goes down first, and passes the goal
     route = [idx[grid_node_id(0, 0)], idx[grid_node_id(0, 1)], idx[grid_node_id(1, 1)],
              idx[grid_node_id(3, 0)], idx[grid_node_id(3, 1)]]
-    guide = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0), route=route)
+    guide = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0), route=route)
     at_start = model.situation(c.search_space(CostModel()).state(idx[grid_node_id(0, 0)]))
     for _ in range(5):
         first = guide.options(at_start)[0]
         assert first.moves and first.node == idx[grid_node_id(0, 1)]
     on_goal = model.situation(c.search_space(CostModel()).state(goal))
     assert not guide.options(on_goal)[0].moves  # parks on its goal: no suggestion from there
-    plain = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0))
+    plain = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0))
     assert plain.options(at_start)[0].node == idx[grid_node_id(1, 0)]

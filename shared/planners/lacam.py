@@ -65,16 +65,21 @@ import math
 import random
 import time
 from collections import deque
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners.joint_steps import JointSteps, Step
-from chronofleet.shared.planners.pibt import PIBT, RobotGuide
+from chronofleet.shared.planners.pibt import PIBT, RobotGuide, TieBreaker
 from chronofleet.shared.planners.problem import Problem
 from chronofleet.shared.planners.results import build_plan
 from chronofleet.shared.planners.retiming import retime
 from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from chronofleet.shared.search_space import INF
+
+if TYPE_CHECKING:
+    from chronofleet.shared.planners.compiled_pibt import CompiledPIBT
 
 NAME = "lacam"
 
@@ -91,12 +96,14 @@ RANDOM_PICK_PROBABILITY = 0.01
 class Constraint:
     """A node of a configuration's constraint tree: robot ``robot`` takes ``step``, after ``parent``'s."""
 
-    __slots__ = ("parent", "robot", "step", "depth")
+    __slots__ = ("parent", "robot", "step", "option", "depth")
 
-    def __init__(self, parent: "Constraint | None", robot: int, step: Step | None, depth: int):
+    def __init__(self, parent: "Constraint | None", robot: int, step: Step | None, depth: int, option: int = -1):
         self.parent = parent
         self.robot = robot
         self.step = step
+        self.option = option
+        """The index of ``step`` among the robot's options (what the compiled PIBT takes)."""
         self.depth = depth
 
     def fixed(self) -> list[tuple[int, Step]]:
@@ -107,14 +114,25 @@ class Constraint:
             node = node.parent
         return out
 
+    def fixed_options(self) -> list[tuple[int, int]]:
+        """:meth:`fixed` as (robot, option index) pairs."""
+        out = []
+        node: Constraint | None = self
+        while node is not None and node.step is not None:
+            out.append((node.robot, node.option))
+            node = node.parent
+        return out
+
 
 class Configuration:
     """A node of the high-level search: every robot's situation at one step, and what it led to."""
 
     __slots__ = ("codes", "positions", "parent", "successors", "g", "h", "priorities", "order", "tree", "done")
 
-    def __init__(self, codes: list[int], positions: tuple[int, ...], parent: "Configuration | None",
-                 g: float, h: float, priorities: list[float], order: list[int]):
+    def __init__(self, codes: Any, positions: Any, parent: "Configuration | None",
+                 g: float, h: float, priorities: Any, order: Any):
+        """``codes``, ``positions``, ``priorities`` and ``order`` are lists, or numpy arrays when
+        the compiled PIBT runs (:attr:`LaCAM.compiled`)."""
         self.codes = codes
         self.positions = positions
         self.parent = parent
@@ -175,6 +193,16 @@ def plan(
     return build_plan(problem, NAME, {problem.agents[i].id: pc for i, pc in enumerate(found)}, {}, stats)
 
 
+def make_pibt(model: JointSteps, guides: list[RobotGuide], swap: bool) -> "PIBT | CompiledPIBT":
+    """The compiled PIBT where it covers the model (unit lanes, instant turns), else the readable one;
+    both return the same joint steps (tests/test_compiled_pibt.py)."""
+    from chronofleet.shared.planners import compiled_pibt  # numba: loaded by code that plans
+
+    if compiled_pibt.fits(model, guides):
+        return compiled_pibt.CompiledPIBT(model, guides, swap=swap)
+    return PIBT(model, guides, swap=swap)
+
+
 class LaCAM:
     """One LaCAM* search over one problem (the state of :func:`plan`)."""
 
@@ -190,13 +218,23 @@ class LaCAM:
         self.goals = [problem.goal_index(a) for a in problem.agents]
         self.goal_positions = tuple(self.goals)
         routes = routes or [None] * len(self.goals)
-        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.rng, order, route)
+        self.ties = TieBreaker(seed)
+        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.ties, order, route)
                        for goal, route in zip(self.goals, routes)]
         self.exact_bound = order == "cost"
         """Whether configurations are bounded by the heading-aware cost-to-go (else by the steps
         to go times the cheapest step, a weaker bound that costs no Dijkstra over the states)."""
         self.min_step_cost = space.min_step_cost
-        self.pibt = PIBT(model, self.guides, swap=swap)
+        self.pibt = make_pibt(model, self.guides, swap)
+        self.compiled = not isinstance(self.pibt, PIBT)
+        """Whether the compiled PIBT runs: then configurations hold numpy arrays, and a joint step
+        is worked out on them (:meth:`_advance`) rather than robot by robot in Python."""
+        if self.compiled:
+            arrays = space.move_arrays()
+            self._ptr, self._next_state, self._state_node = arrays.ptr, arrays.next_state, arrays.state_node
+            self._move_cost = arrays.cost
+            self._goal_array = np.array(self.goals, dtype=np.int64)
+            self._rows = np.arange(len(self.goals))
         self.start_codes = [model.situation(space.heading_state(problem.start_index(a), a.heading))
                             for a in problem.agents]
         self.explored: dict[tuple[int, ...], Configuration] = {}
@@ -246,21 +284,48 @@ class LaCAM:
             if constraint is None:
                 open_.pop()
                 continue
-            steps = self.pibt.next_steps(node.codes, node.order, constraint.fixed())
-            if steps is None:
-                continue
-            codes = [s.situation for s in steps]
-            positions = tuple(s.position for s in steps)
-            known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
+            if self.compiled:
+                chosen = self.pibt.next_options(node.codes, node.order, constraint.fixed_options())
+                if chosen is None:
+                    continue
+                codes, positions, cost = self._advance(node, chosen)
+                known = self.explored.get(positions.tobytes())
+            else:
+                steps = self.pibt.next_steps(node.codes, node.order, constraint.fixed())
+                if steps is None:
+                    continue
+                codes = [s.situation for s in steps]
+                positions = tuple(s.position for s in steps)
+                known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
             if known is not None:
                 self._relink(node, known)
                 open_.append(start if rng.random() < RESTART_PROBABILITY else known)
             else:
-                open_.append(self._new_configuration(codes, node, node.g + self._step_cost(node, steps), positions))
+                if not self.compiled:
+                    cost = self._step_cost(node, steps)
+                open_.append(self._new_configuration(codes, node, node.g + cost, positions))
         return "exhausted" if self.goal is None else "solved, optimal for the search"
 
-    def _new_configuration(self, codes: list[int], parent: Configuration | None, g: float,
-                           positions: tuple[int, ...] | None = None) -> Configuration:
+    def _advance(self, node: Configuration, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """The compiled path's joint step: the next codes and positions from each robot's chosen
+        option (0: stand, 1 + m: the m-th move), and its price for the search, as
+        :meth:`_step_cost` adds it (robot by robot, stands on the goal free)."""
+        codes = node.codes
+        moving = chosen > 0
+        move = np.where(moving, self._ptr[codes] + chosen - 1, 0)
+        after = np.where(moving, self._next_state[move], codes)
+        positions = self._state_node[after]
+        wait = self.model.wait_cost
+        costs = np.where(moving, self._move_cost[move], np.where(node.positions == self._goal_array, 0.0, wait))
+        cost = 0.0
+        for c in costs.tolist():  # in robot order, as _step_cost adds them (the same float sum)
+            cost += c
+        return after, positions, cost
+
+    def _new_configuration(self, codes: Any, parent: Configuration | None, g: float,
+                           positions: Any = None) -> Configuration:
+        if self.compiled:
+            return self._new_compiled_configuration(np.asarray(codes, dtype=np.int64), parent, g, positions)
         model, guides = self.model, self.guides
         if positions is None:
             positions = tuple(model.position(c) for c in codes)
@@ -284,6 +349,27 @@ class LaCAM:
         self.explored[tuple(codes) if model.exact_keys else positions] = node
         return node
 
+    def _new_compiled_configuration(self, codes: np.ndarray, parent: Configuration | None, g: float,
+                                    positions: np.ndarray | None) -> Configuration:
+        """:meth:`_new_configuration` on numpy arrays: the same bound, priorities and order."""
+        if positions is None:
+            positions = self._state_node[codes]
+        steps = self.pibt.dist[self._rows, positions]  # type: ignore[union-attr]
+        h = self.min_step_cost * float(steps.sum())  # whole steps: exact in any order
+        if parent is None:
+            top = float(steps.max(initial=0.0)) + 1.0
+            priorities = steps / top
+        else:
+            p = parent.priorities
+            priorities = np.where(positions == self._goal_array, p - np.floor(p), p + 1.0)
+        order = np.argsort(-priorities, kind="stable")  # nobody is inside a lane in this model
+        node = Configuration(codes, positions, parent, g, h, priorities, order)
+        node.done = bool(np.array_equal(positions, self._goal_array))
+        if parent is not None:
+            parent.successors.add(node)
+        self.explored[positions.tobytes()] = node
+        return node
+
     def _next_constraint(self, node: Configuration) -> Constraint | None:
         """The next constraint of ``node``'s tree, after queuing its children (every option of the
         next robot in order, shuffled)."""
@@ -291,18 +377,18 @@ class LaCAM:
             return None
         constraint = node.tree.popleft()
         if constraint.depth < self._n:
-            i = node.order[constraint.depth]
-            options = list(self.model.steps(node.codes[i]))
+            i = int(node.order[constraint.depth])
+            options = list(enumerate(self.model.steps(int(node.codes[i]))))
             self.rng.shuffle(options)
-            for step in options:
-                node.tree.append(Constraint(constraint, i, step, constraint.depth + 1))
+            for k, step in options:
+                node.tree.append(Constraint(constraint, i, step, constraint.depth + 1, k))
         return constraint
 
     def _step_cost(self, node: Configuration, steps: list[Step]) -> float:
         """Price of a joint step for the search: the robots' step costs, stands on the goal free."""
         cost = 0.0
         goals = self.goals
-        positions = node.positions
+        positions = node.positions.tolist() if self.compiled else node.positions
         for i, step in enumerate(steps):
             if step.lane == -1 and positions[i] == goals[i]:
                 continue
@@ -311,8 +397,9 @@ class LaCAM:
 
     def _transition_cost(self, a: Configuration, b: Configuration) -> float:
         steps = []
-        for i, code in enumerate(a.codes):
-            step = self.model.step_to(code, b.positions[i])
+        b_positions = b.positions.tolist() if self.compiled else b.positions
+        for i, code in enumerate(a.codes.tolist() if self.compiled else a.codes):
+            step = self.model.step_to(code, b_positions[i])
             if step is None:  # cannot happen between linked configurations
                 return INF
             steps.append(step)
@@ -353,8 +440,9 @@ class LaCAM:
         chain = self.configurations()
         model = self.model
         paths = []
+        columns = np.array([node.positions for node in chain], dtype=np.int64).T.tolist() if chain else []
         for i in range(self._n):
-            positions = [node.positions[i] for node in chain]
+            positions = columns[i]
             last = len(positions) - 1
             while last > 0 and positions[last - 1] == positions[last]:
                 last -= 1  # parked on the goal from here on
@@ -373,6 +461,13 @@ class LaCAM:
     def _cost_of(self, code: int, path: TimedPath) -> float:
         """The composite cost of a path, replayed step by step from situation ``code``."""
         model = self.model
+        if self.compiled:
+            from chronofleet.shared.planners.compiled_pibt import path_cost
+
+            found = path_cost(self._ptr, self.pibt.target, self._next_state, self._move_cost,  # type: ignore[union-attr]
+                              model.wait_cost, code, np.asarray(path.positions, dtype=np.int64))
+            assert found != INF, "plans are made of valid steps"
+            return found
         V = model.node_count
         cost = 0.0
         for p in path.positions[1:]:

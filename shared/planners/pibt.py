@@ -35,7 +35,6 @@ What this project adds, each measured on the MovingAI maps (docs/planning.md, "l
 
 from __future__ import annotations
 
-import random
 import sys
 from typing import Sequence
 
@@ -47,6 +46,38 @@ from chronofleet.shared.search_space import INF
 NOBODY = -1
 TIE = 1e-6
 """Options whose keys differ by less than this are equally good."""
+
+
+class TieBreaker:
+    """The random stream that breaks ties between equally good options: a 32-bit xorshift.
+
+    PIBT needs its ties broken at random (a fixed order can make robots repeat the same dance for
+    ever), and the compiled PIBT (:mod:`chronofleet.shared.planners.compiled_pibt`) must break them
+    exactly as this readable one does to return the same joint steps; so both draw from this
+    small generator, whose arithmetic is the same on Python's integers and numba's, rather than
+    from Python's Mersenne Twister.
+    """
+
+    __slots__ = ("state",)
+
+    def __init__(self, seed: int = 0):
+        self.state = (seed * 2654435761 + 0x9E3779B9) & 0xFFFFFFFF or 1
+
+    def below(self, n: int) -> int:
+        """A number in 0 .. n-1."""
+        x = self.state
+        x ^= (x << 13) & 0xFFFFFFFF
+        x ^= x >> 17
+        x ^= (x << 5) & 0xFFFFFFFF
+        self.state = x
+        return x % n
+
+    def shuffle(self, items: list, first: int = 0, last: int | None = None) -> None:
+        """Fisher-Yates on ``items[first:last]`` in place."""
+        last = len(items) if last is None else last
+        for a in range(last - first - 1, 0, -1):
+            b = self.below(a + 1)
+            items[first + a], items[first + b] = items[first + b], items[first + a]
 
 
 ORDERS = ("steps", "cost")
@@ -65,7 +96,7 @@ class RobotGuide:
     robot down the same fewest-turn aisles (docs/planning.md, "lacam").
     """
 
-    def __init__(self, model: JointSteps, goal: int, steps_to_go: np.ndarray, rng: random.Random,
+    def __init__(self, model: JointSteps, goal: int, steps_to_go: np.ndarray, ties: TieBreaker,
                  order: str = "steps", route: list[int] | None = None):
         if order not in ORDERS:
             raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
@@ -74,7 +105,8 @@ class RobotGuide:
         self.steps_to_go = steps_to_go
         self.node_distance = steps_to_go
         """What the swap rule compares: how far each node is from the goal."""
-        self.rng = rng
+        self.ties = ties
+        """Breaks ties between equally good options (shared by all robots of one search)."""
         self.order = order
         self._h: np.ndarray | None = None
         self._ordered: dict[int, tuple] = {}
@@ -144,17 +176,10 @@ class RobotGuide:
 
     def _shuffled(self, entry: tuple[tuple[Step, ...], tuple[tuple[int, int], ...]]) -> list[Step]:
         """The options of ``entry`` with each run of equally good ones in a new random order."""
-        ties = entry[1]
         options = list(entry[0])
-        rng = self.rng.random
-        for first, last in ties:
-            if last - first == 2:
-                if rng() < 0.5:
-                    options[first], options[first + 1] = options[first + 1], options[first]
-            else:
-                group = options[first:last]
-                self.rng.shuffle(group)
-                options[first:last] = group
+        shuffle = self.ties.shuffle
+        for first, last in entry[1]:
+            shuffle(options, first, last)
         return options
 
     def entry(self, code: int) -> tuple[tuple[Step, ...], tuple[tuple[int, int], ...]]:

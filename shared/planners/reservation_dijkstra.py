@@ -80,6 +80,19 @@ configurations (278 -> 368); 1,000 robots, scen 1: 2.54 -> 3.19 (940 of 1,000). 
 pass gave up early, the routes are those of the first robots, planned around robots that then
 never moved: room-32-32-4, 200 robots, scen 1: 2.70 -> 2.51 (83 of 200); scen 2: 2.81 -> 2.71;
 random-32-32-20, 400 robots: 3.68 -> 3.32; maze-32-32-2, 200 robots: 2.64 -> 2.65 (40 of 200)."""
+DENSE_FROM = 0.15
+"""With completion, at this many robots per node of the map or more lacam plans first, without a
+first pass: there the paper's method fails more than :data:`RETRY_FAILED_SHARE` of the robots
+anyway, and its pass up to the hand-over costs several times what lacam does.  Measured on
+MovingAI warehouse-10-20-10-2-1 (5,699 nodes), scen 1, at a load average of 5 on 2 cores, with
+the compiled PIBT: 1,000 robots (0.175 a node), the first pass planned 590-623 robots in 7-15 s
+before it handed over, lacam then 1.3 s; lacam alone 2.8 s (SOC/LB 3.19 against 2.79 with the
+pass's routes).  At 600 robots (0.105) a whole first pass plans 587 and its routes improve
+lacam's SOC/LB from 2.2 to 1.8, so it is kept there.  The small dense maps of issue 11
+(room-32-32-4, maze-32-32-2, random-32-32-20 at 0.29-0.49) gave up after a few robots anyway."""
+DENSE_FROM_ROBOTS = 100
+"""... and at least this many robots: a first pass of a few robots costs next to nothing."""
+DENSE_REASON = "not searched for: the map is dense, lacam plans first"
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
 
 
@@ -106,11 +119,16 @@ def plan(
     plan_robot = default_search()
     n = len(problem.agents)
     few = max(1, int(RETRY_FAILED_SHARE * n)) if completion else None
-    first = plan_in_order(problem, space, list(range(n)), set(), plan_robot, expansion_budget,
-                          gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
+    dense = completion and n >= max(DENSE_FROM_ROBOTS, DENSE_FROM * space.graph.node_count)
+    if dense:
+        first = Pass(list(range(n)), ReservationTable(space.graph, gap=gap), failed={i: DENSE_REASON for i in range(n)},
+                     untried=n)
+    else:
+        first = plan_in_order(problem, space, list(range(n)), set(), plan_robot, expansion_budget,
+                              gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
     tried = _Attempts(first)
     note = ""
-    stats: dict[str, Any] = {"gap": gap, "first_attempt_gave_up_on": first.untried}
+    stats: dict[str, Any] = {"gap": gap, "first_attempt_gave_up_on": first.untried, "dense": dense}
     if completion and first.failed and few is not None and len(first.failed) <= few:
         # few robots failed: the ordered retries, while each one gains
         tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
