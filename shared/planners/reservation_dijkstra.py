@@ -47,6 +47,8 @@ from typing import Any
 
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners import lacam
+from chronofleet.shared.planners.joint_steps import JointSteps
+from chronofleet.shared.planners.local_repair import repair_failed
 from chronofleet.shared.planners.problem import Agent, Problem
 from chronofleet.shared.planners.results import build_plan
 from chronofleet.shared.planners.safe_interval_search import default_search
@@ -64,7 +66,7 @@ at high density a pass of the fleet is slow and would otherwise leave lacam noth
 REPAIR_RESERVE = 0.1
 """The most of the time limit kept back from lacam for the retries and the repair, should lacam
 fail (half of what lacam leaves goes to the retries, the rest to the repair)."""
-RETRY_FAILED_SHARE = 0.01
+RETRY_FAILED_SHARE = 0.03
 """With completion, the ordered retries run only while at most this share of the robots (at least
 one) failed, and a pass gives up once more have failed: lacam then plans everyone.  Measured
 (MovingAI warehouse-10-20-10-2-1, random scens): where 1-3 of 200-400 robots fail, one retry
@@ -94,6 +96,9 @@ DENSE_FROM_ROBOTS = 100
 """... and at least this many robots: a first pass of a few robots costs next to nothing."""
 DENSE_REASON = "not searched for: the map is dense, lacam plans first"
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
+ORDERS = ("shortest-first", "input")
+"""The orders of the first attempt: robots with the shortest trips on the empty map first, or the
+input order (the paper's Algorithm 3)."""
 
 
 def plan(
@@ -104,6 +109,7 @@ def plan(
     time_limit: float | None = DEFAULT_TIME_LIMIT,
     gap: int = 0,
     completion: bool = True,
+    order: str | None = None,
 ) -> Plan:
     """Plan every robot of ``problem``; see the module docstring for the recovery rules.
 
@@ -111,6 +117,8 @@ def plan(
     coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
     None) bounds the whole call: robots not planned by then are unplanned.  With completion the
     first attempt stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
+    ``order`` is the order of the first attempt (:data:`ORDERS`; None: ``"shortest-first"`` with
+    completion, the paper's ``"input"`` order without).
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
@@ -118,21 +126,39 @@ def plan(
     space = problem.space
     plan_robot = default_search()
     n = len(problem.agents)
+    rule = order or ("shortest-first" if completion else "input")
+    if rule not in ORDERS:
+        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+    initial = list(range(n)) if rule == "input" else shortest_first(problem)
     few = max(1, int(RETRY_FAILED_SHARE * n)) if completion else None
     dense = completion and n >= max(DENSE_FROM_ROBOTS, DENSE_FROM * space.graph.node_count)
     if dense:
-        first = Pass(list(range(n)), ReservationTable(space.graph, gap=gap), failed={i: DENSE_REASON for i in range(n)},
+        first = Pass(initial, ReservationTable(space.graph, gap=gap), failed={i: DENSE_REASON for i in range(n)},
                      untried=n)
     else:
-        first = plan_in_order(problem, space, list(range(n)), set(), plan_robot, expansion_budget,
+        first = plan_in_order(problem, space, initial, set(), plan_robot, expansion_budget,
                               gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
     tried = _Attempts(first)
     note = ""
-    stats: dict[str, Any] = {"gap": gap, "first_attempt_gave_up_on": first.untried, "dense": dense}
+    stats: dict[str, Any] = {"gap": gap, "order": rule, "first_attempt_gave_up_on": first.untried, "dense": dense}
     if completion and first.failed and few is not None and len(first.failed) <= few:
-        # few robots failed: the ordered retries, while each one gains
-        tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
-                    give_up_after=few, while_gaining=True)
+        # few robots failed: plan each by moving the robots in its way (local_repair), then, for
+        # any left, the ordered retries while each one gains
+        repairs: dict[str, int] = {}
+
+        def repair(attempt: Pass) -> None:
+            _, counts = repair_failed(problem, attempt, plan_robot, expansion_budget, own_deadline)
+            attempt.repaired = not attempt.failed  # else every change was undone
+            for key, value in counts.items():
+                repairs[key] = repairs.get(key, 0) + value
+
+        repair(first)
+        if first.failed:
+            tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
+                        give_up_after=few, while_gaining=True)
+            if tried.best.failed and len(tried.best.failed) <= few and not tried.best.untried:
+                repair(tried.best)
+        stats["local_repair"] = repairs
     if tried.best.failed and completion:
         # hand over: lacam plans every robot, suggested the routes found (see above); keep some
         # time back for more retries and the repair, should lacam fail
@@ -176,6 +202,13 @@ def plan(
     found = {problem.agents[i].id: pc for i, pc in final.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
     return build_plan(problem, NAME, found, failed, stats)
+
+
+def shortest_first(problem: Problem) -> list[int]:
+    """Robot indices by their steps to go on the empty map, shortest first (ties in input order)."""
+    model = JointSteps(problem.space)
+    steps = [float(model.steps_to_go(problem.goal_index(a))[problem.start_index(a)]) for a in problem.agents]
+    return sorted(range(len(steps)), key=lambda i: steps[i])
 
 
 def _suggested_routes(problem: Problem, best: Pass) -> list[list[int] | None] | None:

@@ -37,6 +37,9 @@ class Pass:
     """Robots that kept their path from the pass before (see :func:`plan_in_order`)."""
     untried: int = 0
     """Robots never searched for because the pass gave up (``give_up_after``); among ``failed``."""
+    repaired: bool = False
+    """Robots were planned again after the pass (:mod:`chronofleet.shared.planners.local_repair`): its
+    paths are then no longer each least-cost after those before it, so a retry keeps none of them."""
 
     @property
     def tried(self) -> int:
@@ -74,7 +77,7 @@ def plan_in_order(problem: Problem, space: SearchSpace, order: list[int], stuck:
     for i in order:
         if i in stuck:
             table.park(problem.agents[i].id, problem.start_index(problem.agents[i]), 0)
-    superset = previous is not None and not stuck
+    superset = previous is not None and not stuck and not previous.repaired
     previous_rank = {r: k for k, r in enumerate(previous.order)} if previous is not None else {}
     last_rank = -1
     for i in order:
