@@ -112,14 +112,31 @@ def test_reordering_rescues_a_robot_boxed_in_by_an_earlier_one():
     assert audit_plan(graph, plan.to_dict()).ok
 
 
-def test_with_completion_a_few_failed_robots_are_rescued_by_a_retry():
-    """At most RETRY_FAILED_SHARE of the robots failed (here one of two): the ordered retry runs
-    before any hand-over, and plans them all."""
+def test_with_completion_a_few_failed_robots_are_rescued_by_the_local_repair():
+    """At most RETRY_FAILED_SHARE of the robots failed (here one of two): the local repair plans
+    it by planning the robot in its way again, before any retry or hand-over."""
     passable = [[True, True, True, True, True], [False, False, True, False, False]]
     graph = grid_from_passable(passable)
     agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0")]
     plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
     assert {r.id for r in plan.robots} == {"0", "1"} and not plan.unplanned
+    assert plan.stats["local_repair"]["repaired"] == 1 and plan.stats["local_repair"]["undone"] == 0
+    assert plan.stats["attempts"] == 1 and "completed_by" not in plan.stats
+    assert audit_plan(graph, plan.to_dict()).ok
+
+
+def test_with_completion_what_the_repair_leaves_goes_to_the_ordered_retry(monkeypatch):
+    """Without a group that helps (no group sizes), the repair changes nothing and the ordered
+    retry runs before any hand-over, and plans them all."""
+    from chronofleet.shared.planners import local_repair
+
+    monkeypatch.setattr(local_repair, "GROUP_SIZES", ())
+    passable = [[True, True, True, True, True], [False, False, True, False, False]]
+    graph = grid_from_passable(passable)
+    agents = [Agent("0", "1,0", "2,0"), Agent("1", "2,1", "4,0")]
+    plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel(wd=1.0, wp=0.0)))
+    assert {r.id for r in plan.robots} == {"0", "1"} and not plan.unplanned
+    assert plan.stats["local_repair"]["repaired"] == 0
     assert plan.stats["attempts"] == 2 and "completed_by" not in plan.stats
     assert audit_plan(graph, plan.to_dict()).ok
 
@@ -143,7 +160,8 @@ def test_with_completion_too_many_failures_hand_over_to_lacam_at_once():
     assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
     assert plan.stats["attempts"] == 1
     assert plan.stats["first_attempt_gave_up_on"] == 1
-    assert plan.stats["completion"]["suggested_routes"] == 0  # 2 routes of 5 robots: from scratch
+    assert plan.stats["completion"]["routes_from_pass"] == 0  # 2 routes of 5 robots: shortest routes for all
+    assert plan.stats["completion"]["suggested_routes"] == 5
     assert audit_plan(problem.graph, plan.to_dict()).ok
 
 
@@ -152,7 +170,8 @@ def test_lacam_is_suggested_the_routes_found_when_few_robots_failed(monkeypatch)
     monkeypatch.setattr(reservation_dijkstra, "SUGGEST_ROUTES_FROM", 0.4)
     plan = reservation_dijkstra.plan(problem)
     assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
-    assert plan.stats["completion"]["suggested_routes"] == 2
+    assert plan.stats["completion"]["routes_from_pass"] == 2
+    assert plan.stats["completion"]["suggested_routes"] == 5
     assert audit_plan(problem.graph, plan.to_dict()).ok
 
 

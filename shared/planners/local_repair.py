@@ -52,10 +52,9 @@ def repair_failed(problem: Problem, attempt: Pass, search: Search, budget: int,
     least-cost in order, which the retries rely on to keep them)."""
     agents = problem.agents
     space = problem.space
-    table = attempt.table
     graph = space.graph
     model = JointSteps(space)
-    neighbours = [sorted({int(graph.edge_target[e]) for e in graph.out_edges[v]}) for v in range(graph.node_count)]
+    neighbours = node_neighbours(graph)
     rank = {r: k for k, r in enumerate(attempt.order)}
     index_of = {a.id: i for i, a in enumerate(agents)}
     counts = {"repaired": 0, "groups_tried": 0, "searches": 0, "rounds": 0, "undone": 0}
@@ -92,7 +91,7 @@ def _repair_round(problem: Problem, attempt: Pass, search: Search, budget: int, 
         if deadline is not None and time.perf_counter() > deadline:
             break
         start, goal = problem.start_index(agents[r]), problem.goal_index(agents[r])
-        route = _route(model.steps_to_go(goal), neighbours, start, goal)
+        route = shortest_route(model.steps_to_go(goal), neighbours, start, goal)
         if not route:
             continue  # its goal cannot be reached at all
         for size in GROUP_SIZES:
@@ -126,7 +125,12 @@ def _repair_round(problem: Problem, attempt: Pass, search: Search, budget: int, 
                     table.reserve(agents[i].id, old[i][0])
 
 
-def _route(steps_to_go: np.ndarray, neighbours: list[list[int]], start: int, goal: int) -> list[int]:
+def node_neighbours(graph) -> list[list[int]]:
+    """Every node's successors on the map (sorted, each once)."""
+    return [sorted({int(graph.edge_target[e]) for e in graph.out_edges[v]}) for v in range(graph.node_count)]
+
+
+def shortest_route(steps_to_go: np.ndarray, neighbours: list[list[int]], start: int, goal: int) -> list[int]:
     """One shortest route from ``start`` to ``goal`` on the empty map (empty if there is none)."""
     if not np.isfinite(steps_to_go[start]):
         return []

@@ -48,7 +48,7 @@ from typing import Any
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners import lacam
 from chronofleet.shared.planners.joint_steps import JointSteps
-from chronofleet.shared.planners.local_repair import repair_failed
+from chronofleet.shared.planners.local_repair import node_neighbours, repair_failed, shortest_route
 from chronofleet.shared.planners.problem import Agent, Problem
 from chronofleet.shared.planners.results import build_plan
 from chronofleet.shared.planners.safe_interval_search import default_search
@@ -165,10 +165,11 @@ def plan(
         now = time.perf_counter()
         left = None if time_limit is None else max(0.0, began + time_limit - now - min(
             REPAIR_RESERVE * time_limit, 2.0 * (now - began) / tried.count))
-        routes = _suggested_routes(problem, tried.best)
+        routes, from_pass = _suggested_routes(problem, tried.best)
         completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap, routes=routes)
         stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
-        stats["completion"]["suggested_routes"] = sum(r is not None for r in routes or [])
+        stats["completion"]["suggested_routes"] = sum(r is not None for r in routes)
+        stats["completion"]["routes_from_pass"] = from_pass
         if not completed.unplanned:
             completed.planner = NAME
             completed.stats = {**completed.stats, **stats, **tried.stats(), "expansions": tried.expansions,
@@ -211,14 +212,23 @@ def shortest_first(problem: Problem) -> list[int]:
     return sorted(range(len(steps)), key=lambda i: steps[i])
 
 
-def _suggested_routes(problem: Problem, best: Pass) -> list[list[int] | None] | None:
-    """The routes found, for lacam to try first (LaCAM3's "scatter"), if they are at least
-    :data:`SUGGEST_ROUTES_FROM` of the robots; else None (lacam from scratch)."""
-    if not best.found or len(best.found) < SUGGEST_ROUTES_FROM * len(problem.agents):
-        return None
+def _suggested_routes(problem: Problem, best: Pass) -> tuple[list[list[int] | None], int]:
+    """Routes for lacam to try first (LaCAM3's "scatter" data): the paths found, if they are at
+    least :data:`SUGGEST_ROUTES_FROM` of the robots, and a shortest route on the empty map for
+    every other robot (:func:`~chronofleet.shared.planners.local_repair.shortest_route`); and how
+    many of them are paths found."""
+    use_found = bool(best.found) and len(best.found) >= SUGGEST_ROUTES_FROM * len(problem.agents)
     V = problem.space.graph.node_count
-    return [[v for v in best.found[i][0].positions if v < V] if i in best.found else None
-            for i in range(len(problem.agents))]
+    model = JointSteps(problem.space)
+    neighbours = node_neighbours(problem.space.graph)
+    routes: list[list[int] | None] = []
+    for i, agent in enumerate(problem.agents):
+        if use_found and i in best.found:
+            routes.append([v for v in best.found[i][0].positions if v < V])
+        else:
+            goal = problem.goal_index(agent)
+            routes.append(shortest_route(model.steps_to_go(goal), neighbours, problem.start_index(agent), goal) or None)
+    return routes, len(best.found) if use_found else 0
 
 
 class _Attempts:
