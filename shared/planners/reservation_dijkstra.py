@@ -129,9 +129,9 @@ def plan(
     rule = order or ("shortest-first" if completion else "input")
     if rule not in ORDERS:
         raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
-    initial = list(range(n)) if rule == "input" else shortest_first(problem)
     few = max(1, int(RETRY_FAILED_SHARE * n)) if completion else None
     dense = completion and n >= max(DENSE_FROM_ROBOTS, DENSE_FROM * space.graph.node_count)
+    initial = list(range(n)) if rule == "input" or dense else shortest_first(problem)
     if dense:
         first = Pass(initial, ReservationTable(space.graph, gap=gap), failed={i: DENSE_REASON for i in range(n)},
                      untried=n)
