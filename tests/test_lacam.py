@@ -363,6 +363,22 @@ def test_refinement_never_makes_the_solution_worse():
     assert_plan_is_sound(prob, refined, 0)
 
 
+def test_a_refine_share_refines_after_the_first_solution():
+    """``refine_share`` (the completion's budget) goes on after the first solution even with
+    ``refine_time=0``, and never returns a worse plan."""
+    g = grid(["......", ".@..@.", "......", ".@..@."])
+    rng = random.Random(3)
+    cells = list(g.nodes)
+    chosen = rng.sample(cells, 12)
+    prob = Problem(g, [Agent(str(i), chosen[i], chosen[6 + i]) for i in range(6)])
+    first = lacam.plan(prob, time_limit=20, refine_time=0)
+    shared = lacam.plan(prob, time_limit=20, refine_time=0, refine_share=1.0)
+    assert first.stats["outcome"] == "solved"
+    assert shared.stats["outcome"] != "solved"  # it refined: to its deadline, or to the optimum
+    assert shared.stats["search_cost"] <= first.stats["search_cost"] + 1e-9
+    assert_plan_is_sound(prob, shared, 0)
+
+
 def test_lacam_is_registered():
     assert PLANNERS["lacam"] is lacam.plan
 

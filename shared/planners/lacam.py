@@ -65,7 +65,7 @@ import math
 import random
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -161,6 +161,7 @@ def plan(
     swap: bool = True,
     order: str = "steps",
     routes: list[list[int] | None] | None = None,
+    refine_share: float = 0.0,
 ) -> Plan:
     """Plan every robot of ``problem`` together (see the module docstring).
 
@@ -168,12 +169,15 @@ def plan(
     be small); ``refine_time`` bounds the improvement after the first solution (None: until
     the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
     ``order`` is how PIBT ranks a robot's options (:data:`chronofleet.shared.planners.pibt.ORDERS`).
+    ``refine_share`` makes the improvement last at least that many times as long as the first
+    solution took (``refine_time`` then is the least it lasts; both within ``time_limit``): a
+    budget that scales with the instance, as ``reservation-dijkstra``'s completion uses it.
     ``routes`` suggests each robot a route (node indices, or None): from a node of its route, the
     move to the route's next node is tried first (LaCAM3's "scatter"; the search stays complete).
     """
     began = time.perf_counter()
     search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes)
-    outcome = search.run(began, time_limit, refine_time)
+    outcome = search.run(began, time_limit, refine_time, refine_share)
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
         "gap": gap,
@@ -237,7 +241,9 @@ class LaCAM:
             self._rows = np.arange(len(self.goals))
         self.start_codes = [model.situation(space.heading_state(problem.start_index(a), a.heading))
                             for a in problem.agents]
-        self.explored: dict[tuple[int, ...], Configuration] = {}
+        self.explored: dict[Any, Configuration] = {}
+        """Configurations by their key: the positions (a tuple, or the bytes of an array on the
+        compiled path), or the whole situations where headings and standing steps count."""
         self.goal: Configuration | None = None
         self.iterations = 0
         self.first_solution_s: float | None = None
@@ -245,7 +251,8 @@ class LaCAM:
         self._n = len(problem.agents)
 
     # -- the search ------------------------------------------------------------------------
-    def run(self, began: float, time_limit: float | None, refine_time: float | None) -> str:
+    def run(self, began: float, time_limit: float | None, refine_time: float | None,
+            refine_share: float = 0.0) -> str:
         """Search until solved (and refined), exhausted or out of time; say which."""
         deadline = math.inf if time_limit is None else began + time_limit
         for i, code in enumerate(self.start_codes):
@@ -271,9 +278,9 @@ class LaCAM:
                     if self.goal is None:
                         self.first_solution_s = now - began
                         if refine_time is not None:
-                            deadline = min(deadline, now + refine_time)
+                            deadline = min(deadline, now + max(refine_time, refine_share * (now - began)))
                     self.goal = node
-                    if refine_time == 0:
+                    if refine_time == 0 and refine_share == 0:
                         return "solved"
                 open_.pop()
                 continue
@@ -284,25 +291,27 @@ class LaCAM:
             if constraint is None:
                 open_.pop()
                 continue
+            codes: Any
+            positions: Any
             if self.compiled:
-                chosen = self.pibt.next_options(node.codes, node.order, constraint.fixed_options())
+                chosen = cast("CompiledPIBT", self.pibt).next_options(node.codes, node.order,
+                                                                      constraint.fixed_options())
                 if chosen is None:
                     continue
                 codes, positions, cost = self._advance(node, chosen)
                 known = self.explored.get(positions.tobytes())
             else:
-                steps = self.pibt.next_steps(node.codes, node.order, constraint.fixed())
+                steps = cast(PIBT, self.pibt).next_steps(node.codes, node.order, constraint.fixed())
                 if steps is None:
                     continue
                 codes = [s.situation for s in steps]
                 positions = tuple(s.position for s in steps)
                 known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
+                cost = self._step_cost(node, steps)
             if known is not None:
                 self._relink(node, known)
                 open_.append(start if rng.random() < RESTART_PROBABILITY else known)
             else:
-                if not self.compiled:
-                    cost = self._step_cost(node, steps)
                 open_.append(self._new_configuration(codes, node, node.g + cost, positions))
         return "exhausted" if self.goal is None else "solved, optimal for the search"
 

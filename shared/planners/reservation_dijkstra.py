@@ -7,7 +7,20 @@ reserves it.  The search that finds it is the safe-interval search, compiled
 with the same result).  The paper leaves open what happens when a robot finds no free path; its
 "least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
 
-1. **Retries that change the order.**  If some robots failed, start again with the failed
+0. **With completion, shortest trips first and dense maps to lacam.**  The paper plans robots in
+   input order (kept with ``completion=False``, the paper's tables).  With completion the first
+   attempt plans them by their steps to go on the empty map, shortest first
+   (:func:`shortest_first`): a robot parked early on its goal then sends fewer later robots
+   round it.  Measured on MovingAI warehouse-10-20-10-2-1, one first pass, SOC in steps over the
+   BFS lower bound, input order against shortest first: 200 robots, scen 1: 1.21 against 1.02;
+   scen 3: 1.17 against 1.04; 400 robots, scen 1: 1.27 against 1.05 (LaCAM3's first solution:
+   1.06 and 1.17), with more robots failed (400, scen 1: 8 against 3), which the local repair
+   and the retries then plan.  Instances with at least :data:`DENSE_FROM` robots a node (and
+   :data:`DENSE_FROM_ROBOTS`) go to lacam at once, without a first pass.
+1. **The local repair of the few that failed** (with completion, while at most
+   :data:`RETRY_FAILED_SHARE` failed): each failed robot is planned by planning again only the
+   robots in its way (:mod:`chronofleet.shared.planners.local_repair`), all or nothing; then
+   **retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
    ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
    other robots keep their paths from the attempt before, in order, for as long as those are
@@ -24,7 +37,8 @@ with the same result).  The paper leaves open what happens when a robot finds no
    where more fail a retry is nearly a whole pass again (the failed robots go first, so most
    robots after them search again) and converges slower than lacam plans everyone, or not at all.
    lacam is suggested the routes found (LaCAM3's "scatter") when they are at least
-   :data:`SUGGEST_ROUTES_FROM` of the robots.  After a failed completion the retries run without
+   :data:`SUGGEST_ROUTES_FROM` of the robots, and a shortest route on the empty map for everyone
+   else.  After a failed completion the retries run without
    the rule, in half of the time left.  ``completion=False`` keeps the paper's method alone
    (``bench paper``): retries, then step 3.
 3. **Robots that are left stay put, and only the robots they are in the way of plan again**
@@ -92,6 +106,13 @@ before it handed over, lacam then 1.3 s; lacam alone 2.8 s (SOC/LB 3.19 against 
 pass's routes).  At 600 robots (0.105) a whole first pass plans 587 and its routes improve
 lacam's SOC/LB from 2.2 to 1.8, so it is kept there.  The small dense maps of issue 11
 (room-32-32-4, maze-32-32-2, random-32-32-20 at 0.29-0.49) gave up after a few robots anyway."""
+COMPLETION_REFINE = 0.25
+COMPLETION_REFINE_SHARE = 1.0
+"""lacam's improvement of its first solution (LaCAM*, re-linking to cheaper parents) in the
+completion: as long as the first solution took, and at least COMPLETION_REFINE seconds (within
+the time limit).  Measured, SOC/LB of the first solution -> after: room-32-32-4, 200 robots, scen
+1: 2.61 -> 2.46 in 0.2 s (LaCAM3's first: 2.41); random-32-32-20, 400 robots: 3.10 -> 3.02 in
+0.5 s (2.85)."""
 DENSE_FROM_ROBOTS = 100
 """... and at least this many robots: a first pass of a few robots costs next to nothing."""
 DENSE_REASON = "not searched for: the map is dense, lacam plans first"
@@ -166,7 +187,8 @@ def plan(
         left = None if time_limit is None else max(0.0, began + time_limit - now - min(
             REPAIR_RESERVE * time_limit, 2.0 * (now - began) / tried.count))
         routes, from_pass = _suggested_routes(problem, tried.best)
-        completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap, routes=routes)
+        completed = lacam.plan(problem, time_limit=left, refine_time=COMPLETION_REFINE, gap=gap, routes=routes,
+                               refine_share=COMPLETION_REFINE_SHARE)
         stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
         stats["completion"]["suggested_routes"] = sum(r is not None for r in routes)
         stats["completion"]["routes_from_pass"] = from_pass
