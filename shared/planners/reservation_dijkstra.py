@@ -106,6 +106,11 @@ before it handed over, lacam then 1.3 s; lacam alone 2.8 s (SOC/LB 3.19 against 
 pass's routes).  At 600 robots (0.105) a whole first pass plans 587 and its routes improve
 lacam's SOC/LB from 2.2 to 1.8, so it is kept there.  The small dense maps of issue 11
 (room-32-32-4, maze-32-32-2, random-32-32-20 at 0.29-0.49) gave up after a few robots anyway."""
+REPAIR_FAILED_SHARE = 0.01
+"""The local repair is tried on the first attempt only when at most this share of the robots
+failed (at least one).  Measured (warehouse, all or nothing): it planned every robot where one
+had failed (200 robots, scen 1: 8 searches; 400 robots, scen 3), not where 4, 8 or 10 of 400 had
+(it planned all but one, then undid it all: 1-2 s for nothing before the retries)."""
 COMPLETION_REFINE = 0.25
 COMPLETION_REFINE_SHARE = 1.0
 """lacam's improvement of its first solution (LaCAM*, re-linking to cheaper parents) in the
@@ -173,7 +178,8 @@ def plan(
             for key, value in counts.items():
                 repairs[key] = repairs.get(key, 0) + value
 
-        repair(first)
+        if len(first.failed) <= max(1, int(REPAIR_FAILED_SHARE * n)):
+            repair(first)
         if first.failed:
             tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
                         give_up_after=few, while_gaining=True)
