@@ -13,7 +13,7 @@ from __future__ import annotations
 import random
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from chronofleet.shared.costs import CostModel
@@ -104,6 +104,8 @@ def test_lacam_finds_the_same_plan_with_either_pibt(monkeypatch_env, instance, w
         patch.setenv("CHRONOFLEET_PIBT", "readable")
         readable = lacam.plan(prob, time_limit=20, refine_time=0, gap=gap, routes=routes)
     event(compiled.stats["outcome"])
+    # a search cut by its time limit stops at a different configuration on a faster PIBT
+    assume("timed out" not in (compiled.stats["outcome"], readable.stats["outcome"]))
     assert compiled.stats["outcome"] == readable.stats["outcome"]
     assert compiled.stats["configurations"] == readable.stats["configurations"]
     assert compiled.to_dict()["robots"] == readable.to_dict()["robots"]

@@ -136,8 +136,11 @@ class Configuration:
         self.codes = codes
         self.positions = positions
         self.parent = parent
-        self.successors: set[Configuration] = set()
-        """Configurations one joint step away (moves need not be reversible: lanes, one-way edges)."""
+        self.successors: dict[Configuration, None] = {}
+        """Configurations one joint step away (moves need not be reversible: lanes, one-way edges),
+        in the order they were found: a set would be walked in the order of memory addresses,
+        and LaCAM*'s re-linking, which keeps the first of equally cheap parents, would make a
+        seeded search come out differently from run to run."""
         self.g = g
         self.h = h
         self.priorities = priorities
@@ -354,7 +357,7 @@ class LaCAM:
         node = Configuration(codes, positions, parent, g, h, priorities, order)
         node.done = positions == self.goal_positions
         if parent is not None:
-            parent.successors.add(node)
+            parent.successors[node] = None
         self.explored[tuple(codes) if model.exact_keys else positions] = node
         return node
 
@@ -375,7 +378,7 @@ class LaCAM:
         node = Configuration(codes, positions, parent, g, h, priorities, order)
         node.done = bool(np.array_equal(positions, self._goal_array))
         if parent is not None:
-            parent.successors.add(node)
+            parent.successors[node] = None
         self.explored[positions.tobytes()] = node
         return node
 
@@ -416,7 +419,7 @@ class LaCAM:
 
     def _relink(self, node: Configuration, known: Configuration) -> None:
         """LaCAM*: ``node`` leads to ``known``; pass any saving on through the known links."""
-        node.successors.add(known)
+        node.successors[known] = None
         queue = deque([node])
         while queue:
             here = queue.popleft()
