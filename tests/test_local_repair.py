@@ -96,7 +96,10 @@ def test_a_dense_instance_goes_to_lacam_without_a_first_pass(monkeypatch):
     plan = reservation_dijkstra.plan(problem)
     assert plan.stats["dense"] and plan.stats["completed_by"] == "lacam" and not plan.unplanned
     assert plan.stats["expansions"] == 0  # nobody was searched for alone
-    assert plan.stats["completion"]["suggested_routes"] == 8  # a shortest route for each
+    assert plan.stats["completion"]["routes_from_pass"] == 0
+    assert set(plan.stats["completion"]["tried"]) == {"shortest routes", "scatter"}
+    assert plan.stats["completion"]["chosen_routes"] in plan.stats["completion"]["tried"]
     assert audit_plan(graph, plan.to_dict()).ok
-    sparse = reservation_dijkstra.plan(Problem(graph, problem.agents[:4]))
+    wide = grid_from_passable([[True] * 10 for _ in range(6)])  # 4 robots on 60 cells: 0.07 a node
+    sparse = reservation_dijkstra.plan(Problem(wide, problem.agents[:4]))
     assert not sparse.stats["dense"]

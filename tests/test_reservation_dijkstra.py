@@ -160,8 +160,7 @@ def test_with_completion_too_many_failures_hand_over_to_lacam_at_once():
     assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
     assert plan.stats["attempts"] == 1
     assert plan.stats["first_attempt_gave_up_on"] == 1
-    assert plan.stats["completion"]["routes_from_pass"] == 0  # 2 routes of 5 robots: shortest routes for all
-    assert plan.stats["completion"]["suggested_routes"] == 5
+    assert plan.stats["completion"]["routes_from_pass"] == 0  # 2 routes of 5 robots: not suggested
     assert audit_plan(problem.graph, plan.to_dict()).ok
 
 
@@ -171,7 +170,6 @@ def test_lacam_is_suggested_the_routes_found_when_few_robots_failed(monkeypatch)
     plan = reservation_dijkstra.plan(problem)
     assert not plan.unplanned and plan.stats["completed_by"] == "lacam"
     assert plan.stats["completion"]["routes_from_pass"] == 2
-    assert plan.stats["completion"]["suggested_routes"] == 5
     assert audit_plan(problem.graph, plan.to_dict()).ok
 
 

@@ -165,6 +165,7 @@ def plan(
     order: str = "steps",
     routes: list[list[int] | None] | None = None,
     refine_share: float = 0.0,
+    scatter: float = 0.0,
 ) -> Plan:
     """Plan every robot of ``problem`` together (see the module docstring).
 
@@ -175,11 +176,14 @@ def plan(
     ``refine_share`` makes the improvement last at least that many times as long as the first
     solution took (``refine_time`` then is the least it lasts; both within ``time_limit``): a
     budget that scales with the instance, as ``reservation-dijkstra``'s completion uses it.
+    ``scatter`` (seconds, 0: none) first chooses every robot without a suggested route one that
+    crosses as few others as possible (:mod:`chronofleet.shared.planners.scatter`, LaCAM3's
+    "space utilization optimization"), within that time.
     ``routes`` suggests each robot a route (node indices, or None): from a node of its route, the
     move to the route's next node is tried first (LaCAM3's "scatter"; the search stays complete).
     """
     began = time.perf_counter()
-    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes)
+    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes, scatter=scatter)
     outcome = search.run(began, time_limit, refine_time, refine_share)
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
@@ -189,6 +193,8 @@ def plan(
         "first_solution_s": None if search.first_solution_s is None else round(search.first_solution_s, 6),
         "outcome": outcome,
     }
+    if search.scatter_stats:
+        stats["scatter"] = search.scatter_stats
     if outcome == "timed out":
         stats["timed_out"] = True
     if search.goal is None:
@@ -214,7 +220,7 @@ class LaCAM:
     """One LaCAM* search over one problem (the state of :func:`plan`)."""
 
     def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps",
-                 routes: list[list[int] | None] | None = None):
+                 routes: list[list[int] | None] | None = None, scatter: float = 0.0):
         self.problem = problem
         space = problem.space
         if gap not in (0, 1):
@@ -228,6 +234,9 @@ class LaCAM:
         self.ties = TieBreaker(seed)
         self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.ties, order, route)
                        for goal, route in zip(self.goals, routes)]
+        self.scatter_stats: dict[str, Any] = {}
+        if scatter > 0 and any(route is None for route in routes):
+            self._scatter(problem, routes, seed, scatter)
         self.exact_bound = order == "cost"
         """Whether configurations are bounded by the heading-aware cost-to-go (else by the steps
         to go times the cheapest step, a weaker bound that costs no Dijkstra over the states)."""
@@ -252,6 +261,18 @@ class LaCAM:
         self.first_solution_s: float | None = None
         self.robot_reasons: dict[int, str] = {}
         self._n = len(problem.agents)
+
+    def _scatter(self, problem: Problem, routes: list[list[int] | None], seed: int, budget: float) -> None:
+        """Suggest every robot without a route one of few crossings (module scatter)."""
+        from chronofleet.shared.planners.local_repair import node_neighbours
+        from chronofleet.shared.planners.scatter import scatter_routes  # numba: loaded by code that plans
+
+        found, self.scatter_stats = scatter_routes(
+            node_neighbours(problem.space.graph), [g.steps_to_go for g in self.guides],
+            [problem.start_index(a) for a in problem.agents], self.goals, seed=seed, budget_s=budget)
+        for guide, given, route in zip(self.guides, routes, found):
+            if given is None and route:
+                guide.suggest(route)
 
     # -- the search ------------------------------------------------------------------------
     def run(self, began: float, time_limit: float | None, refine_time: float | None,

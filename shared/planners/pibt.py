@@ -116,10 +116,15 @@ class RobotGuide:
         """node -> the node this robot's suggested route goes to next from there (LaCAM3's
         "scatter" data): that move is tried first, before the ranked options."""
         if route:
-            nodes = [v for k, v in enumerate(route) if k == 0 or v != route[k - 1]]
-            for here, there in zip(nodes, nodes[1:]):
-                if here != goal:  # on its goal a robot parks, whatever the route did before
-                    self.suggested[here] = there
+            self.suggest(route)
+
+    def suggest(self, route: list[int]) -> None:
+        """Try the moves of ``route`` (node indices) first, from each of its nodes but the goal."""
+        self.suggested = {}
+        nodes = [v for k, v in enumerate(route) if k == 0 or v != route[k - 1]]
+        for here, there in zip(nodes, nodes[1:]):
+            if here != self.goal:  # on its goal a robot parks, whatever the route did before
+                self.suggested[here] = there
 
     @property
     def h(self) -> np.ndarray:

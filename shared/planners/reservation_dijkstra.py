@@ -96,7 +96,7 @@ configurations (278 -> 368); 1,000 robots, scen 1: 2.54 -> 3.19 (940 of 1,000). 
 pass gave up early, the routes are those of the first robots, planned around robots that then
 never moved: room-32-32-4, 200 robots, scen 1: 2.70 -> 2.51 (83 of 200); scen 2: 2.81 -> 2.71;
 random-32-32-20, 400 robots: 3.68 -> 3.32; maze-32-32-2, 200 robots: 2.64 -> 2.65 (40 of 200)."""
-DENSE_FROM = 0.15
+DENSE_FROM = 0.1
 """With completion, at this many robots per node of the map or more lacam plans first, without a
 first pass: there the paper's method fails more than :data:`RETRY_FAILED_SHARE` of the robots
 anyway, and its pass up to the hand-over costs several times what lacam does.  Measured on
@@ -111,7 +111,16 @@ REPAIR_FAILED_SHARE = 0.01
 failed (at least one).  Measured (warehouse, all or nothing): it planned every robot where one
 had failed (200 robots, scen 1: 8 searches; 400 robots, scen 3), not where 4, 8 or 10 of 400 had
 (it planned all but one, then undid it all: 1-2 s for nothing before the retries)."""
-COMPLETION_REFINE = 0.25
+SCATTER_BUDGET = 1.0
+SCATTER_SHARE = 0.1
+"""The completion runs lacam twice and keeps the cheaper plan (sum of costs): the robots without
+a path found are suggested a shortest route on the empty map, then routes of few crossings
+(scatter, :mod:`chronofleet.shared.planners.scatter`), which may take this long, at most this share
+of what is left.  Measured (SOC/LB, lacam's plan, shortest routes -> scatter): warehouse, 600
+robots, scen 1: 2.11 -> 1.75; room-32-32-4, 200 robots, scens 1-3: 2.46 -> 2.34, 2.52 -> 2.46,
+2.49 -> 2.44; but maze-32-32-2, 200 / 300 robots: 2.38 -> 2.72, 3.90 -> 4.63; random-32-32-20,
+400: 3.10 -> 3.29 (corridors, where routes of few crossings are detours)."""
+COMPLETION_REFINE = 0.1
 COMPLETION_REFINE_SHARE = 1.0
 """lacam's improvement of its first solution (LaCAM*, re-linking to cheaper parents) in the
 completion: as long as the first solution took, and at least COMPLETION_REFINE seconds (within
@@ -192,12 +201,7 @@ def plan(
         now = time.perf_counter()
         left = None if time_limit is None else max(0.0, began + time_limit - now - min(
             REPAIR_RESERVE * time_limit, 2.0 * (now - began) / tried.count))
-        routes, from_pass = _suggested_routes(problem, tried.best)
-        completed = lacam.plan(problem, time_limit=left, refine_time=COMPLETION_REFINE, gap=gap, routes=routes,
-                               refine_share=COMPLETION_REFINE_SHARE)
-        stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
-        stats["completion"]["suggested_routes"] = sum(r is not None for r in routes)
-        stats["completion"]["routes_from_pass"] = from_pass
+        completed, stats["completion"] = _complete(problem, tried.best, left, gap)
         if not completed.unplanned:
             completed.planner = NAME
             completed.stats = {**completed.stats, **stats, **tried.stats(), "expansions": tried.expansions,
@@ -240,22 +244,49 @@ def shortest_first(problem: Problem) -> list[int]:
     return sorted(range(len(steps)), key=lambda i: steps[i])
 
 
+def _complete(problem: Problem, best: Pass, left: float | None, gap: int) -> tuple[Plan, dict[str, Any]]:
+    """lacam's plan of every robot, the cheaper of two (see :data:`SCATTER_BUDGET`): suggested
+    the paths found (if at least :data:`SUGGEST_ROUTES_FROM` of the robots) and, for everyone
+    else, a shortest route on the empty map, or routes of few crossings (scatter)."""
+    began = time.perf_counter()
+    routes, from_pass = _suggested_routes(problem, best)
+    model = JointSteps(problem.space)
+    neighbours = node_neighbours(problem.space.graph)
+    shortest = [route if route is not None else
+                shortest_route(model.steps_to_go(problem.goal_index(a)), neighbours, problem.start_index(a),
+                               problem.goal_index(a)) or None
+                for route, a in zip(routes, problem.agents)]
+    tries = []
+    plain = lacam.plan(problem, time_limit=left, refine_time=COMPLETION_REFINE, gap=gap, routes=shortest,
+                       refine_share=COMPLETION_REFINE_SHARE)
+    tries.append(("shortest routes", plain))
+    spent = time.perf_counter() - began
+    rest = None if left is None else left - spent
+    if rest is None or rest > spent:
+        scattered = lacam.plan(problem, time_limit=rest, refine_time=COMPLETION_REFINE, gap=gap, routes=routes,
+                               refine_share=COMPLETION_REFINE_SHARE,
+                               scatter=min(SCATTER_BUDGET, SCATTER_SHARE * (rest if rest is not None else 60.0)))
+        tries.append(("scatter", scattered))
+    solved = [(sum(r.cost for r in plan.robots), k, name, plan) for k, (name, plan) in enumerate(tries)
+              if not plan.unplanned]
+    name, chosen = min(solved)[2:] if solved else tries[-1]
+    info: dict[str, Any] = {k: chosen.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
+    info.update(chosen_routes=name, routes_from_pass=from_pass,
+                tried={n: (round(sum(r.cost for r in p.robots), 6) if not p.unplanned else p.stats["outcome"])
+                       for n, p in tries})
+    return chosen, info
+
+
 def _suggested_routes(problem: Problem, best: Pass) -> tuple[list[list[int] | None], int]:
     """Routes for lacam to try first (LaCAM3's "scatter" data): the paths found, if they are at
-    least :data:`SUGGEST_ROUTES_FROM` of the robots, and a shortest route on the empty map for
-    every other robot (:func:`~chronofleet.shared.planners.local_repair.shortest_route`); and how
+    least :data:`SUGGEST_ROUTES_FROM` of the robots, else none (lacam then chooses routes of few
+    crossings, :mod:`~chronofleet.shared.planners.scatter`, for every robot without one); and how
     many of them are paths found."""
     use_found = bool(best.found) and len(best.found) >= SUGGEST_ROUTES_FROM * len(problem.agents)
     V = problem.space.graph.node_count
-    model = JointSteps(problem.space)
-    neighbours = node_neighbours(problem.space.graph)
-    routes: list[list[int] | None] = []
-    for i, agent in enumerate(problem.agents):
-        if use_found and i in best.found:
-            routes.append([v for v in best.found[i][0].positions if v < V])
-        else:
-            goal = problem.goal_index(agent)
-            routes.append(shortest_route(model.steps_to_go(goal), neighbours, problem.start_index(agent), goal) or None)
+    routes: list[list[int] | None] = [[v for v in best.found[i][0].positions if v < V]
+                                      if use_found and i in best.found else None
+                                      for i in range(len(problem.agents))]
     return routes, len(best.found) if use_found else 0
 
 
