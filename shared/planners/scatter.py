@@ -203,7 +203,7 @@ def scatter_routes(neighbours: list[list[int]], steps_to_go: list[np.ndarray], s
     robots = [i for i in range(K) if reachable[i]]
     meetings = 0
     sweeps = 0
-    best = (None, None)
+    best: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
     best_meetings = None
     while sweeps < MAX_SWEEPS:
         rng.shuffle(robots)
