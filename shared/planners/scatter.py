@@ -187,6 +187,8 @@ def scatter_routes(neighbours: list[list[int]], steps_to_go: list[np.ndarray], s
     g = np.array(goals, dtype=np.int64)
     reachable = dist[np.arange(K), s] < UNREACHED
     longest = int(dist[np.arange(K), s][reachable].max(initial=0)) + margin + 1
+    if V >= FIELD or longest >= FIELD:  # the open list's packed keys would overflow: no routes
+        return [[] for _ in range(K)], {"sweeps": 0, "meetings": 0, "seconds": 0.0, "skipped": "map too large"}
     paths = np.zeros((K, longest + 1), dtype=np.int64)
     lengths = np.zeros(K, dtype=np.int64)
     counts = np.zeros((V, longest + 1), dtype=np.int32)
