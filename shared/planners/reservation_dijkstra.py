@@ -18,7 +18,7 @@ with the same result).  The paper leaves open what happens when a robot finds no
    and the retries then plan.  Instances with at least :data:`DENSE_FROM` robots a node (and
    :data:`DENSE_FROM_ROBOTS`) go to lacam at once, without a first pass.
 1. **The local repair of the few that failed** (with completion, while at most
-   :data:`RETRY_FAILED_SHARE` failed): each failed robot is planned by planning again only the
+   :data:`REPAIR_FAILED_SHARE` failed): each failed robot is planned by planning again only the
    robots in its way (:mod:`chronofleet.shared.planners.local_repair`), all or nothing; then
    **retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
@@ -37,8 +37,9 @@ with the same result).  The paper leaves open what happens when a robot finds no
    where more fail a retry is nearly a whole pass again (the failed robots go first, so most
    robots after them search again) and converges slower than lacam plans everyone, or not at all.
    lacam is suggested the routes found (LaCAM3's "scatter") when they are at least
-   :data:`SUGGEST_ROUTES_FROM` of the robots, and a shortest route on the empty map for everyone
-   else.  After a failed completion the retries run without
+   :data:`SUGGEST_ROUTES_FROM` of the robots; for the others lacam runs twice, with shortest
+   routes on the empty map and with routes of few crossings (scatter), and the cheaper plan is
+   kept (:data:`SCATTER_BUDGET`); it refines its first solution (:data:`COMPLETION_REFINE_SHARE`).  After a failed completion the retries run without
    the rule, in half of the time left.  ``completion=False`` keeps the paper's method alone
    (``bench paper``): retries, then step 3.
 3. **Robots that are left stay put, and only the robots they are in the way of plan again**
@@ -103,9 +104,11 @@ anyway, and its pass up to the hand-over costs several times what lacam does.  M
 MovingAI warehouse-10-20-10-2-1 (5,699 nodes), scen 1, at a load average of 5 on 2 cores, with
 the compiled PIBT: 1,000 robots (0.175 a node), the first pass planned 590-623 robots in 7-15 s
 before it handed over, lacam then 1.3 s; lacam alone 2.8 s (SOC/LB 3.19 against 2.79 with the
-pass's routes).  At 600 robots (0.105) a whole first pass plans 587 and its routes improve
-lacam's SOC/LB from 2.2 to 1.8, so it is kept there.  The small dense maps of issue 11
-(room-32-32-4, maze-32-32-2, random-32-32-20 at 0.29-0.49) gave up after a few robots anyway."""
+pass's routes).  At 600 robots (0.105 a node), scen 1: the shortest-first pass planned 445
+robots in 4-8 s before it handed over, and lacam's plan with its routes had SOC/LB 2.11; lacam
+alone with scatter's routes 1.75 in 1.5-3 s (with the input order's 587 routes: 1.8, after
+9-16 s).  The small dense maps of issue 11 (room-32-32-4, maze-32-32-2, random-32-32-20 at
+0.29-0.49 a node) gave up after a few robots anyway."""
 REPAIR_FAILED_SHARE = 0.01
 """The local repair is tried on the first attempt only when at most this share of the robots
 failed (at least one).  Measured (warehouse, all or nothing): it planned every robot where one
