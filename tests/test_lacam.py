@@ -363,6 +363,22 @@ def test_refinement_never_makes_the_solution_worse():
     assert_plan_is_sound(prob, refined, 0)
 
 
+def test_a_refine_share_refines_after_the_first_solution():
+    """``refine_share`` (the completion's budget) goes on after the first solution even with
+    ``refine_time=0``, and never returns a worse plan."""
+    g = grid(["......", ".@..@.", "......", ".@..@."])
+    rng = random.Random(3)
+    cells = list(g.nodes)
+    chosen = rng.sample(cells, 12)
+    prob = Problem(g, [Agent(str(i), chosen[i], chosen[6 + i]) for i in range(6)])
+    first = lacam.plan(prob, time_limit=20, refine_time=0)
+    shared = lacam.plan(prob, time_limit=20, refine_time=0, refine_share=1.0)
+    assert first.stats["outcome"] == "solved"
+    assert shared.stats["outcome"] != "solved"  # it refined: to its deadline, or to the optimum
+    assert shared.stats["search_cost"] <= first.stats["search_cost"] + 1e-9
+    assert_plan_is_sound(prob, shared, 0)
+
+
 def test_lacam_is_registered():
     assert PLANNERS["lacam"] is lacam.plan
 
@@ -440,7 +456,7 @@ def test_suggested_routes_leave_lacam_sound_and_complete(instance, seed):
 
 def test_a_suggested_route_is_tried_first_except_on_the_goal():
     from chronofleet.shared.planners.joint_steps import JointSteps
-    from chronofleet.shared.planners.pibt import RobotGuide
+    from chronofleet.shared.planners.pibt import RobotGuide, TieBreaker
 
     g = grid(["....", "...."])
     c = g.compile()
@@ -450,12 +466,12 @@ def test_a_suggested_route_is_tried_first_except_on_the_goal():
     # from 0,0 the best options lead right; the route goes down first, and passes the goal
     route = [idx[grid_node_id(0, 0)], idx[grid_node_id(0, 1)], idx[grid_node_id(1, 1)],
              idx[grid_node_id(3, 0)], idx[grid_node_id(3, 1)]]
-    guide = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0), route=route)
+    guide = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0), route=route)
     at_start = model.situation(c.search_space(CostModel()).state(idx[grid_node_id(0, 0)]))
     for _ in range(5):
         first = guide.options(at_start)[0]
         assert first.moves and first.node == idx[grid_node_id(0, 1)]
     on_goal = model.situation(c.search_space(CostModel()).state(goal))
     assert not guide.options(on_goal)[0].moves  # parks on its goal: no suggestion from there
-    plain = RobotGuide(model, goal, model.steps_to_go(goal), random.Random(0))
+    plain = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0))
     assert plain.options(at_start)[0].node == idx[grid_node_id(1, 0)]

@@ -65,16 +65,21 @@ import math
 import random
 import time
 from collections import deque
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
+
+import numpy as np
 
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners.joint_steps import JointSteps, Step
-from chronofleet.shared.planners.pibt import PIBT, RobotGuide
+from chronofleet.shared.planners.pibt import PIBT, RobotGuide, TieBreaker
 from chronofleet.shared.planners.problem import Problem
 from chronofleet.shared.planners.results import build_plan
 from chronofleet.shared.planners.retiming import retime
 from chronofleet.shared.reservations import ReservationConflict, ReservationTable, TimedPath
 from chronofleet.shared.search_space import INF
+
+if TYPE_CHECKING:
+    from chronofleet.shared.planners.compiled_pibt import CompiledPIBT
 
 NAME = "lacam"
 
@@ -91,12 +96,14 @@ RANDOM_PICK_PROBABILITY = 0.01
 class Constraint:
     """A node of a configuration's constraint tree: robot ``robot`` takes ``step``, after ``parent``'s."""
 
-    __slots__ = ("parent", "robot", "step", "depth")
+    __slots__ = ("parent", "robot", "step", "option", "depth")
 
-    def __init__(self, parent: "Constraint | None", robot: int, step: Step | None, depth: int):
+    def __init__(self, parent: "Constraint | None", robot: int, step: Step | None, depth: int, option: int = -1):
         self.parent = parent
         self.robot = robot
         self.step = step
+        self.option = option
+        """The index of ``step`` among the robot's options (what the compiled PIBT takes)."""
         self.depth = depth
 
     def fixed(self) -> list[tuple[int, Step]]:
@@ -107,19 +114,33 @@ class Constraint:
             node = node.parent
         return out
 
+    def fixed_options(self) -> list[tuple[int, int]]:
+        """:meth:`fixed` as (robot, option index) pairs."""
+        out = []
+        node: Constraint | None = self
+        while node is not None and node.step is not None:
+            out.append((node.robot, node.option))
+            node = node.parent
+        return out
+
 
 class Configuration:
     """A node of the high-level search: every robot's situation at one step, and what it led to."""
 
     __slots__ = ("codes", "positions", "parent", "successors", "g", "h", "priorities", "order", "tree", "done")
 
-    def __init__(self, codes: list[int], positions: tuple[int, ...], parent: "Configuration | None",
-                 g: float, h: float, priorities: list[float], order: list[int]):
+    def __init__(self, codes: Any, positions: Any, parent: "Configuration | None",
+                 g: float, h: float, priorities: Any, order: Any):
+        """``codes``, ``positions``, ``priorities`` and ``order`` are lists, or numpy arrays when
+        the compiled PIBT runs (:attr:`LaCAM.compiled`)."""
         self.codes = codes
         self.positions = positions
         self.parent = parent
-        self.successors: set[Configuration] = set()
-        """Configurations one joint step away (moves need not be reversible: lanes, one-way edges)."""
+        self.successors: dict[Configuration, None] = {}
+        """Configurations one joint step away (moves need not be reversible: lanes, one-way edges),
+        in the order they were found: a set would be walked in the order of memory addresses,
+        and LaCAM*'s re-linking, which keeps the first of equally cheap parents, would make a
+        seeded search come out differently from run to run."""
         self.g = g
         self.h = h
         self.priorities = priorities
@@ -143,6 +164,8 @@ def plan(
     swap: bool = True,
     order: str = "steps",
     routes: list[list[int] | None] | None = None,
+    refine_share: float = 0.0,
+    scatter: float = 0.0,
 ) -> Plan:
     """Plan every robot of ``problem`` together (see the module docstring).
 
@@ -150,12 +173,18 @@ def plan(
     be small); ``refine_time`` bounds the improvement after the first solution (None: until
     the time limit, as LaCAM* does; 0: return the first solution).  ``gap=1`` forbids following.
     ``order`` is how PIBT ranks a robot's options (:data:`chronofleet.shared.planners.pibt.ORDERS`).
+    ``refine_share`` makes the improvement last at least that many times as long as the first
+    solution took (``refine_time`` then is the least it lasts; both within ``time_limit``): a
+    budget that scales with the instance, as ``reservation-dijkstra``'s completion uses it.
+    ``scatter`` (seconds, 0: none) first chooses every robot without a suggested route one that
+    crosses as few others as possible (:mod:`chronofleet.shared.planners.scatter`, LaCAM3's
+    "space utilization optimization"), within that time.
     ``routes`` suggests each robot a route (node indices, or None): from a node of its route, the
     move to the route's next node is tried first (LaCAM3's "scatter"; the search stays complete).
     """
     began = time.perf_counter()
-    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes)
-    outcome = search.run(began, time_limit, refine_time)
+    search = LaCAM(problem, gap=gap, seed=seed, swap=swap, order=order, routes=routes, scatter=scatter)
+    outcome = search.run(began, time_limit, refine_time, refine_share)
     stats: dict[str, Any] = {
         "planning_time_s": round(time.perf_counter() - began, 6),
         "gap": gap,
@@ -164,6 +193,8 @@ def plan(
         "first_solution_s": None if search.first_solution_s is None else round(search.first_solution_s, 6),
         "outcome": outcome,
     }
+    if search.scatter_stats:
+        stats["scatter"] = search.scatter_stats
     if outcome == "timed out":
         stats["timed_out"] = True
     if search.goal is None:
@@ -175,11 +206,21 @@ def plan(
     return build_plan(problem, NAME, {problem.agents[i].id: pc for i, pc in enumerate(found)}, {}, stats)
 
 
+def make_pibt(model: JointSteps, guides: list[RobotGuide], swap: bool) -> "PIBT | CompiledPIBT":
+    """The compiled PIBT where it covers the model (unit lanes, instant turns), else the readable one;
+    both return the same joint steps (tests/test_compiled_pibt.py)."""
+    from chronofleet.shared.planners import compiled_pibt  # numba: loaded by code that plans
+
+    if compiled_pibt.fits(model, guides):
+        return compiled_pibt.CompiledPIBT(model, guides, swap=swap)
+    return PIBT(model, guides, swap=swap)
+
+
 class LaCAM:
     """One LaCAM* search over one problem (the state of :func:`plan`)."""
 
     def __init__(self, problem: Problem, gap: int = 0, seed: int = 0, swap: bool = True, order: str = "steps",
-                 routes: list[list[int] | None] | None = None):
+                 routes: list[list[int] | None] | None = None, scatter: float = 0.0):
         self.problem = problem
         space = problem.space
         if gap not in (0, 1):
@@ -190,24 +231,52 @@ class LaCAM:
         self.goals = [problem.goal_index(a) for a in problem.agents]
         self.goal_positions = tuple(self.goals)
         routes = routes or [None] * len(self.goals)
-        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.rng, order, route)
+        self.ties = TieBreaker(seed)
+        self.guides = [RobotGuide(model, goal, model.steps_to_go(goal), self.ties, order, route)
                        for goal, route in zip(self.goals, routes)]
+        self.scatter_stats: dict[str, Any] = {}
+        if scatter > 0 and any(route is None for route in routes):
+            self._scatter(problem, routes, seed, scatter)
         self.exact_bound = order == "cost"
         """Whether configurations are bounded by the heading-aware cost-to-go (else by the steps
         to go times the cheapest step, a weaker bound that costs no Dijkstra over the states)."""
         self.min_step_cost = space.min_step_cost
-        self.pibt = PIBT(model, self.guides, swap=swap)
+        self.pibt = make_pibt(model, self.guides, swap)
+        self.compiled = not isinstance(self.pibt, PIBT)
+        """Whether the compiled PIBT runs: then configurations hold numpy arrays, and a joint step
+        is worked out on them (:meth:`_advance`) rather than robot by robot in Python."""
+        if self.compiled:
+            arrays = space.move_arrays()
+            self._ptr, self._next_state, self._state_node = arrays.ptr, arrays.next_state, arrays.state_node
+            self._move_cost = arrays.cost
+            self._goal_array = np.array(self.goals, dtype=np.int64)
+            self._rows = np.arange(len(self.goals))
         self.start_codes = [model.situation(space.heading_state(problem.start_index(a), a.heading))
                             for a in problem.agents]
-        self.explored: dict[tuple[int, ...], Configuration] = {}
+        self.explored: dict[Any, Configuration] = {}
+        """Configurations by their key: the positions (a tuple, or the bytes of an array on the
+        compiled path), or the whole situations where headings and standing steps count."""
         self.goal: Configuration | None = None
         self.iterations = 0
         self.first_solution_s: float | None = None
         self.robot_reasons: dict[int, str] = {}
         self._n = len(problem.agents)
 
+    def _scatter(self, problem: Problem, routes: list[list[int] | None], seed: int, budget: float) -> None:
+        """Suggest every robot without a route one of few crossings (module scatter)."""
+        from chronofleet.shared.planners.local_repair import node_neighbours
+        from chronofleet.shared.planners.scatter import scatter_routes  # numba: loaded by code that plans
+
+        found, self.scatter_stats = scatter_routes(
+            node_neighbours(problem.space.graph), [g.steps_to_go for g in self.guides],
+            [problem.start_index(a) for a in problem.agents], self.goals, seed=seed, budget_s=budget)
+        for guide, given, route in zip(self.guides, routes, found):
+            if given is None and route:
+                guide.suggest(route)
+
     # -- the search ------------------------------------------------------------------------
-    def run(self, began: float, time_limit: float | None, refine_time: float | None) -> str:
+    def run(self, began: float, time_limit: float | None, refine_time: float | None,
+            refine_share: float = 0.0) -> str:
         """Search until solved (and refined), exhausted or out of time; say which."""
         deadline = math.inf if time_limit is None else began + time_limit
         for i, code in enumerate(self.start_codes):
@@ -233,9 +302,9 @@ class LaCAM:
                     if self.goal is None:
                         self.first_solution_s = now - began
                         if refine_time is not None:
-                            deadline = min(deadline, now + refine_time)
+                            deadline = min(deadline, now + max(refine_time, refine_share * (now - began)))
                     self.goal = node
-                    if refine_time == 0:
+                    if refine_time == 0 and refine_share == 0:
                         return "solved"
                 open_.pop()
                 continue
@@ -246,21 +315,50 @@ class LaCAM:
             if constraint is None:
                 open_.pop()
                 continue
-            steps = self.pibt.next_steps(node.codes, node.order, constraint.fixed())
-            if steps is None:
-                continue
-            codes = [s.situation for s in steps]
-            positions = tuple(s.position for s in steps)
-            known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
+            codes: Any
+            positions: Any
+            if self.compiled:
+                chosen = cast("CompiledPIBT", self.pibt).next_options(node.codes, node.order,
+                                                                      constraint.fixed_options())
+                if chosen is None:
+                    continue
+                codes, positions, cost = self._advance(node, chosen)
+                known = self.explored.get(positions.tobytes())
+            else:
+                steps = cast(PIBT, self.pibt).next_steps(node.codes, node.order, constraint.fixed())
+                if steps is None:
+                    continue
+                codes = [s.situation for s in steps]
+                positions = tuple(s.position for s in steps)
+                known = self.explored.get(tuple(codes) if self.model.exact_keys else positions)
+                cost = self._step_cost(node, steps)
             if known is not None:
                 self._relink(node, known)
                 open_.append(start if rng.random() < RESTART_PROBABILITY else known)
             else:
-                open_.append(self._new_configuration(codes, node, node.g + self._step_cost(node, steps), positions))
+                open_.append(self._new_configuration(codes, node, node.g + cost, positions))
         return "exhausted" if self.goal is None else "solved, optimal for the search"
 
-    def _new_configuration(self, codes: list[int], parent: Configuration | None, g: float,
-                           positions: tuple[int, ...] | None = None) -> Configuration:
+    def _advance(self, node: Configuration, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """The compiled path's joint step: the next codes and positions from each robot's chosen
+        option (0: stand, 1 + m: the m-th move), and its price for the search, as
+        :meth:`_step_cost` adds it (robot by robot, stands on the goal free)."""
+        codes = node.codes
+        moving = chosen > 0
+        move = np.where(moving, self._ptr[codes] + chosen - 1, 0)
+        after = np.where(moving, self._next_state[move], codes)
+        positions = self._state_node[after]
+        wait = self.model.wait_cost
+        costs = np.where(moving, self._move_cost[move], np.where(node.positions == self._goal_array, 0.0, wait))
+        cost = 0.0
+        for c in costs.tolist():  # in robot order, as _step_cost adds them (the same float sum)
+            cost += c
+        return after, positions, cost
+
+    def _new_configuration(self, codes: Any, parent: Configuration | None, g: float,
+                           positions: Any = None) -> Configuration:
+        if self.compiled:
+            return self._new_compiled_configuration(np.asarray(codes, dtype=np.int64), parent, g, positions)
         model, guides = self.model, self.guides
         if positions is None:
             positions = tuple(model.position(c) for c in codes)
@@ -280,8 +378,29 @@ class LaCAM:
         node = Configuration(codes, positions, parent, g, h, priorities, order)
         node.done = positions == self.goal_positions
         if parent is not None:
-            parent.successors.add(node)
+            parent.successors[node] = None
         self.explored[tuple(codes) if model.exact_keys else positions] = node
+        return node
+
+    def _new_compiled_configuration(self, codes: np.ndarray, parent: Configuration | None, g: float,
+                                    positions: np.ndarray | None) -> Configuration:
+        """:meth:`_new_configuration` on numpy arrays: the same bound, priorities and order."""
+        if positions is None:
+            positions = self._state_node[codes]
+        steps = self.pibt.dist[self._rows, positions]  # type: ignore[union-attr]
+        h = self.min_step_cost * float(steps.sum())  # whole steps: exact in any order
+        if parent is None:
+            top = float(steps.max(initial=0.0)) + 1.0
+            priorities = steps / top
+        else:
+            p = parent.priorities
+            priorities = np.where(positions == self._goal_array, p - np.floor(p), p + 1.0)
+        order = np.argsort(-priorities, kind="stable")  # nobody is inside a lane in this model
+        node = Configuration(codes, positions, parent, g, h, priorities, order)
+        node.done = bool(np.array_equal(positions, self._goal_array))
+        if parent is not None:
+            parent.successors[node] = None
+        self.explored[positions.tobytes()] = node
         return node
 
     def _next_constraint(self, node: Configuration) -> Constraint | None:
@@ -291,18 +410,18 @@ class LaCAM:
             return None
         constraint = node.tree.popleft()
         if constraint.depth < self._n:
-            i = node.order[constraint.depth]
-            options = list(self.model.steps(node.codes[i]))
+            i = int(node.order[constraint.depth])
+            options = list(enumerate(self.model.steps(int(node.codes[i]))))
             self.rng.shuffle(options)
-            for step in options:
-                node.tree.append(Constraint(constraint, i, step, constraint.depth + 1))
+            for k, step in options:
+                node.tree.append(Constraint(constraint, i, step, constraint.depth + 1, k))
         return constraint
 
     def _step_cost(self, node: Configuration, steps: list[Step]) -> float:
         """Price of a joint step for the search: the robots' step costs, stands on the goal free."""
         cost = 0.0
         goals = self.goals
-        positions = node.positions
+        positions = node.positions.tolist() if self.compiled else node.positions
         for i, step in enumerate(steps):
             if step.lane == -1 and positions[i] == goals[i]:
                 continue
@@ -311,8 +430,9 @@ class LaCAM:
 
     def _transition_cost(self, a: Configuration, b: Configuration) -> float:
         steps = []
-        for i, code in enumerate(a.codes):
-            step = self.model.step_to(code, b.positions[i])
+        b_positions = b.positions.tolist() if self.compiled else b.positions
+        for i, code in enumerate(a.codes.tolist() if self.compiled else a.codes):
+            step = self.model.step_to(code, b_positions[i])
             if step is None:  # cannot happen between linked configurations
                 return INF
             steps.append(step)
@@ -320,7 +440,7 @@ class LaCAM:
 
     def _relink(self, node: Configuration, known: Configuration) -> None:
         """LaCAM*: ``node`` leads to ``known``; pass any saving on through the known links."""
-        node.successors.add(known)
+        node.successors[known] = None
         queue = deque([node])
         while queue:
             here = queue.popleft()
@@ -353,8 +473,9 @@ class LaCAM:
         chain = self.configurations()
         model = self.model
         paths = []
+        columns = np.array([node.positions for node in chain], dtype=np.int64).T.tolist() if chain else []
         for i in range(self._n):
-            positions = [node.positions[i] for node in chain]
+            positions = columns[i]
             last = len(positions) - 1
             while last > 0 and positions[last - 1] == positions[last]:
                 last -= 1  # parked on the goal from here on
@@ -373,6 +494,13 @@ class LaCAM:
     def _cost_of(self, code: int, path: TimedPath) -> float:
         """The composite cost of a path, replayed step by step from situation ``code``."""
         model = self.model
+        if self.compiled:
+            from chronofleet.shared.planners.compiled_pibt import path_cost
+
+            found = path_cost(self._ptr, self.pibt.target, self._next_state, self._move_cost,  # type: ignore[union-attr]
+                              model.wait_cost, code, np.asarray(path.positions, dtype=np.int64))
+            assert found != INF, "plans are made of valid steps"
+            return found
         V = model.node_count
         cost = 0.0
         for p in path.positions[1:]:

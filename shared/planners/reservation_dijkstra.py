@@ -7,7 +7,20 @@ reserves it.  The search that finds it is the safe-interval search, compiled
 with the same result).  The paper leaves open what happens when a robot finds no free path; its
 "least-conflict fallback" would execute a colliding path.  chronofleet never does.  Instead:
 
-1. **Retries that change the order.**  If some robots failed, start again with the failed
+0. **With completion, shortest trips first and dense maps to lacam.**  The paper plans robots in
+   input order (kept with ``completion=False``, the paper's tables).  With completion the first
+   attempt plans them by their steps to go on the empty map, shortest first
+   (:func:`shortest_first`): a robot parked early on its goal then sends fewer later robots
+   round it.  Measured on MovingAI warehouse-10-20-10-2-1, one first pass, SOC in steps over the
+   BFS lower bound, input order against shortest first: 200 robots, scen 1: 1.21 against 1.02;
+   scen 3: 1.17 against 1.04; 400 robots, scen 1: 1.27 against 1.05 (LaCAM3's first solution:
+   1.06 and 1.17), with more robots failed (400, scen 1: 8 against 3), which the local repair
+   and the retries then plan.  Instances with at least :data:`DENSE_FROM` robots a node (and
+   :data:`DENSE_FROM_ROBOTS`) go to lacam at once, without a first pass.
+1. **The local repair of the few that failed** (with completion, while at most
+   :data:`REPAIR_FAILED_SHARE` failed): each failed robot is planned by planning again only the
+   robots in its way (:mod:`chronofleet.shared.planners.local_repair`), all or nothing; then
+   **retries that change the order.**  If some robots failed, start again with the failed
    robots first (they are usually boxed in by someone who passed their start), up to
    ``max_retries`` times, keeping the best attempt.  A retry re-plans only what changed: the
    other robots keep their paths from the attempt before, in order, for as long as those are
@@ -24,7 +37,9 @@ with the same result).  The paper leaves open what happens when a robot finds no
    where more fail a retry is nearly a whole pass again (the failed robots go first, so most
    robots after them search again) and converges slower than lacam plans everyone, or not at all.
    lacam is suggested the routes found (LaCAM3's "scatter") when they are at least
-   :data:`SUGGEST_ROUTES_FROM` of the robots.  After a failed completion the retries run without
+   :data:`SUGGEST_ROUTES_FROM` of the robots; for the others lacam runs twice, with shortest
+   routes on the empty map and with routes of few crossings (scatter), and the cheaper plan is
+   kept (:data:`SCATTER_BUDGET`); it refines its first solution (:data:`COMPLETION_REFINE_SHARE`).  After a failed completion the retries run without
    the rule, in half of the time left.  ``completion=False`` keeps the paper's method alone
    (``bench paper``): retries, then step 3.
 3. **Robots that are left stay put, and only the robots they are in the way of plan again**
@@ -47,6 +62,8 @@ from typing import Any
 
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners import lacam
+from chronofleet.shared.planners.joint_steps import JointSteps
+from chronofleet.shared.planners.local_repair import node_neighbours, repair_failed, shortest_route
 from chronofleet.shared.planners.problem import Agent, Problem
 from chronofleet.shared.planners.results import build_plan
 from chronofleet.shared.planners.safe_interval_search import default_search
@@ -64,7 +81,7 @@ at high density a pass of the fleet is slow and would otherwise leave lacam noth
 REPAIR_RESERVE = 0.1
 """The most of the time limit kept back from lacam for the retries and the repair, should lacam
 fail (half of what lacam leaves goes to the retries, the rest to the repair)."""
-RETRY_FAILED_SHARE = 0.01
+RETRY_FAILED_SHARE = 0.03
 """With completion, the ordered retries run only while at most this share of the robots (at least
 one) failed, and a pass gives up once more have failed: lacam then plans everyone.  Measured
 (MovingAI warehouse-10-20-10-2-1, random scens): where 1-3 of 200-400 robots fail, one retry
@@ -80,7 +97,46 @@ configurations (278 -> 368); 1,000 robots, scen 1: 2.54 -> 3.19 (940 of 1,000). 
 pass gave up early, the routes are those of the first robots, planned around robots that then
 never moved: room-32-32-4, 200 robots, scen 1: 2.70 -> 2.51 (83 of 200); scen 2: 2.81 -> 2.71;
 random-32-32-20, 400 robots: 3.68 -> 3.32; maze-32-32-2, 200 robots: 2.64 -> 2.65 (40 of 200)."""
+DENSE_FROM = 0.1
+"""With completion, at this many robots per node of the map or more lacam plans first, without a
+first pass: there the paper's method fails more than :data:`RETRY_FAILED_SHARE` of the robots
+anyway, and its pass up to the hand-over costs several times what lacam does.  Measured on
+MovingAI warehouse-10-20-10-2-1 (5,699 nodes), scen 1, at a load average of 5 on 2 cores, with
+the compiled PIBT: 1,000 robots (0.175 a node), the first pass planned 590-623 robots in 7-15 s
+before it handed over, lacam then 1.3 s; lacam alone 2.8 s (SOC/LB 3.19 against 2.79 with the
+pass's routes).  At 600 robots (0.105 a node), scen 1: the shortest-first pass planned 445
+robots in 4-8 s before it handed over, and lacam's plan with its routes had SOC/LB 2.11; lacam
+alone with scatter's routes 1.75 in 1.5-3 s (with the input order's 587 routes: 1.8, after
+9-16 s).  The small dense maps of issue 11 (room-32-32-4, maze-32-32-2, random-32-32-20 at
+0.29-0.49 a node) gave up after a few robots anyway."""
+REPAIR_FAILED_SHARE = 0.01
+"""The local repair is tried on the first attempt only when at most this share of the robots
+failed (at least one).  Measured (warehouse, all or nothing): it planned every robot where one
+had failed (200 robots, scen 1: 8 searches; 400 robots, scen 3), not where 4, 8 or 10 of 400 had
+(it planned all but one, then undid it all: 1-2 s for nothing before the retries)."""
+SCATTER_BUDGET = 1.0
+SCATTER_SHARE = 0.1
+"""The completion runs lacam twice and keeps the cheaper plan (sum of costs): the robots without
+a path found are suggested a shortest route on the empty map, then routes of few crossings
+(scatter, :mod:`chronofleet.shared.planners.scatter`), which may take this long, at most this share
+of what is left.  Measured (SOC/LB, lacam's plan, shortest routes -> scatter): warehouse, 600
+robots, scen 1: 2.11 -> 1.75; room-32-32-4, 200 robots, scens 1-3: 2.46 -> 2.34, 2.52 -> 2.46,
+2.49 -> 2.44; but maze-32-32-2, 200 / 300 robots: 2.38 -> 2.72, 3.90 -> 4.63; random-32-32-20,
+400: 3.10 -> 3.29 (corridors, where routes of few crossings are detours)."""
+COMPLETION_REFINE = 0.1
+COMPLETION_REFINE_SHARE = 1.0
+"""lacam's improvement of its first solution (LaCAM*, re-linking to cheaper parents) in the
+completion: as long as the first solution took, and at least COMPLETION_REFINE seconds (within
+the time limit).  Measured, SOC/LB of the first solution -> after: room-32-32-4, 200 robots, scen
+1: 2.61 -> 2.46 in 0.2 s (LaCAM3's first: 2.41); random-32-32-20, 400 robots: 3.10 -> 3.02 in
+0.5 s (2.85)."""
+DENSE_FROM_ROBOTS = 100
+"""... and at least this many robots: a first pass of a few robots costs next to nothing."""
+DENSE_REASON = "not searched for: the map is dense, lacam plans first"
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
+ORDERS = ("shortest-first", "input")
+"""The orders of the first attempt: robots with the shortest trips on the empty map first, or the
+input order (the paper's Algorithm 3)."""
 
 
 def plan(
@@ -91,6 +147,7 @@ def plan(
     time_limit: float | None = DEFAULT_TIME_LIMIT,
     gap: int = 0,
     completion: bool = True,
+    order: str | None = None,
 ) -> Plan:
     """Plan every robot of ``problem``; see the module docstring for the recovery rules.
 
@@ -98,6 +155,8 @@ def plan(
     coordinator uses so that plans stay safe when robots run late.  ``time_limit`` (seconds, or
     None) bounds the whole call: robots not planned by then are unplanned.  With completion the
     first attempt stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
+    ``order`` is the order of the first attempt (:data:`ORDERS`; None: ``"shortest-first"`` with
+    completion, the paper's ``"input"`` order without).
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
@@ -105,26 +164,47 @@ def plan(
     space = problem.space
     plan_robot = default_search()
     n = len(problem.agents)
+    rule = order or ("shortest-first" if completion else "input")
+    if rule not in ORDERS:
+        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
     few = max(1, int(RETRY_FAILED_SHARE * n)) if completion else None
-    first = plan_in_order(problem, space, list(range(n)), set(), plan_robot, expansion_budget,
-                          gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
+    dense = completion and n >= max(DENSE_FROM_ROBOTS, DENSE_FROM * space.graph.node_count)
+    initial = list(range(n)) if rule == "input" or dense else shortest_first(problem)
+    if dense:
+        first = Pass(initial, ReservationTable(space.graph, gap=gap), failed={i: DENSE_REASON for i in range(n)},
+                     untried=n)
+    else:
+        first = plan_in_order(problem, space, initial, set(), plan_robot, expansion_budget,
+                              gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
     tried = _Attempts(first)
     note = ""
-    stats: dict[str, Any] = {"gap": gap, "first_attempt_gave_up_on": first.untried}
+    stats: dict[str, Any] = {"gap": gap, "order": rule, "first_attempt_gave_up_on": first.untried, "dense": dense}
     if completion and first.failed and few is not None and len(first.failed) <= few:
-        # few robots failed: the ordered retries, while each one gains
-        tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
-                    give_up_after=few, while_gaining=True)
+        # few robots failed: plan each by moving the robots in its way (local_repair), then, for
+        # any left, the ordered retries while each one gains
+        repairs: dict[str, int] = {}
+
+        def repair(attempt: Pass) -> None:
+            _, counts = repair_failed(problem, attempt, plan_robot, expansion_budget, own_deadline)
+            attempt.repaired = not attempt.failed  # else every change was undone
+            for key, value in counts.items():
+                repairs[key] = repairs.get(key, 0) + value
+
+        if len(first.failed) <= max(1, int(REPAIR_FAILED_SHARE * n)):
+            repair(first)
+        if first.failed:
+            tried.retry(problem, space, plan_robot, expansion_budget, gap, max_retries, own_deadline,
+                        give_up_after=few, while_gaining=True)
+            if tried.best.failed and len(tried.best.failed) <= few and not tried.best.untried:
+                repair(tried.best)
+        stats["local_repair"] = repairs
     if tried.best.failed and completion:
         # hand over: lacam plans every robot, suggested the routes found (see above); keep some
         # time back for more retries and the repair, should lacam fail
         now = time.perf_counter()
         left = None if time_limit is None else max(0.0, began + time_limit - now - min(
             REPAIR_RESERVE * time_limit, 2.0 * (now - began) / tried.count))
-        routes = _suggested_routes(problem, tried.best)
-        completed = lacam.plan(problem, time_limit=left, refine_time=0, gap=gap, routes=routes)
-        stats["completion"] = {k: completed.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
-        stats["completion"]["suggested_routes"] = sum(r is not None for r in routes or [])
+        completed, stats["completion"] = _complete(problem, tried.best, left, gap)
         if not completed.unplanned:
             completed.planner = NAME
             completed.stats = {**completed.stats, **stats, **tried.stats(), "expansions": tried.expansions,
@@ -160,14 +240,57 @@ def plan(
     return build_plan(problem, NAME, found, failed, stats)
 
 
-def _suggested_routes(problem: Problem, best: Pass) -> list[list[int] | None] | None:
-    """The routes found, for lacam to try first (LaCAM3's "scatter"), if they are at least
-    :data:`SUGGEST_ROUTES_FROM` of the robots; else None (lacam from scratch)."""
-    if not best.found or len(best.found) < SUGGEST_ROUTES_FROM * len(problem.agents):
-        return None
+def shortest_first(problem: Problem) -> list[int]:
+    """Robot indices by their steps to go on the empty map, shortest first (ties in input order)."""
+    model = JointSteps(problem.space)
+    steps = [float(model.steps_to_go(problem.goal_index(a))[problem.start_index(a)]) for a in problem.agents]
+    return sorted(range(len(steps)), key=lambda i: steps[i])
+
+
+def _complete(problem: Problem, best: Pass, left: float | None, gap: int) -> tuple[Plan, dict[str, Any]]:
+    """lacam's plan of every robot, the cheaper of two (see :data:`SCATTER_BUDGET`): suggested
+    the paths found (if at least :data:`SUGGEST_ROUTES_FROM` of the robots) and, for everyone
+    else, a shortest route on the empty map, or routes of few crossings (scatter)."""
+    began = time.perf_counter()
+    routes, from_pass = _suggested_routes(problem, best)
+    model = JointSteps(problem.space)
+    neighbours = node_neighbours(problem.space.graph)
+    shortest = [route if route is not None else
+                shortest_route(model.steps_to_go(problem.goal_index(a)), neighbours, problem.start_index(a),
+                               problem.goal_index(a)) or None
+                for route, a in zip(routes, problem.agents)]
+    tries = []
+    plain = lacam.plan(problem, time_limit=left, refine_time=COMPLETION_REFINE, gap=gap, routes=shortest,
+                       refine_share=COMPLETION_REFINE_SHARE)
+    tries.append(("shortest routes", plain))
+    spent = time.perf_counter() - began
+    rest = None if left is None else left - spent
+    if rest is None or rest > spent:
+        scattered = lacam.plan(problem, time_limit=rest, refine_time=COMPLETION_REFINE, gap=gap, routes=routes,
+                               refine_share=COMPLETION_REFINE_SHARE,
+                               scatter=min(SCATTER_BUDGET, SCATTER_SHARE * (rest if rest is not None else 60.0)))
+        tries.append(("scatter", scattered))
+    solved = [(sum(r.cost for r in plan.robots), k, name, plan) for k, (name, plan) in enumerate(tries)
+              if not plan.unplanned]
+    name, chosen = min(solved)[2:] if solved else tries[-1]
+    info: dict[str, Any] = {k: chosen.stats[k] for k in ("outcome", "planning_time_s", "configurations")}
+    info.update(chosen_routes=name, routes_from_pass=from_pass,
+                tried={n: (round(sum(r.cost for r in p.robots), 6) if not p.unplanned else p.stats["outcome"])
+                       for n, p in tries})
+    return chosen, info
+
+
+def _suggested_routes(problem: Problem, best: Pass) -> tuple[list[list[int] | None], int]:
+    """Routes for lacam to try first (LaCAM3's "scatter" data): the paths found, if they are at
+    least :data:`SUGGEST_ROUTES_FROM` of the robots, else none (lacam then chooses routes of few
+    crossings, :mod:`~chronofleet.shared.planners.scatter`, for every robot without one); and how
+    many of them are paths found."""
+    use_found = bool(best.found) and len(best.found) >= SUGGEST_ROUTES_FROM * len(problem.agents)
     V = problem.space.graph.node_count
-    return [[v for v in best.found[i][0].positions if v < V] if i in best.found else None
-            for i in range(len(problem.agents))]
+    routes: list[list[int] | None] = [[v for v in best.found[i][0].positions if v < V]
+                                      if use_found and i in best.found else None
+                                      for i in range(len(problem.agents))]
+    return routes, len(best.found) if use_found else 0
 
 
 class _Attempts:
