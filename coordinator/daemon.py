@@ -140,6 +140,10 @@ class Coordinator:
         # progress to the releases it unlocks: from Zenoh's thread handing over the batch's first
         # progress report to those releases being published (the wire must never wait for planning)
         self.release_latency = LatencyLog()
+        # an announce from Zenoh's thread handing it over to its answer (the robot waits 2 s a try)
+        self.announce_latency = LatencyLog()
+        # any message from Zenoh's thread handing it over to the loop starting on it (the wire's queue)
+        self.wire_wait = LatencyLog()
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
@@ -158,6 +162,9 @@ class Coordinator:
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
+        # each robot's newest announce not handled yet: an older one is dropped unanswered
+        self._newest_announce: dict[str, Incoming] = {}
+        self.superseded_announces = 0
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -429,6 +436,10 @@ class Coordinator:
             return
         for item in batch:
             (self._pending if item.kind == "progress" else self._urgent).append(item)
+            if item.kind == "announce":
+                robot = self._robot_of(item.key)
+                if robot is not None:
+                    self._newest_announce[robot] = item
         if not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
@@ -478,6 +489,9 @@ class Coordinator:
         are kept, committed and published as usual.
         """
         outbox: list[Message] = []
+        now = time.perf_counter()
+        for item in batch:
+            self.wire_wait.add(now - item.received)
         for item in batch:
             try:
                 outbox += self._handle(item)
@@ -578,7 +592,15 @@ class Coordinator:
         return []
 
     def _on_announce(self, item: Incoming) -> list[Message]:
-        robot = self.keys.robot_of(item.key)
+        robot = self._robot_of(item.key)
+        if robot is not None and self._newest_announce.get(robot, item) is not item:
+            # the robot asked again since: it gave up on this query, and answering it would only
+            # put off the answer it waits for (a backlog of such answers once kept 4,140 robots out)
+            self.superseded_announces += 1
+            self._guarded("drop", item.query.drop)
+            return []
+        if robot is not None and self._newest_announce.get(robot) is item:
+            del self._newest_announce[robot]
         try:
             msg = protocol.decode(Announce, item.payload, limit=self.settings.max_payload)
             if msg.robot != robot:
@@ -591,9 +613,11 @@ class Coordinator:
         if msg.robot not in self.fleet.tokens:
             # the token is declared just before the announce, but may reach us just after it
             waiting = self._awaiting_token.setdefault(msg.robot, [])
-            if len(waiting) < 4:
-                waiting.append((item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S))
-                return []
+            for older, _, _ in waiting:  # it asked again: only the newest query has someone waiting on it
+                self.superseded_announces += 1
+                self._guarded("drop", older.query.drop)
+            waiting[:] = [(item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S)]
+            return []
         self._answer_announce(item, msg)
         return []
 
@@ -603,6 +627,7 @@ class Coordinator:
         self._commit_and_publish(self.fleet.outbox)  # a task it was executing is queued again
         self.fleet.outbox = []
         reply(item.query, item.key, encode(answer))
+        self.announce_latency.add(time.perf_counter() - item.received)
         self.log.info("robot-announced" if answer.ok else "announce-refused", robot=msg.robot, node=msg.node,
                       reason=answer.reason)
 
@@ -667,6 +692,9 @@ class Coordinator:
             "queued": len(f.queue),
             "planning_latency": self.latency.percentiles(),
             "release_latency": self.release_latency.percentiles(),
+            "announce_latency": self.announce_latency.percentiles(),
+            "announces_superseded": self.superseded_announces,
+            "wire_wait": self.wire_wait.percentiles(),
             "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
                            for what, log in sorted(self.loop_holds.items()) if log.samples},
             "loop_work": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}

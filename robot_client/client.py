@@ -29,7 +29,8 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
 import zenoh
@@ -48,6 +49,10 @@ RELEASE_RING = 4  # only the newest release matters; older ones are implied by i
 MAP_LIMIT = 64 * 1024 * 1024
 """Largest map document a robot accepts (a 50x50 grid is about 0.3 MiB)."""
 PLAN_LIMIT = 4 * 1024 * 1024
+ANNOUNCE_TRY_S = 3.0
+"""How long one announce query waits for the coordinator's answer before it is sent again."""
+ANNOUNCE_WINDOW = 32
+"""Announce queries one :func:`announce_all` keeps in flight at a time (the next goes as one ends)."""
 
 
 class AnnounceError(RuntimeError):
@@ -237,11 +242,24 @@ class ClientCounters:
 
 @dataclass
 class _Announcing:
-    """An announce query in flight."""
+    """An announce query in flight, given up on at ``expires`` (monotonic seconds)."""
 
     client: "RobotClient"
     replies: Any
-    sent: float = field(default_factory=time.monotonic)
+    expires: float
+
+    def poll(self, now: float) -> tuple[bool, AnnounceReply | None]:
+        """(ended, the coordinator's answer): not ended yet, answered, or ended unanswered.
+
+        Raises :class:`AnnounceError` for an error reply other than Zenoh's own time-out.
+        """
+        try:
+            reply = self.replies.try_recv()
+        except zenoh.ZError:  # "channel is empty and closed": the query ended without a reply
+            return True, None
+        if reply is None:
+            return now >= self.expires, None
+        return True, _decode_announce_reply(self.client.robot_id, reply)
 
 
 class RobotClient:
@@ -269,6 +287,7 @@ class RobotClient:
         self._releases: Any = None
         self._token: Any = None
         self._progress: Any = None
+        self._querier: Any = None
 
     # -- joining ----------------------------------------------------------------------------
     def start(self, timeout: float = 10.0) -> AnnounceReply:
@@ -291,7 +310,13 @@ class RobotClient:
         return self.accepted
 
     def _send_announce(self, timeout: float) -> _Announcing:
-        """Send the announce query (declaring the plan subscriber first, so no plan is missed)."""
+        """Send the announce query (declaring the plan subscriber first, so no plan is missed).
+
+        The query goes through a :class:`zenoh.Querier` declared once per robot: a router works
+        out where a plain ``get`` goes anew for every query, in time that grows with the number
+        of keys it knows (thousands of robots), while a querier's route is worked out once and
+        kept, so asking again costs the router next to nothing.
+        """
         if self._plans is None:
             self._plans = self.session.declare_subscriber(self.keys.robot(self.robot_id, "plan"),
                                                           zenoh.handlers.RingChannel(PLAN_RING))
@@ -303,11 +328,13 @@ class RobotClient:
         if self._token is None:
             # the coordinator takes an announce only from a robot whose token is there (no phantoms)
             self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))
+        if self._querier is None:
+            self._querier = self.session.declare_querier(self.keys.robot(self.robot_id, "announce"),
+                                                         timeout=ANNOUNCE_TRY_S)
         self.counters.announces += 1
         hello = Announce(robot=self.robot_id, node=node, heading=heading)
-        replies = self.session.get(self.keys.robot(self.robot_id, "announce"), payload=encode(hello),
-                                   timeout=timeout)
-        return _Announcing(self, replies)
+        replies = self._querier.get(payload=encode(hello))
+        return _Announcing(self, replies, time.monotonic() + min(timeout, ANNOUNCE_TRY_S))
 
     def _accept(self, reply: AnnounceReply) -> None:
         """The coordinator's answer: join (token, publisher, ticker) or raise the refusal."""
@@ -399,7 +426,7 @@ class RobotClient:
         self._undeclare()
 
     def _undeclare(self) -> None:
-        for name in ("_token", "_progress", "_plans", "_releases"):
+        for name in ("_token", "_progress", "_plans", "_releases", "_querier"):
             handle = getattr(self, name)
             if handle is not None:
                 handle.undeclare()
@@ -407,43 +434,65 @@ class RobotClient:
 
 
 def announce_all(clients: Iterable[RobotClient], timeout: float = 10.0,
-                 retry_interval: float = 0.25) -> dict[str, AnnounceError | None]:
-    """Announce many robots at once (queries in flight together), retrying unanswered ones.
+                 retry_interval: float = 0.25, window: int = ANNOUNCE_WINDOW,
+                 stop: Callable[[], bool] = lambda: False) -> dict[str, AnnounceError | None]:
+    """Announce many robots, ``window`` queries in flight at a time, retrying unanswered ones.
 
     Returns each robot's outcome: None (accepted) or the error.  A refusal is final; silence
-    (no coordinator yet, or it did not answer in time) is retried until ``timeout``.
+    (no coordinator yet, or it did not answer within a try) is retried until ``timeout``, or
+    until ``stop()`` says to give up (the robots not in yet then end unanswered).
+
+    Why a window, not every query at once: a coordinator (and the router in front of it) takes
+    queries one after another, so with thousands sent together the last wait behind all the
+    others, past their time-out, and are sent again behind the ones still queued: 5,000 robots
+    in 8 processes then never got in (bench/results/execution-lorr-5000.md).  With a window each
+    query waits only for the few ahead of it, and the next robot's query goes as soon as one is
+    answered, so the whole fleet is in as fast as the coordinator answers.  Each robot joins as
+    soon as its answer comes (``RobotClient._accept`` puts it on its ticker).
     """
     deadline = time.monotonic() + timeout
-    waiting = list(clients)
+    to_send = deque(clients)
+    again: deque[tuple[float, RobotClient]] = deque()  # unanswered: (when to ask again, robot)
+    in_flight: list[_Announcing] = []
     outcome: dict[str, AnnounceError | None] = {}
-    while waiting:
-        per_try = max(0.1, min(2.0, deadline - time.monotonic()))
-        in_flight: list[_Announcing] = []
-        for client in waiting:
+    while to_send or again or in_flight:
+        now = time.monotonic()
+        if stop():
+            deadline = now
+        while again and again[0][0] <= now:
+            to_send.append(again.popleft()[1])
+        while to_send and len(in_flight) < window and now < deadline:
+            client = to_send.popleft()
             try:
-                in_flight.append(client._send_announce(per_try))
+                in_flight.append(client._send_announce(max(0.1, deadline - now)))
             except AnnounceError as err:
                 outcome[client.robot_id] = err
-        waiting = []
+        still: list[_Announcing] = []
         for attempt in in_flight:
+            robot = attempt.client.robot_id
             try:
-                reply = _first_announce_reply(attempt)
-                if reply is None:
-                    waiting.append(attempt.client)
+                ended, reply = attempt.poll(now)
+                if not ended:
+                    still.append(attempt)
+                elif reply is None:
+                    again.append((now + retry_interval, attempt.client))
                 else:
                     attempt.client._accept(reply)
-                    outcome[attempt.client.robot_id] = None
+                    outcome[robot] = None
             except AnnounceError as err:
-                outcome[attempt.client.robot_id] = err
-        if waiting and time.monotonic() + retry_interval >= deadline:
-            for client in waiting:
+                outcome[robot] = err
+        in_flight = still
+        if now >= deadline and not in_flight:
+            for client in [*to_send, *(c for _, c in again)]:
                 client._undeclare()
                 outcome[client.robot_id] = AnnounceError(
                     f"robot {client.robot_id}: no coordinator answered on {client.keys.robot(client.robot_id, 'announce')} "
                     f"within {timeout:g} s (is it running, on this fleet, reachable at the endpoint?)")
             break
-        if waiting:
-            time.sleep(retry_interval)
+        if in_flight or to_send:
+            time.sleep(0.002)
+        elif again:
+            time.sleep(max(0.0, min(again[0][0], deadline) - now))
     return outcome
 
 
@@ -452,23 +501,20 @@ ZENOH_TIMEOUT = b"Timeout"
 1.10): a busy coordinator, not a refusal, so the announce is sent again until its own deadline."""
 
 
-def _first_announce_reply(attempt: _Announcing) -> AnnounceReply | None:
-    """The coordinator's decoded answer, None if the query ended unanswered."""
-    robot = attempt.client.robot_id
-    for reply in attempt.replies:
-        if reply.ok is None:
-            raw = reply.err.payload.to_bytes() if reply.err else b""
-            if raw == ZENOH_TIMEOUT:
-                return None  # Zenoh's own answer when nobody replied in time: unanswered, asked again
-            message = raw.decode("utf-8", "replace") if raw else "empty reply"
-            raise AnnounceError(f"robot {robot}: the coordinator failed to handle the announce: {message}")
-        try:
-            answer = protocol.decode(AnnounceReply, reply.ok.payload.to_bytes())
-        except ProtocolError as err:
-            raise AnnounceError(f"robot {robot}: undecodable announce reply ({err})") from None
-        assert isinstance(answer, AnnounceReply)
-        return answer
-    return None
+def _decode_announce_reply(robot: str, reply: Any) -> AnnounceReply | None:
+    """The coordinator's decoded answer, None for Zenoh's own time-out (asked again)."""
+    if reply.ok is None:
+        raw = reply.err.payload.to_bytes() if reply.err else b""
+        if raw == ZENOH_TIMEOUT:
+            return None
+        message = raw.decode("utf-8", "replace") if raw else "empty reply"
+        raise AnnounceError(f"robot {robot}: the coordinator failed to handle the announce: {message}")
+    try:
+        answer = protocol.decode(AnnounceReply, reply.ok.payload.to_bytes())
+    except ProtocolError as err:
+        raise AnnounceError(f"robot {robot}: undecodable announce reply ({err})") from None
+    assert isinstance(answer, AnnounceReply)
+    return answer
 
 
 def fetch_map(session: zenoh.Session, keys: Keys, timeout: float = 10.0) -> Graph:

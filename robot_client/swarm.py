@@ -316,6 +316,19 @@ def _os_threads() -> int:
         return threading.active_count()
 
 
+class _Joining:
+    """What a worker's announce thread hands its ticking thread once every robot had its answer."""
+
+    def __init__(self) -> None:
+        self.accepted: list[Any] = []
+        self.cpu_at_ready = 0.0
+        self.faults: _FaultClock | None = None
+
+    def done(self, accepted: list[Any], cpu_at_ready: float, faults: "_FaultClock") -> None:
+        self.accepted, self.cpu_at_ready = accepted, cpu_at_ready
+        self.faults = faults  # last: on_step reads the others once it sees this
+
+
 class _FaultClock:
     """Hang and die faults of one worker's robots, due a number of seconds after they started."""
 
@@ -382,24 +395,42 @@ def _run_worker(spec: WorkerSpec, events, stop, terminate: threading.Event) -> N
         recorder = None if spec.state_folder is None else StateRecorder(
             worker_file(Path(spec.state_folder), spec.index), graph.name, spec.index,
             {c.robot_id: c.driver for c in clients})
-        outcome = announce_all(clients, timeout=remaining())
-        refused = {rid: str(err) for rid, err in outcome.items() if err is not None}
-        accepted = [c for c in clients if outcome.get(c.robot_id) is None]
-        cpu_at_ready = cpu_seconds()
-        events.put(("announced", spec.index, [c.robot_id for c in accepted], refused))
-        specs = {r.id: r.faults for r in spec.robots}
-        faults = _FaultClock([(c, specs[c.robot_id]) for c in accepted], time.monotonic())
+        # The robots announce in a thread of their own while this one ticks them: each robot
+        # drives from the moment its answer comes, as a real robot would, not once the last of
+        # the process's robots is in (with thousands, the first would sit silent for a minute)
+        joined = _Joining()
 
         def should_stop() -> bool:
             return stop.is_set() or terminate.is_set() or os.getppid() != spec.parent_pid
 
+        def announce() -> None:
+            try:
+                outcome = announce_all(clients, timeout=remaining(), stop=should_stop)
+            except Exception as exc:  # a bug: reported, and the worker ends
+                events.put(("failed", spec.index, f"announcing: {type(exc).__name__}: {exc}"))
+                terminate.set()
+                return
+            refused = {rid: str(err) for rid, err in outcome.items() if err is not None}
+            accepted = [c for c in clients if outcome.get(c.robot_id) is None]
+            specs = {r.id: r.faults for r in spec.robots}
+            joined.done(accepted, cpu_seconds(), _FaultClock([(c, specs[c.robot_id]) for c in accepted],
+                                                             time.monotonic()))
+            events.put(("announced", spec.index, [c.robot_id for c in accepted], refused))
+
+        announcer = threading.Thread(target=announce, name="announce", daemon=True)
+        announcer.start()
+
         def on_step(step: int) -> None:
+            if joined.faults is None:  # faults count from the end of the announce phase
+                return
             now = time.monotonic()
-            faults.apply_hangs(now)
-            if faults.due_to_die(now):
-                _die(spec, events, accepted, ticker, cpu_at_ready, baseline, recorder)
+            joined.faults.apply_hangs(now)
+            if joined.faults.due_to_die(now):
+                _die(spec, events, joined.accepted, ticker, joined.cpu_at_ready, baseline, recorder)
 
         ticker.run(should_stop, on_step, before_step=recorder.record if recorder is not None else None)
+        announcer.join(timeout=remaining() + 10.0)
+        accepted, cpu_at_ready = joined.accepted, joined.cpu_at_ready
         for client in accepted:
             client.close()  # stops the driver: a move still under way is not made
         ticker.close()

@@ -18,7 +18,7 @@ from chronofleet.coordinator.daemon import WIRE_CHUNK, Coordinator, DaemonSettin
 from chronofleet.coordinator.zenoh_io import Incoming
 from chronofleet.files.logs import EventLog
 from chronofleet.shared.graph import grid_from_passable
-from chronofleet.shared.protocol import Keys, Progress, Release, TaskRequest, decode, encode
+from chronofleet.shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, TaskRequest, decode, encode
 
 SLICES = 200  # slices in the long planning pass
 
@@ -102,3 +102,44 @@ def test_what_someone_waits_for_is_handled_before_a_backlog_of_progress():
             coordinator._drain()
 
     asyncio.run(scenario())
+
+
+class _Query:
+    """A Zenoh query as the daemon uses one: answered once in a ``with``, or dropped."""
+
+    def __init__(self) -> None:
+        self.replies: list[bytes] = []
+        self.dropped = False
+
+    def __enter__(self) -> "_Query":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.replies.append(payload)
+
+    def drop(self) -> None:
+        self.dropped = True
+
+
+def test_an_announce_its_robot_has_sent_again_is_dropped_and_only_the_newest_is_answered():
+    """A robot asks again only once its query has ended unanswered, so an older announce of the
+    same robot still queued has nobody waiting on it: answering it would only put off the answer
+    someone waits for.  (Answering every stale query kept 4,140 of 5,000 robots out for 303 s.)"""
+    coordinator = _coordinator()
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    coordinator.fleet.set_alive("c", True, 3)
+    key, payload = coordinator.keys.robot("c", "announce"), encode(Announce(robot="c", node="9,0"))
+    stale, newest = _Query(), _Query()
+
+    async def scenario() -> None:
+        coordinator._on_batch([Incoming("announce", key, payload, query=stale),
+                               Incoming("announce", key, payload, query=newest)])
+        coordinator._drain()
+
+    asyncio.run(scenario())
+    assert stale.dropped and not stale.replies
+    assert len(newest.replies) == 1 and decode(AnnounceReply, newest.replies[0]).ok
+    assert coordinator.superseded_announces == 1 and coordinator.status_document()["announces_superseded"] == 1

@@ -365,3 +365,65 @@ def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_gi
             for query in held:
                 query.drop()
             answering.undeclare()
+
+
+def test_announces_go_a_window_at_a_time_and_each_robot_joins_as_soon_as_it_is_answered():
+    """A coordinator takes announces one after another: sent all at once, 5,000 robots' queries
+    waited behind each other past their time-out and were sent again behind those still queued,
+    and a swarm process held every robot back until its last one was in (issue 12).  So at most
+    ``window`` queries are in flight, the next goes as one is answered, and a robot joins (its
+    ticker drives it) the moment its own answer comes."""
+    from chronofleet.connection import session_config
+    from chronofleet.coordinator.local_fleet import free_port
+    from chronofleet.robot_client.client import StepTicker, announce_all
+    from chronofleet.shared import protocol
+    from chronofleet.shared.protocol import AnnounceReply
+
+    endpoint, keys, window, count = f"tcp/127.0.0.1:{free_port()}", Keys("window"), 3, 10
+    held: list[zenoh.Query] = []
+    lock = threading.Lock()
+    most_held = 0
+
+    def coordinator(query: zenoh.Query) -> None:  # holds every announce until the test answers it
+        nonlocal most_held
+        with lock:
+            held.append(query)
+            most_held = max(most_held, len(held))
+
+    with zenoh.open(session_config(mode="router", listen=[endpoint])) as router:
+        answering = router.declare_queryable(keys.all_robots("announce"), coordinator)
+        try:
+            with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
+                ticker = StepTicker(session, keys)
+                clients = [RobotClient(session, keys, f"w{i}", SimulatedDriver(corridor(count), f"{i},0"), ticker=ticker)
+                           for i in range(count)]
+                outcome: dict[str, Any] = {}
+                announcing = threading.Thread(target=lambda: outcome.update(
+                    announce_all(clients, timeout=30.0, window=window)))
+                announcing.start()
+                try:
+                    for _ in range(count):
+                        query = wait_until(lambda: held and held[0], 10.0, what="an announce to answer")
+                        with lock:
+                            held.pop(0)
+                        robot = keys.robot_of(str(query.key_expr))
+                        with query:
+                            query.reply(str(query.key_expr), protocol.encode(AnnounceReply(
+                                robot=robot, ok=True, epoch=time.time(), step_seconds=STEP, step=3)))
+                        joined = next(c for c in clients if c.robot_id == robot)
+                        wait_until(lambda: joined.accepted is not None, 10.0, what=f"{robot} to join")
+                        # the others are still waiting: it joined on its own answer
+                        assert sum(c.accepted is not None for c in clients) <= count - len(held)
+                finally:
+                    announcing.join(timeout=30)
+                assert outcome == {c.robot_id: None for c in clients}
+                assert most_held <= window
+                assert all(c.counters.announces == 1 for c in clients)
+                for c in clients:
+                    c.close()
+                ticker.close()
+        finally:
+            with lock:
+                for query in held:
+                    query.drop()
+            answering.undeclare()
