@@ -143,3 +143,36 @@ def test_an_announce_its_robot_has_sent_again_is_dropped_and_only_the_newest_is_
     assert stale.dropped and not stale.replies
     assert len(newest.replies) == 1 and decode(AnnounceReply, newest.replies[0]).ok
     assert coordinator.superseded_announces == 1 and coordinator.status_document()["announces_superseded"] == 1
+
+
+def test_a_planning_slice_shorter_than_the_rounds_own_passes_still_plans():
+    """Before its first search a planning round passes over every robot (who is idle, which tasks
+    may be tried, the nearest robot).  With a thousand robots that took longer than the 5 ms
+    slice, and the slice's budget was checked before the first search: every slice ended having
+    planned nothing, and the next began the same way, a busy loop (1,000 robots on LoRR's map:
+    0 plans in 40 steps at 0.94 of a core).  The budget counts from the first search, and a slice
+    plans at least one task, so a coordinator with accepted tasks and free robots always plans."""
+    settings = DaemonSettings(step_seconds=3600.0, planning_slice_s=0.0)  # any pass is over budget
+    coordinator = Coordinator(grid_from_passable([[True] * 5] * 5, name="open"), Keys("slice"), zenoh.Config(),
+                              settings, EventLog("error", component="test"))
+    coordinator.epoch = time.time() - 3 * settings.step_seconds - 1.0
+    fleet = coordinator.fleet
+    fleet.state.heuristic_ready = None  # tables made as planned, here
+    fleet.set_alive("r", True, 3)
+    assert fleet.announce("r", "0,0", None, 3).ok
+    fleet.progress("r", 3, "0,0", None, None, now=3)
+    published: list[str] = []
+    coordinator._put = lambda key, payload: published.append(key)  # type: ignore[method-assign]
+
+    async def scenario() -> None:
+        planner = asyncio.create_task(coordinator._plan_forever())
+        coordinator._on_batch([Incoming("task", coordinator.keys.tasks, encode(TaskRequest(id="t", goal="4,4")))])
+        for _ in range(1000):
+            await asyncio.sleep(0)
+            if fleet.tasks["t"].state == "planned":
+                break
+        planner.cancel()
+
+    asyncio.run(scenario())
+    assert fleet.tasks["t"].state == "planned"
+    assert coordinator.keys.robot("r", "plan") in published

@@ -105,7 +105,6 @@ class Assignment:
         come back (``more_to_assign`` says whether there is more).
         """
         out: list[Message] = []
-        began = time.perf_counter()
         state = self.state
         state.more_to_assign = False
         state.table.journal_from = step + state.lead_steps  # what is let go before that is the past
@@ -114,8 +113,12 @@ class Assignment:
         idle = [r for r in state.robots.values()
                 if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
         ready = self._ready(step, idle, out)
+        # the budget is for searching: the passes above are paid once a call, and with thousands
+        # of robots they alone can outlast it, so a check before the first try would end every
+        # call with nothing planned (a busy loop: bench/results/execution-lorr-1000.md)
+        began, tried = time.perf_counter(), False
         for task, robot in self._pairs(ready, idle, step):
-            if budget_s is not None and time.perf_counter() - began > budget_s:
+            if budget_s is not None and tried and time.perf_counter() - began > budget_s:
                 state.more_to_assign = True
                 break
             if clock is not None:
@@ -125,6 +128,7 @@ class Assignment:
                 if other is None:
                     continue
                 robot = other
+            tried = True
             out += self._try(task, robot, step, epoch, step_seconds)
         return out
 
