@@ -212,10 +212,12 @@ class LifelongFeeder:
 
 # -- one run ---------------------------------------------------------------------------------
 
-def _status(dispatcher: Dispatcher, keys: Keys, rtts: list[float]) -> dict[str, Any]:
-    """The daemon's status document, timing the round trip (how responsive its loop is)."""
+def _status(dispatcher: Dispatcher, keys: Keys, rtts: list[float], full: bool = False) -> dict[str, Any]:
+    """The daemon's status document, timing the round trip (how responsive its loop is); without
+    ``full`` its per-robot map is left out (polled every second, that map alone would load a
+    daemon with thousands of robots, and the measurement with it)."""
     began = time.perf_counter()
-    status = dispatcher.query(keys.status, timeout=10.0)
+    status = dispatcher.query(keys.status if full else keys.status_summary, timeout=10.0)
     rtts.append(1000.0 * (time.perf_counter() - began))
     return status
 
@@ -340,7 +342,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                     result.done_latency_s = {"p50": round(float(p50), 2), "p99": round(float(p99), 2),
                                              "max": round(max(lat), 2)}
                 result.failure_reasons = sorted({w.reason for w in watches if w.final in ("failed", "rejected")})[:5]
-                result.status_end = _status(dispatcher, keys, result.status_rtt_ms)
+                result.status_end = _status(dispatcher, keys, result.status_rtt_ms, full=True)
                 timeline = dispatcher.query(keys.timeline, timeout=30.0)
             finally:
                 if feeder is not None:

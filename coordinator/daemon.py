@@ -648,7 +648,9 @@ class Coordinator:
         return []
 
     def _on_status(self, item: Incoming) -> list[Message]:
-        reply(item.query, item.key, encode(self.status_document()))
+        parameters = getattr(item.query, "parameters", None)
+        summary = parameters is not None and parameters.get("robots") == "none"  # Keys.status_summary
+        reply(item.query, item.key, encode(self.status_document(robots=not summary)))
         return []
 
     def _on_task_status(self, item: Incoming) -> list[Message]:
@@ -676,7 +678,9 @@ class Coordinator:
         return []
 
     # -- outgoing -----------------------------------------------------------------------
-    def status_document(self) -> dict[str, Any]:
+    def status_document(self, robots: bool = True) -> dict[str, Any]:
+        """The status queryable's document; without ``robots`` its per-robot map is left empty
+        (with 5,000 robots that map alone held the loop for tens of milliseconds a query)."""
         f = self.fleet
         return {
             "version": protocol.SCHEMA_VERSION,
@@ -687,7 +691,8 @@ class Coordinator:
             "step_seconds": self.settings.step_seconds,
             "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "silent": r.silent,
                               "task": None if r.stranded else r.task, "stranded": r.stranded,
-                              "last_progress_step": r.last_progress_step} for r in f.robots.values()},
+                              "last_progress_step": r.last_progress_step} for r in f.robots.values()} if robots else {},
+            "robot_count": len(f.robots),
             "tasks": f.task_counts(),
             "queued": len(f.queue),
             "planning_latency": self.latency.percentiles(),

@@ -166,7 +166,7 @@ class Dispatcher:
         seen = 0
         while time.monotonic() < deadline:
             try:
-                seen = len(self.query(self.keys.status, timeout=min(5.0, timeout))["robots"])
+                seen = self.query(self.keys.status_summary, timeout=min(5.0, timeout))["robot_count"]
             except (TimeoutError, RuntimeError):
                 seen = 0
             if seen >= count:

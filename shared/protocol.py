@@ -197,6 +197,12 @@ class Keys:
         return f"{self.prefix}/status"
 
     @property
+    def status_summary(self) -> str:
+        """The status without its per-robot map (``robots`` empty, ``robot_count`` kept): what a
+        tool that polls it needs, at a cost that does not grow with the fleet."""
+        return f"{self.prefix}/status?robots=none"
+
+    @property
     def map(self) -> str:
         return f"{self.prefix}/map"
 

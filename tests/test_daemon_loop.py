@@ -17,6 +17,7 @@ import zenoh
 from chronofleet.coordinator.daemon import WIRE_CHUNK, Coordinator, DaemonSettings
 from chronofleet.coordinator.zenoh_io import Incoming
 from chronofleet.files.logs import EventLog
+from chronofleet.shared import protocol
 from chronofleet.shared.graph import grid_from_passable
 from chronofleet.shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, TaskRequest, decode, encode
 
@@ -176,3 +177,23 @@ def test_a_planning_slice_shorter_than_the_rounds_own_passes_still_plans():
     asyncio.run(scenario())
     assert fleet.tasks["t"].state == "planned"
     assert coordinator.keys.robot("r", "plan") in published
+
+
+def test_the_status_summary_leaves_out_the_per_robot_map_but_keeps_the_count():
+    """``status?robots=none`` (``Keys.status_summary``): what a tool polling the status every
+    second needs, at a cost that does not grow with the fleet (the per-robot map of 5,000 robots
+    held the loop for tens of milliseconds a query)."""
+    coordinator = _coordinator()
+
+    class Parameters(dict):
+        pass
+
+    full, summary = _Query(), _Query()
+    summary.parameters = Parameters(robots="none")  # type: ignore[attr-defined]
+    for query in (full, summary):
+        coordinator._on_status(Incoming("status", coordinator.keys.status, b"", query=query))
+    full_doc, summary_doc = (protocol.decode_document(q.replies[0]) for q in (full, summary))
+    assert set(full_doc["robots"]) == {"a", "b"} and full_doc["robot_count"] == 2
+    assert summary_doc["robots"] == {} and summary_doc["robot_count"] == 2
+    assert summary_doc["tasks"] == full_doc["tasks"] and summary_doc["step"] == full_doc["step"]
+    assert coordinator.keys.status_summary == coordinator.keys.status + "?robots=none"
