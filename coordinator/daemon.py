@@ -148,7 +148,8 @@ class Coordinator:
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
         self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
-        self._pending: list[Incoming] = []  # progress reports not handled yet
+        self._pending: list[Incoming] = []  # progress reports of robots with an order, not handled yet
+        self._idle_reports: list[Incoming] = []  # progress of robots without one: handled last
         self._urgent: list[Incoming] = []   # everything else not handled yet: handled first (_on_batch)
         # how long each kind of work held the event loop in one go (the wire waits that long)
         self.loop_holds: dict[str, LatencyLog] = {}
@@ -430,12 +431,24 @@ class Coordinator:
         answer with a time-out (a robot's announce, 2 s a try), while a backlog of progress from a
         thousand robots, on a machine that gives the daemon little time, can be seconds long.
         Within each line the order is kept.
+
+        The reports of robots without an order come last of all: at 1 s steps every robot reports
+        at the same moment, and of a thousand robots most are idle and only say they are still
+        there, while a report of a robot that drives may let the robots behind it go on (its
+        releases waited behind the whole burst: progress -> releases 56 ms at the median).
+        A robot's reports stay in order unless it got an order in between; a report overtaken
+        by a later one of the same robot is then refused as stale, and says nothing new.
         """
         if self._stopping.is_set():
             self._drop(batch)
             return
         for item in batch:
-            (self._pending if item.kind == "progress" else self._urgent).append(item)
+            if item.kind == "progress":
+                robot = self._robot_of(item.key)
+                record = self.fleet.robots.get(robot) if robot is not None else None
+                (self._pending if record is not None and record.task is not None else self._idle_reports).append(item)
+                continue
+            self._urgent.append(item)
             if item.kind == "announce":
                 robot = self._robot_of(item.key)
                 if robot is not None:
@@ -455,19 +468,20 @@ class Coordinator:
         Planning still gets a slice after every turn."""
         self._drain_scheduled = False
         if self._stopping.is_set():
-            batch, self._pending, self._urgent = self._urgent + self._pending, [], []
+            batch = self._urgent + self._pending + self._idle_reports
+            self._pending, self._urgent, self._idle_reports = [], [], []
             self._drop(batch)
             return
         began = _clock_in()
-        while self._urgent or self._pending:  # at least one chunk a turn
-            line = self._urgent or self._pending
+        while self._urgent or self._pending or self._idle_reports:  # at least one chunk a turn
+            line = self._urgent or self._pending or self._idle_reports
             batch = line[:WIRE_CHUNK]
             del line[:WIRE_CHUNK]
             self._process(batch)
             if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
                 break
         self._held("wire", began)
-        if (self._urgent or self._pending) and not self._drain_scheduled:
+        if (self._urgent or self._pending or self._idle_reports) and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
 

@@ -197,3 +197,31 @@ def test_the_status_summary_leaves_out_the_per_robot_map_but_keeps_the_count():
     assert summary_doc["robots"] == {} and summary_doc["robot_count"] == 2
     assert summary_doc["tasks"] == full_doc["tasks"] and summary_doc["step"] == full_doc["step"]
     assert coordinator.keys.status_summary == coordinator.keys.status + "?robots=none"
+
+
+def test_a_driving_robots_report_goes_before_a_burst_of_idle_robots_reports():
+    """At 1 s steps every robot reports at the same moment, and most are idle: their reports only
+    say they are still there.  The report of a robot that drives (which may let the robots behind
+    it go on) is handled first, not behind the whole burst."""
+    coordinator = _coordinator()
+    coordinator.settings.wire_slice_s = 0.0  # one chunk a turn: the turns can be counted
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    fleet = coordinator.fleet
+    fleet.set_alive("c", True, 3)
+    assert fleet.announce("c", "9,0", None, 3).ok and fleet.robots["c"].task is None
+    idle = [Incoming("progress", coordinator.keys.robot("c", "progress"),
+                     encode(Progress(robot="c", step=3, node="9,0"))) for _ in range(3 * WIRE_CHUNK)]
+    a = fleet.robots["a"]
+    driving = Incoming("progress", coordinator.keys.robot("a", "progress"),
+                       encode(Progress(robot="a", step=3, node="2,0", order_id="ta", plan_index=3,
+                                       released_index=a.released_index)))
+
+    async def scenario() -> None:
+        coordinator._on_batch(idle + [driving])
+        coordinator._drain()  # one turn of the wire
+        assert a.progress_index == 3 and len(coordinator._idle_reports) == 3 * WIRE_CHUNK
+        while coordinator._idle_reports:
+            coordinator._drain()
+        assert fleet.robots["c"].reporting
+
+    asyncio.run(scenario())
