@@ -4,9 +4,10 @@ The parent process never opens a Zenoh session.  It picks the robots' start node
 ``--processes`` workers with the ``spawn`` start method (a forked child of a process with an
 open session hangs in ``zenoh.open``: shared/notes/zenoh.md), waits, and reports.  Each worker
 opens ONE client session (or, when ``--config`` is a pattern with ``{robot}``, one per robot,
-each with the identity its own file gives it under an access-control list), fetches the coordinator's map, announces all its robots at once and
-ticks them from its main thread with one :class:`~chronofleet.robot_client.client.StepTicker`, so a worker
-with 250 robots runs the Zenoh threads plus one of its own.
+each with the identity its own file gives it under an access-control list), fetches the coordinator's map, announces its robots
+(a window of them at a time, in a thread of its own: ``announce_all``) and ticks them from its main
+thread with one :class:`~chronofleet.robot_client.client.StepTicker`, each robot from the moment its own
+answer comes, so a worker with 250 robots runs the Zenoh threads plus two of its own.
 
 At the end every worker sends back its robots' executed tracks, counters and resource use; the
 parent prints CPU time and peak RSS per robot (``resource``, ``/proc``: psutil is not used) and
