@@ -21,6 +21,7 @@ Bad input never ends the daemon: each rejection is counted by reason, answered w
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from concurrent.futures import Future, ThreadPoolExecutor
 import signal
@@ -149,7 +150,10 @@ class Coordinator:
         self._stopping = asyncio.Event()
         self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
         self._pending: list[Incoming] = []  # progress reports of robots with an order, not handled yet
-        self._idle_reports: list[Incoming] = []  # progress of robots without one: handled last
+        # progress of robots without one, handled last: the newest report per robot, in the order
+        # the robots first reported (an idle robot's older report says nothing its newer one does not)
+        self._idle_reports: dict[str, Incoming] = {}
+        self.superseded_reports = 0
         self._urgent: list[Incoming] = []   # everything else not handled yet: handled first (_on_batch)
         # how long each kind of work held the event loop in one go (the wire waits that long)
         self.loop_holds: dict[str, LatencyLog] = {}
@@ -437,7 +441,9 @@ class Coordinator:
         there, while a report of a robot that drives may let the robots behind it go on (its
         releases waited behind the whole burst: progress -> releases 56 ms at the median).
         A robot's reports stay in order unless it got an order in between; a report overtaken
-        by a later one of the same robot is then refused as stale, and says nothing new.
+        by a later one of the same robot is then refused as stale, and says nothing new.  Of an
+        idle robot only the newest report waits: with 5,000 robots on a starved machine the
+        line of idle reports grew to 20 s, every report came stale and robots counted as silent.
         """
         if self._stopping.is_set():
             self._drop(batch)
@@ -446,7 +452,12 @@ class Coordinator:
             if item.kind == "progress":
                 robot = self._robot_of(item.key)
                 record = self.fleet.robots.get(robot) if robot is not None else None
-                (self._pending if record is not None and record.task is not None else self._idle_reports).append(item)
+                if robot is None or record is not None and record.task is not None:
+                    self._pending.append(item)
+                else:
+                    if robot in self._idle_reports:
+                        self.superseded_reports += 1
+                    self._idle_reports[robot] = item  # keeps its robot's place in the line
                 continue
             self._urgent.append(item)
             if item.kind == "announce":
@@ -468,15 +479,19 @@ class Coordinator:
         Planning still gets a slice after every turn."""
         self._drain_scheduled = False
         if self._stopping.is_set():
-            batch = self._urgent + self._pending + self._idle_reports
-            self._pending, self._urgent, self._idle_reports = [], [], []
+            batch = self._urgent + self._pending + list(self._idle_reports.values())
+            self._pending, self._urgent, self._idle_reports = [], [], {}
             self._drop(batch)
             return
         began = _clock_in()
         while self._urgent or self._pending or self._idle_reports:  # at least one chunk a turn
-            line = self._urgent or self._pending or self._idle_reports
-            batch = line[:WIRE_CHUNK]
-            del line[:WIRE_CHUNK]
+            line = self._urgent or self._pending
+            if line:
+                batch = line[:WIRE_CHUNK]
+                del line[:WIRE_CHUNK]
+            else:
+                robots = list(itertools.islice(self._idle_reports, WIRE_CHUNK))
+                batch = [self._idle_reports.pop(robot) for robot in robots]
             self._process(batch)
             if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
                 break
@@ -713,6 +728,7 @@ class Coordinator:
             "release_latency": self.release_latency.percentiles(),
             "announce_latency": self.announce_latency.percentiles(),
             "announces_superseded": self.superseded_announces,
+            "reports_superseded": self.superseded_reports,
             "wire_wait": self.wire_wait.percentiles(),
             "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
                            for what, log in sorted(self.loop_holds.items()) if log.samples},

@@ -199,10 +199,12 @@ def test_the_status_summary_leaves_out_the_per_robot_map_but_keeps_the_count():
     assert coordinator.keys.status_summary == coordinator.keys.status + "?robots=none"
 
 
-def test_a_driving_robots_report_goes_before_a_burst_of_idle_robots_reports():
+def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_the_newest_waits():
     """At 1 s steps every robot reports at the same moment, and most are idle: their reports only
     say they are still there.  The report of a robot that drives (which may let the robots behind
-    it go on) is handled first, not behind the whole burst."""
+    it go on) is handled first, not behind the whole burst; and of an idle robot only its newest
+    report waits (with 5,000 robots on a starved machine the idle reports queued for 20 s, came
+    stale and made robots count as silent)."""
     coordinator = _coordinator()
     coordinator.settings.wire_slice_s = 0.0  # one chunk a turn: the turns can be counted
     coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
@@ -219,9 +221,10 @@ def test_a_driving_robots_report_goes_before_a_burst_of_idle_robots_reports():
     async def scenario() -> None:
         coordinator._on_batch(idle + [driving])
         coordinator._drain()  # one turn of the wire
-        assert a.progress_index == 3 and len(coordinator._idle_reports) == 3 * WIRE_CHUNK
-        while coordinator._idle_reports:
-            coordinator._drain()
-        assert fleet.robots["c"].reporting
+        assert a.progress_index == 3 and list(coordinator._idle_reports) == ["c"]
+        assert coordinator._idle_reports["c"] is idle[-1] and coordinator.superseded_reports == len(idle) - 1
+        coordinator._drain()
+        assert not coordinator._idle_reports and fleet.robots["c"].reporting
+        assert coordinator.status_document()["reports_superseded"] == len(idle) - 1
 
     asyncio.run(scenario())
