@@ -150,9 +150,10 @@ class Coordinator:
         self._stopping = asyncio.Event()
         self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
         self._pending: list[Incoming] = []  # progress reports of robots with an order, not handled yet
-        # progress of robots without one, handled last: the newest report per robot, in the order
-        # the robots first reported (an idle robot's older report says nothing its newer one does not)
-        self._idle_reports: dict[str, Incoming] = {}
+        # progress of robots without one, handled last: per robot, in the order the robots first
+        # reported; once a robot's report has waited half a step, a newer one replaces it (an idle
+        # robot's older report says nothing its newer one does not)
+        self._idle_reports: dict[str, list[Incoming]] = {}
         self.superseded_reports = 0
         self._urgent: list[Incoming] = []   # everything else not handled yet: handled first (_on_batch)
         # how long each kind of work held the event loop in one go (the wire waits that long)
@@ -441,9 +442,11 @@ class Coordinator:
         there, while a report of a robot that drives may let the robots behind it go on (its
         releases waited behind the whole burst: progress -> releases 56 ms at the median).
         A robot's reports stay in order unless it got an order in between; a report overtaken
-        by a later one of the same robot is then refused as stale, and says nothing new.  Of an
-        idle robot only the newest report waits: with 5,000 robots on a starved machine the
-        line of idle reports grew to 20 s, every report came stale and robots counted as silent.
+        by a later one of the same robot is then refused as stale, and says nothing new.  Once an
+        idle robot's report has waited half a step, its newer report replaces it: with 5,000
+        robots on a starved machine the line of idle reports grew to 20 s, every report came
+        stale and robots counted as silent.  (Within half a step every report is handled, so
+        each bad one is refused and counted.)
         """
         if self._stopping.is_set():
             self._drop(batch)
@@ -455,9 +458,14 @@ class Coordinator:
                 if robot is None or record is not None and record.task is not None:
                     self._pending.append(item)
                 else:
-                    if robot in self._idle_reports:
-                        self.superseded_reports += 1
-                    self._idle_reports[robot] = item  # keeps its robot's place in the line
+                    waiting = self._idle_reports.get(robot)
+                    if waiting is None:
+                        self._idle_reports[robot] = [item]
+                    elif item.received - waiting[0].received > self.settings.step_seconds / 2:
+                        self.superseded_reports += len(waiting)  # a backlog: only the newest counts
+                        waiting[:] = [item]  # keeps its robot's place in the line
+                    else:
+                        waiting.append(item)
                 continue
             self._urgent.append(item)
             if item.kind == "announce":
@@ -479,7 +487,7 @@ class Coordinator:
         Planning still gets a slice after every turn."""
         self._drain_scheduled = False
         if self._stopping.is_set():
-            batch = self._urgent + self._pending + list(self._idle_reports.values())
+            batch = self._urgent + self._pending + [i for items in self._idle_reports.values() for i in items]
             self._pending, self._urgent, self._idle_reports = [], [], {}
             self._drop(batch)
             return
@@ -490,8 +498,9 @@ class Coordinator:
                 batch = line[:WIRE_CHUNK]
                 del line[:WIRE_CHUNK]
             else:
-                robots = list(itertools.islice(self._idle_reports, WIRE_CHUNK))
-                batch = [self._idle_reports.pop(robot) for robot in robots]
+                batch = []
+                for robot in list(itertools.islice(self._idle_reports, WIRE_CHUNK)):
+                    batch += self._idle_reports.pop(robot)
             self._process(batch)
             if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
                 break

@@ -203,8 +203,8 @@ def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_t
     """At 1 s steps every robot reports at the same moment, and most are idle: their reports only
     say they are still there.  The report of a robot that drives (which may let the robots behind
     it go on) is handled first, not behind the whole burst; and of an idle robot only its newest
-    report waits (with 5,000 robots on a starved machine the idle reports queued for 20 s, came
-    stale and made robots count as silent)."""
+    report waits once its older one has waited half a step (with 5,000 robots on a starved machine
+    the idle reports queued for 20 s, came stale and made robots count as silent)."""
     coordinator = _coordinator()
     coordinator.settings.wire_slice_s = 0.0  # one chunk a turn: the turns can be counted
     coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
@@ -213,6 +213,8 @@ def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_t
     assert fleet.announce("c", "9,0", None, 3).ok and fleet.robots["c"].task is None
     idle = [Incoming("progress", coordinator.keys.robot("c", "progress"),
                      encode(Progress(robot="c", step=3, node="9,0"))) for _ in range(3 * WIRE_CHUNK)]
+    for i, item in enumerate(idle):  # the loop is a backlog behind: these came a second apart
+        item.received -= (len(idle) - i) * coordinator.settings.step_seconds
     a = fleet.robots["a"]
     driving = Incoming("progress", coordinator.keys.robot("a", "progress"),
                        encode(Progress(robot="a", step=3, node="2,0", order_id="ta", plan_index=3,
@@ -222,7 +224,7 @@ def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_t
         coordinator._on_batch(idle + [driving])
         coordinator._drain()  # one turn of the wire
         assert a.progress_index == 3 and list(coordinator._idle_reports) == ["c"]
-        assert coordinator._idle_reports["c"] is idle[-1] and coordinator.superseded_reports == len(idle) - 1
+        assert coordinator._idle_reports["c"] == [idle[-1]] and coordinator.superseded_reports == len(idle) - 1
         coordinator._drain()
         assert not coordinator._idle_reports and fleet.robots["c"].reporting
         assert coordinator.status_document()["reports_superseded"] == len(idle) - 1
