@@ -21,6 +21,7 @@ Bad input never ends the daemon: each rejection is counted by reason, answered w
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from concurrent.futures import Future, ThreadPoolExecutor
 import signal
@@ -140,11 +141,20 @@ class Coordinator:
         # progress to the releases it unlocks: from Zenoh's thread handing over the batch's first
         # progress report to those releases being published (the wire must never wait for planning)
         self.release_latency = LatencyLog()
+        # an announce from Zenoh's thread handing it over to its answer (the robot waits 2 s a try)
+        self.announce_latency = LatencyLog()
+        # any message from Zenoh's thread handing it over to the loop starting on it (the wire's queue)
+        self.wire_wait = LatencyLog()
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
         self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
-        self._pending: list[Incoming] = []  # progress reports not handled yet
+        self._pending: list[Incoming] = []  # progress reports of robots with an order, not handled yet
+        # progress of robots without one, handled last: per robot, in the order the robots first
+        # reported; once a robot's report has waited half a step, a newer one replaces it (an idle
+        # robot's older report says nothing its newer one does not)
+        self._idle_reports: dict[str, list[Incoming]] = {}
+        self.superseded_reports = 0
         self._urgent: list[Incoming] = []   # everything else not handled yet: handled first (_on_batch)
         # how long each kind of work held the event loop in one go (the wire waits that long)
         self.loop_holds: dict[str, LatencyLog] = {}
@@ -158,6 +168,9 @@ class Coordinator:
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
+        # each robot's newest announce not handled yet: an older one is dropped unanswered
+        self._newest_announce: dict[str, Incoming] = {}
+        self.superseded_announces = 0
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -423,12 +436,42 @@ class Coordinator:
         answer with a time-out (a robot's announce, 2 s a try), while a backlog of progress from a
         thousand robots, on a machine that gives the daemon little time, can be seconds long.
         Within each line the order is kept.
+
+        The reports of robots without an order come last of all: at 1 s steps every robot reports
+        at the same moment, and of a thousand robots most are idle and only say they are still
+        there, while a report of a robot that drives may let the robots behind it go on (its
+        releases waited behind the whole burst: progress -> releases 56 ms at the median).
+        A robot's reports stay in order unless it got an order in between; a report overtaken
+        by a later one of the same robot is then refused as stale, and says nothing new.  Once an
+        idle robot's report has waited half a step, its newer report replaces it: with 5,000
+        robots on a starved machine the line of idle reports grew to 20 s, every report came
+        stale and robots counted as silent.  (Within half a step every report is handled, so
+        each bad one is refused and counted.)
         """
         if self._stopping.is_set():
             self._drop(batch)
             return
         for item in batch:
-            (self._pending if item.kind == "progress" else self._urgent).append(item)
+            if item.kind == "progress":
+                robot = self._robot_of(item.key)
+                record = self.fleet.robots.get(robot) if robot is not None else None
+                if robot is None or record is not None and record.task is not None:
+                    self._pending.append(item)
+                else:
+                    waiting = self._idle_reports.get(robot)
+                    if waiting is None:
+                        self._idle_reports[robot] = [item]
+                    elif item.received - waiting[0].received > self.settings.step_seconds / 2:
+                        self.superseded_reports += len(waiting)  # a backlog: only the newest counts
+                        waiting[:] = [item]  # keeps its robot's place in the line
+                    else:
+                        waiting.append(item)
+                continue
+            self._urgent.append(item)
+            if item.kind == "announce":
+                robot = self._robot_of(item.key)
+                if robot is not None:
+                    self._newest_announce[robot] = item
         if not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
@@ -444,19 +487,25 @@ class Coordinator:
         Planning still gets a slice after every turn."""
         self._drain_scheduled = False
         if self._stopping.is_set():
-            batch, self._pending, self._urgent = self._urgent + self._pending, [], []
+            batch = self._urgent + self._pending + [i for items in self._idle_reports.values() for i in items]
+            self._pending, self._urgent, self._idle_reports = [], [], {}
             self._drop(batch)
             return
         began = _clock_in()
-        while self._urgent or self._pending:  # at least one chunk a turn
+        while self._urgent or self._pending or self._idle_reports:  # at least one chunk a turn
             line = self._urgent or self._pending
-            batch = line[:WIRE_CHUNK]
-            del line[:WIRE_CHUNK]
+            if line:
+                batch = line[:WIRE_CHUNK]
+                del line[:WIRE_CHUNK]
+            else:
+                batch = []
+                for robot in list(itertools.islice(self._idle_reports, WIRE_CHUNK)):
+                    batch += self._idle_reports.pop(robot)
             self._process(batch)
             if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
                 break
         self._held("wire", began)
-        if (self._urgent or self._pending) and not self._drain_scheduled:
+        if (self._urgent or self._pending or self._idle_reports) and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
 
@@ -478,6 +527,9 @@ class Coordinator:
         are kept, committed and published as usual.
         """
         outbox: list[Message] = []
+        now = time.perf_counter()
+        for item in batch:
+            self.wire_wait.add(now - item.received)
         for item in batch:
             try:
                 outbox += self._handle(item)
@@ -578,7 +630,15 @@ class Coordinator:
         return []
 
     def _on_announce(self, item: Incoming) -> list[Message]:
-        robot = self.keys.robot_of(item.key)
+        robot = self._robot_of(item.key)
+        if robot is not None and self._newest_announce.get(robot, item) is not item:
+            # the robot asked again since: it gave up on this query, and answering it would only
+            # put off the answer it waits for (a backlog of such answers once kept 4,140 robots out)
+            self.superseded_announces += 1
+            self._guarded("drop", item.query.drop)
+            return []
+        if robot is not None and self._newest_announce.get(robot) is item:
+            del self._newest_announce[robot]
         try:
             msg = protocol.decode(Announce, item.payload, limit=self.settings.max_payload)
             if msg.robot != robot:
@@ -591,9 +651,11 @@ class Coordinator:
         if msg.robot not in self.fleet.tokens:
             # the token is declared just before the announce, but may reach us just after it
             waiting = self._awaiting_token.setdefault(msg.robot, [])
-            if len(waiting) < 4:
-                waiting.append((item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S))
-                return []
+            for older, _, _ in waiting:  # it asked again: only the newest query has someone waiting on it
+                self.superseded_announces += 1
+                self._guarded("drop", older.query.drop)
+            waiting[:] = [(item, msg, time.monotonic() + ANNOUNCE_TOKEN_WAIT_S)]
+            return []
         self._answer_announce(item, msg)
         return []
 
@@ -603,6 +665,7 @@ class Coordinator:
         self._commit_and_publish(self.fleet.outbox)  # a task it was executing is queued again
         self.fleet.outbox = []
         reply(item.query, item.key, encode(answer))
+        self.announce_latency.add(time.perf_counter() - item.received)
         self.log.info("robot-announced" if answer.ok else "announce-refused", robot=msg.robot, node=msg.node,
                       reason=answer.reason)
 
@@ -623,7 +686,9 @@ class Coordinator:
         return []
 
     def _on_status(self, item: Incoming) -> list[Message]:
-        reply(item.query, item.key, encode(self.status_document()))
+        parameters = getattr(item.query, "parameters", None)
+        summary = parameters is not None and parameters.get("robots") == "none"  # Keys.status_summary
+        reply(item.query, item.key, encode(self.status_document(robots=not summary)))
         return []
 
     def _on_task_status(self, item: Incoming) -> list[Message]:
@@ -651,7 +716,9 @@ class Coordinator:
         return []
 
     # -- outgoing -----------------------------------------------------------------------
-    def status_document(self) -> dict[str, Any]:
+    def status_document(self, robots: bool = True) -> dict[str, Any]:
+        """The status queryable's document; without ``robots`` its per-robot map is left empty
+        (with 5,000 robots that map alone held the loop for tens of milliseconds a query)."""
         f = self.fleet
         return {
             "version": protocol.SCHEMA_VERSION,
@@ -662,11 +729,16 @@ class Coordinator:
             "step_seconds": self.settings.step_seconds,
             "robots": {r.id: {"node": r.node, "idle": r.idle, "alive": r.alive, "silent": r.silent,
                               "task": None if r.stranded else r.task, "stranded": r.stranded,
-                              "last_progress_step": r.last_progress_step} for r in f.robots.values()},
+                              "last_progress_step": r.last_progress_step} for r in f.robots.values()} if robots else {},
+            "robot_count": len(f.robots),
             "tasks": f.task_counts(),
             "queued": len(f.queue),
             "planning_latency": self.latency.percentiles(),
             "release_latency": self.release_latency.percentiles(),
+            "announce_latency": self.announce_latency.percentiles(),
+            "announces_superseded": self.superseded_announces,
+            "reports_superseded": self.superseded_reports,
+            "wire_wait": self.wire_wait.percentiles(),
             "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
                            for what, log in sorted(self.loop_holds.items()) if log.samples},
             "loop_work": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}

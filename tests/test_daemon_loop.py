@@ -17,8 +17,9 @@ import zenoh
 from chronofleet.coordinator.daemon import WIRE_CHUNK, Coordinator, DaemonSettings
 from chronofleet.coordinator.zenoh_io import Incoming
 from chronofleet.files.logs import EventLog
+from chronofleet.shared import protocol
 from chronofleet.shared.graph import grid_from_passable
-from chronofleet.shared.protocol import Keys, Progress, Release, TaskRequest, decode, encode
+from chronofleet.shared.protocol import Announce, AnnounceReply, Keys, Progress, Release, TaskRequest, decode, encode
 
 SLICES = 200  # slices in the long planning pass
 
@@ -100,5 +101,132 @@ def test_what_someone_waits_for_is_handled_before_a_backlog_of_progress():
         assert len(coordinator._pending) == 3 * WIRE_CHUNK  # before any of the backlog
         while coordinator._pending:
             coordinator._drain()
+
+    asyncio.run(scenario())
+
+
+class _Query:
+    """A Zenoh query as the daemon uses one: answered once in a ``with``, or dropped."""
+
+    def __init__(self) -> None:
+        self.replies: list[bytes] = []
+        self.dropped = False
+
+    def __enter__(self) -> "_Query":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.replies.append(payload)
+
+    def drop(self) -> None:
+        self.dropped = True
+
+
+def test_an_announce_its_robot_has_sent_again_is_dropped_and_only_the_newest_is_answered():
+    """A robot asks again only once its query has ended unanswered, so an older announce of the
+    same robot still queued has nobody waiting on it: answering it would only put off the answer
+    someone waits for.  (Answering every stale query kept 4,140 of 5,000 robots out for 303 s.)"""
+    coordinator = _coordinator()
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    coordinator.fleet.set_alive("c", True, 3)
+    key, payload = coordinator.keys.robot("c", "announce"), encode(Announce(robot="c", node="9,0"))
+    stale, newest = _Query(), _Query()
+
+    async def scenario() -> None:
+        coordinator._on_batch([Incoming("announce", key, payload, query=stale),
+                               Incoming("announce", key, payload, query=newest)])
+        coordinator._drain()
+
+    asyncio.run(scenario())
+    assert stale.dropped and not stale.replies
+    assert len(newest.replies) == 1 and decode(AnnounceReply, newest.replies[0]).ok
+    assert coordinator.superseded_announces == 1 and coordinator.status_document()["announces_superseded"] == 1
+
+
+def test_a_planning_slice_shorter_than_the_rounds_own_passes_still_plans():
+    """Before its first search a planning round passes over every robot (who is idle, which tasks
+    may be tried, the nearest robot).  With a thousand robots that took longer than the 5 ms
+    slice, and the slice's budget was checked before the first search: every slice ended having
+    planned nothing, and the next began the same way, a busy loop (1,000 robots on LoRR's map:
+    0 plans in 40 steps at 0.94 of a core).  The budget counts from the first search, and a slice
+    plans at least one task, so a coordinator with accepted tasks and free robots always plans."""
+    settings = DaemonSettings(step_seconds=3600.0, planning_slice_s=0.0)  # any pass is over budget
+    coordinator = Coordinator(grid_from_passable([[True] * 5] * 5, name="open"), Keys("slice"), zenoh.Config(),
+                              settings, EventLog("error", component="test"))
+    coordinator.epoch = time.time() - 3 * settings.step_seconds - 1.0
+    fleet = coordinator.fleet
+    fleet.state.heuristic_ready = None  # tables made as planned, here
+    fleet.set_alive("r", True, 3)
+    assert fleet.announce("r", "0,0", None, 3).ok
+    fleet.progress("r", 3, "0,0", None, None, now=3)
+    published: list[str] = []
+    coordinator._put = lambda key, payload: published.append(key)  # type: ignore[method-assign]
+
+    async def scenario() -> None:
+        planner = asyncio.create_task(coordinator._plan_forever())
+        coordinator._on_batch([Incoming("task", coordinator.keys.tasks, encode(TaskRequest(id="t", goal="4,4")))])
+        for _ in range(1000):
+            await asyncio.sleep(0)
+            if fleet.tasks["t"].state == "planned":
+                break
+        planner.cancel()
+
+    asyncio.run(scenario())
+    assert fleet.tasks["t"].state == "planned"
+    assert coordinator.keys.robot("r", "plan") in published
+
+
+def test_the_status_summary_leaves_out_the_per_robot_map_but_keeps_the_count():
+    """``status?robots=none`` (``Keys.status_summary``): what a tool polling the status every
+    second needs, at a cost that does not grow with the fleet (the per-robot map of 5,000 robots
+    held the loop for tens of milliseconds a query)."""
+    coordinator = _coordinator()
+
+    class Parameters(dict):
+        pass
+
+    full, summary = _Query(), _Query()
+    summary.parameters = Parameters(robots="none")  # type: ignore[attr-defined]
+    for query in (full, summary):
+        coordinator._on_status(Incoming("status", coordinator.keys.status, b"", query=query))
+    full_doc, summary_doc = (protocol.decode_document(q.replies[0]) for q in (full, summary))
+    assert set(full_doc["robots"]) == {"a", "b"} and full_doc["robot_count"] == 2
+    assert summary_doc["robots"] == {} and summary_doc["robot_count"] == 2
+    assert summary_doc["tasks"] == full_doc["tasks"] and summary_doc["step"] == full_doc["step"]
+    assert coordinator.keys.status_summary == coordinator.keys.status + "?robots=none"
+
+
+def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_the_newest_waits():
+    """At 1 s steps every robot reports at the same moment, and most are idle: their reports only
+    say they are still there.  The report of a robot that drives (which may let the robots behind
+    it go on) is handled first, not behind the whole burst; and of an idle robot only its newest
+    report waits once its older one has waited half a step (with 5,000 robots on a starved machine
+    the idle reports queued for 20 s, came stale and made robots count as silent)."""
+    coordinator = _coordinator()
+    coordinator.settings.wire_slice_s = 0.0  # one chunk a turn: the turns can be counted
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    fleet = coordinator.fleet
+    fleet.set_alive("c", True, 3)
+    assert fleet.announce("c", "9,0", None, 3).ok and fleet.robots["c"].task is None
+    idle = [Incoming("progress", coordinator.keys.robot("c", "progress"),
+                     encode(Progress(robot="c", step=3, node="9,0"))) for _ in range(3 * WIRE_CHUNK)]
+    for i, item in enumerate(idle):  # the loop is a backlog behind: these came a second apart
+        item.received -= (len(idle) - i) * coordinator.settings.step_seconds
+    a = fleet.robots["a"]
+    driving = Incoming("progress", coordinator.keys.robot("a", "progress"),
+                       encode(Progress(robot="a", step=3, node="2,0", order_id="ta", plan_index=3,
+                                       released_index=a.released_index)))
+
+    async def scenario() -> None:
+        coordinator._on_batch(idle + [driving])
+        coordinator._drain()  # one turn of the wire
+        assert a.progress_index == 3 and list(coordinator._idle_reports) == ["c"]
+        assert coordinator._idle_reports["c"] == [idle[-1]] and coordinator.superseded_reports == len(idle) - 1
+        coordinator._drain()
+        assert not coordinator._idle_reports and fleet.robots["c"].reporting
+        assert coordinator.status_document()["reports_superseded"] == len(idle) - 1
 
     asyncio.run(scenario())

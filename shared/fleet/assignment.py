@@ -109,6 +109,10 @@ class Assignment:
         milliseconds).  The first try always runs.
         """
         out: list[Message] = []
+        # the budget counts the passes before the first try too (a step's planning time is what
+        # LoRR's 1 s bounds), and the first try always runs: with thousands of robots the passes
+        # alone can outlast a 5 ms slice, and a check before the first try would end every call
+        # with nothing planned (a busy loop: bench/results/execution-lorr-1000.md)
         began = time.perf_counter()
         state = self.state
         state.more_to_assign = False
