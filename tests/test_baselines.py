@@ -32,7 +32,7 @@ from chronofleet.shared.reservations import ReservationTable, TimedPath
 
 HYPOTHESIS = settings(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 CBS_TEST_OPTIONS = {"time_limit": 0.3}
-TEST_OPTIONS = {"cbs": CBS_TEST_OPTIONS, "lacam": {"time_limit": 1.0}}
+TEST_OPTIONS = {"cbs": CBS_TEST_OPTIONS, "lacam": {"time_limit": 1.0, "refine_time": 0.1}}
 """Limits for planners that would otherwise search long on the instances they cannot solve."""
 
 
