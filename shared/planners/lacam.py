@@ -65,6 +65,7 @@ import math
 import random
 import time
 from collections import deque
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -106,22 +107,19 @@ class Constraint:
         """The index of ``step`` among the robot's options (what the compiled PIBT takes)."""
         self.depth = depth
 
-    def fixed(self) -> list[tuple[int, Step]]:
-        out = []
+    def _chain(self) -> Iterator["Constraint"]:
+        """This constraint and its ancestors that fix a step, newest first (the root fixes none)."""
         node: Constraint | None = self
         while node is not None and node.step is not None:
-            out.append((node.robot, node.step))
+            yield node
             node = node.parent
-        return out
+
+    def fixed(self) -> list[tuple[int, Step]]:
+        return [(node.robot, cast(Step, node.step)) for node in self._chain()]
 
     def fixed_options(self) -> list[tuple[int, int]]:
         """:meth:`fixed` as (robot, option index) pairs."""
-        out = []
-        node: Constraint | None = self
-        while node is not None and node.step is not None:
-            out.append((node.robot, node.option))
-            node = node.parent
-        return out
+        return [(node.robot, node.option) for node in self._chain()]
 
 
 class Configuration:
