@@ -1,6 +1,7 @@
 # Set-up is automatic: every target creates .venv and installs the project (with its test and
 # bench extras) when that has not been done yet, so a fresh machine with Python 3.11 needs only
-# `make demo` or `make test`.
+# `make demo` or `make test`.  The install ends with `chronofleet compile`, which stores the planners'
+# machine code in numba's cache once (30-60 s), so that no later plan, demo or test waits for it.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -12,6 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+	$(BIN)/chronofleet compile
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,4 +1,4 @@
-"""The ``chronofleet`` command line: plan, audit, coordinator, swarm, dispatch, watch, render, deploy, router, demo, bench.
+"""The ``chronofleet`` command line: plan, audit, compile, coordinator, swarm, dispatch, watch, render, deploy, router, demo, bench.
 
 Each subcommand is a small function that reads files, calls the pure core in ``shared`` and prints
 what a person needs.  Input problems (a malformed map, an unknown node, a bad plan file, a data
@@ -285,6 +285,19 @@ def check_made_on(path: str, doc: object, graph: Graph, reports: list) -> None:
 
 # -- bench ----------------------------------------------------------------------------------
 
+def cmd_compile(args: argparse.Namespace) -> int:
+    """Fill numba's on-disk cache (:mod:`chronofleet.shared.warm_up`): once per install, so that no
+    later plan waits for the compiler."""
+    from chronofleet.shared import warm_up  # numba: loaded only by the command that needs it
+
+    print("compiling the planners' machine code into numba's cache (once per install, up to a minute)...",
+          flush=True)
+    began = time.perf_counter()
+    warm_up.warm_up(lambda done: print(f"  {done.what}: {done.seconds:.1f} s", flush=True))
+    print(f"done in {time.perf_counter() - began:.1f} s")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """Hand the rest of the command line to bench/<name>.py, imported only now.
 
@@ -383,6 +396,13 @@ def build_parser(command: str = EVERY_COMMAND) -> argparse.ArgumentParser:
     live.add_argument("--record", metavar="FILE", help="write the run here (.json, or .msgpack)")
     add_connection_options(a, Role.CLIENT)
     a.set_defaults(func=cmd_audit)
+
+    c = sub.add_parser("compile", help="compile the planners' machine code once, so that no plan waits for it",
+                       description="Run every compiled planning function once on small maps, which stores its "
+                                   "machine code in numba's on-disk cache; later processes load it in well under "
+                                   "a second. `make` runs it after installing (a fresh install's first plan would "
+                                   "otherwise spend 30-60 s compiling).")
+    c.set_defaults(func=cmd_compile)
 
     # the commands whose options live in their own module: (name, module, help, description)
     for name, module_name, short, long in SHELL_COMMANDS:
