@@ -239,7 +239,9 @@ def corridor_instances(draw) -> Problem:
 @settings(deadline=None, max_examples=50, suppress_health_check=[HealthCheck.too_slow])
 def test_improved_cbs_matches_plain_cbs(prob):
     """Prioritization, bypass, the CG heuristic and corridor reasoning never change the optimum."""
-    plain = cbs.plan(prob, time_limit=2.0, improvements=False)
+    # a quarter of the instances are too hard for plain CBS in any limit worth waiting for (a
+    # 2 s limit spent 32 of the test's 35 s on them): a short limit rejects them cheaply
+    plain = cbs.plan(prob, time_limit=0.3, improvements=False)
     assume(not plain.unplanned)  # plain CBS gave up: no reference to compare with
     improved = cbs.plan(prob, time_limit=10.0)
     assert not improved.unplanned, improved.unplanned

@@ -95,7 +95,9 @@ def test_compiled_pibt_returns_the_readable_joint_step(instance, seed, swap, wit
 
 
 @given(grid_instances(), st.booleans())
-@settings(deadline=None, max_examples=30, suppress_health_check=[HealthCheck.too_slow])
+# whole searches, each run with the readable PIBT too (up to 2 s an instance): fewer examples than
+# the joint-step parity above, which checks each call on 60
+@settings(deadline=None, max_examples=12, suppress_health_check=[HealthCheck.too_slow])
 def test_lacam_finds_the_same_plan_with_either_pibt(monkeypatch_env, instance, with_routes):
     prob, gap, rng = instance
     routes = random_routes(prob, rng) if with_routes else None
