@@ -3,7 +3,8 @@
 * On random grids every route runs from the robot's start to its goal along edges of the map,
   visits no node twice, and is at most MARGIN steps longer than the robot's shortest route; a
   robot whose goal cannot be reached gets none.
-* Two robots bound past each other round a block take opposite sides (no meeting).
+* Two robots bound past each other round a block take opposite sides (no meeting); two robots
+  on each other's goal do not swap along the edge between them while a detour is in the margin.
 * lacam with scatter stays sound and complete: it solves what it solves without, every plan
   passes the audit.
 """
@@ -73,6 +74,20 @@ def test_two_robots_bound_past_each_other_take_different_ways():
     routes, stats, *_ = routes_of(problem)
     assert stats["meetings"] == 0
     assert set(routes[0][1:-1]).isdisjoint(routes[1][1:-1])
+
+
+def test_two_robots_on_each_others_goal_do_not_swap_along_their_edge():
+    """Side by side on a ring of 8 cells, each on the other's goal: their shortest routes meet on
+    no node but swap along the edge between them, which counts as a meeting (as in LaCAM3); one
+    of them goes round the ring (7 steps, within the margin) instead."""
+    passable = [[True, True, True], [True, False, True], [True, True, True]]
+    graph = grid_from_passable(passable)
+    agents = [Agent("a", grid_node_id(0, 0), grid_node_id(1, 0)), Agent("b", grid_node_id(1, 0), grid_node_id(0, 0))]
+    routes, stats, *_ = routes_of(Problem(graph, agents))
+    a, b = routes
+    assert stats["meetings"] == 0
+    assert not any(a[t] == b[t + 1] and a[t + 1] == b[t] for t in range(min(len(a), len(b)) - 1))
+    assert sorted([len(a) - 1, len(b) - 1]) == [1, 7]
 
 
 @given(grid_robots())

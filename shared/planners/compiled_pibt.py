@@ -79,10 +79,10 @@ def _option_lane(ptr: np.ndarray, lane: np.ndarray, code: int, o: int) -> int:
 
 
 @njit(cache=True)
-def _options(i: int, code: int, ptr, target, state_node, dist, goal, suggest, rng, out) -> int:
-    """RobotGuide.options: robot i's options from state ``code`` into ``out``, best first; their count."""
+def _options(i: int, code: int, ptr, target, state_node, dist, goal, suggest, rng, out, keys) -> int:
+    """RobotGuide.options: robot i's options from state ``code`` into ``out``, best first; their count.
+    ``keys`` is scratch room for their keys (one buffer for all robots: used only in here)."""
     count = ptr[code + 1] - ptr[code] + 1
-    keys = np.empty(count, dtype=np.float64)
     for o in range(count):
         v = _option_node(ptr, target, state_node, code, o)
         if o == 0 and v == goal[i]:
@@ -267,11 +267,11 @@ def _pull(partner: int, i: int, rings: bool, codes, nxt, occupant_now, occupant_
 
 @njit(cache=True)
 def _place(i: int, rings: bool, swap: bool, codes, nxt, occupant_now, occupant_next, lane_now, lane_next,
-           ptr, target, lane, state_node, dist, goal, suggest, nbr_ptr, nbr, rng, buffers, broken) -> bool:
+           ptr, target, lane, state_node, dist, goal, suggest, nbr_ptr, nbr, rng, buffers, keys, broken) -> bool:
     """PIBT._place: give robot i a next step; False if it had to stand still."""
     code = codes[i]
     options = buffers[i]
-    count = _options(i, code, ptr, target, state_node, dist, goal, suggest, rng, options)
+    count = _options(i, code, ptr, target, state_node, dist, goal, suggest, rng, options, keys)
     partner = NOBODY
     if swap and count > 1:
         partner = _swap_partner(i, options[0], codes, nxt, occupant_now, ptr, target, state_node, dist, goal,
@@ -301,7 +301,7 @@ def _place(i: int, rings: bool, swap: bool, codes, nxt, occupant_now, occupant_n
         occupant_next[v] = i
         if j != NOBODY and j != i and nxt[j] == UNPLACED and not _place(
                 j, rings, swap, codes, nxt, occupant_now, occupant_next, lane_now, lane_next, ptr, target, lane,
-                state_node, dist, goal, suggest, nbr_ptr, nbr, rng, buffers, broken):
+                state_node, dist, goal, suggest, nbr_ptr, nbr, rng, buffers, keys, broken):
             if ln != NONE:
                 lane_next[ln] = NOBODY
             nxt[i] = UNPLACED
@@ -320,7 +320,7 @@ def _place(i: int, rings: bool, swap: bool, codes, nxt, occupant_now, occupant_n
 
 @njit(cache=True)
 def next_options(codes, order, fixed_robots, fixed_options, rings: bool, swap: bool, ptr, target, lane, state_node,
-                 dist, goal, suggest, nbr_ptr, nbr, rng, buffers, occupant_now, occupant_next, lane_now,
+                 dist, goal, suggest, nbr_ptr, nbr, rng, buffers, keys, occupant_now, occupant_next, lane_now,
                  lane_next, nxt) -> bool:
     """PIBT.next_steps: every robot's option index into ``nxt``; False if none fits the fixed ones."""
     n = codes.shape[0]
@@ -342,7 +342,7 @@ def next_options(codes, order, fixed_robots, fixed_options, rings: bool, swap: b
         for i in order:
             if nxt[i] == UNPLACED and not _place(i, rings, swap, codes, nxt, occupant_now, occupant_next, lane_now,
                                                  lane_next, ptr, target, lane, state_node, dist, goal, suggest,
-                                                 nbr_ptr, nbr, rng, buffers, broken):
+                                                 nbr_ptr, nbr, rng, buffers, keys, broken):
                 ok = False
                 break
         ok = ok and not broken[0]
@@ -418,6 +418,7 @@ class CompiledPIBT:
         self.ties: TieBreaker = guides[0].ties if guides else TieBreaker(0)
         widest = int(np.max(np.diff(self.ptr))) + 1 if len(self.ptr) > 1 else 1
         self.buffers = np.zeros((K, widest), dtype=np.int64)
+        self.keys = np.zeros(widest, dtype=np.float64)
         self.occupant_now = np.full(V, NOBODY, dtype=np.int64)
         self.occupant_next = np.full(V, NOBODY, dtype=np.int64)
         self.lane_now = np.full(model.lane_count, NOBODY, dtype=np.int64)
@@ -439,7 +440,7 @@ class CompiledPIBT:
         self._rng[0] = self.ties.state
         ok = next_options(codes, order, robots, options, self.model.rings, self.swap, self.ptr, self.target,
                           self.lane, self.state_node, self.dist, self.goal, self.suggest, self.nbr_ptr, self.nbr,
-                          self._rng, self.buffers, self.occupant_now, self.occupant_next, self.lane_now,
+                          self._rng, self.buffers, self.keys, self.occupant_now, self.occupant_next, self.lane_now,
                           self.lane_next, self.nxt)
         self.ties.state = int(self._rng[0])
         return self.nxt if ok else None
