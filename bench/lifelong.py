@@ -398,7 +398,7 @@ FINDINGS = (
     "states, 26 ms each), the searches themselves 2.6 s. What changed: (1) on these grids the "
     "searches' cost-to-go is a bound made in about 1 ms (a breadth-first walk over the cells "
     "plus the turns the goal's direction forces, admissible and consistent: "
-    "`shared/fleet/heuristic.py`), weighted by 1.5 here (weighted A*: paths within 1.5 times the "
+    "`shared/grid_bound.py`), weighted by 1.5 here (weighted A*: paths within 1.5 times the "
     "least cost; with 5,000 robots 621 errands in 40 steps against 473 with weight 1, the "
     "searches a third cheaper); (2) each step plans for 0.75 s at most (`--plan-budget`, "
     "`Fleet.tick(budget_s=...)`), and no task's try is started that the step's longest try "

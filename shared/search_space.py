@@ -100,6 +100,8 @@ class SearchSpace:
             self.states_at.append(ids)
         self.moves: list[tuple[Move, ...]] = [self._build_moves(s) for s in range(len(self.state_node))]
         self.min_step_cost = self._min_step_cost()
+        self.max_rotation = max((m.rotation for moves in self.moves for m in moves), default=0)
+        """The most rotation steps any move needs (0: turns are instant)."""
         self._reverse = self._reverse_matrix(lambda m: m.cost)
         self._reverse_excess = self._reverse_matrix(
             lambda m: max(0.0, m.cost - self.min_step_cost * (m.rotation + m.tau)))
@@ -119,7 +121,8 @@ class SearchSpace:
         The copy shares the states, moves and their arrays (nothing is built again) and has
         caches of its own, so other users of this space keep the exact tables.  ``bound`` must be
         admissible and consistent (then the searches still return the optimum; they may look at
-        more states): the fleet's grid bound on large maps (:mod:`chronofleet.shared.fleet.heuristic`).
+        more states): the grid bound on large maps (:mod:`chronofleet.shared.grid_bound`), which the fleet and
+        ``reservation-dijkstra``'s completion use.
         """
         import copy
 

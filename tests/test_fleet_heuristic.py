@@ -1,6 +1,6 @@
 """The fleet's cheap parts for thousands of robots, each against what it replaces.
 
-* the grid bound (:mod:`chronofleet.shared.fleet.heuristic`) against the exact cost-to-go and excess
+* the grid bound (:mod:`chronofleet.shared.grid_bound`) against the exact cost-to-go and excess
   tables: never above them (admissible), never dropping by more than a move costs
   (consistent), and searches guided by it return the same optimum (weight 1) or a path within
   the weight of it;
@@ -23,7 +23,7 @@ from chronofleet.shared.audit import audit_plan
 from chronofleet.shared.costs import CostModel, TurnPenalty
 from chronofleet.shared.fleet import Fleet
 from chronofleet.shared.fleet.assignment import IdlePool
-from chronofleet.shared.fleet.heuristic import grid_bound
+from chronofleet.shared.grid_bound import grid_bound
 from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
 from chronofleet.shared.graph import Graph, grid_from_passable
 from chronofleet.shared.mapformats.movingai import parse_movingai_map
@@ -215,7 +215,7 @@ def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
 
 
 def test_auto_takes_the_bound_on_large_grids_only():
-    from chronofleet.shared.fleet.heuristic import GRID_BOUND_STATES
+    from chronofleet.shared.grid_bound import GRID_BOUND_STATES
 
     large = grid_from_passable([[True] * 100 for _ in range(90)], name="large")
     fleet = Fleet(large)

@@ -310,3 +310,50 @@ def test_retries_keep_the_paths_that_did_not_change():
     plan = reservation_dijkstra.plan(Problem(graph, agents, CostModel()), completion=False, max_retries=3)
     assert plan.stats["attempts"] > 1 and plan.stats["retries_kept_paths"] > 0
     assert audit_plan(graph, plan.to_dict()).ok
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), k=st.integers(2, 8), gap=st.sampled_from([0, 1]))
+def test_with_the_grid_bound_every_robot_still_gets_a_least_cost_path(seed: int, k: int, gap: int):
+    """heuristic="grid-bound": the searches run on the grid bound instead of the exact tables;
+    in a pass each robot's path still costs what the exact search finds against the robots
+    before it, and the planner's plans pass the audit."""
+    from chronofleet.shared.planners.safe_interval_search import default_search
+    from chronofleet.shared.planners.sequential import plan_in_order
+    from chronofleet.shared.reservations import ReservationTable
+
+    rng = np.random.default_rng(seed)
+    graph = grid_from_passable((rng.random((6, 7)) > 0.25).tolist())
+    problem = random_problem(graph, seed, k, CostModel())
+    if problem is None:
+        return
+    plan = reservation_dijkstra.plan(problem, heuristic="grid-bound", gap=gap)
+    assert plan.stats["heuristic"] == "grid-bound"
+    assert audit_plan(graph, plan.to_dict()).ok
+    bounded, used = reservation_dijkstra.search_space(problem, "grid-bound")
+    assert used == "grid-bound" and bounded.lower_bound is not None
+    search = default_search()
+    attempt = plan_in_order(problem, bounded, list(range(k)), set(), search, 20_000, gap)
+    exact = problem.space
+    table = ReservationTable(exact.graph, gap=gap)
+    for i, agent in enumerate(problem.agents):
+        fresh = search(exact, table, agent.id, problem.start_index(agent), problem.goal_index(agent),
+                       start_heading=agent.heading, expansion_budget=20_000)
+        if i not in attempt.found:
+            assert not fresh.ok
+            continue
+        assert fresh.ok and attempt.found[i][1] == pytest.approx(fresh.cost, abs=1e-9)
+        table.reserve(agent.id, attempt.found[i][0])
+
+
+def test_the_heuristic_is_the_grid_bound_on_large_grids_only_with_completion(monkeypatch):
+    """By default the completion uses the grid bound from GRID_BOUND_STATES states on, and the
+    paper's method alone (completion=False, as bench paper runs it) keeps the exact tables."""
+    graph = grid_from_passable([[True] * 6 for _ in range(4)])
+    problem = Problem(graph, [Agent("a", "0,0", "5,3"), Agent("b", "5,0", "0,3")])
+    assert reservation_dijkstra.plan(problem).stats["heuristic"] == "exact"  # 24 cells: below
+    monkeypatch.setattr(reservation_dijkstra, "GRID_BOUND_STATES", 10)
+    assert reservation_dijkstra.plan(problem).stats["heuristic"] == "grid-bound"
+    assert reservation_dijkstra.plan(problem, completion=False).stats["heuristic"] == "exact"
+    with pytest.raises(ValueError, match="heuristic must be one of"):
+        reservation_dijkstra.plan(problem, heuristic="nearest")

@@ -14,8 +14,6 @@ of one database and components around it).  Each module imports only those above
 ===================  ==========================================================================
 module               answers
 ===================  ==========================================================================
-``heuristic``        What does a goal's route cost at least, without an exact table per goal?
-                     (the grid bound for large grids)
 ``walk``             Can a robot reach a node at all around the parked robots?  (compiled)
 ``records``          What is known of a robot, of a task?  The tuning constants.
 ``state``            Where is everything held?  (and: which index is this node, which step

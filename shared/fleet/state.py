@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from chronofleet.shared.compiled import CompiledGraph
 from chronofleet.shared.costs import CostModel
-from chronofleet.shared.fleet.heuristic import GRID_BOUND_STATES, grid_bound
+from chronofleet.shared.grid_bound import GRID_BOUND_STATES, grid_bound
 from chronofleet.shared.fleet.records import FleetCounters, RobotRecord, TaskRecord
 from chronofleet.shared.graph import Graph
 from chronofleet.shared.protocol import Message
@@ -40,7 +40,7 @@ class FleetState:
         self.space: SearchSpace = self.compiled.search_space(cost_model or CostModel())
         self.heuristic = "exact"
         """What the searches' cost-to-go tables are: ``"exact"`` (a Dijkstra over every state per
-        goal) or ``"grid-bound"`` (:mod:`chronofleet.shared.fleet.heuristic`)."""
+        goal) or ``"grid-bound"`` (:mod:`chronofleet.shared.grid_bound`)."""
         if heuristic not in ("auto", "exact", "grid-bound"):
             raise ValueError(f"heuristic must be auto, exact or grid-bound, got {heuristic!r}")
         if not heuristic_weight >= 1.0:

@@ -105,7 +105,7 @@ class JointSteps:
                     self.inside_edge.append(e)
                     self.inside_progress.append(p)
         self.has_long_lanes = bool(self.inside_edge)
-        self.max_rotation = max((m.rotation for moves in space.moves for m in moves), default=0)
+        self.max_rotation = space.max_rotation
         self.tracks_standing = self.max_rotation > 0
         self.lane_count = max(graph.lane_count, 1)
         self.free_states = np.array([space.state(v) for v in range(V)], dtype=np.int64)

@@ -30,6 +30,7 @@ from chronofleet.shared.planners.joint_steps import JointSteps
 from chronofleet.shared.planners.problem import Problem
 from chronofleet.shared.planners.sequential import Pass, Search
 from chronofleet.shared.reservations import TimedPath
+from chronofleet.shared.search_space import SearchSpace
 
 GROUP_SIZES = (8, 16, 32)
 """Group sizes tried in turn for one failed robot (the robot itself included)."""
@@ -44,14 +45,16 @@ NEAR = 3
 
 
 def repair_failed(problem: Problem, attempt: Pass, search: Search, budget: int,
-                  deadline: float | None, all_or_nothing: bool = True) -> tuple[Pass, dict[str, int]]:
+                  deadline: float | None, all_or_nothing: bool = True,
+                  space: SearchSpace | None = None) -> tuple[Pass, dict[str, int]]:
     """Plan the failed robots of ``attempt`` by re-planning the robots in their way (module
     docstring).  ``attempt`` is changed in place (its table, found and failed) and returned, with
     counts of what was done.  With ``all_or_nothing`` every change is undone unless every robot
     ends up planned, so that the caller's retries start from the pass as it was (its paths are
-    least-cost in order, which the retries rely on to keep them)."""
+    least-cost in order, which the retries rely on to keep them).  ``space`` is the pass's
+    search space (default ``problem.space``; another cost-to-go, :func:`reservation_dijkstra.search_space`)."""
     agents = problem.agents
-    space = problem.space
+    space = space or problem.space
     graph = space.graph
     model = JointSteps(space)
     neighbours = node_neighbours(graph)
@@ -63,7 +66,8 @@ def repair_failed(problem: Problem, attempt: Pass, search: Search, budget: int,
     while attempt.failed and counts["rounds"] < ROUNDS:  # a robot planned in one round may make room for another
         before = len(attempt.failed)
         counts["rounds"] += 1
-        _repair_round(problem, attempt, search, budget, deadline, model, neighbours, rank, index_of, counts, done)
+        _repair_round(problem, space, attempt, search, budget, deadline, model, neighbours, rank, index_of, counts,
+                      done)
         if len(attempt.failed) == before or (deadline is not None and time.perf_counter() > deadline):
             break
     if all_or_nothing and attempt.failed and done:
@@ -80,12 +84,12 @@ def repair_failed(problem: Problem, attempt: Pass, search: Search, budget: int,
     return attempt, counts
 
 
-def _repair_round(problem: Problem, attempt: Pass, search: Search, budget: int, deadline: float | None,
+def _repair_round(problem: Problem, space: SearchSpace, attempt: Pass, search: Search, budget: int,
+                  deadline: float | None,
                   model: JointSteps, neighbours: list[list[int]], rank: dict[int, int], index_of: dict[str, int],
                   counts: dict[str, int], done: list) -> None:
     """One try at every failed robot of ``attempt`` (see :func:`repair_failed`)."""
     agents = problem.agents
-    space = problem.space
     table = attempt.table
     for r in sorted(attempt.failed, key=lambda i: rank.get(i, len(rank))):
         if deadline is not None and time.perf_counter() > deadline:

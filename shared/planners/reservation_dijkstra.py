@@ -60,6 +60,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from chronofleet.shared.grid_bound import GRID_BOUND_STATES, grid_bound
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners import lacam
 from chronofleet.shared.planners.joint_steps import JointSteps
@@ -134,6 +135,8 @@ DENSE_FROM_ROBOTS = 100
 """... and at least this many robots: a first pass of a few robots costs next to nothing."""
 DENSE_REASON = "not searched for: the map is dense, lacam plans first"
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
+HEURISTICS = ("auto", "exact", "grid-bound")
+"""Where the searches' cost-to-go comes from (:func:`search_space`)."""
 ORDERS = ("shortest-first", "input")
 """The orders of the first attempt: robots with the shortest trips on the empty map first, or the
 input order (the paper's Algorithm 3)."""
@@ -148,6 +151,7 @@ def plan(
     gap: int = 0,
     completion: bool = True,
     order: str | None = None,
+    heuristic: str | None = None,
 ) -> Plan:
     """Plan every robot of ``problem``; see the module docstring for the recovery rules.
 
@@ -156,12 +160,14 @@ def plan(
     None) bounds the whole call: robots not planned by then are unplanned.  With completion the
     first attempt stops at half of it (:data:`SEQUENTIAL_SHARE`) and lacam gets what is left.
     ``order`` is the order of the first attempt (:data:`ORDERS`; None: ``"shortest-first"`` with
-    completion, the paper's ``"input"`` order without).
+    completion, the paper's ``"input"`` order without).  ``heuristic`` is where the searches'
+    cost-to-go comes from (:data:`HEURISTICS`; None: ``"auto"`` with completion, the paper's
+    ``"exact"`` tables without; see :func:`search_space`).
     """
     began = time.perf_counter()
     deadline = None if time_limit is None else began + time_limit
     own_deadline = deadline if time_limit is None or not completion else began + SEQUENTIAL_SHARE * time_limit
-    space = problem.space
+    space, used = search_space(problem, heuristic or ("auto" if completion else "exact"))
     plan_robot = default_search()
     n = len(problem.agents)
     rule = order or ("shortest-first" if completion else "input")
@@ -178,14 +184,15 @@ def plan(
                               gap, deadline=own_deadline, failure_prefix="", give_up_after=few)
     tried = _Attempts(first)
     note = ""
-    stats: dict[str, Any] = {"gap": gap, "order": rule, "first_attempt_gave_up_on": first.untried, "dense": dense}
+    stats: dict[str, Any] = {"gap": gap, "order": rule, "first_attempt_gave_up_on": first.untried, "dense": dense,
+                             "heuristic": used}
     if completion and first.failed and few is not None and len(first.failed) <= few:
         # few robots failed: plan each by moving the robots in its way (local_repair), then, for
         # any left, the ordered retries while each one gains
         repairs: dict[str, int] = {}
 
         def repair(attempt: Pass) -> None:
-            _, counts = repair_failed(problem, attempt, plan_robot, expansion_budget, own_deadline)
+            _, counts = repair_failed(problem, attempt, plan_robot, expansion_budget, own_deadline, space=space)
             attempt.repaired = not attempt.failed  # else every change was undone
             for key, value in counts.items():
                 repairs[key] = repairs.get(key, 0) + value
@@ -231,13 +238,42 @@ def plan(
             final.failed[i] += note
     stats.update(expansions=expansions, repaired=repaired)
     for i in final.failed:
-        final.failed[i] += _fallback_diagnostic(problem, space, final.table, problem.agents[i])
+        final.failed[i] += _fallback_diagnostic(problem, problem.space, final.table, problem.agents[i])
     stats["planning_time_s"] = round(time.perf_counter() - began, 6)
     if any(reason.startswith(TIME_LIMIT_REASON) for reason in final.failed.values()):
         stats["timed_out"] = True
     found = {problem.agents[i].id: pc for i, pc in final.found.items()}
     failed = {problem.agents[i].id: reason for i, reason in final.failed.items()}
     return build_plan(problem, NAME, found, failed, stats)
+
+
+def search_space(problem: Problem, heuristic: str) -> tuple[SearchSpace, str]:
+    """The search space the robots' searches run in, and which cost-to-go it has.
+
+    ``"exact"``: the exact single-robot cost-to-go, a Dijkstra over every (node, heading) state
+    per goal (the paper's tables).  ``"grid-bound"``: the grid bound of
+    :mod:`chronofleet.shared.grid_bound` (a breadth-first walk over the nodes plus the turns the
+    goal's direction forces; admissible and consistent, so every search still returns a
+    least-cost path, only with more expansions).  ``"auto"``: the bound from
+    :data:`~chronofleet.shared.grid_bound.GRID_BOUND_STATES` states on, where the map is such a
+    grid.  Measured (MovingAI random scens, the first pass of the paper's method with its
+    completion): on den520d (137,134 states), 100 robots, the tables were 3.1 of 4.0 s of a
+    call (17 ms each, two per robot where its goal frees up late); with the bound 1.2-1.5 s,
+    the searches 0.16 -> 0.41 s; Berlin_1_256, 100 robots: 7.7 -> 4.0 s; warehouse-20-40-10-2-1
+    (92,915 states), 100 robots: 4.3 -> 2.0 s, at the same SOC (1.0015 -> 1.0014).
+    """
+    if heuristic not in HEURISTICS:
+        raise ValueError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
+    space = problem.space
+    if heuristic == "exact" or heuristic == "auto" and space.state_count < GRID_BOUND_STATES:
+        return space, "exact"
+    bound = grid_bound(problem.graph, space)
+    if bound is None:
+        if heuristic == "grid-bound":
+            raise ValueError(f"map {problem.graph.name!r} is not a grid of unit moves in four directions: "
+                             "no grid bound (use the exact heuristic)")
+        return space, "exact"
+    return space.with_lower_bound(bound), "grid-bound"
 
 
 def shortest_first(problem: Problem) -> list[int]:

@@ -1,4 +1,7 @@
-"""A cheap lower bound on the cost-to-go, for fleets on large grids: no exact table per goal.
+"""A cheap lower bound on the cost-to-go on large grids: no exact table per goal.
+
+Used by the fleet (``Fleet(heuristic="auto")``) and by ``reservation-dijkstra`` with its
+completion (``heuristic="auto"``), both from :data:`GRID_BOUND_STATES` states on.
 
 Every search needs, for its goal, a lower bound on the cost still to pay from each (node,
 heading) state.  The planners' default is the exact single-robot cost-to-go on the empty map, one
@@ -148,20 +151,20 @@ def grid_bound(graph: Graph, space: SearchSpace, *, weight: float = 1.0) -> Grid
                 if abs(min(d, 360.0 - d) - vector_turn) > 1e-6:
                     return None
     # the least each class of move costs (and adds as excess), from the space's own moves
-    least = {k: math.inf for k in ("free", STRAIGHT, QUARTER, REVERSE)}
-    least_excess = dict(least)
-    for s, moves in enumerate(space.moves):
-        h = space.state_heading[s]
-        for m in moves:
-            e = m.edge
-            if h == free:
-                key: str | int = "free"
-            else:
-                dot = hx[h] * dx[e] + hy[h] * dy[e]
-                key = STRAIGHT if dot > 0.5 else REVERSE if dot < -0.5 else QUARTER
-            excess = max(0.0, m.cost - space.min_step_cost * (m.rotation + m.tau))
-            least[key] = min(least[key], m.cost)
-            least_excess[key] = min(least_excess[key], excess)
+    # (over the space's move arrays, which its compiled search uses anyway: a loop over the
+    # move objects took 1.1 s on MovingAI's Berlin_1_256, 229,752 states)
+    arrays = space.move_arrays()
+    heading = np.repeat(np.asarray(space.state_heading, dtype=np.int64), np.diff(arrays.ptr))
+    e = arrays.edge
+    dot = hx[heading] * dx[e] + hy[heading] * dy[e]
+    kind = np.where(dot > 0.5, STRAIGHT, np.where(dot < -0.5, REVERSE, QUARTER))
+    excess = np.maximum(0.0, arrays.cost - space.min_step_cost * (arrays.rotation + arrays.tau))
+    least: dict[str | int, float] = {}
+    least_excess: dict[str | int, float] = {}
+    for key, mine in (("free", heading == free), (STRAIGHT, (heading != free) & (kind == STRAIGHT)),
+                      (QUARTER, (heading != free) & (kind == QUARTER)), (REVERSE, (heading != free) & (kind == REVERSE))):
+        least[key] = float(arrays.cost[mine].min()) if mine.any() else math.inf
+        least_excess[key] = float(excess[mine].min()) if mine.any() else math.inf
     step = min(least["free"], least[STRAIGHT])
     step_excess = min(least_excess["free"], least_excess[STRAIGHT])
     if not math.isfinite(step):
