@@ -11,6 +11,7 @@ same plan, with the same costs, whichever PIBT it runs.
 from __future__ import annotations
 
 import random
+import time
 
 import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
@@ -146,3 +147,22 @@ def test_the_tie_breaker_is_a_permutation_and_repeatable():
         b.shuffle(other)
         assert items == other
     assert {TieBreaker(s).below(2) for s in range(64)} == {0, 1}
+
+
+@given(grid_instances())
+@settings(deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow])
+def test_the_compiled_transition_cost_is_the_readable_one(instance):
+    """LaCAM*'s re-linking prices links with the compiled transition_cost: the same float as the
+    readable sum over the robots' steps, for every link of a solution."""
+    from chronofleet.shared.planners.lacam import LaCAM
+
+    prob, gap, _ = instance
+    search = LaCAM(prob, gap=gap)
+    assume(search.compiled)
+    search.run(time.perf_counter(), 10.0, 0.0)
+    assume(search.goal is not None)
+    chain = search.configurations()
+    compiled = [search._transition_cost(a, b) for a, b in zip(chain, chain[1:])]
+    search.compiled = False  # the readable branch reads the same arrays
+    readable = [search._transition_cost(a, b) for a, b in zip(chain, chain[1:])]
+    assert compiled == readable

@@ -377,6 +377,28 @@ def path_cost(ptr, target, next_state, move_cost, wait: float, code: int, positi
     return cost
 
 
+@njit(cache=True)
+def transition_cost(ptr, target, move_cost, wait: float, codes, before, after, goal) -> float:
+    """LaCAM._transition_cost on this model: the search's price of the joint step from situations
+    ``codes`` (on nodes ``before``) to nodes ``after``, added robot by robot as LaCAM._step_cost
+    adds it (standing on the goal free, standing ``wait``, a move its price from the robot's
+    heading); inf if a robot cannot make its step (never between linked configurations)."""
+    cost = 0.0
+    for i in range(codes.shape[0]):
+        if after[i] == before[i]:
+            if before[i] != goal[i]:
+                cost += wait
+            continue
+        code = codes[i]
+        for m in range(ptr[code], ptr[code + 1]):
+            if target[m] == after[i]:
+                cost += move_cost[m]
+                break
+        else:
+            return np.inf
+    return cost
+
+
 # -- the Python side -----------------------------------------------------------------------
 
 class CompiledPIBT:

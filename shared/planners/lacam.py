@@ -427,6 +427,11 @@ class LaCAM:
         return cost
 
     def _transition_cost(self, a: Configuration, b: Configuration) -> float:
+        if self.compiled:  # the same sum, compiled (LaCAM*'s re-linking prices every link it follows)
+            from chronofleet.shared.planners.compiled_pibt import transition_cost
+
+            return transition_cost(self._ptr, self.pibt.target, self._move_cost,  # type: ignore[union-attr]
+                                   self.model.wait_cost, a.codes, a.positions, b.positions, self._goal_array)
         steps = []
         b_positions = b.positions.tolist() if self.compiled else b.positions
         for i, code in enumerate(a.codes.tolist() if self.compiled else a.codes):

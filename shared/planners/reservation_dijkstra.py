@@ -124,7 +124,7 @@ of what is left.  Measured (SOC/LB, lacam's plan, shortest routes -> scatter): w
 robots, scen 1: 2.11 -> 1.75; room-32-32-4, 200 robots, scens 1-3: 2.46 -> 2.34, 2.52 -> 2.46,
 2.49 -> 2.44; but maze-32-32-2, 200 / 300 robots: 2.38 -> 2.72, 3.90 -> 4.63; random-32-32-20,
 400: 3.10 -> 3.29 (corridors, where routes of few crossings are detours)."""
-COMPLETION_REFINE = 0.1
+COMPLETION_REFINE = 0.03
 COMPLETION_REFINE_SHARE = 1.0
 """lacam's improvement of its first solution (LaCAM*, re-linking to cheaper parents) in the
 completion: as long as the first solution took, and at least COMPLETION_REFINE seconds (within
