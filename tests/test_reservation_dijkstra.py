@@ -347,12 +347,12 @@ def test_with_the_grid_bound_every_robot_still_gets_a_least_cost_path(seed: int,
 
 
 def test_the_heuristic_is_the_grid_bound_on_large_grids_only_with_completion(monkeypatch):
-    """By default the completion uses the grid bound from GRID_BOUND_STATES states on, and the
+    """By default the completion uses the grid bound from BOUND_FROM_STATES states on, and the
     paper's method alone (completion=False, as bench paper runs it) keeps the exact tables."""
     graph = grid_from_passable([[True] * 6 for _ in range(4)])
     problem = Problem(graph, [Agent("a", "0,0", "5,3"), Agent("b", "5,0", "0,3")])
     assert reservation_dijkstra.plan(problem).stats["heuristic"] == "exact"  # 24 cells: below
-    monkeypatch.setattr(reservation_dijkstra, "GRID_BOUND_STATES", 10)
+    monkeypatch.setattr(reservation_dijkstra, "BOUND_FROM_STATES", 10)
     assert reservation_dijkstra.plan(problem).stats["heuristic"] == "grid-bound"
     assert reservation_dijkstra.plan(problem, completion=False).stats["heuristic"] == "exact"
     with pytest.raises(ValueError, match="heuristic must be one of"):

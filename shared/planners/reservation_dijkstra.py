@@ -16,7 +16,9 @@ with the same result).  The paper leaves open what happens when a robot finds no
    scen 3: 1.17 against 1.04; 400 robots, scen 1: 1.27 against 1.05 (LaCAM3's first solution:
    1.06 and 1.17), with more robots failed (400, scen 1: 8 against 3), which the local repair
    and the retries then plan.  Instances with at least :data:`DENSE_FROM` robots a node (and
-   :data:`DENSE_FROM_ROBOTS`) go to lacam at once, without a first pass.
+   :data:`DENSE_FROM_ROBOTS`) go to lacam at once, without a first pass.  On large grids the
+   searches take their cost-to-go from the grid bound rather than an exact table per goal
+   (:func:`search_space`: the same least-cost paths, the tables were most of a call there).
 1. **The local repair of the few that failed** (with completion, while at most
    :data:`REPAIR_FAILED_SHARE` failed): each failed robot is planned by planning again only the
    robots in its way (:mod:`chronofleet.shared.planners.local_repair`), all or nothing; then
@@ -60,7 +62,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from chronofleet.shared.grid_bound import GRID_BOUND_STATES, grid_bound
+from chronofleet.shared.grid_bound import grid_bound
 from chronofleet.shared.plan import Plan
 from chronofleet.shared.planners import lacam
 from chronofleet.shared.planners.joint_steps import JointSteps
@@ -130,11 +132,20 @@ COMPLETION_REFINE_SHARE = 1.0
 completion: as long as the first solution took, and at least COMPLETION_REFINE seconds (within
 the time limit).  Measured, SOC/LB of the first solution -> after: room-32-32-4, 200 robots, scen
 1: 2.61 -> 2.46 in 0.2 s (LaCAM3's first: 2.41); random-32-32-20, 400 robots: 3.10 -> 3.02 in
-0.5 s (2.85)."""
+0.5 s (2.85).  At least 0.1 s before scatter counted swaps; since then, on 11 small instances of
+the sweep and the issue (room-32-32-4, random-32-32-10 and -20, maze, empty at 100-400 robots) at
+least 0.03 s gave the same SOC on 9 and the calls at 100 robots took 0.12-0.16 s instead of
+0.24-0.36 s (LaCAM3: 0.02-0.1 s)."""
 DENSE_FROM_ROBOTS = 100
 """... and at least this many robots: a first pass of a few robots costs next to nothing."""
 DENSE_REASON = "not searched for: the map is dense, lacam plans first"
 TIME_LIMIT_REASON = "time limit reached before this robot was planned"
+BOUND_FROM_STATES = 20_000
+"""With ``heuristic="auto"`` the searches use the grid bound from this many (node, heading) states
+on (the fleet's :data:`~chronofleet.shared.grid_bound.GRID_BOUND_STATES` is twice that: it plans
+one robot at a time, where a table is cheap beside the search).  Measured on MovingAI
+warehouse-10-20-10-2-1 (23,255 states), scen 1, one call each: 200 robots 1.21 -> 0.67 s (SOC/LB
+1.0285 -> 1.0325; LaCAM3's 1.0367), 400 robots 8.95 -> 5.0 s (1.0864 -> 1.0874)."""
 HEURISTICS = ("auto", "exact", "grid-bound")
 """Where the searches' cost-to-go comes from (:func:`search_space`)."""
 ORDERS = ("shortest-first", "input")
@@ -255,8 +266,7 @@ def search_space(problem: Problem, heuristic: str) -> tuple[SearchSpace, str]:
     :mod:`chronofleet.shared.grid_bound` (a breadth-first walk over the nodes plus the turns the
     goal's direction forces; admissible and consistent, so every search still returns a
     least-cost path, only with more expansions).  ``"auto"``: the bound from
-    :data:`~chronofleet.shared.grid_bound.GRID_BOUND_STATES` states on, where the map is such a
-    grid.  Measured (MovingAI random scens, the first pass of the paper's method with its
+    :data:`BOUND_FROM_STATES` states on, where the map is such a grid.  Measured (MovingAI random scens, the first pass of the paper's method with its
     completion): on den520d (137,134 states), 100 robots, the tables were 3.1 of 4.0 s of a
     call (17 ms each, two per robot where its goal frees up late); with the bound 1.2-1.5 s,
     the searches 0.16 -> 0.41 s; Berlin_1_256, 100 robots: 7.7 -> 4.0 s; warehouse-20-40-10-2-1
@@ -265,7 +275,7 @@ def search_space(problem: Problem, heuristic: str) -> tuple[SearchSpace, str]:
     if heuristic not in HEURISTICS:
         raise ValueError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
     space = problem.space
-    if heuristic == "exact" or heuristic == "auto" and space.state_count < GRID_BOUND_STATES:
+    if heuristic == "exact" or heuristic == "auto" and space.state_count < BOUND_FROM_STATES:
         return space, "exact"
     bound = grid_bound(problem.graph, space)
     if bound is None:
