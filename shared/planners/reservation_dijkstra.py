@@ -122,7 +122,8 @@ SCATTER_SHARE = 0.1
 """The completion runs lacam twice and keeps the cheaper plan (sum of costs): the robots without
 a path found are suggested a shortest route on the empty map, then routes of few crossings
 (scatter, :mod:`chronofleet.shared.planners.scatter`), which may take this long, at most this share
-of what is left.  Measured (SOC/LB, lacam's plan, shortest routes -> scatter): warehouse, 600
+of what is left.  Measured before scatter counted swaps (SOC/LB, lacam's plan, shortest routes
+-> scatter): warehouse, 600
 robots, scen 1: 2.11 -> 1.75; room-32-32-4, 200 robots, scens 1-3: 2.46 -> 2.34, 2.52 -> 2.46,
 2.49 -> 2.44; but maze-32-32-2, 200 / 300 robots: 2.38 -> 2.72, 3.90 -> 4.63; random-32-32-20,
 400: 3.10 -> 3.29 (corridors, where routes of few crossings are detours)."""
