@@ -61,17 +61,18 @@ def _paper_method(graph: Graph) -> None:
 
 
 def _lacam(graph: Graph) -> None:
-    """lacam with scatter's routes: the compiled PIBT and scatter."""
+    """lacam with scatter's routes, refined for a moment (LaCAM*): the compiled PIBT, scatter and
+    the compiled price of a re-linked transition."""
     from chronofleet.shared.planners import lacam
 
-    lacam.plan(_crossing_robots(graph, 12), time_limit=60.0, refine_time=0.0, scatter=1.0)
+    lacam.plan(_crossing_robots(graph, 12), time_limit=60.0, refine_time=0.2, scatter=1.0)
 
 
 def _fleet_parts(graph: Graph) -> None:
     """The live fleet's compiled parts: the grid bound (the cost-to-go of large grids), the walk
     that tells a walled-off goal, and the reservation index as paths are released and forgotten."""
     from chronofleet.shared.costs import CostModel
-    from chronofleet.shared.fleet.heuristic import grid_bound
+    from chronofleet.shared.grid_bound import grid_bound
     from chronofleet.shared.fleet.walk import NodeWalk
     from chronofleet.shared.reservations import ReservationTable, TimedPath
 
