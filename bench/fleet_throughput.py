@@ -111,6 +111,7 @@ class Run:
     searches_failed: int
     searches_skipped: int
     retries_skipped: int
+    deferred: int
     held_steps: int
     failed_tasks: int
     conflicts: int
@@ -141,12 +142,13 @@ def free_steps(fleet: Fleet, start: str, goal: str) -> int:
 
 
 def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: int, delay_prob: float,
-             seed: int, method: str = "min-cost", gating: bool = True) -> Run:
+             seed: int, method: str = "min-cost", gating: bool = True, deferral: bool = True) -> Run:
     graph = load_map(graph_path)
     # the daemon's settings: re-timing 8 steps late, a lost robot routed around after 100 steps
     fleet = Fleet(graph, strand_after_steps=100, replan_delay_steps=8)
     fleet.assignment.method = method
     fleet.assignment.gating = gating
+    fleet.assignment.deferral = deferral
     feed = OpenTasksFeed(list(graph.nodes), open_tasks, seed)
     where: dict[str, tuple[str, int]] = {}  # robot -> (node, step) when its last task was planned
 
@@ -180,10 +182,11 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
         late.append(max(0, done_step - arrival))
     ticks = result.tick_seconds
     c = fleet.counters
-    return Run(f"{name} ({method}{'' if gating else ', no retry gate'}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
+    label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral")
+    return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
                _mean(queued), _mean(free), _mean(extra), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
-               round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped,
+               round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped, c.tasks_deferred,
                sum(result.blocked.values()), len(feed.failed), conflicts, round(wall, 1), feed.failed[:5])
 
 
@@ -193,7 +196,7 @@ def _mean(values: list[int]) -> float:
 
 HEADERS = ["Run", "Robots", "Open tasks", "Steps", "Stalls", "Tasks done", "Tasks / 100 steps",
            "Per task: queued / free route / planned extra / late (steps)", "Tick p50 / p99 / max ms",
-           "Searches (failed, skipped walled-off, retries not run)", "Held robot-steps", "Failed tasks",
+           "Searches (failed, skipped walled-off, retries not run)", "Tries deferred for the goal", "Held robot-steps", "Failed tasks",
            "Executed conflicts", "Wall s"]
 
 
@@ -201,7 +204,7 @@ def row(r: Run) -> list[object]:
     return [r.name, r.robots, r.open_tasks, r.steps, r.delay_prob, r.tasks_done, r.per_100_steps,
             f"{r.queued_steps} / {r.free_route_steps} / {r.planned_extra_steps} / {r.late_steps}",
             f"{r.tick_p50_ms} / {r.tick_p99_ms} / {r.tick_max_ms}",
-            f"{r.searches} ({r.searches_failed}, {r.searches_skipped}, {r.retries_skipped})",
+            f"{r.searches} ({r.searches_failed}, {r.searches_skipped}, {r.retries_skipped})", r.deferred,
             r.held_steps, r.failed_tasks, r.conflicts, r.wall_s]
 
 
@@ -215,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--seed", type=int, nargs="+", default=[1])
     parser.add_argument("--gate", default="on", help="the retry gate: on, off, or on,off (one run each)")
+    parser.add_argument("--deferral", default="on", help="the goal-wait deferral: on, off, or on,off (one run each)")
     parser.add_argument("--runs", default="A,B", help="A (10 %% stalls), B (none), or both")
     parser.add_argument("--methods", default="min-cost",
                         help="assignment methods to compare: min-cost, in-order (comma-separated)")
@@ -225,14 +229,15 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.runs.split(","):
             for method in args.methods.split(","):
                 for gate in args.gate.split(","):
-                    for seed in args.seed:
-                        delay = {"A": 0.1, "B": 0.0}[name]
-                        r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed, method,
-                                     gate == "on")
-                        print(" | ".join(str(c) for c in row(r)), flush=True)
-                        for note in r.notes:
-                            print("  failed:", note)
-                        runs.append(r)
+                    for deferral in args.deferral.split(","):
+                        for seed in args.seed:
+                            delay = {"A": 0.1, "B": 0.0}[name]
+                            r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed, method,
+                                         gate == "on", deferral == "on")
+                            print(" | ".join(str(c) for c in row(r)), flush=True)
+                            for note in r.notes:
+                                print("  failed:", note)
+                            runs.append(r)
     if runs:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n\n".join([

@@ -36,7 +36,20 @@ in order of priority, then arrival, in three passes:
    queue's order is the default.
 3. **Planning** the pairs in queue order, each robot against the table.  An idle robot parked on
    the goal is moved aside first; a busy robot that will park on it is waited for (not a
-   failure).  A task that cannot be planned is gated, and tried again at the soonest after 1, 2,
+   failure).  A goal that robots planned earlier drive through until long after this robot could
+   be there is waited for too (the **goal-wait deferral**): a robot may park only after the last
+   of them, and a plan that waits for that holds the robot (and, parked or waiting mid-route, the
+   nodes it stands on) for all that time, while another task could use it meanwhile.  So when
+   even the fastest route would have to wait more than :data:`GOAL_WAIT_DEFER_STEPS` for the
+   goal, the task is not planned yet: it stays queued, the robot stays free for the next task of
+   the round, and the task is looked at again once the wait would be that short, for at most
+   :data:`GOAL_DEFER_MAX_STEPS` (then it is planned with its wait: a goal that robots keep driving
+   through must not starve its task).  Measured on the pure fleet model
+   (``chronofleet.bench.fleet_throughput``, 200 robots, one open random task each on
+   warehouse-large): tasks per 100 steps from 376-435 to about 700 without stalls, and from
+   270-281 to about 500-600 with 10 % stalls; the waits no longer pile up (plans that waited for
+   goals held aisles that later plans waited for in turn), and the robots left free make a pool
+   from which the nearest to a new goal is much nearer (a free route of 5-6 steps instead of 13-15).  A task that cannot be planned is gated, and tried again at the soonest after 1, 2,
    4, ... steps (at most ``retry_backoff_steps``); it fails after ``max_plan_attempts`` tries,
    with the reason of the last search.
 """
@@ -51,7 +64,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
 
 from chronofleet.shared.fleet.planning import FailureRegion, RobotPlanner
-from chronofleet.shared.fleet.records import ASSIGNMENT_WINDOW, MATCH_BATCH, RETRY_FALLBACK_STEPS, RobotRecord, TaskRecord
+from chronofleet.shared.fleet.records import (ASSIGNMENT_WINDOW, GOAL_DEFER_MAX_STEPS, GOAL_WAIT_DEFER_STEPS, MATCH_BATCH,
+                                               RETRY_FALLBACK_STEPS, RobotRecord, TaskRecord)
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
 from chronofleet.shared.protocol import Message
@@ -94,6 +108,11 @@ class Assignment:
         self.failure_region: FailureRegion | None = None  # of the last failed try (None: anywhere)
         self._reach: dict[str, np.ndarray] = {}  # this round: tasks open only to robots that can reach the goal
         self._state_cache: dict[tuple[str, float | None], int] = {}  # (node, heading) -> search state
+        self.deferral = True  # False: plan a goal's wait into the path at once (to measure the deferral against)
+        # task -> (the step of its first deferral, the step before which it is not looked at again):
+        # derived, not saved (after a restart a task is simply looked at again)
+        self.deferred: dict[str, tuple[int, int]] = {}
+        self._deferred_try = False  # the last _plan_task put its task off (not a failure)
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:
@@ -121,6 +140,9 @@ class Assignment:
         named = {state.tasks[t].robot for t in state.queue}  # kept for the tasks that name them
         idle = [r for r in state.robots.values()
                 if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
+        if self.deferred:
+            queued = set(state.queue)
+            self.deferred = {t: d for t, d in self.deferred.items() if t in queued}
         ready = self._ready(step, idle, out)
         pool = IdlePool(idle, self._search_state)
         self.planner.queued_goals = self.planner.goals_of_queue()
@@ -160,6 +182,9 @@ class Assignment:
                 continue  # nobody free for it this round
             if self._still_waiting(task):
                 continue  # for the busy robot that will park on its goal: nothing to try before it is done
+            deferral = self.deferred.get(task_id)
+            if deferral is not None and step < deferral[1]:
+                continue  # its goal is driven through until later: not a try, nothing to count
             if self.state.heuristic_ready is not None and not self.state.heuristic_ready(self.state.index(task.goal)):
                 continue  # its goal's cost-to-go table is being computed elsewhere (the daemon's worker): next round
             gate = self.gates.get(task_id)
@@ -309,13 +334,17 @@ class Assignment:
         state = self.state
         task.waiting_for = None
         since = state.table.free_events  # frees from now on may change this try's answer
+        self._deferred_try = False
         messages = self._plan_task(task, robot, step, epoch, step_seconds)
         out = list(messages or [])  # move-aside plans are reserved, so sent, even if the task is not planned
         if task.state == "planned":
             state.queue.remove(task.id)
             self.gates.pop(task.id, None)
+            self.deferred.pop(task.id, None)
             state.last_failure_of.pop(task.id, None)
             return out
+        if self._deferred_try:
+            return out  # put off for its goal, not tried: the robot stays free for the next task
         task.last_attempt_step = step
         if task.waiting_for is not None:
             return out
@@ -390,6 +419,8 @@ class Assignment:
             if aside is None:
                 return None  # no free spot for the blocker: one may open anywhere
             out += aside
+        if self._defer_for_goal(task, robot, goal, step):
+            return out or None
         plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
                                             check_walls=task.attempts > 0)
         if plan is None:
@@ -409,6 +440,39 @@ class Assignment:
         out.append(plan)
         out.append(self.task_queue.status(task))
         return out
+
+    def _defer_for_goal(self, task: TaskRecord, robot: RobotRecord, goal: int, step: int) -> bool:
+        """Put ``task`` off (and say so) if ``robot`` would have to wait more than
+        :data:`GOAL_WAIT_DEFER_STEPS` for the goal on any route (pass 3 of the module's doc).
+
+        A robot may park on the goal only after the last step another robot is planned on it,
+        and, with no following, not at the step right after.  It can be there at the earliest
+        ``lead_steps`` from now plus the steps of its cheapest route on the free map, which are at
+        most that route's cost over the cheapest cost of a step: so any plan waits at least the
+        difference (a lower bound; the search may find it must wait more, never less).
+        """
+        if not self.deferral:
+            return False
+        first = self.deferred.get(task.id, (step, step))[0]
+        if step - first >= GOAL_DEFER_MAX_STEPS:
+            return False  # deferred long enough: plan it with its wait
+        state = self.state
+        last_held = state.table.last_step_held_by_others(goal, robot.id)
+        if last_held < 0:
+            return False
+        space = state.space
+        cost = float(space.cost_to_go(goal)[self._search_state(robot)])
+        if cost == INF:
+            return False  # the search says why
+        earliest = step + state.lead_steps + cost / space.min_step_cost
+        wait = last_held + state.table.gap + 1 - earliest
+        if wait <= GOAL_WAIT_DEFER_STEPS:
+            return False
+        again = min(step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS), first + GOAL_DEFER_MAX_STEPS)
+        self.deferred[task.id] = (first, again)
+        state.counters.tasks_deferred += 1
+        self._deferred_try = True
+        return True
 
 
 class IdlePool:

@@ -50,6 +50,17 @@ MATCH_BATCH = 128
 """At most this many tasks are matched at once; their plans are made before the next are matched.
 A fleet of thousands that starts with every robot idle then never builds a matrix of millions of
 pairs, and the cost-to-go tables a batch needs are still cached when its searches run."""
+GOAL_WAIT_DEFER_STEPS = 8
+"""A task whose robot would have to wait more than this many steps for its goal (others are
+planned through it until then, and a robot may park only after the last of them) is not planned
+yet: it stays queued, its robot stays free for other tasks, and it is tried again once the wait
+would be this short (the goal-wait deferral, :mod:`chronofleet.shared.fleet.assignment`).
+Measured on the pure fleet model (200 robots on warehouse-large, one open random task per
+robot): planning such waits into the paths made 40 % of every task's time a wait, and the waiting
+robots held aisles that later plans had to wait for in turn (bench/results/fleet_throughput.md)."""
+GOAL_DEFER_MAX_STEPS = 50
+"""A task is deferred for its goal at most this many steps (from its first deferral), then planned
+with the wait: a goal that robots keep driving through must not starve its task."""
 MAX_ASIDE_DEPTH = 3
 """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
 
@@ -138,6 +149,7 @@ class FleetCounters:
     searches_failed: int = 0          # ... of them, those that found no path
     searches_skipped: int = 0         # searches not run: the goal was walled off by parked robots
     retries_skipped: int = 0          # a failed task passed over: nothing that could change its answer changed
+    tasks_deferred: int = 0           # tries put off: the goal is driven through until long after the robot could be there
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1

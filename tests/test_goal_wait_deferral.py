@@ -1,0 +1,91 @@
+"""The goal-wait deferral: a task whose goal robots planned earlier drive through until long after
+its robot could be there is not planned yet (shared/fleet/assignment.py); its robot stays free.
+
+The scene, built by hand: a corridor (row 0, 0,0 .. 30,0) with two side cells under 25,0 and 26,0 (a dead end).
+A robot drives the whole corridor and passes 25,0 about 25 steps from now; a robot standing in
+the side cell is given 25,0, one step away: it could be there in 3 steps, but may park there only
+after the other has passed.
+"""
+
+from __future__ import annotations
+
+from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.fleet import assignment
+from chronofleet.shared.fleet.records import GOAL_WAIT_DEFER_STEPS
+from chronofleet.shared.graph import grid_from_passable
+from chronofleet.shared.protocol import TaskRequest, TaskStatus
+
+EPOCH, DT = 1000.0, 1.0
+GOAL = "25,0"
+
+
+def corridor_scene(deferral: bool = True) -> Fleet:
+    """The corridor, the driver planned through it (step 0), the robot in the side cell idle."""
+    passable = [[True] * 31, [x in (25, 26) for x in range(31)]]
+    fleet = Fleet(grid_from_passable(passable, name="corridor-with-side-cell"))
+    fleet.assignment.deferral = deferral
+    fleet.announce("driver", "0,0", None, 0)
+    fleet.announce("side", "25,1", None, 0)
+    fleet.submit(TaskRequest(id="drive", goal="30,0", robot="driver"), 0)
+    fleet.tick(0, EPOCH, DT)
+    assert fleet.tasks["drive"].state == "planned"
+    return fleet
+
+
+def planned_at(messages: list, task: str) -> bool:
+    return any(isinstance(m, TaskStatus) and m.task_id == task and m.state == "planned" for m in messages)
+
+
+def passes_goal_at(fleet: Fleet) -> int:
+    record = fleet.robots["driver"]
+    return record.plan_start + max(i for i, p in enumerate(record.plan) if p == GOAL)
+
+
+def test_without_the_deferral_the_wait_is_planned_into_the_path_at_once():
+    fleet = corridor_scene(deferral=False)
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    out = fleet.tick(1, EPOCH, DT)
+    assert planned_at(out, "park")
+    side = fleet.robots["side"]
+    assert side.plan.count("25,1") > GOAL_WAIT_DEFER_STEPS  # it stands for most of the corridor's drive
+    assert fleet.tasks["park"].planned_arrival == passes_goal_at(fleet) + 2
+
+
+def test_a_task_whose_goal_is_driven_through_later_waits_queued_and_its_robot_stays_free():
+    fleet = corridor_scene()
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    fleet.tick(1, EPOCH, DT)
+    assert fleet.tasks["park"].state == "accepted" and fleet.robots["side"].idle
+    assert fleet.counters.tasks_deferred == 1
+    assert fleet.counters.searches == 1  # only the driver's: the deferral needs no search
+    # meanwhile the free robot takes another task: a goal nobody drives through
+    fleet.submit(TaskRequest(id="other", goal="26,1"), 2)
+    out = fleet.tick(2, EPOCH, DT)
+    assert planned_at(out, "other") and fleet.tasks["other"].assigned == "side"
+
+
+def test_a_deferred_task_is_planned_once_its_wait_is_short_and_arrives_as_early():
+    transit = passes_goal_at(corridor_scene(deferral=False))
+    fleet = corridor_scene()
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    planned_step = None
+    for step in range(1, 40):
+        if planned_at(fleet.tick(step, EPOCH, DT), "park"):
+            planned_step = step
+            break
+    assert planned_step is not None
+    arrival = fleet.tasks["park"].planned_arrival
+    assert arrival == transit + 2  # as early as the plan made at once
+    # planned only when at most GOAL_WAIT_DEFER_STEPS of waiting were left (lead 2, one move)
+    assert arrival - (planned_step + fleet.lead_steps + 1) <= GOAL_WAIT_DEFER_STEPS
+    assert planned_step > 1 and fleet.counters.tasks_deferred >= 1
+    assert fleet.tasks["park"].attempts == 0  # deferrals are not failed tries
+
+
+def test_a_task_is_deferred_no_longer_than_the_cap(monkeypatch):
+    monkeypatch.setattr(assignment, "GOAL_DEFER_MAX_STEPS", 3)
+    fleet = corridor_scene()
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    steps = [step for step in range(1, 12) if planned_at(fleet.tick(step, EPOCH, DT), "park")]
+    assert steps and steps[0] <= 1 + 3 + 1  # first deferred at step 1, planned with its wait by step 5
+    assert fleet.tasks["park"].planned_arrival == passes_goal_at(fleet) + 2
