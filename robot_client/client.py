@@ -85,6 +85,18 @@ class TickerStats:
                 "mean_tick_ms": round(mean * 1000, 3), "max_tick_ms": round(self.max_busy_seconds * 1000, 3)}
 
 
+LOOKS_AGAIN_AT = (0.5, 0.85)
+"""When, as fractions of a step, robots held back at the step's start look for releases again.
+
+A robot that follows another may drive on once the other's report of this step has reached the
+coordinator and the release it unlocks has come back: a round trip through both processes and
+the coordinator's loop, begun at the step's start.  One look half a step later lost the step
+whenever that took longer than half a step, as it often did at 0.1 s steps with 200 robots
+(chronofleet.bench.execution's run B: 16,000 of 100,000 robot-steps held with no stalls at all);
+a second look at 85 % gives the round trip most of the step and still commands the move before
+the next step starts, when a robot makes it."""
+
+
 class StepTicker:
     """One timer for every robot of a session: at the start of each coordinator step, tick them all.
 
@@ -178,13 +190,15 @@ class StepTicker:
                 if on_step is not None:
                     on_step(current)
             assert self.epoch is not None and self.step_seconds is not None
-            # half a step later, robots held back at the step's start look for releases again:
+            # later in the step, robots held back at the step's start look for releases again:
             # the robot they wait for reported at the same instant, so its release comes now
-            middle = self.epoch + (current + 0.5) * self.step_seconds
-            if not self._wake.wait(max(0.0, middle - time.time())) and self.current_step() == current:
+            for n, fraction in enumerate(LOOKS_AGAIN_AT):
+                moment = self.epoch + (current + fraction) * self.step_seconds
+                if self._wake.wait(max(0.0, moment - time.time())) or self.current_step() != current:
+                    break
                 with self._lock:
                     for client in list(self._clients.values()):
-                        client.retry(current)
+                        client.retry(current, last=n == len(LOOKS_AGAIN_AT) - 1)
             next_start = self.epoch + (current + 1) * self.step_seconds
             self._wake.wait(max(0.0, next_start - time.time()) + 0.001)
 
@@ -376,13 +390,14 @@ class RobotClient:
             if self.counters.tick_errors <= 3:
                 self.log.error("tick-failed", robot=self.robot_id, step=step, error=repr(exc))
 
-    def retry(self, step: int) -> None:
-        """Mid-step: take releases that came since the step began and drive on if now allowed."""
+    def retry(self, step: int, last: bool = True) -> None:
+        """Mid-step: take releases that came since the step began and drive on if now allowed
+        (``last``: the step's last look, after which a robot still held back has lost the step)."""
         if self.hung:
             return
         try:
             self._take_plans()
-            self.follower.retry(step)
+            self.follower.retry(step, last=last)
         except Exception as exc:
             self.counters.tick_errors += 1
             if self.counters.tick_errors <= 3:

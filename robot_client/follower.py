@@ -230,10 +230,13 @@ class PlanFollower:
     def _note_lag(self, step: int) -> None:
         self.counters.max_lag = max(self.counters.max_lag, self.lag(step))
 
-    def retry(self, step: int) -> None:
-        """Within the same step: command the next entry if it was held back and is released now."""
+    def retry(self, step: int, last: bool = True) -> None:
+        """Within the same step: command the next entry if it was held back and is released now.
+
+        A robot may look several times a step; only the ``last`` look counts a robot still held
+        back as having waited the step (``held_steps``)."""
         if not self.frozen and self._commanded is None:
-            self._command_next(step, count_held=True)
+            self._command_next(step, count_held=last)
 
     def _command_next(self, step: int, count_held: bool = False) -> None:
         if self.plan is None or self.error or self.cursor >= len(self.plan.path) - 1:
