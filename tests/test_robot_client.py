@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import random
 import subprocess
 import sys
@@ -426,4 +427,52 @@ def test_announces_go_a_window_at_a_time_and_each_robot_joins_as_soon_as_it_is_a
             with lock:
                 for query in held:
                     query.drop()
+            answering.undeclare()
+
+
+def test_a_release_that_comes_after_half_a_step_still_lets_the_robot_drive_on_that_step():
+    """A robot held back at a step's start looks for releases again at 0.5 and at 0.85 of the
+    step (``LOOKS_AGAIN_AT``): a release that comes back later than half a step (the round trip
+    through the coordinator at 0.1 s steps with 200 robots) still lets it make its move at the
+    next step, and the step is not counted as held.  Steps of 1 s here, the release put at 0.7
+    of a step, so the margins stay wide on a loaded machine."""
+    from chronofleet.connection import session_config
+    from chronofleet.coordinator.local_fleet import free_port
+    from chronofleet.robot_client.client import LOOKS_AGAIN_AT
+    from chronofleet.shared import protocol
+    from chronofleet.shared.protocol import AnnounceReply, Release
+
+    assert LOOKS_AGAIN_AT[0] < 0.7 < LOOKS_AGAIN_AT[-1]
+    endpoint, keys, step_s = f"tcp/127.0.0.1:{free_port()}", Keys("looks"), 1.0
+    epoch = time.time() - 0.9  # step 0 began 0.9 s ago: step 1 starts in 0.1 s
+
+    def coordinator(query: zenoh.Query) -> None:
+        with query:
+            query.reply(str(query.key_expr), protocol.encode(AnnounceReply(
+                robot="a", ok=True, epoch=epoch, step_seconds=step_s, step=0)))
+
+    def at(moment: float) -> None:
+        time.sleep(max(0.0, epoch + moment * step_s - time.time()))
+
+    with zenoh.open(session_config(mode="router", listen=[endpoint])) as router:
+        answering = router.declare_queryable(keys.robot("a", "announce"), coordinator)
+        try:
+            with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
+                client = RobotClient(session, keys, "a", SimulatedDriver(corridor(), "0,0"))
+                try:
+                    client.start(timeout=5.0)
+                    # it may drive to 1,0 (released) at begin + 1; to 2,0, due at begin + 2, once released
+                    begin = math.floor((time.time() - epoch) / step_s) + 2
+                    router.put(keys.robot("a", "plan"), protocol.encode(RobotPlan.from_path(
+                        "a", "t1", 1, begin, ["0,0", "1,0", "2,0", "3,0"], epoch, step_s, released_index=1)))
+                    at(begin + 1 + 0.7)  # the step at whose start it was held back for 2,0, late in it
+                    router.put(keys.robot("a", "release"), protocol.encode(
+                        Release(robot="a", order_id="t1", order_update_id=1, released_index=3)))
+                    at(begin + 2 + 0.3)
+                    track = client.follower.track.path(begin, begin + 2)
+                    assert track == ["0,0", "1,0", "2,0"]  # on 2,0 at its step: the late release was seen
+                    assert client.follower.counters.held_steps == 0
+                finally:
+                    client.close()
+        finally:
             answering.undeclare()
