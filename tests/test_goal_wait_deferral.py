@@ -19,9 +19,9 @@ EPOCH, DT = 1000.0, 1.0
 GOAL = "25,0"
 
 
-def corridor_scene(deferral: bool = True) -> Fleet:
+def corridor_scene(deferral: bool = True, cells: tuple[int, ...] = (25, 26)) -> Fleet:
     """The corridor, the driver planned through it (step 0), the robot in the side cell idle."""
-    passable = [[True] * 31, [x in (25, 26) for x in range(31)]]
+    passable = [[True] * 31, [x in cells for x in range(31)]]
     fleet = Fleet(grid_from_passable(passable, name="corridor-with-side-cell"))
     fleet.assignment.deferral = deferral
     fleet.announce("driver", "0,0", None, 0)
@@ -82,10 +82,35 @@ def test_a_deferred_task_is_planned_once_its_wait_is_short_and_arrives_as_early(
     assert fleet.tasks["park"].attempts == 0  # deferrals are not failed tries
 
 
-def test_a_task_is_deferred_no_longer_than_the_cap(monkeypatch):
-    monkeypatch.setattr(assignment, "GOAL_DEFER_MAX_STEPS", 3)
-    fleet = corridor_scene()
+def deferred_again_scene() -> tuple[Fleet, int]:
+    """The corridor scene, with a second robot (in a side cell under 5,0) sent at step 5 to 29,0:
+    it drives through the goal behind the first, after the side robot's task was put off once."""
+    fleet = corridor_scene(cells=(5, 25, 26))
+    fleet.announce("second", "5,1", None, 0)
     fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
-    steps = [step for step in range(1, 12) if planned_at(fleet.tick(step, EPOCH, DT), "park")]
-    assert steps and steps[0] <= 1 + 3 + 1  # first deferred at step 1, planned with its wait by step 5
-    assert fleet.tasks["park"].planned_arrival == passes_goal_at(fleet) + 2
+    for step in range(1, 5):
+        fleet.tick(step, EPOCH, DT)
+    assert fleet.tasks["park"].state == "accepted" and fleet.counters.tasks_deferred == 1
+    fleet.submit(TaskRequest(id="behind", goal="29,0", robot="second"), 5)
+    fleet.tick(5, EPOCH, DT)
+    second = fleet.robots["second"]
+    assert fleet.tasks["behind"].state == "planned"
+    return fleet, second.plan_start + max(i for i, p in enumerate(second.plan) if p == GOAL)
+
+
+def first_planned(fleet: Fleet, steps: range) -> int | None:
+    return next((step for step in steps if planned_at(fleet.tick(step, EPOCH, DT), "park")), None)
+
+
+def test_a_task_put_off_again_by_robots_planned_through_its_goal_is_planned_within_the_cap(monkeypatch):
+    fleet, transit = deferred_again_scene()
+    # when it is looked at again the second robot is planned through the goal: put off again
+    uncapped = first_planned(fleet, range(6, 60))
+    assert uncapped is not None and fleet.counters.tasks_deferred >= 2
+    assert fleet.tasks["park"].planned_arrival == transit + 2
+    # a cap shorter than that: the second look plans it, with its wait
+    monkeypatch.setattr(assignment, "GOAL_DEFER_MAX_STEPS", 3)
+    fleet, transit = deferred_again_scene()
+    capped = first_planned(fleet, range(6, 60))
+    assert capped is not None and capped < uncapped and fleet.counters.tasks_deferred == 1
+    assert fleet.tasks["park"].planned_arrival == transit + 2

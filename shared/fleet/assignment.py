@@ -42,9 +42,10 @@ in order of priority, then arrival, in three passes:
    nodes it stands on) for all that time, while another task could use it meanwhile.  So when
    even the fastest route would have to wait more than :data:`GOAL_WAIT_DEFER_STEPS` for the
    goal, the task is not planned yet: it stays queued, the robot stays free for the next task of
-   the round, and the task is looked at again once the wait would be that short, for at most
-   :data:`GOAL_DEFER_MAX_STEPS` (then it is planned with its wait: a goal that robots keep driving
-   through must not starve its task).  Measured on the pure fleet model
+   the round, and the task is looked at again once the wait would be that short (the reservations
+   it waits for are finite).  Robots planned through the goal meanwhile can put it off again, but
+   only within :data:`GOAL_DEFER_MAX_STEPS` of its first deferral; then it is planned with its
+   wait (a goal that robots keep driving through must not starve its task).  Measured on the pure fleet model
    (``chronofleet.bench.fleet_throughput``, 200 robots, one open random task each on
    warehouse-large): tasks per 100 steps from 376-435 to about 700 without stalls, and from
    270-281 to about 500-600 with 10 % stalls; the waits no longer pile up (plans that waited for
@@ -455,7 +456,7 @@ class Assignment:
             return False
         first = self.deferred.get(task.id, (step, step))[0]
         if step - first >= GOAL_DEFER_MAX_STEPS:
-            return False  # deferred long enough: plan it with its wait
+            return False  # deferred again and again (robots planned through since): plan it with its wait
         state = self.state
         last_held = state.table.last_step_held_by_others(goal, robot.id)
         if last_held < 0:
@@ -468,8 +469,7 @@ class Assignment:
         wait = last_held + state.table.gap + 1 - earliest
         if wait <= GOAL_WAIT_DEFER_STEPS:
             return False
-        again = min(step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS), first + GOAL_DEFER_MAX_STEPS)
-        self.deferred[task.id] = (first, again)
+        self.deferred[task.id] = (first, step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS))
         state.counters.tasks_deferred += 1
         self._deferred_try = True
         return True

@@ -59,8 +59,10 @@ Measured on the pure fleet model (200 robots on warehouse-large, one open random
 robot): planning such waits into the paths made 40 % of every task's time a wait, and the waiting
 robots held aisles that later plans had to wait for in turn (bench/results/fleet_throughput.md)."""
 GOAL_DEFER_MAX_STEPS = 50
-"""A task is deferred for its goal at most this many steps (from its first deferral), then planned
-with the wait: a goal that robots keep driving through must not starve its task."""
+"""A deferred task is looked at again once its wait would be short; if robots planned through the
+goal meanwhile make it long again, it is put off again only within this many steps of its first
+deferral, then planned with the wait: a goal that robots keep driving through must not starve
+its task."""
 MAX_ASIDE_DEPTH = 3
 """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
 
