@@ -117,6 +117,28 @@ def test_a_gated_task_is_tried_anyway_after_the_fallback():
     assert fleet.counters.searches_skipped == 2  # the later tries see the wall without a search
 
 
+def test_a_new_task_is_tried_before_a_failed_one_whose_gate_opened():
+    """With planning in slices (the daemon's 5 ms), a round may get to one task only: a task never
+    tried goes first, not the retry of a task that failed (which mostly fails again, at the
+    search's full cost), so new tasks do not wait behind every retry the gates let through."""
+    fleet = corridor_fleet()
+    wall_in_the_corridor(fleet)
+    fleet.announce("worker", "0,2", None, 0)
+    fleet.announce("other", "7,2", None, 0)
+    fleet.submit(TaskRequest(id="t", goal="7,0", robot="worker"), 0)
+    for step in range(RETRY_FALLBACK_STEPS):
+        fleet.tick(step, EPOCH, DT)
+    attempts = fleet.tasks["t"].attempts
+    step = RETRY_FALLBACK_STEPS  # t's gate opens now: it may be tried again
+    fleet.submit(TaskRequest(id="new", goal="4,2", robot="other"), step)
+    out = fleet.assign(step, EPOCH, DT, budget_s=0.0)  # one try, then the slice is over
+    assert planned(out, "new")
+    assert fleet.tasks["t"].attempts == attempts  # not tried in this slice
+    assert fleet.more_to_assign
+    fleet.assign(step, EPOCH, DT, budget_s=0.0)  # the next slice tries it
+    assert fleet.tasks["t"].attempts == attempts + 1
+
+
 # -- the batched assignment ------------------------------------------------------------------
 
 def assigned_robots(method: str) -> dict[str, str]:

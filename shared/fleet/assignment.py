@@ -205,6 +205,11 @@ class Assignment:
                         out += self._failed_try(task, *self.state.last_failure_of.get(task_id, ("?", "")), step)
                     continue
             ready.append(task)
+        # within a priority level, tasks never tried (a first try is a search that mostly finds a
+        # path) go before tasks tried again after failing (whose searches mostly fail, at their
+        # expansion budget): with planning in slices (the daemon), a new task otherwise waited
+        # behind every retry the round's gates let through
+        ready.sort(key=lambda t: (-t.priority, t.attempts > 0))  # stable: queue order within
         return ready
 
     def _failed_try(self, task: TaskRecord, robot: str, reason: str, step: int) -> list[Message]:
