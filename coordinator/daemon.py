@@ -68,6 +68,13 @@ eight), so the table holds up to ``history_steps`` + 7 steps of the past."""
 HEURISTIC_AHEAD = 4
 """Goals' cost-to-go tables being computed (or waiting for the worker) at a time, in queue order."""
 
+WORKER_TABLES_FROM_STATES = 20_000
+"""Cost-to-go tables go to the worker thread only on state spaces at least this large.  A smaller
+table is made on the loop when planning first needs it: on warehouse-large (5,640 states) it
+takes 0.3 ms, while the hop to the worker and back (and the planning round it then wakes) took
+tens of milliseconds of a new task's planning latency on a busy loop.  The League of Robot
+Runners' large warehouses (141,000 states, 12-150 ms a table) keep the worker."""
+
 
 @dataclass
 class DaemonSettings:
@@ -164,7 +171,8 @@ class Coordinator:
         # of the interpreter lock), and kept by the loop: 50-150 ms a goal on a large map
         self._heuristics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cost-to-go")
         self._computing: set[int] = set()
-        self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go
+        self._tables_in_worker = self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
+        self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go if self._tables_in_worker else None
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
@@ -357,6 +365,8 @@ class Coordinator:
         Assignment passes over a task whose table is not ready (``FleetState.heuristic_ready``),
         so a new goal never holds the loop for the 50-150 ms its table takes on a large map.
         """
+        if self.fleet.state.heuristic_ready is None:
+            return  # tables are made on the loop, as planning needs them (small maps; or the worker failed)
         space, loop = self.fleet.space, asyncio.get_running_loop()
         for task_id in self.fleet.queue:
             if len(self._computing) >= HEURISTIC_AHEAD:

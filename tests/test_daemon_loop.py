@@ -230,3 +230,27 @@ def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_t
         assert coordinator.status_document()["reports_superseded"] == len(idle) - 1
 
     asyncio.run(scenario())
+
+
+def test_on_a_small_map_a_new_goals_table_is_made_in_the_planning_slice_not_in_the_worker(monkeypatch):
+    """A cost-to-go table of a small state space (warehouse-large: 5,640 states, 0.3 ms) is made on
+    the loop when planning first needs it, so a new task is planned in the first slice; a large
+    one (the League of Robot Runners' warehouses) waits for the worker thread, and assignment
+    passes over the task until it is there."""
+    from chronofleet.coordinator import daemon
+
+    def first_slice_plans() -> bool:
+        settings = DaemonSettings(step_seconds=3600.0)
+        coordinator = Coordinator(grid_from_passable([[True] * 10], name="corridor"), Keys("tables"),
+                                  zenoh.Config(), settings, EventLog("error", component="test"))
+        fleet = coordinator.fleet
+        fleet.set_alive("a", True, 0)
+        assert fleet.announce("a", "0,0", None, 0).ok
+        fleet.progress("a", 0, "0,0", None, None, now=0)
+        fleet.submit(TaskRequest(id="t", goal="6,0"), 0)
+        out = fleet.assign(0, time.time(), settings.step_seconds, budget_s=settings.planning_slice_s)
+        return any(isinstance(m, protocol.TaskStatus) and m.state == "planned" for m in out)
+
+    assert first_slice_plans()
+    monkeypatch.setattr(daemon, "WORKER_TABLES_FROM_STATES", 0)  # every table in the worker
+    assert not first_slice_plans()
