@@ -15,7 +15,9 @@ Where the time of a task goes (summed over the tasks done, in steps):
 * **queued**: from its put to its plan (no idle robot, or its searches failed);
 * **to the goal on the free map**: the robot's cheapest route from where it stood (the least a
   task can take once planned);
-* **planned beyond that**: the plan's own waits and detours around the others;
+* **planned beyond that**: the plan's own waits and detours around the others; of which
+  **for the goal**: the steps it had to wait at least because robots planned earlier drive
+  through its goal after it could be there (it may park only after the last of them);
 * **late**: arrival after the planned arrival step (waits at the release gate, stalls).
 
 And per run: tasks per 100 steps, the tick's wall time (p50 / p99), searches run, failed and
@@ -103,6 +105,7 @@ class Run:
     queued_steps: float      # per task done, mean
     free_route_steps: float
     planned_extra_steps: float
+    goal_wait_steps: float
     late_steps: float
     tick_p50_ms: float
     tick_p99_ms: float
@@ -141,6 +144,22 @@ def free_steps(fleet: Fleet, start: str, goal: str) -> int:
     return 0
 
 
+def mean_trip_steps(graph_path: Path) -> float:
+    """The mean of the fewest steps between two distinct nodes of the map, over every ordered pair
+    (the least a task takes once planned, if its robot stood anywhere at random: with each task
+    given to the robot that just finished, a task's cycle is at least this plus the lead steps)."""
+    from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
+    from scipy.sparse.csgraph import shortest_path  # type: ignore[import-untyped]
+
+    g = load_map(graph_path).compile()
+    heads = [n for n in range(g.node_count) for _ in g.out_edges[n]]
+    tails = [int(g.edge_target[e]) for n in range(g.node_count) for e in g.out_edges[n]]
+    taus = [int(g.edge_tau[e]) for n in range(g.node_count) for e in g.out_edges[n]]
+    dist = shortest_path(csr_matrix((taus, (heads, tails)), shape=(g.node_count, g.node_count)), directed=True)
+    finite = dist[np.isfinite(dist) & (dist > 0)]
+    return float(finite.mean())
+
+
 def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: int, delay_prob: float,
              seed: int, method: str = "min-cost", gating: bool = True, deferral: bool = True) -> Run:
     graph = load_map(graph_path)
@@ -151,6 +170,7 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
     fleet.assignment.deferral = deferral
     feed = OpenTasksFeed(list(graph.nodes), open_tasks, seed)
     where: dict[str, tuple[str, int]] = {}  # robot -> (node, step) when its last task was planned
+    goal_held: dict[str, int] = {}  # task -> the last step another robot held its goal when it was planned
 
     class Recording:
         """The feed, plus where each planned task's robot stood (for the free-route lower bound)."""
@@ -162,6 +182,8 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
             if status.state == "planned" and status.robot is not None and status.task_id in feed.open:
                 record = fleet.robots[status.robot]
                 where[status.task_id] = (record.plan[0], step)
+                goal = fleet.compiled.node_index[fleet.tasks[status.task_id].goal]
+                goal_held[status.task_id] = fleet.table.last_step_held_by_others(goal, status.robot)
             feed.report(status, step)
 
     began = time.perf_counter()
@@ -169,7 +191,7 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
     wall = time.perf_counter() - began
     report = audit_plan(graph, result.trajectories())
     conflicts = sum(report.count(k) for k in CONFLICT_KINDS)
-    queued, free, extra, late = [], [], [], []
+    queued, free, extra, goal_wait, late = [], [], [], [], []
     for task, done_step in feed.done:
         planned = feed.planned_step.get(task)
         if planned is None or task not in where:
@@ -179,12 +201,13 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
         free.append(f)
         arrival = feed.planned_arrival[task]
         extra.append(max(0, arrival - planned - fleet.lead_steps - f))
+        goal_wait.append(max(0, goal_held[task] + fleet.table.gap + 1 - (planned + fleet.lead_steps + f)))
         late.append(max(0, done_step - arrival))
     ticks = result.tick_seconds
     c = fleet.counters
     label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral")
     return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
-               _mean(queued), _mean(free), _mean(extra), _mean(late),
+               _mean(queued), _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
                round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped, c.tasks_deferred,
                sum(result.blocked.values()), len(feed.failed), conflicts, round(wall, 1), feed.failed[:5])
@@ -195,14 +218,14 @@ def _mean(values: list[int]) -> float:
 
 
 HEADERS = ["Run", "Robots", "Open tasks", "Steps", "Stalls", "Tasks done", "Tasks / 100 steps",
-           "Per task: queued / free route / planned extra / late (steps)", "Tick p50 / p99 / max ms",
+           "Per task: queued / free route / planned extra (for the goal) / late (steps)", "Tick p50 / p99 / max ms",
            "Searches (failed, skipped walled-off, retries not run)", "Tries deferred for the goal", "Held robot-steps", "Failed tasks",
            "Executed conflicts", "Wall s"]
 
 
 def row(r: Run) -> list[object]:
     return [r.name, r.robots, r.open_tasks, r.steps, r.delay_prob, r.tasks_done, r.per_100_steps,
-            f"{r.queued_steps} / {r.free_route_steps} / {r.planned_extra_steps} / {r.late_steps}",
+            f"{r.queued_steps} / {r.free_route_steps} / {r.planned_extra_steps} ({r.goal_wait_steps}) / {r.late_steps}",
             f"{r.tick_p50_ms} / {r.tick_p99_ms} / {r.tick_max_ms}",
             f"{r.searches} ({r.searches_failed}, {r.searches_skipped}, {r.retries_skipped})", r.deferred,
             r.held_steps, r.failed_tasks, r.conflicts, r.wall_s]
@@ -244,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
             "# chronofleet.bench.execution's A/B run on the pure fleet model (bench/fleet_throughput.py)",
             __doc__.split("\n\n", 1)[1].strip() if __doc__ else "",
             "## Machine", machine_markdown(),
+            f"The map's mean trip between two random nodes (fewest steps, every ordered pair): "
+            f"{mean_trip_steps(args.map):.1f} steps.",
             "## Results", markdown_table(HEADERS, [row(r) for r in runs]),
         ]) + "\n")
     return 0 if all(r.conflicts == 0 for r in runs) else 1
