@@ -340,22 +340,26 @@ class Coordinator:
         Each slice (``planning_slice_s``; a slice ends after the task that passes it) is committed
         and published on its own, then the loop runs whatever came meanwhile (messages, the tick)
         before the next slice.  Woken by every tick, by accepted tasks and by robots that finished.
+        (A chunk of messages that accepted a task also runs one slice itself: :meth:`_process`.)
         """
-        dt = self.settings.step_seconds
         while True:
             await self._planning_wanted.wait()
             self._planning_wanted.clear()
-            while True:
-                self._guarded("cost-to-go", self._compute_heuristics_ahead)
-                began = _clock_in()
-                out = self._guarded("assign", lambda: self.fleet.assign(
-                    self.step, self.epoch, dt, clock=lambda: self.step, budget_s=self.settings.planning_slice_s))
-                self._guarded("assign", lambda: self._commit_and_publish(out or []))
-                self._log_fleet_events()
-                self._held("planning", began)
-                if not self.fleet.more_to_assign:
-                    break
+            while self._plan_slice():
                 await asyncio.sleep(0)  # the wire first: messages that came meanwhile are handled now
+
+    def _plan_slice(self) -> bool:
+        """One planning slice (``planning_slice_s``): assign, commit, publish.  True if there is more
+        to plan."""
+        self._guarded("cost-to-go", self._compute_heuristics_ahead)
+        began = _clock_in()
+        out = self._guarded("assign", lambda: self.fleet.assign(
+            self.step, self.epoch, self.settings.step_seconds, clock=lambda: self.step,
+            budget_s=self.settings.planning_slice_s))
+        self._guarded("assign", lambda: self._commit_and_publish(out or []))
+        self._log_fleet_events()
+        self._held("planning", began)
+        return self.fleet.more_to_assign
 
     def _compute_heuristics_ahead(self) -> None:
         """Start computing, in the worker thread, the cost-to-go tables of the goals of queued tasks
@@ -552,7 +556,8 @@ class Coordinator:
                     self._guarded("reply", lambda: reply_error(query, answer))
             outbox += self.fleet.outbox
             self.fleet.outbox = []
-        if any(isinstance(m, TaskStatus) and m.state in ("accepted", "done") for m in outbox):
+        accepted = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
+        if accepted or any(isinstance(m, TaskStatus) and m.state == "done" for m in outbox):
             self._planning_wanted.set()  # a task to plan, or a robot free for one
         reports = [item for item in batch if item.kind == "progress"]
         released = False
@@ -565,6 +570,11 @@ class Coordinator:
         if released:
             self.release_latency.add(time.perf_counter() - min(item.received for item in reports))
         self._log_fleet_events()
+        if accepted and self.fleet.state.heuristic_ready is None:
+            # a new task gets its slice now, after this chunk's releases are out, instead of
+            # after the rest of the backlog and the tick's phases (which cost it 50-150 ms of
+            # planning latency on a busy loop); only where its table needs no worker thread
+            self._plan_slice()
 
     def _robot_of(self, key: str) -> str | None:
         """:meth:`Keys.robot_of`, remembered: every robot publishes on the same keys every step."""

@@ -254,3 +254,33 @@ def test_on_a_small_map_a_new_goals_table_is_made_in_the_planning_slice_not_in_t
     assert first_slice_plans()
     monkeypatch.setattr(daemon, "WORKER_TABLES_FROM_STATES", 0)  # every table in the worker
     assert not first_slice_plans()
+
+
+def test_a_new_task_is_planned_with_the_messages_that_brought_it_not_after_the_backlog():
+    """The chunk of messages that accepted a task runs one planning slice itself, once its own
+    releases are out: the task's plan is published before the rest of a backlog of progress is
+    handled (it used to wait for the planning task's next turn, behind the backlog and the
+    tick's phases)."""
+    coordinator = _coordinator()
+    coordinator.settings.wire_slice_s = 0.0  # one chunk a turn
+    fleet = coordinator.fleet
+    fleet.set_alive("c", True, 0)
+    assert fleet.announce("c", "9,0", None, 0).ok
+    fleet.progress("c", 3, "9,0", None, None, now=3)
+    published: list[str] = []
+    coordinator._put = lambda key, payload: published.append(key)  # type: ignore[method-assign]
+    key = coordinator.keys.robot("a", "progress")
+    backlog = [Incoming("progress", key, encode(Progress(robot="a", step=3, node="1,0", order_id="ta")))
+               for _ in range(3 * WIRE_CHUNK)]
+    task = Incoming("task", coordinator.keys.tasks, encode(TaskRequest(id="new", goal="9,0", robot="c")))
+
+    async def scenario() -> None:
+        coordinator._on_batch(backlog + [task])
+        coordinator._drain()  # one turn of the wire: the task (it goes first), nothing of the backlog yet
+        assert fleet.tasks["new"].state == "planned"
+        assert coordinator.keys.robot("c", "plan") in published
+        assert len(coordinator._pending) == 3 * WIRE_CHUNK
+        while coordinator._pending:
+            coordinator._drain()
+
+    asyncio.run(scenario())
