@@ -47,8 +47,8 @@ in order of priority, then arrival, in three passes:
    only within :data:`GOAL_DEFER_MAX_STEPS` of its first deferral; then it is planned with its
    wait (a goal that robots keep driving through must not starve its task).  Measured on the pure fleet model
    (``chronofleet.bench.fleet_throughput``, 200 robots, one open random task each on
-   warehouse-large): tasks per 100 steps from 376-435 to about 700 without stalls, and from
-   270-281 to about 500-600 with 10 % stalls; the waits no longer pile up (plans that waited for
+   warehouse-large, 500 steps): tasks per 100 steps from 376-435 to 677-718 without stalls, and
+   from 270-281 to 449-458 with 10 % stalls; the waits no longer pile up (plans that waited for
    goals held aisles that later plans waited for in turn), and the robots left free make a pool
    from which the nearest to a new goal is much nearer (a free route of 5-6 steps instead of 13-15).  A task that cannot be planned is gated, and tried again at the soonest after 1, 2,
    4, ... steps (at most ``retry_backoff_steps``); it fails after ``max_plan_attempts`` tries,
