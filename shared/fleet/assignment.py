@@ -14,6 +14,10 @@ in order of priority, then arrival, in three passes:
    :data:`RETRY_FALLBACK_STEPS` at the latest (liveness does not hang on the journal being
    complete).  A step a task is passed over is counted (``retries_skipped``) and is a try whose
    answer is known: it backs off, and fails after ``max_plan_attempts`` tries, as a searched one.
+   Of the tasks that may be tried, within a priority level, those never tried go first, then
+   those tried again after failing (in queue order within each): a first try mostly finds a
+   path, a retry mostly fails again at the search's full cost, and with planning in slices (the
+   daemon's 5 ms) a new task otherwise waited behind every retry the gates let through.
 2. **Who takes which task**, in one pass over the queue with the round's list of idle robots: a
    task that names a robot gets it when it is idle; the others, in queue order, each take the
    idle robot nearest to the goal by the exact cost-to-go tables (one vectorised look-up over
