@@ -68,6 +68,13 @@ eight), so the table holds up to ``history_steps`` + 7 steps of the past."""
 HEURISTIC_AHEAD = 4
 """Goals' cost-to-go tables being computed (or waiting for the worker) at a time, in queue order."""
 
+WORKER_TABLES_FROM_STATES = 20_000
+"""Cost-to-go tables go to the worker thread only on state spaces at least this large.  A smaller
+table is made on the loop when planning first needs it: on warehouse-large (5,640 states) it
+takes 0.3 ms, while the hop to the worker and back (and the planning round it then wakes) took
+tens of milliseconds of a new task's planning latency on a busy loop.  The League of Robot
+Runners' large warehouses (141,000 states, 12-150 ms a table) keep the worker."""
+
 
 @dataclass
 class DaemonSettings:
@@ -164,7 +171,8 @@ class Coordinator:
         # of the interpreter lock), and kept by the loop: 50-150 ms a goal on a large map
         self._heuristics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cost-to-go")
         self._computing: set[int] = set()
-        self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go
+        self._tables_in_worker = self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
+        self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go if self._tables_in_worker else None
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
@@ -332,22 +340,26 @@ class Coordinator:
         Each slice (``planning_slice_s``; a slice ends after the task that passes it) is committed
         and published on its own, then the loop runs whatever came meanwhile (messages, the tick)
         before the next slice.  Woken by every tick, by accepted tasks and by robots that finished.
+        (A chunk of messages that accepted a task also runs one slice itself: :meth:`_process`.)
         """
-        dt = self.settings.step_seconds
         while True:
             await self._planning_wanted.wait()
             self._planning_wanted.clear()
-            while True:
-                self._guarded("cost-to-go", self._compute_heuristics_ahead)
-                began = _clock_in()
-                out = self._guarded("assign", lambda: self.fleet.assign(
-                    self.step, self.epoch, dt, clock=lambda: self.step, budget_s=self.settings.planning_slice_s))
-                self._guarded("assign", lambda: self._commit_and_publish(out or []))
-                self._log_fleet_events()
-                self._held("planning", began)
-                if not self.fleet.more_to_assign:
-                    break
+            while self._plan_slice():
                 await asyncio.sleep(0)  # the wire first: messages that came meanwhile are handled now
+
+    def _plan_slice(self) -> bool:
+        """One planning slice (``planning_slice_s``): assign, commit, publish.  True if there is more
+        to plan."""
+        self._guarded("cost-to-go", self._compute_heuristics_ahead)
+        began = _clock_in()
+        out = self._guarded("assign", lambda: self.fleet.assign(
+            self.step, self.epoch, self.settings.step_seconds, clock=lambda: self.step,
+            budget_s=self.settings.planning_slice_s))
+        self._guarded("assign", lambda: self._commit_and_publish(out or []))
+        self._log_fleet_events()
+        self._held("planning", began)
+        return self.fleet.more_to_assign
 
     def _compute_heuristics_ahead(self) -> None:
         """Start computing, in the worker thread, the cost-to-go tables of the goals of queued tasks
@@ -357,6 +369,8 @@ class Coordinator:
         Assignment passes over a task whose table is not ready (``FleetState.heuristic_ready``),
         so a new goal never holds the loop for the 50-150 ms its table takes on a large map.
         """
+        if self.fleet.state.heuristic_ready is None:
+            return  # tables are made on the loop, as planning needs them (small maps; or the worker failed)
         space, loop = self.fleet.space, asyncio.get_running_loop()
         for task_id in self.fleet.queue:
             if len(self._computing) >= HEURISTIC_AHEAD:
@@ -542,7 +556,8 @@ class Coordinator:
                     self._guarded("reply", lambda: reply_error(query, answer))
             outbox += self.fleet.outbox
             self.fleet.outbox = []
-        if any(isinstance(m, TaskStatus) and m.state in ("accepted", "done") for m in outbox):
+        accepted = any(isinstance(m, TaskStatus) and m.state == "accepted" for m in outbox)
+        if accepted or any(isinstance(m, TaskStatus) and m.state == "done" for m in outbox):
             self._planning_wanted.set()  # a task to plan, or a robot free for one
         reports = [item for item in batch if item.kind == "progress"]
         released = False
@@ -555,6 +570,11 @@ class Coordinator:
         if released:
             self.release_latency.add(time.perf_counter() - min(item.received for item in reports))
         self._log_fleet_events()
+        if accepted and self.fleet.state.heuristic_ready is None:
+            # a new task gets its slice now, after this chunk's releases are out, instead of
+            # after the rest of the backlog and the tick's phases (which cost it 50-150 ms of
+            # planning latency on a busy loop); only where its table needs no worker thread
+            self._plan_slice()
 
     def _robot_of(self, key: str) -> str | None:
         """:meth:`Keys.robot_of`, remembered: every robot publishes on the same keys every step."""
