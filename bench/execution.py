@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from chronofleet.bench import MAPS_DIR, RESULTS_DIR, machine_description, markdown_table
-from chronofleet.coordinator.local_fleet import LocalFleet, stop_process
+from chronofleet.coordinator.local_fleet import FleetProcess, LocalFleet, chronofleet_command, stop_process
 from chronofleet.coordinator.dispatcher import Dispatcher
 from chronofleet.files.maps import load_map
 from chronofleet.files.plans import read_plan_document
@@ -74,12 +74,15 @@ class RunSpec:
     swarm_args: tuple[str, ...] = ()    # more options for the swarm (e.g. --lorr-delays FILE)
     delays: str = ""                    # how robots are delayed, for the report (default: delay p)
     warmup_s: float = 0.0               # before the window: wait up to this long for the first tasks to be planned
+    topology: str = "embedded"          # "embedded": the daemon is the Zenoh router; "site-router": a
+    #                                     separate `chronofleet router` that daemon and swarm connect to
 
     def describe(self) -> str:
         delays = self.delays or f"delay p={self.delay_prob:g}"
         tasks = "" if self.open_tasks is None else f", {self.open_tasks} tasks kept open"
+        where = "" if self.topology == "embedded" else ", robots and daemon connected to a separate site router"
         return (f"{self.name}: {self.robots} robots ({self.processes} swarm process(es)), {delays}{tasks}, "
-                f"{self.steps} steps of {self.step_seconds:g} s on {self.map.stem}, seed {self.seed}")
+                f"{self.steps} steps of {self.step_seconds:g} s on {self.map.stem}, seed {self.seed}{where}")
 
 
 @dataclass
@@ -115,6 +118,9 @@ class RunResult:
     swarm_exit: int | None = None
     swarm_tail: str = ""
     daemon_cpu_window_s: float | None = None
+    router_cpu_window_s: float | None = None  # the site router's process (topology "site-router")
+    router_cpu_total_s: float | None = None
+    router_hwm_mib: float | None = None
     daemon_cpu_total_s: float | None = None
     daemon_hwm_mib: float | None = None
     daemon_exit: int | None = None
@@ -263,6 +269,13 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                   *spec.swarm_args)
     result.commands = [" ".join(fleet.coordinator_command(*daemon_args)[3:]),
                        " ".join(fleet.swarm_command(spec.robots, *swarm_args)[3:])]
+    router = None
+    if spec.topology == "site-router":  # the daemon is a client of a separate router, as the robots are
+        result.commands.insert(0, " ".join(chronofleet_command("router", "--listen", fleet.endpoint)[3:]))
+        result.commands[1] = " ".join(fleet.coordinator_command(*daemon_args, "--connect", fleet.endpoint,
+                                                                listen=False)[3:])
+    elif spec.topology != "embedded":
+        raise ValueError(f"unknown topology {spec.topology!r} (embedded, site-router)")
     daemon = swarm = None
     feeder = None
     timeline: dict[str, Any] | None = None
@@ -270,7 +283,13 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
         # the coordinator first (on a large map it builds its search space for a while), then the
         # swarm: the announce time counts from the swarm's start
         t_start = time.monotonic()
-        daemon = fleet.start_coordinator(*daemon_args, log=log_path.name)
+        if spec.topology == "site-router":
+            router = FleetProcess("router", chronofleet_command("router", "--listen", fleet.endpoint), out,
+                                  "router.log", fleet.env).start()
+            router.wait_event("routing", timeout=60.0)
+            daemon = fleet.start_coordinator(*daemon_args, "--connect", fleet.endpoint, log=log_path.name, listen=False)
+        else:
+            daemon = fleet.start_coordinator(*daemon_args, log=log_path.name)
         with fleet.session(timeout=300.0) as session:
             fleet.wait_ready(session, timeout=300.0)
             result.coordinator_ready_s = time.monotonic() - t_start
@@ -301,6 +320,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 status = _status(dispatcher, keys, result.status_rtt_ms)
                 start_step, t0 = status["step"], time.perf_counter()
                 cpu0 = proc_cpu_seconds(daemon.pid)
+                router_cpu0 = None if router is None else proc_cpu_seconds(router.pid)
                 if not spec.warmup_s:
                     feeder.start()
                 end_step = start_step + spec.steps
@@ -315,9 +335,12 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 t1 = time.perf_counter()
                 feeder.close()
                 cpu1 = proc_cpu_seconds(daemon.pid)
+                router_cpu1 = None if router is None else proc_cpu_seconds(router.pid)
                 result.window_steps, result.window_seconds = step - start_step, t1 - t0
                 if cpu0 is not None and cpu1 is not None:
                     result.daemon_cpu_window_s = cpu1 - cpu0
+                if router_cpu0 is not None and router_cpu1 is not None:
+                    result.router_cpu_window_s = router_cpu1 - router_cpu0
                 watches = list(dispatcher.watches.values())
                 done_at = [w.seen["done"] for w in watches if "done" in w.seen]
                 result.done_in_window = sum(1 for t in done_at if t0 <= t <= t1)
@@ -361,6 +384,10 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
             result.daemon_hwm_mib = proc_hwm_mib(daemon.pid)
         stop_process(daemon)
         result.daemon_exit = None if daemon is None else daemon.returncode
+        if router is not None:
+            result.router_cpu_total_s = proc_cpu_seconds(router.pid)
+            result.router_hwm_mib = proc_hwm_mib(router.pid)
+            stop_process(router)
     if timeline is not None:
         tl = audit_plan(graph, timeline)
         result.timeline_conflicts = sum(tl.count(k) for k in CONFLICT_KINDS)
@@ -406,7 +433,10 @@ def run_table(r: RunResult) -> str:
     robots = res.get("robots") or s.robots
     rtt = r.status_rtt_ms
     daemon_share = (r.daemon_cpu_window_s / r.window_seconds) if r.daemon_cpu_window_s is not None and r.window_seconds else None
+    router_share = (r.router_cpu_window_s / r.window_seconds) if r.router_cpu_window_s is not None and r.window_seconds else None
     rows = [
+        ("Zenoh routing", "in the daemon's process (it is the router)" if s.topology == "embedded" else
+         "a separate `chronofleet router` process; daemon and swarm are its clients"),
         ("coordinator ready (answers its status) after start", f"{r.coordinator_ready_s:.1f} s"),
         ("robots that had the coordinator's answer to their announce (the swarm's count)",
          f"{_f(r.swarm.get('announced'))} of {s.robots}" + (f" ({len(r.swarm.get('refused') or {})} refused or "
@@ -442,6 +472,11 @@ def run_table(r: RunResult) -> str:
          f"{_f(tick.get('ticks'))} / {_f(tick.get('missed_steps'))} / {_f(tick.get('max_tick_ms'), 1)} ms"),
         ("daemon: CPU in the window (share of one core)",
          f"{_f(r.daemon_cpu_window_s, 1)} s ({_f(daemon_share, 2)})"),
+        *([] if s.topology == "embedded" else [
+            ("site router (its own process; not in the daemon's CPU above): CPU in the window (share of one "
+             "core) / in all / peak RSS",
+             f"{_f(r.router_cpu_window_s, 1)} s ({_f(router_share, 2)}) / {_f(r.router_cpu_total_s, 1)} s / "
+             f"{_f(r.router_hwm_mib, 1)} MiB")]),
         ("daemon: CPU in all / per robot", f"{_f(r.daemon_cpu_total_s, 1)} s / "
          f"{_f(1000 * r.daemon_cpu_total_s / robots if r.daemon_cpu_total_s is not None else None, 1)} ms"),
         ("daemon: peak RSS (VmHWM)", f"{_f(r.daemon_hwm_mib, 1)} MiB"),

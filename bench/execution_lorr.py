@@ -16,6 +16,12 @@ tasks (every robot idle, N tasks at once) is planned before the measured window 
 the daemon's CPU share over the window; how long each kind of work held its event loop) plus
 put -> planned for the tasks put in the window.
 
+Two topologies (``--topology``): ``embedded``, the daemon is the Zenoh router its robots connect
+to (what ``chronofleet coordinator`` does by default), and ``site-router``, a separate ``chronofleet
+router`` process that daemon and swarm both connect to as clients, as a site that runs its own
+router (zenohd, or ``chronofleet router``) would: the routing work for every key a robot declares
+is then done in the router's process, whose CPU the report gives beside the daemon's.
+
 Runs: ``L1K`` 1,000 robots (4 swarm processes), ``L5K`` 5,000 robots (8 processes); ``--runs``
 picks, ``--robots`` and ``--open-tasks`` change them.  Results go to
 ``bench/results/execution-lorr.md``.
@@ -47,7 +53,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
                              open_tasks=args.open_tasks or open_tasks,
                              swarm_args=("--lorr-delays", str(LORR_PROBLEM)),
                              delays=f"LoRR delays ({LORR_PROBLEM.name}: pDelay 0.001, 1..10 moves)",
-                             warmup_s=args.warmup))
+                             warmup_s=args.warmup, topology=args.topology))
     return specs
 
 
@@ -60,6 +66,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=float, default=240.0,
                    help="at most this long for the first burst of tasks to be planned before the window (default 240 s)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--topology", default="embedded", choices=["embedded", "site-router"],
+                   help="embedded: the daemon is the Zenoh router (default); site-router: a separate "
+                        "`chronofleet router` that the daemon and the swarm connect to, as a site running "
+                        "zenohd would (the daemon's CPU then excludes routing; the router's is reported beside it)")
     p.add_argument("--planning-slice", type=float, metavar="MS", help="the daemon's --planning-slice (default: its own)")
     p.add_argument("--daemon-log-level", default="warning", choices=["debug", "info", "warning", "error"])
     p.add_argument("--daemon-profile", action="store_true", help="cProfile of the daemon's loop in each run's folder")

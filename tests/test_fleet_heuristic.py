@@ -214,6 +214,50 @@ def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
     assert sum(isinstance(m, RobotPlan) for m in rest) == 3 and not fleet.state.more_to_assign
 
 
+class _CountingRobots(dict):
+    """The fleet's robots, counting the passes over all of them (``values()``)."""
+
+    passes = 0
+
+    def values(self):  # type: ignore[override]
+        self.passes += 1
+        return super().values()
+
+
+def test_a_round_cut_short_by_its_budget_goes_on_without_passing_over_every_robot_again():
+    # with 5,000 robots the passes that begin a round took 30-60 ms: made again before every
+    # 5 ms slice, they were most of the daemon's planning (bench/results/execution-lorr-5000.md)
+    graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
+    fleet = Fleet(graph)
+    for i in range(4):
+        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
+    for i in range(4):
+        fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    fleet.state.robots = robots = _CountingRobots(fleet.state.robots)
+    plans = []
+    for _ in range(4):
+        plans += [m.robot for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
+    assert sorted(plans) == ["r0", "r1", "r2", "r3"] and not fleet.state.more_to_assign
+    assert robots.passes == 1  # one round, four slices
+    fleet.submit(TaskRequest(id="t4", goal="5,5"), 0)  # a task queued after the round ended: a new round
+    assert fleet.assign(0, 1000.0, 1.0) == [] and robots.passes > 1  # (nobody idle for it)
+
+
+def test_a_robot_lost_between_two_slices_of_a_round_is_not_planned_in_it():
+    graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
+    fleet = Fleet(graph)
+    for i in range(4):
+        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
+    for i in range(3):
+        fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    first = [m.robot for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
+    assert first == ["r0"] and fleet.state.more_to_assign
+    fleet.set_alive("r1", False, 0)  # the robot nearest to t1's goal: its token vanished meanwhile
+    rest = {m.robot: m.order_id for m in fleet.assign(0, 1000.0, 1.0) if isinstance(m, RobotPlan)}
+    assert "r1" not in rest and sorted(rest.values()) == ["t1", "t2"]
+    assert fleet.robots["r1"].task is None
+
+
 def test_auto_takes_the_bound_on_large_grids_only():
     from chronofleet.shared.fleet.heuristic import GRID_BOUND_STATES
 

@@ -94,6 +94,7 @@ class Assignment:
         self.failure_region: FailureRegion | None = None  # of the last failed try (None: anywhere)
         self._reach: dict[str, np.ndarray] = {}  # this round: tasks open only to robots that can reach the goal
         self._state_cache: dict[tuple[str, float | None], int] = {}  # (node, heading) -> search state
+        self._round: _Round | None = None  # the round a call cut short by its budget left for the next
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:
@@ -107,6 +108,16 @@ class Assignment:
         its expansion budget, idle robots moved aside and a second search, took up to 0.4 s
         on the League of Robot Runners' large warehouse with 5,000 robots, where most take a few
         milliseconds).  The first try always runs.
+
+        A call cut short by its budget leaves its round (:class:`_Round`) for the next call of the
+        same step to go on with, so the passes over every robot that make a round (who is idle,
+        which tasks may be tried, the pool of idle robots) are made once a round, not once a
+        slice: with 5,000 robots they took 30-60 ms, and a daemon that plans in 5 ms slices made
+        them before every one or two searches (put -> planned p50 6.2 s,
+        bench/results/execution-lorr-5000.md).  What changed since the round began is checked
+        as each pair comes up: a robot that is no longer idle, available and unclaimed is not
+        planned (another is picked), a task no longer queued is not tried; tasks queued and
+        robots freed meanwhile are the next round's, which begins as soon as this one ends.
         """
         out: list[Message] = []
         # the budget counts the passes before the first try too (a step's planning time is what
@@ -117,24 +128,33 @@ class Assignment:
         state = self.state
         state.more_to_assign = False
         state.table.journal_from = step + state.lead_steps  # what is let go before that is the past
-        state.queue.sort(key=lambda t: (-state.tasks[t].priority, state.tasks[t].sequence))
-        named = {state.tasks[t].robot for t in state.queue}  # kept for the tasks that name them
-        idle = [r for r in state.robots.values()
-                if r.idle and r.available and not state.claiming(r.id) and r.id not in named]
-        ready = self._ready(step, idle, out)
-        pool = IdlePool(idle, self._search_state)
+        round_ = self._round
+        if round_ is None or round_.step != step:
+            round_ = self._round = self._new_round(step, out)
         self.planner.queued_goals = self.planner.goals_of_queue()
         longest = 0.0  # the longest try of this call: the next one may take as long
         tries = 0
         try:
-            for task, robot in self._pairs(ready, idle, pool, step):
+            while True:
+                pair = round_.next_pair()
+                if pair is None:
+                    self._round = None  # done: the next call makes a new round
+                    break
+                task, robot = pair
                 if budget_s is not None and tries and time.perf_counter() - began + longest > budget_s:
+                    round_.put_back(pair)  # the next call of this step goes on from here
                     state.more_to_assign = True
                     break
+                if task.id not in state.queue:
+                    continue  # (planned or failed by this round already)
                 if clock is not None:
                     step = clock()
-                if task.robot is None and not robot.idle:  # it was moved aside for a task before this one
-                    other = self._pick_robot(task, pool)
+                if task.robot is not None:
+                    if not (robot.idle and robot.available):
+                        continue  # the robot it names got busy or went away meanwhile: its next round
+                elif not round_.may_take(robot):
+                    # it was moved aside for a task before this one, or went away meanwhile
+                    other = self._pick_robot(task, round_.pool)
                     if other is None:
                         continue
                     robot = other
@@ -146,12 +166,26 @@ class Assignment:
             self.planner.queued_goals = None
         return out
 
+    def _new_round(self, step: int, out: list[Message]) -> "_Round":
+        """The passes over every robot and every queued task that begin a round (the module's
+        passes 1 and 2 up to the pairs, which are made as the round goes)."""
+        state = self.state
+        state.queue.sort(key=lambda t: (-state.tasks[t].priority, state.tasks[t].sequence))
+        named = {state.tasks[t].robot for t in state.queue}  # kept for the tasks that name them
+        claimers = {claimer for claimer, _ in state.claims.values()}
+        idle = [r for r in state.robots.values()
+                if r.idle and r.available and r.id not in claimers and r.id not in named]
+        ready = self._ready(step, idle, out)
+        pool = IdlePool(idle, self._search_state, may_take=lambda r: r.idle and r.available
+                        and not state.claiming(r.id))
+        return _Round(step, self._pairs(ready, idle, pool, step), pool)
+
     def _ready(self, step: int, idle: list[RobotRecord], out: list[Message]) -> list[TaskRecord]:
         """The queued tasks that may be tried now, in queue order (pass 1 of the module's doc);
         the statuses of tasks that fail meanwhile go to ``out``."""
         ready = []
         self._reach.clear()
-        idle_at = {r.id: self.state.index(r.node) for r in idle}
+        idle_at = _IdleNodes(idle, self.state.index)  # made on first use: only a gated task asks
         for task_id in self.state.queue:
             task = self.state.tasks[task_id]
             if task.last_attempt_step == step or step < task.next_attempt_step:
@@ -214,7 +248,7 @@ class Assignment:
         table = self.state.table
         return table.freed_since(gate.region, gate.since) or gate.slips and table.moving_freed > gate.since
 
-    def _gate_open(self, gate: RetryGate, task: TaskRecord, idle_at: dict[str, int], step: int) -> bool:
+    def _gate_open(self, gate: RetryGate, task: TaskRecord, idle_at: "_IdleNodes", step: int) -> bool:
         """Could a search for ``task`` now find what the last ones did not?"""
         if step >= gate.deadline or self._freed(gate):
             return True
@@ -223,7 +257,10 @@ class Assignment:
         # an idle robot it has not failed with (one that finished a task elsewhere) is a new
         # question, if it can reach the goal around the walls
         tried = task.tried
-        return any(rid not in tried and (gate.reach is None or gate.reach[node]) for rid, node in idle_at.items())
+        reach = gate.reach
+        if reach is None:
+            return any(rid not in tried for rid in idle_at.ids)
+        return any(rid not in tried and reach[node] for rid, node in idle_at.items())
 
     def _pairs(self, ready: list[TaskRecord], idle: list[RobotRecord], pool: "IdlePool",
                step: int) -> Iterator[tuple[TaskRecord, RobotRecord]]:
@@ -417,18 +454,21 @@ class IdlePool:
 
     Robots are kept in the order of their ids, so the first of the cheapest is the one the rule
     picks on a tie.  A robot that gets an order during the round (a plan, or moved aside for
-    another task) is noticed when it would be picked and dropped then (``RobotRecord.idle``):
-    the pool is never rebuilt within the round.
+    another task), or that is lost or claims a node meanwhile (a round may span several of the
+    daemon's slices), is noticed when it would be picked and dropped then (``may_take``): the
+    pool is never rebuilt within the round.
     """
 
-    def __init__(self, idle: list[RobotRecord], search_state: Callable[[RobotRecord], int]):
+    def __init__(self, idle: list[RobotRecord], search_state: Callable[[RobotRecord], int],
+                 may_take: Callable[[RobotRecord], bool] = lambda r: r.idle):
+        self.may_take = may_take  # still free to take a task (the round may outlast a slice)
         self.robots = sorted(idle, key=lambda r: r.id)
         self.position = {r.id: i for i, r in enumerate(self.robots)}
         self.states = np.fromiter((search_state(r) for r in self.robots), dtype=np.int64, count=len(self.robots))
         self.alive = np.ones(len(self.robots), dtype=bool)
 
     def _still_idle(self, i: int) -> bool:
-        if self.alive[i] and not self.robots[i].idle:
+        if self.alive[i] and not self.may_take(self.robots[i]):
             self.alive[i] = False
         return bool(self.alive[i])
 
@@ -457,3 +497,42 @@ class IdlePool:
             if self._still_idle(i):
                 return self.robots[i]
             eligible[i] = False
+
+
+class _IdleNodes:
+    """The idle robots' ids and, when first asked, the node each stands on (the retry gate asks
+    only for gated tasks, and with thousands of idle robots the look-ups cost milliseconds)."""
+
+    def __init__(self, idle: list[RobotRecord], index: Callable[[str], int]):
+        self.ids = [r.id for r in idle]
+        self._idle = idle
+        self._index = index
+        self._nodes: list[int] | None = None
+
+    def items(self) -> Iterator[tuple[str, int]]:
+        if self._nodes is None:
+            self._nodes = [self._index(r.node) for r in self._idle]
+        return zip(self.ids, self._nodes)
+
+
+class _Round:
+    """One round of assignment: its pairs, made as it goes (:meth:`Assignment._pairs`), and its
+    pool of idle robots, kept across the calls of one step that a budget cuts short."""
+
+    def __init__(self, step: int, pairs: Iterator[tuple[TaskRecord, RobotRecord]], pool: IdlePool):
+        self.step = step
+        self.pool = pool
+        self._pairs = pairs
+        self._back: tuple[TaskRecord, RobotRecord] | None = None
+
+    def next_pair(self) -> tuple[TaskRecord, RobotRecord] | None:
+        if self._back is not None:
+            pair, self._back = self._back, None
+            return pair
+        return next(self._pairs, None)
+
+    def put_back(self, pair: tuple[TaskRecord, RobotRecord]) -> None:
+        self._back = pair
+
+    def may_take(self, robot: RobotRecord) -> bool:
+        return self.pool.may_take(robot)
