@@ -11,8 +11,11 @@ daemon's wildcard declarations (liveliness subscriber on ``robots/*/alive``, sub
 liveliness token, a querier for the announce, a progress publisher, and the plan and release
 subscribers) and ask the announce once.  ``--layout per-process`` declares the plan and release
 subscribers once per session on ``robots/*/...`` instead of once per robot, to show what the
-per-robot subscribers cost.  The figure is the time from the start until every robot's announce
-is answered, per run; on a shared machine it varies by a factor of two between runs.
+per-robot subscribers cost.  ``--coordinator client`` puts the daemon's declarations on a client
+session of a separate router (a site router, ``chronofleet router``) instead of on the router's
+own session, as ``chronofleet.bench.execution_lorr --topology site-router`` runs the daemon.  The
+figure is the time from the start until every robot's announce is answered, per run; on a shared
+machine it varies by a factor of two between runs.
 """
 
 from __future__ import annotations
@@ -55,14 +58,15 @@ def _client(endpoint: str, index: int, robots: int, layout: str, out, go) -> Non
     session.close()
 
 
-def run(robots: int, processes: int, layout: str) -> tuple[int, float]:
+def run(robots: int, processes: int, layout: str, coordinator: str = "router") -> tuple[int, float]:
     """(robots answered, seconds until the last was) for one fleet on a fresh router."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(session_config(mode="router", listen=[endpoint]))
+    daemon = router if coordinator == "router" else zenoh.open(session_config(mode="client", connect=[endpoint]))
     try:
-        kept = [router.liveliness().declare_subscriber("f/robots/*/alive", zenoh.handlers.FifoChannel(1 << 16)),
-                router.declare_subscriber("f/robots/*/progress", zenoh.handlers.FifoChannel(1 << 16))]
-        announces = router.declare_queryable("f/robots/*/announce", zenoh.handlers.FifoChannel(1 << 16))
+        kept = [daemon.liveliness().declare_subscriber("f/robots/*/alive", zenoh.handlers.FifoChannel(1 << 16)),
+                daemon.declare_subscriber("f/robots/*/progress", zenoh.handlers.FifoChannel(1 << 16))]
+        announces = daemon.declare_queryable("f/robots/*/announce", zenoh.handlers.FifoChannel(1 << 16))
         stop = threading.Event()
 
         def answer() -> None:
@@ -92,6 +96,8 @@ def run(robots: int, processes: int, layout: str) -> tuple[int, float]:
         del kept
         return sum(r[0] for r in results), max(r[1] for r in results)
     finally:
+        if daemon is not router:
+            daemon.close()
         router.close()
 
 
@@ -101,12 +107,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--processes", type=int, default=8, help="client sessions (default 8, as the 5,000-robot run)")
     p.add_argument("--layout", default="per-robot,per-process",
                    help="per-robot (as robot_client), per-process (plan and release subscribers per session)")
+    p.add_argument("--coordinator", default="router", choices=["router", "client"],
+                   help="router: the daemon's declarations on the router's own session (the embedded router, "
+                        "default); client: on a client session of the router (a site router in front of it)")
     args = p.parse_args(argv)
     print(f"load average {' / '.join(open('/proc/loadavg').read().split()[:3])}; {os.cpu_count()} cores", flush=True)
     for robots in [int(n) for n in args.robots.split(",")]:
         for layout in args.layout.split(","):
-            answered, seconds = run(robots, args.processes, layout)
-            print(f"{robots} robots, {layout} subscribers: {answered} answered, the last after {seconds:.2f} s",
+            answered, seconds = run(robots, args.processes, layout, args.coordinator)
+            print(f"{robots} robots, {layout} subscribers, coordinator on the {args.coordinator}'s session: "
+                  f"{answered} answered, the last after {seconds:.2f} s",
                   flush=True)
     return 0
 

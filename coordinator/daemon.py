@@ -79,6 +79,7 @@ class DaemonSettings:
     progress_timeout_steps: int = 50
     planning_slice_s: float = 0.005  # plan for at most this long before publishing and reading input
     wire_slice_s: float = 0.05       # a backlog of messages is handled this long (in published chunks) before others' turns
+    idle_slice_s: float = 0.01       # idle robots' reports alone, while planning waits: this long a turn
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
@@ -484,7 +485,14 @@ class Coordinator:
         for the release in a chunk, published as soon as the chunk is done, so a long turn costs
         nobody latency, while short turns behind planning slices let a backlog of progress grow
         (at 1,000 robots and 0.3 s steps on a starved daemon: releases 2 s late at the median).
-        Planning still gets a slice after every turn."""
+        Planning still gets a slice after every turn.
+
+        Idle robots' reports alone get a turn of ``idle_slice_s`` (10 ms) while planning has work
+        waiting: they only say that a robot is still where it was, and with 5,000 robots
+        reporting every second, 50 ms turns of them between 5 ms planning slices held planning
+        to a tenth of the loop (put -> planned p99 2.4 s, the loop's messages waiting 0.75 s at
+        the median).  The line of idle reports holds one report a robot once it is half a step
+        behind (``_on_batch``), so what waits longer is superseded, not handled late."""
         self._drain_scheduled = False
         if self._stopping.is_set():
             batch = self._urgent + self._pending + [i for items in self._idle_reports.values() for i in items]
@@ -502,12 +510,19 @@ class Coordinator:
                 for robot in list(itertools.islice(self._idle_reports, WIRE_CHUNK)):
                     batch += self._idle_reports.pop(robot)
             self._process(batch)
-            if time.perf_counter() - began[0] >= self.settings.wire_slice_s:
+            spent = time.perf_counter() - began[0]
+            if spent >= self.settings.wire_slice_s:
                 break
+            if spent >= self.settings.idle_slice_s and not (self._urgent or self._pending) and self._planning_waits():
+                break  # only idle robots' reports are left: planning first
         self._held("wire", began)
         if (self._urgent or self._pending or self._idle_reports) and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
+
+    def _planning_waits(self) -> bool:
+        """Has planning work to do (a round under way, or woken for a new one)?"""
+        return self.fleet.more_to_assign or self._planning_wanted.is_set()
 
     @staticmethod
     def _drop(batch: list[Incoming]) -> None:

@@ -230,3 +230,28 @@ def test_a_driving_robots_report_goes_before_idle_robots_reports_of_which_only_t
         assert coordinator.status_document()["reports_superseded"] == len(idle) - 1
 
     asyncio.run(scenario())
+
+
+def test_idle_robots_reports_get_a_short_turn_while_planning_waits():
+    """Idle robots' reports only say a robot is still there: while planning has work waiting they
+    get a turn of ``idle_slice_s``, not the wire's full turn (with 5,000 robots reporting every
+    second, full turns of them held planning to a tenth of the loop); with nothing to plan they
+    get the full turn."""
+    coordinator = _coordinator()
+    coordinator.settings.wire_slice_s = 60.0  # a full turn would take the whole backlog
+    coordinator.settings.idle_slice_s = 0.0  # and a short one a single chunk
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    # robots without an order wait in that line (these are unknown to the fleet: refused, cheaply)
+    idle = [Incoming("progress", coordinator.keys.robot(f"u{i}", "progress"),
+                     encode(Progress(robot=f"u{i}", step=3, node="9,0"))) for i in range(3 * WIRE_CHUNK)]
+
+    async def scenario() -> None:
+        coordinator._on_batch(idle)
+        coordinator._planning_wanted.set()  # a task to plan, say
+        coordinator._drain()
+        assert len(coordinator._idle_reports) == 2 * WIRE_CHUNK  # one chunk, then planning's turn
+        coordinator._planning_wanted.clear()
+        coordinator._drain()
+        assert not coordinator._idle_reports  # nothing to plan: the rest in one turn
+
+    asyncio.run(scenario())

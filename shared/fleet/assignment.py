@@ -1,7 +1,9 @@
 """Assignment: which idle robot takes which queued task, and the planning of it.
 
 Once per tick (the ``assign`` phase, and again whenever the daemon has time) the queue is taken
-in order of priority, then arrival, in three passes:
+in order of priority, then arrival, in three passes, a *round*; a round that a planning budget
+cuts short goes on in the next call of the same step (:class:`_Round`), so that its passes over
+every robot are not made again before every slice:
 
 1. **Which tasks may be tried now.**  A task whose search failed is not searched again every
    step: it is *gated* (:class:`RetryGate`) until something that could change the answer has
