@@ -367,6 +367,58 @@ def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_gi
             answering.undeclare()
 
 
+def test_announce_tries_wait_longer_each_time_so_answers_slower_than_a_try_still_get_in(monkeypatch):
+    """A coordinator that answers every announce later than a robot's first try waits: with tries
+    of a fixed length each answer came after its query had been given up and the robot never got
+    in (5,000 robots on a loaded machine: 1,250 in after 277 s, while the coordinator had taken
+    in all 5,000).  Each unanswered try waits twice as long as the one before."""
+    from chronofleet.connection import session_config
+    from chronofleet.coordinator.local_fleet import free_port
+    from chronofleet.robot_client import client as robot_client
+    from chronofleet.shared import protocol
+    from chronofleet.shared.protocol import AnnounceReply
+
+    monkeypatch.setattr(robot_client, "ANNOUNCE_TRY_S", 0.2)  # a first try of 0.2 s; answers take 0.5 s
+    endpoint, keys = f"tcp/127.0.0.1:{free_port()}", Keys("slow")
+    queries: list[tuple[float, zenoh.Query]] = []
+    lock, stop = threading.Lock(), threading.Event()
+
+    def answer_late() -> None:  # every announce is answered 0.5 s after it came
+        while not stop.is_set():
+            with lock:
+                due = [q for q in queries if time.monotonic() - q[0] >= 0.5]
+                for q in due:
+                    queries.remove(q)
+            for _, query in due:
+                with query:
+                    query.reply(str(query.key_expr), protocol.encode(AnnounceReply(
+                        robot="a", ok=True, epoch=time.time(), step_seconds=STEP, step=3)))
+            time.sleep(0.01)
+
+    def coordinator(query: zenoh.Query) -> None:
+        with lock:
+            queries.append((time.monotonic(), query))
+
+    with zenoh.open(session_config(mode="router", listen=[endpoint])) as router:
+        answering = router.declare_queryable(keys.robot("a", "announce"), coordinator)
+        answerer = threading.Thread(target=answer_late)
+        answerer.start()
+        try:
+            with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
+                client = RobotClient(session, keys, "a", SimulatedDriver(corridor(), "0,0"))
+                try:
+                    assert client.start(timeout=4.0).step == 3  # AnnounceError here if every try ended too soon
+                    assert client.counters.announces in (3, 4)  # tries of 0.2, 0.4, 0.8 (and 1.6) s
+                finally:
+                    client.close()
+        finally:
+            stop.set()
+            answerer.join(timeout=5)
+            for _, query in queries:
+                query.drop()
+            answering.undeclare()
+
+
 def test_announces_go_a_window_at_a_time_and_each_robot_joins_as_soon_as_it_is_answered():
     """A coordinator takes announces one after another: sent all at once, 5,000 robots' queries
     waited behind each other past their time-out and were sent again behind those still queued,
