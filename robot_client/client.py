@@ -49,11 +49,11 @@ RELEASE_RING = 4  # only the newest release matters; older ones are implied by i
 MAP_LIMIT = 64 * 1024 * 1024
 """Largest map document a robot accepts (a 50x50 grid is about 0.3 MiB)."""
 PLAN_LIMIT = 4 * 1024 * 1024
-ANNOUNCE_TRY_S = 3.0
-"""How long a robot's first announce query waits for the coordinator's answer before it is sent
-again; each try after an unanswered one waits twice as long, up to :data:`ANNOUNCE_TRY_MAX_S`."""
-ANNOUNCE_TRY_MAX_S = 24.0
-"""The longest an announce query waits (the robot's querier's own time-out)."""
+ANNOUNCE_TRY_S = 24.0
+"""How long an announce query waits for the coordinator's answer (the robot's querier's own
+time-out) before the robot asks again.  A query that ends without an answer (no coordinator
+there yet, or it dropped the query) is sent again a moment later: a try that merely waits is never cut
+short, because the coordinator may already have taken the robot in and its answer be on the way."""
 ANNOUNCE_WINDOW = 32
 """Announce queries one :func:`announce_all` keeps in flight at a time (the next goes as one ends)."""
 
@@ -305,7 +305,6 @@ class RobotClient:
         self._token: Any = None
         self._progress: Any = None
         self._querier: Any = None
-        self._unanswered = 0  # announce tries in a row that had no answer in time (each waits longer)
 
     # -- joining ----------------------------------------------------------------------------
     def start(self, timeout: float = 10.0) -> AnnounceReply:
@@ -348,18 +347,19 @@ class RobotClient:
             self._token = self.session.liveliness().declare_token(self.keys.robot(self.robot_id, "alive"))
         if self._querier is None:
             self._querier = self.session.declare_querier(self.keys.robot(self.robot_id, "announce"),
-                                                         timeout=ANNOUNCE_TRY_MAX_S)
-        # each unanswered try waits twice as long as the one before (3, 6, 12, 24 s): when the
-        # answers take longer than a try (a router inside a coordinator starved of CPU, thousands
-        # of robots declaring their keys), fixed tries all end before their answer comes, each
-        # answer is lost, and the robots never get in (5,000 robots on a loaded machine: 1,250
-        # in after 277 s while the coordinator had taken in all 5,000 after 126 s)
-        try_s = min(ANNOUNCE_TRY_S * 2 ** self._unanswered, ANNOUNCE_TRY_MAX_S)
-        self._unanswered += 1
+                                                         timeout=ANNOUNCE_TRY_S)
+        # One query waits as long as the querier lets it (ANNOUNCE_TRY_S), not a short try that
+        # is sent again: the coordinator takes announces one after another, and once it has
+        # taken a robot in, the answer is on its way; a robot that gave up on its query a moment
+        # before lost that answer, asked again behind the others and was taken in a second time
+        # (tries of 3 s doubling to 24 s, 5,000 robots: the coordinator had them all in after
+        # 64 s, the robots had their answers after 85 s; on a loaded machine the re-asks
+        # outgrew the answers and the robots never got in).  A query that Zenoh ends without an
+        # answer is sent again a moment later (announce_all).
         self.counters.announces += 1
         hello = Announce(robot=self.robot_id, node=node, heading=heading)
         replies = self._querier.get(payload=encode(hello))
-        return _Announcing(self, replies, time.monotonic() + min(timeout, try_s))
+        return _Announcing(self, replies, time.monotonic() + min(timeout, ANNOUNCE_TRY_S))
 
     def _accept(self, reply: AnnounceReply) -> None:
         """The coordinator's answer: join (token, publisher, ticker) or raise the refusal."""
@@ -374,7 +374,6 @@ class RobotClient:
             # clock mean nothing now
             self.follower.restart()
         self.accepted = reply
-        self._unanswered = 0
         self.follower.announced(reply.step)
         self.ticker.adopt(reply.epoch, reply.step_seconds)
         if self._token is None:

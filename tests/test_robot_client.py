@@ -331,15 +331,17 @@ def test_a_hung_robot_keeps_its_token_and_a_killed_process_loses_its_robots(tmp_
     assert "process 0 (robots r0 .. r1) died on purpose" in (tmp_path / "swarm.log").read_text()
 
 
-def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_given_up():
+def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_given_up(monkeypatch):
     """Zenoh answers a query nobody replied to in time with an error reply ``Timeout``: a
     coordinator busy for a moment, not a refusal.  The robot asks again until its own deadline
     (with 3,000 robots, 1,343 announces once ended on that reply; issue 12)."""
     from chronofleet.connection import session_config
     from chronofleet.coordinator.local_fleet import free_port
+    from chronofleet.robot_client import client as robot_client
     from chronofleet.shared import protocol
     from chronofleet.shared.protocol import AnnounceReply
 
+    monkeypatch.setattr(robot_client, "ANNOUNCE_TRY_S", 1.0)  # the querier's time-out: 1 s, not 24
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("late")
     held: list[zenoh.Query] = []
@@ -368,26 +370,27 @@ def test_an_announce_the_coordinator_did_not_answer_in_time_is_sent_again_not_gi
             answering.undeclare()
 
 
-def test_announce_tries_wait_longer_each_time_so_answers_slower_than_a_try_still_get_in(monkeypatch):
-    """A coordinator that answers every announce later than a robot's first try waits: with tries
-    of a fixed length each answer came after its query had been given up and the robot never got
-    in (5,000 robots on a loaded machine: 1,250 in after 277 s, while the coordinator had taken
-    in all 5,000).  Each unanswered try waits twice as long as the one before."""
+def test_a_robot_waits_for_its_announce_answer_and_does_not_ask_again_while_it_may_come():
+    """A coordinator that takes announces one after another answers the later ones seconds after
+    they came.  A robot that gave up on its query after a short try (3 s) lost the answer the
+    coordinator had already sent, asked again behind the others and was taken in twice: 5,000
+    robots were all in by the coordinator's count after 64 s but had their answers only after
+    85 s, and on a loaded machine the re-asks outgrew the answers (issue 12).  So a robot's
+    query waits for as long as its querier lets it: answered 3.5 s after it came, the robot is
+    in with one announce."""
     from chronofleet.connection import session_config
     from chronofleet.coordinator.local_fleet import free_port
-    from chronofleet.robot_client import client as robot_client
     from chronofleet.shared import protocol
     from chronofleet.shared.protocol import AnnounceReply
 
-    monkeypatch.setattr(robot_client, "ANNOUNCE_TRY_S", 0.2)  # a first try of 0.2 s; answers take 0.5 s
     endpoint, keys = f"tcp/127.0.0.1:{free_port()}", Keys("slow")
     queries: list[tuple[float, zenoh.Query]] = []
     lock, stop = threading.Lock(), threading.Event()
 
-    def answer_late() -> None:  # every announce is answered 0.5 s after it came
+    def answer_late() -> None:  # every announce is answered 3.5 s after it came
         while not stop.is_set():
             with lock:
-                due = [q for q in queries if time.monotonic() - q[0] >= 0.5]
+                due = [q for q in queries if time.monotonic() - q[0] >= 3.5]
                 for q in due:
                     queries.remove(q)
             for _, query in due:
@@ -408,8 +411,10 @@ def test_announce_tries_wait_longer_each_time_so_answers_slower_than_a_try_still
             with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
                 client = RobotClient(session, keys, "a", SimulatedDriver(corridor(), "0,0"))
                 try:
-                    assert client.start(timeout=4.0).step == 3  # AnnounceError here if every try ended too soon
-                    assert client.counters.announces in (3, 4)  # tries of 0.2, 0.4, 0.8 (and 1.6) s
+                    began = time.monotonic()
+                    assert client.start(timeout=10.0).step == 3
+                    assert client.counters.announces == 1  # it waited for the answer, it did not ask again
+                    assert time.monotonic() - began < 5.0  # in with the first answer, not a later one
                 finally:
                     client.close()
         finally:
