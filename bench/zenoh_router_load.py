@@ -11,7 +11,9 @@ daemon's wildcard declarations (liveliness subscriber on ``robots/*/alive``, sub
 liveliness token, a querier for the announce, a progress publisher, and the plan and release
 subscribers) and ask the announce once.  ``--layout per-process`` declares the plan and release
 subscribers once per session on ``robots/*/...`` instead of once per robot, to show what the
-per-robot subscribers cost.  ``--coordinator client`` puts the daemon's declarations on a client
+per-robot subscribers cost, and ``--publishers none`` leaves out the progress publishers, to
+show what their declarations cost.
+``--coordinator client`` puts the daemon's declarations on a client
 session of a separate router (a site router, ``chronofleet router``) instead of on the router's
 own session, as ``chronofleet.bench.execution_lorr --topology site-router`` runs the daemon.  The
 figure is the time from the start until every robot's announce is answered, per run; on a shared
@@ -33,7 +35,7 @@ from chronofleet.connection import session_config
 from chronofleet.coordinator.local_fleet import free_port
 
 
-def _client(endpoint: str, index: int, robots: int, layout: str, out, go) -> None:
+def _client(endpoint: str, index: int, robots: int, layout: str, out, go, publishers: str = "declared") -> None:
     session = zenoh.open(session_config(mode="client", connect=[endpoint]))
     kept: list[object] = []
     go.wait()
@@ -51,14 +53,16 @@ def _client(endpoint: str, index: int, robots: int, layout: str, out, go) -> Non
         querier = session.declare_querier(key + "/announce", timeout=120.0)
         kept.append(querier)
         answers.append(querier.get(payload=b"hello"))
-        kept.append(session.declare_publisher(key + "/progress"))
+        if publishers == "declared":
+            kept.append(session.declare_publisher(key + "/progress"))
     answered = sum(1 for replies in answers for reply in replies if reply.ok is not None)
     out.put((answered, time.monotonic() - began))
     time.sleep(0.5)
     session.close()
 
 
-def run(robots: int, processes: int, layout: str, coordinator: str = "router") -> tuple[int, float]:
+def run(robots: int, processes: int, layout: str, coordinator: str = "router",
+        publishers: str = "declared") -> tuple[int, float]:
     """(robots answered, seconds until the last was) for one fleet on a fresh router."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(session_config(mode="router", listen=[endpoint]))
@@ -83,7 +87,7 @@ def run(robots: int, processes: int, layout: str, coordinator: str = "router") -
         ctx = mp.get_context("spawn")
         out, go = ctx.Queue(), ctx.Event()
         per = robots // processes
-        workers = [ctx.Process(target=_client, args=(endpoint, w, per, layout, out, go)) for w in range(processes)]
+        workers = [ctx.Process(target=_client, args=(endpoint, w, per, layout, out, go, publishers)) for w in range(processes)]
         for w in workers:
             w.start()
         time.sleep(3.0)  # every session open before the clock starts
@@ -110,12 +114,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--coordinator", default="router", choices=["router", "client"],
                    help="router: the daemon's declarations on the router's own session (the embedded router, "
                         "default); client: on a client session of the router (a site router in front of it)")
+    p.add_argument("--publishers", default="declared", choices=["declared", "none"],
+                   help="declared: a progress publisher per robot, as robot_client (default); none: without them")
     args = p.parse_args(argv)
     print(f"load average {' / '.join(open('/proc/loadavg').read().split()[:3])}; {os.cpu_count()} cores", flush=True)
     for robots in [int(n) for n in args.robots.split(",")]:
         for layout in args.layout.split(","):
-            answered, seconds = run(robots, args.processes, layout, args.coordinator)
-            print(f"{robots} robots, {layout} subscribers, coordinator on the {args.coordinator}'s session: "
+            answered, seconds = run(robots, args.processes, layout, args.coordinator, args.publishers)
+            print(f"{robots} robots, {layout} subscribers, {args.publishers} publishers, "
+                  f"coordinator on the {args.coordinator}'s session: "
                   f"{answered} answered, the last after {seconds:.2f} s",
                   flush=True)
     return 0
