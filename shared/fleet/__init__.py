@@ -71,6 +71,7 @@ from chronofleet.shared.fleet.assignment import Assignment
 from chronofleet.shared.fleet.deadlocks import DeadlockBreaker
 from chronofleet.shared.fleet.faults import FaultPolicy
 from chronofleet.shared.fleet.history import History
+from chronofleet.shared.fleet.lateness import late_robots_shadowed
 from chronofleet.shared.fleet.planning import RobotPlanner
 from chronofleet.shared.fleet.presence import Presence
 from chronofleet.shared.fleet.progress import ProgressReports
@@ -212,8 +213,13 @@ class Fleet:
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:
-        """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`)."""
-        return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
+        """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`), with late
+        robots held where they may still be (:func:`late_robots_shadowed`)."""
+        import os
+        if not os.environ.get("X_SHADOW"):
+            return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
+        with late_robots_shadowed(self.state, step):
+            return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
         """True if ``record`` may drive on to ``plan[index]`` now (:meth:`ReleaseGate.may_enter`)."""
