@@ -71,7 +71,7 @@ from chronofleet.shared.fleet.assignment import Assignment
 from chronofleet.shared.fleet.deadlocks import DeadlockBreaker
 from chronofleet.shared.fleet.faults import FaultPolicy
 from chronofleet.shared.fleet.history import History
-from chronofleet.shared.fleet.lateness import late_robots_shadowed
+from chronofleet.shared.fleet.lateness import Shadows, late_robots_shadowed
 from chronofleet.shared.fleet.planning import RobotPlanner
 from chronofleet.shared.fleet.presence import Presence
 from chronofleet.shared.fleet.progress import ProgressReports
@@ -117,6 +117,7 @@ class Fleet:
         self.assignment = Assignment(state, self.task_queue, self.planner)
         self.deadlocks = DeadlockBreaker(state, self.task_queue, self.planner, self.gate)
         self.restorer = Restore(state, self.task_queue, self.history, self.presence)
+        self._shadows: list[Shadows] = []  # the step's shadows of late robots (late_robots_shadowed)
 
     # -- robots -------------------------------------------------------------------------
     def announce(self, robot: str, node: str, heading: float | None, step: int) -> AnnounceReply:
@@ -215,10 +216,9 @@ class Fleet:
                budget_s: float | None = None) -> list[Message]:
         """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`), with late
         robots held where they may still be (:func:`late_robots_shadowed`)."""
-        import os
-        if not os.environ.get("X_SHADOW"):
+        if not self.assignment.shadow_late or not self.state.queue:
             return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
-        with late_robots_shadowed(self.state, step):
+        with late_robots_shadowed(self.state, step, self._shadows):
             return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:

@@ -115,6 +115,9 @@ class Assignment:
         self.failure_region: FailureRegion | None = None  # of the last failed try (None: anywhere)
         self._reach: dict[str, np.ndarray] = {}  # this round: tasks open only to robots that can reach the goal
         self._state_cache: dict[tuple[str, float | None], int] = {}  # (node, heading) -> search state
+        # False: plan as if late robots kept to their plans (to measure the shadows against:
+        # shared/fleet/lateness.py; Fleet.assign applies them)
+        self.shadow_late = True
         self.deferral = True  # False: plan a goal's wait into the path at once (to measure the deferral against)
         # task -> (the step of its first deferral, the step before which it is not looked at again):
         # derived, not saved (after a restart a task is simply looked at again)

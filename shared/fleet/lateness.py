@@ -24,27 +24,36 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import numpy as np
 
 from chronofleet.shared.fleet.state import FleetState
 
-LATE_SHADOW_MIN = int(__import__("os").environ.get("X_MIN", "2"))
+LATE_SHADOW_MIN = 2
 """A robot this many steps (or more) behind its plan is shadowed; one step is a stall's noise."""
-LATE_SHADOW_MAX = int(__import__("os").environ.get("X_MAX", "24"))
+LATE_SHADOW_MAX = 24
 """The longest shadow, in steps: enough to steer plans off the worst lanes, bounded in cost."""
+
+
+@dataclass
+class Shadows:
+    """The shadow node-steps of one step, per late robot (before they are checked against the table)."""
+
+    step: int
+    cells: list[tuple[str, np.ndarray, np.ndarray]]  # (robot, nodes, steps)
 
 
 def shadow_cells(state: FleetState, step: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Per late robot: the node-steps where it may still be although its plan has left them.
 
     A robot's last report (made at ``step - 1``) says which index of its plan it reached, so it
-    is ``d = step - 1 - (plan_start + progress_index)`` steps late; each node of its plan from
-    there on, planned at ``t``, is shadowed at ``t+1 .. t+d`` (from ``step`` on: the past does
-    not steer a new plan), wherever the table holds nothing.
+    is ``d = step - 1 - (plan_start + progress_index)`` steps late (at most ``LATE_SHADOW_MAX``);
+    each node of its plan from there on, planned at ``t``, is shadowed at ``t+1 .. t+d``, from
+    ``step`` on (the past does not steer a new plan).  Whether the table holds one of them is
+    the caller's question: it changes as plans are made.
     """
     V = state.compiled.node_count
-    holder = state.table.node_holder
     out: list[tuple[str, np.ndarray, np.ndarray]] = []
     for r in state.robots.values():
         if r.task is None or not r.plan or r.stranded or r.progress_index >= len(r.plan) - 1:
@@ -52,40 +61,49 @@ def shadow_cells(state: FleetState, step: int) -> list[tuple[str, np.ndarray, np
         late = min(step - 1 - (r.plan_start + r.progress_index), LATE_SHADOW_MAX)
         if late < LATE_SHADOW_MIN:
             continue
-        positions = state.positions(r)
-        keys: list[int] = []
-        steps: list[int] = []
-        for i in range(r.progress_index, len(positions)):
-            p = positions[i]
-            if p >= V:
-                continue  # a lane: its end node is shadowed, and a lane cannot be driven without it
-            t_i = r.plan_start + i
-            for t in range(max(t_i + 1, step), t_i + late + 1):
-                if t * V + p not in holder:
-                    keys.append(p)
-                    steps.append(t)
-        if keys:
-            out.append((r.id, np.array(keys, dtype=np.int64), np.array(steps, dtype=np.int64)))
+        rest = np.asarray(state.positions(r)[r.progress_index:], dtype=np.int64)
+        planned = r.plan_start + r.progress_index + np.arange(len(rest), dtype=np.int64)
+        on_node = rest < V  # a lane: its end node is shadowed, and no plan drives a lane without it
+        nodes = np.repeat(rest[on_node], late)
+        steps = (planned[on_node][:, None] + np.arange(1, late + 1, dtype=np.int64)[None, :]).ravel()
+        future = steps >= step
+        if future.any():
+            out.append((r.id, nodes[future], steps[future]))
     return out
 
 
+def _not_held(holder: dict[int, str], V: int, nodes: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Which of the node-steps the table gives nobody."""
+    return np.fromiter((k not in holder for k in (steps * V + nodes).tolist()), dtype=bool, count=len(nodes))
+
+
 @contextmanager
-def late_robots_shadowed(state: FleetState, step: int) -> Iterator[None]:
+def late_robots_shadowed(state: FleetState, step: int, cache: list[Shadows]) -> Iterator[None]:
     """Within the block, the search's view of the table holds late robots where they may still be
-    (see the module docstring); afterwards it says exactly what the table says again."""
+    (see the module docstring); afterwards it says exactly what the table says again.
+
+    ``cache`` (one element at most, the caller's) keeps the step's shadows: the daemon plans in
+    slices of a few milliseconds, many a step, and late robots only move on between steps.
+    """
+    if not cache or cache[0].step != step:
+        cache[:] = [Shadows(step, shadow_cells(state, step))]
     index = state.table.index()
-    cells = shadow_cells(state, step)
-    for robot, keys, steps in cells:
-        index.nodes.add(keys, steps, index.robot_number(robot))
+    V = state.compiled.node_count
+    holder = state.table.node_holder
+    added: list[tuple[int, np.ndarray, np.ndarray]] = []
+    for robot, nodes, steps in cache[0].cells:
+        # only where nobody holds the node-step: a write into the index replaces its holder
+        free = _not_held(holder, V, nodes, steps)
+        if free.any():
+            number = index.robot_number(robot)
+            index.nodes.add(nodes[free], steps[free], number)
+            added.append((number, nodes[free], steps[free]))
     try:
         yield
     finally:
-        V = state.compiled.node_count
-        holder = state.table.node_holder
-        for robot, keys, steps in cells:
-            # a node-step the table has given someone meanwhile holds that robot in the index (a
-            # write replaces); only the shadows still there are taken out
-            free = np.fromiter(((int(t) * V + int(n)) not in holder for n, t in zip(keys, steps)), dtype=bool,
-                               count=len(keys))
+        for number, nodes, steps in added:
+            # a node-step the table gave someone meanwhile holds that robot in the index now (the
+            # write replaced the shadow); only the shadows still there are taken out
+            free = _not_held(holder, V, nodes, steps)
             if free.any():
-                index.nodes.remove(keys[free], steps[free], index.robot_number(robot))
+                index.nodes.remove(nodes[free], steps[free], number)
