@@ -161,13 +161,15 @@ def mean_trip_steps(graph_path: Path) -> float:
 
 
 def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: int, delay_prob: float,
-             seed: int, method: str = "min-cost", gating: bool = True, deferral: bool = True) -> Run:
+             seed: int, method: str = "min-cost", gating: bool = True, deferral: bool = True,
+             shadow_late: bool = True) -> Run:
     graph = load_map(graph_path)
     # the daemon's settings: re-timing 8 steps late, a lost robot routed around after 100 steps
     fleet = Fleet(graph, strand_after_steps=100, replan_delay_steps=8)
     fleet.assignment.method = method
     fleet.assignment.gating = gating
     fleet.assignment.deferral = deferral
+    fleet.assignment.shadow_late = shadow_late
     feed = OpenTasksFeed(list(graph.nodes), open_tasks, seed)
     where: dict[str, tuple[str, int]] = {}  # robot -> (node, step) when its last task was planned
     goal_held: dict[str, int] = {}  # task -> the last step another robot held its goal when it was planned
@@ -205,7 +207,8 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
         late.append(max(0, done_step - arrival))
     ticks = result.tick_seconds
     c = fleet.counters
-    label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral")
+    label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral") \
+        + ("" if shadow_late else ", late robots not shadowed")
     return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
                _mean(queued), _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
@@ -242,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, nargs="+", default=[1])
     parser.add_argument("--gate", default="on", help="the retry gate: on, off, or on,off (one run each)")
     parser.add_argument("--deferral", default="on", help="the goal-wait deferral: on, off, or on,off (one run each)")
+    parser.add_argument("--shadow", default="on",
+                        help="late robots' shadows while planning: on, off, or on,off (one run each)")
     parser.add_argument("--runs", default="A,B", help="A (10 %% stalls), B (none), or both")
     parser.add_argument("--methods", default="min-cost",
                         help="assignment methods to compare: min-cost, in-order (comma-separated)")
@@ -253,14 +258,15 @@ def main(argv: list[str] | None = None) -> int:
             for method in args.methods.split(","):
                 for gate in args.gate.split(","):
                     for deferral in args.deferral.split(","):
-                        for seed in args.seed:
-                            delay = {"A": 0.1, "B": 0.0}[name]
-                            r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed, method,
-                                         gate == "on", deferral == "on")
-                            print(" | ".join(str(c) for c in row(r)), flush=True)
-                            for note in r.notes:
-                                print("  failed:", note)
-                            runs.append(r)
+                        for shadow in args.shadow.split(","):
+                            for seed in args.seed:
+                                delay = {"A": 0.1, "B": 0.0}[name]
+                                r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed, method,
+                                             gate == "on", deferral == "on", shadow == "on")
+                                print(" | ".join(str(c) for c in row(r)), flush=True)
+                                for note in r.notes:
+                                    print("  failed:", note)
+                                runs.append(r)
     if runs:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n\n".join([

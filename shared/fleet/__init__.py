@@ -71,7 +71,7 @@ from chronofleet.shared.fleet.assignment import Assignment
 from chronofleet.shared.fleet.deadlocks import DeadlockBreaker
 from chronofleet.shared.fleet.faults import FaultPolicy
 from chronofleet.shared.fleet.history import History
-from chronofleet.shared.fleet.lateness import Shadows, late_robots_shadowed
+from chronofleet.shared.fleet.lateness import LateShadows
 from chronofleet.shared.fleet.planning import RobotPlanner
 from chronofleet.shared.fleet.presence import Presence
 from chronofleet.shared.fleet.progress import ProgressReports
@@ -117,7 +117,7 @@ class Fleet:
         self.assignment = Assignment(state, self.task_queue, self.planner)
         self.deadlocks = DeadlockBreaker(state, self.task_queue, self.planner, self.gate)
         self.restorer = Restore(state, self.task_queue, self.history, self.presence)
-        self._shadows: list[Shadows] = []  # the step's shadows of late robots (late_robots_shadowed)
+        self.late_shadows = LateShadows()  # late robots where they may still be, for the searches
 
     # -- robots -------------------------------------------------------------------------
     def announce(self, robot: str, node: str, heading: float | None, step: int) -> AnnounceReply:
@@ -215,11 +215,12 @@ class Fleet:
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:
         """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`), with late
-        robots held where they may still be (:func:`late_robots_shadowed`)."""
-        if not self.assignment.shadow_late or not self.state.queue:
-            return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
-        with late_robots_shadowed(self.state, step, self._shadows):
-            return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
+        robots held where they may still be (:class:`LateShadows`)."""
+        if self.assignment.shadow_late:
+            self.late_shadows.update(self.state, step)
+        else:
+            self.late_shadows.clear(self.state)
+        return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
         """True if ``record`` may drive on to ``plan[index]`` now (:meth:`ReleaseGate.may_enter`)."""

@@ -22,10 +22,6 @@ and the audit never see them, so they can only make a plan more careful, never l
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
-
 import numpy as np
 
 from chronofleet.shared.fleet.state import FleetState
@@ -34,14 +30,6 @@ LATE_SHADOW_MIN = 2
 """A robot this many steps (or more) behind its plan is shadowed; one step is a stall's noise."""
 LATE_SHADOW_MAX = 24
 """The longest shadow, in steps: enough to steer plans off the worst lanes, bounded in cost."""
-
-
-@dataclass
-class Shadows:
-    """The shadow node-steps of one step, per late robot (before they are checked against the table)."""
-
-    step: int
-    cells: list[tuple[str, np.ndarray, np.ndarray]]  # (robot, nodes, steps)
 
 
 def shadow_cells(state: FleetState, step: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -77,33 +65,46 @@ def _not_held(holder: dict[int, str], V: int, nodes: np.ndarray, steps: np.ndarr
     return np.fromiter((k not in holder for k in (steps * V + nodes).tolist()), dtype=bool, count=len(nodes))
 
 
-@contextmanager
-def late_robots_shadowed(state: FleetState, step: int, cache: list[Shadows]) -> Iterator[None]:
-    """Within the block, the search's view of the table holds late robots where they may still be
-    (see the module docstring); afterwards it says exactly what the table says again.
+class LateShadows:
+    """The shadows of late robots in the search's view of the table, made anew once a step.
 
-    ``cache`` (one element at most, the caller's) keeps the step's shadows: the daemon plans in
-    slices of a few milliseconds, many a step, and late robots only move on between steps.
+    They stay there from the first planning call of a step to the first of the next: the daemon
+    plans in slices of a few milliseconds, many a step, and late robots only move on between
+    steps.  Every search in between sees them (a re-routing or a deadlock's new plans too), which
+    can only make those plans more careful.
     """
-    if not cache or cache[0].step != step:
-        cache[:] = [Shadows(step, shadow_cells(state, step))]
-    index = state.table.index()
-    V = state.compiled.node_count
-    holder = state.table.node_holder
-    added: list[tuple[int, np.ndarray, np.ndarray]] = []
-    for robot, nodes, steps in cache[0].cells:
-        # only where nobody holds the node-step: a write into the index replaces its holder
-        free = _not_held(holder, V, nodes, steps)
-        if free.any():
-            number = index.robot_number(robot)
-            index.nodes.add(nodes[free], steps[free], number)
-            added.append((number, nodes[free], steps[free]))
-    try:
-        yield
-    finally:
-        for number, nodes, steps in added:
+
+    def __init__(self) -> None:
+        self.step: int | None = None
+        self._added: list[tuple[int, np.ndarray, np.ndarray]] = []  # (robot number, nodes, steps)
+
+    def update(self, state: FleetState, step: int) -> None:
+        """Take the last step's shadows out and put this step's in (once a step)."""
+        if self.step == step:
+            return
+        self.clear(state)
+        self.step = step
+        index = state.table.index()
+        V = state.compiled.node_count
+        for robot, nodes, steps in shadow_cells(state, step):
+            free = _not_held(state.table.node_holder, V, nodes, steps)  # a write into the index replaces its holder
+            if free.any():
+                number = index.robot_number(robot)
+                index.nodes.add(nodes[free], steps[free], number)
+                self._added.append((number, nodes[free], steps[free]))
+
+    def clear(self, state: FleetState) -> None:
+        """The search's view says exactly what the table says again."""
+        if not self._added:
+            self.step = None
+            return
+        index = state.table.index()
+        V = state.compiled.node_count
+        for number, nodes, steps in self._added:
             # a node-step the table gave someone meanwhile holds that robot in the index now (the
             # write replaced the shadow); only the shadows still there are taken out
-            free = _not_held(holder, V, nodes, steps)
+            free = _not_held(state.table.node_holder, V, nodes, steps)
             if free.any():
                 index.nodes.remove(nodes[free], steps[free], number)
+        self._added = []
+        self.step = None
