@@ -10,14 +10,17 @@ new robot until the late one has passed: it starts out late too, and every robot
 waiting: a task's median delay was 1 step but its p90 35 (a median of 0 steps held at the gate, a
 p90 of 33), behind robots that were themselves 20-55 steps late.
 
-So while the fleet plans, each late robot's remaining nodes also count as held for as long as it
+So while the fleet plans (from the first planning call of a step to the first of the next:
+:class:`LateShadows`, applied by ``Fleet.assign``), each late robot's remaining nodes also count as held for as long as it
 is late (``shadow`` node-steps: its node at step ``t`` is also held at ``t+1 .. t+d``), and the
 searches route new plans around it, or plan the wait into the path (where it is a known wait that
 robots planned later are timed around) instead of leaving it to the gate.  The shadows live only in
 the search's view of the table (:class:`~chronofleet.shared.reservation_index.ReservationIndex`),
 written under the late robot's own number (so its own searches ignore them), only on node-steps
-nobody holds, and taken out again when the planning call ends: the table itself, the release gate
-and the audit never see them, so they can only make a plan more careful, never less safe.
+nobody holds, and taken out again at the next step's update: the table itself, the release gate,
+the retry gate's journal, the saved robot documents and the audit never see them, so they can only
+make a plan more careful, never less safe.  (The readable search reads the table's dicts, not the
+index: it does not see them.)  docs/planning.md has the measurements.
 """
 
 from __future__ import annotations
