@@ -238,7 +238,7 @@ def test_a_round_cut_short_by_its_budget_goes_on_without_passing_over_every_robo
     for _ in range(4):
         plans += [m.robot for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
     assert sorted(plans) == ["r0", "r1", "r2", "r3"] and not fleet.state.more_to_assign
-    assert robots.passes == 1  # one round, four slices
+    assert robots.passes == 2  # one round over four slices, and the step's late-robot shadows (once a step)
     fleet.submit(TaskRequest(id="t4", goal="5,5"), 0)  # a task queued after the round ended: a new round
     assert fleet.assign(0, 1000.0, 1.0) == [] and robots.passes > 1  # (nobody idle for it)
 
