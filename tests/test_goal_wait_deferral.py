@@ -24,6 +24,9 @@ def corridor_scene(deferral: bool = True, cells: tuple[int, ...] = (25, 26)) -> 
     passable = [[True] * 31, [x in cells for x in range(31)]]
     fleet = Fleet(grid_from_passable(passable, name="corridor-with-side-cell"))
     fleet.assignment.deferral = deferral
+    # nobody reports progress in this scene: to the late robots' shadows (shared/fleet/lateness.py)
+    # the driver would fall further behind its plan every step
+    fleet.assignment.shadow_late = False
     fleet.announce("driver", "0,0", None, 0)
     fleet.announce("side", "25,1", None, 0)
     fleet.submit(TaskRequest(id="drive", goal="30,0", robot="driver"), 0)
