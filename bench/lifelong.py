@@ -390,7 +390,7 @@ FINDINGS = (
     "## What the figures say\n\n"
     "**0 executed conflicts in every run.** On the 500x140 maps every step is now planned within "
     "LoRR's 1 s: `warehouse_large_5000` with all 5,000 robots ran its 100 steps at "
-    "a p50 / p99 / max of 715 / 914 / 1,085 ms (one step of 100 over 1 s) for 20.4 errands per step (re-measured with the goal-wait deferral, 2026-12-22 06:12 UTC, load 1.2; 741 / 908 / 1,009 ms and 14.0 errands before it; before this work: 19 steps in 12 minutes, step 0 231 s, median 30 s); `fulfill-example_2500` with its 2,500 robots at a p50 / p99 / max of 282 / 753 / 753 ms and 11.5 errands per step (re-measured the same way, 06:32 UTC, load 3.4-5.8; before the deferral 567 / 789 / "
+    "a p50 / p99 / max of 694 / 830 / 850 ms (no step over 1 s) for 26.1 errands per step (re-measured with the goal-wait deferral and late robots' shadows, 2026-12-22 07:00 UTC, load 0.7-0.9; with the deferral alone 715 / 914 / 1,085 ms and 20.4 errands; 741 / 908 / 1,009 ms and 14.0 errands before both; before this work: 19 steps in 12 minutes, step 0 231 s, median 30 s); `fulfill-example_2500` with its 2,500 robots at a p50 / p99 / max of 282 / 753 / 753 ms and 11.5 errands per step (re-measured with the deferral but before the shadows, 06:32 UTC, load 3.4-5.8; before the deferral 567 / 789 / "
     "867 ms and 11.1 errands per step; before this work: step 0 38 s, then p50 1.6 s, p99 7.9 s, 83 of 100 steps over 1 s, "
     "11.7 errands per step); with 1,000 robots p50 / p99 133 / 748 ms on warehouse_large (before 404 / 3,730 ms) and 98 / 741 ms on fulfill (before 289 / 1,839 ms), 6.0 and 5.9 errands per step (before 6.3 and 6.1). "
     "What a step cost before (cProfile, 1,000 robots on warehouse_large, 12 steps): exact "

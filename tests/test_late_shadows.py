@@ -71,3 +71,33 @@ def test_the_shadows_never_reach_the_table_and_go_from_the_searches_view_with_th
             mine = pool.steps[pool.offset[key]:pool.offset[key] + pool.count[key]]
             theirs = truth.steps[truth.offset[key]:truth.offset[key] + truth.count[key]]
             assert list(mine) == list(theirs)
+
+
+def test_making_the_shadows_counts_against_the_planning_budget(monkeypatch):
+    """With thousands of robots the shadows take tens of milliseconds a step; a step's planning
+    must still end within its budget.  Here making them takes longer than the whole budget, so
+    the call runs only the try that always runs; with no time taken by them, both tasks fit."""
+    import time
+
+    from chronofleet.shared.fleet.lateness import LateShadows
+
+    def planned_in_one_call(shadow_seconds: float) -> int:
+        fleet = Fleet(grid_from_passable([[True] * 12 for _ in range(3)], name="open"))
+        for robot, node in (("a", "0,0"), ("b", "0,2")):
+            fleet.announce(robot, node, None, 0)
+            fleet.progress(robot, 0, node, None, None, now=0)
+        fleet.submit(TaskRequest(id="ta", goal="11,0"), 0)
+        fleet.submit(TaskRequest(id="tb", goal="11,2"), 0)
+        real_update = LateShadows.update
+
+        def slow_update(self, state, step):
+            time.sleep(shadow_seconds)
+            real_update(self, state, step)
+
+        monkeypatch.setattr(LateShadows, "update", slow_update)
+        fleet.assign(1, EPOCH, DT, budget_s=0.5)
+        monkeypatch.setattr(LateShadows, "update", real_update)
+        return sum(fleet.tasks[t].state == "planned" for t in ("ta", "tb"))
+
+    assert planned_in_one_call(0.0) == 2
+    assert planned_in_one_call(0.6) == 1

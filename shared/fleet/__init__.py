@@ -63,6 +63,7 @@ Rules
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, Iterable
 
 from chronofleet.shared.compiled import CompiledGraph
@@ -215,11 +216,16 @@ class Fleet:
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None) -> list[Message]:
         """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`), with late
-        robots held where they may still be (:class:`LateShadows`)."""
+        robots held where they may still be (:class:`LateShadows`).  Making the shadows counts
+        against ``budget_s``: with 5,000 robots it takes tens of milliseconds, and a step's
+        planning must still end within its budget (LoRR's 1 s a step)."""
+        began = time.perf_counter()
         if self.assignment.shadow_late:
             self.late_shadows.update(self.state, step)
         else:
             self.late_shadows.clear(self.state)
+        if budget_s is not None:
+            budget_s = max(0.0, budget_s - (time.perf_counter() - began))
         return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
