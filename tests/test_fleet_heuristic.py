@@ -201,13 +201,18 @@ def test_a_fleet_planned_with_the_grid_bound_never_collides():
     assert run.tasks_done > 10
 
 
-def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
-    graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
-    fleet = Fleet(graph)
+def four_robots_with_a_task_each() -> Fleet:
+    """Four idle robots on an open 8 x 6 grid and four queued tasks, none planned yet."""
+    fleet = Fleet(grid_from_passable([[True] * 8 for _ in range(6)], name="open"))
     for i in range(4):
         assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
     for i in range(4):
         fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    return fleet
+
+
+def test_a_planning_budget_runs_the_first_try_and_keeps_the_rest_for_later():
+    fleet = four_robots_with_a_task_each()
     first = fleet.assign(0, 1000.0, 1.0, budget_s=1e-9)  # spent before it starts: one try all the same
     assert sum(isinstance(m, RobotPlan) for m in first) == 1 and fleet.state.more_to_assign
     rest = fleet.assign(0, 1000.0, 1.0)
@@ -227,12 +232,7 @@ class _CountingRobots(dict):
 def test_a_round_cut_short_by_its_budget_goes_on_without_passing_over_every_robot_again():
     # with 5,000 robots the passes that begin a round took 30-60 ms: made again before every
     # 5 ms slice, they were most of the daemon's planning (bench/results/execution-lorr-5000.md)
-    graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
-    fleet = Fleet(graph)
-    for i in range(4):
-        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
-    for i in range(4):
-        fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    fleet = four_robots_with_a_task_each()
     fleet.state.robots = robots = _CountingRobots(fleet.state.robots)
     plans = []
     for _ in range(4):
