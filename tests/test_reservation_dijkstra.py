@@ -249,6 +249,8 @@ def test_a_completion_that_finds_nothing_leaves_the_repaired_plan():
     assert not plan.robots  # with one robot on its start, the other cannot reach its goal either
     assert all("lacam could not complete the plan either (exhausted)" in u.reason for u in plan.unplanned)
     assert plan.stats["completion"]["outcome"] == "exhausted"
+    # lacam is complete: once it has exhausted the search, a second run with other routes is not made
+    assert plan.stats["completion"]["tried"] == {"shortest routes": "exhausted"}
     assert audit_plan(graph, plan.to_dict()).ok
 
 

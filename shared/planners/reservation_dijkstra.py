@@ -312,7 +312,10 @@ def _complete(problem: Problem, best: Pass, left: float | None, gap: int) -> tup
     tries.append(("shortest routes", plain))
     spent = time.perf_counter() - began
     rest = None if left is None else left - spent
-    if rest is None or rest > spent:
+    # lacam is complete: a search it exhausted (or a goal it found unreachable) has no solution,
+    # whatever routes order its moves, so a second run could only exhaust it again
+    proven_unsolvable = plain.stats["outcome"] in ("exhausted", "unreachable")
+    if not proven_unsolvable and (rest is None or rest > spent):
         scattered = lacam.plan(problem, time_limit=rest, refine_time=COMPLETION_REFINE, gap=gap, routes=routes,
                                refine_share=COMPLETION_REFINE_SHARE,
                                scatter=min(SCATTER_BUDGET, SCATTER_SHARE * (rest if rest is not None else 60.0)))
