@@ -490,6 +490,8 @@ def run_table(r: RunResult) -> str:
          f"{_f(r.status_end.get('release_latency', {}).get('p50_ms'))} / "
          f"{_f(r.status_end.get('release_latency', {}).get('p99_ms'))} ms / "
          f"{_f(r.status_end.get('release_latency', {}).get('count'))}"),
+        ("daemon: reports handled from the fast lane (robots others waited for) / robots in it at the end",
+         f"{_f(r.status_end.get('fast_lane', {}).get('reports'))} / {_f(r.status_end.get('fast_lane', {}).get('robots'))}"),
         ("daemon: longest holds of its event loop, p99 / max (messages, planning slices, tick phases)",
          _holds(r.status_end.get("loop_holds", {}))),
         ("daemon: the same holds in the loop thread's own CPU time, p99 / max",

@@ -39,7 +39,7 @@ from chronofleet.connection import ConnectionSettings, Role, add_connection_opti
 from chronofleet.connection.config import config_value, endpoints_of
 from chronofleet.coordinator.errors import UsageError
 from chronofleet.coordinator.store import Store
-from chronofleet.coordinator.zenoh_io import Incoming, LoopBridge, reply, reply_error
+from chronofleet.coordinator.zenoh_io import FastLane, Incoming, LoopBridge, reply, reply_error
 from chronofleet.files.logs import FORMATS, EventLog, default_format
 from chronofleet.shared import protocol
 from chronofleet.shared.fleet import Fleet
@@ -58,7 +58,7 @@ SWITCH_INTERVAL_S = 0.001
 WIRE_CHUNK = 64
 """Messages handled before their releases are published (then the next chunk, within the slice)."""
 
-ROBOTS_PER_PART = 250
+ROBOTS_PER_PART = 100
 """Robots the tick's passes over every robot (forget, release) take before they let the wire in."""
 
 FORGET_EVERY_STEPS = 8
@@ -158,6 +158,13 @@ class Coordinator:
         self._stopping = asyncio.Event()
         self._planning_wanted = asyncio.Event()  # the planning task has work: tasks queued, robots freed, a tick
         self._pending: list[Incoming] = []  # progress reports of robots with an order, not handled yet
+        # the progress of robots that others wait for at the release gate: straight from the
+        # bridge thread, handled at every pause in the loop's work (_serve_fast_lane)
+        self.fast_lane = FastLane()
+        self._fast_lane_version = -1  # the gate's waited_on_changes when the lane's keys were set
+        self._progress_keys: dict[str, str] = {}  # robot -> its progress key
+        self._served_ahead: dict[str, float] = {}  # robot -> when its newest fast-lane report came
+        self.fast_lane_reports = 0  # reports handled from the fast lane
         # progress of robots without one, handled last: per robot, in the order the robots first
         # reported; once a robot's report has waited half a step, a newer one replaces it (an idle
         # robot's older report says nothing its newer one does not)
@@ -257,7 +264,7 @@ class Coordinator:
                 warm_up_search()  # compiled (or loaded) now, not mid-plan
                 self.fleet.space.move_arrays()  # this map's states as arrays (a second on a large map): now too
                 self.log.info("search-ready", seconds=round(time.perf_counter() - began, 3))
-                bridge = LoopBridge(loop, self._on_batch)
+                bridge = LoopBridge(loop, self._on_batch, fast_lane=self.fast_lane)
                 declared = [
                     session.declare_subscriber(k.tasks, bridge.sample_callback("task")),
                     session.declare_subscriber(k.all_robots("progress"), bridge.sample_callback("progress")),
@@ -321,11 +328,13 @@ class Coordinator:
                     robots = list(self.fleet.robots)
                     for first in range(0, len(robots), ROBOTS_PER_PART):
                         part = robots[first:first + ROBOTS_PER_PART]
+                        self._serve_fast_lane()
                         began = _clock_in()
                         self._guarded(name, lambda: self._commit_and_publish(part_of(step, part)), step=step)
                         self._held(f"tick:{name}", began)
                         await asyncio.sleep(0)
                     continue
+                self._serve_fast_lane()
                 began = _clock_in()
                 self._guarded(name, lambda: self._commit_and_publish(phase()), step=step)
                 self._held(f"tick:{name}", began)
@@ -351,16 +360,28 @@ class Coordinator:
 
     def _plan_slice(self) -> bool:
         """One planning slice (``planning_slice_s``): assign, commit, publish.  True if there is more
-        to plan."""
+        to plan.
+
+        A report in the fast lane ends the assignment after the try under way; it is served, and
+        the slice goes on with what is left of its budget: planning keeps its share of the loop
+        (slices that simply ended there made planning wait behind the wire's and the tick's
+        turns: put -> planned p99 0.34 s -> 0.8-1.3 s at 1,000 robots)."""
+        self._serve_fast_lane()
         self._guarded("cost-to-go", self._compute_heuristics_ahead)
-        began = _clock_in()
-        out = self._guarded("assign", lambda: self.fleet.assign(
-            self.step, self.epoch, self.settings.step_seconds, clock=lambda: self.step,
-            budget_s=self.settings.planning_slice_s))
-        self._guarded("assign", lambda: self._commit_and_publish(out or []))
-        self._log_fleet_events()
-        self._held("planning", began)
-        return self.fleet.more_to_assign
+        lane = self.fast_lane.items
+        ends = time.perf_counter() + self.settings.planning_slice_s
+        while True:
+            began = _clock_in()
+            out = self._guarded("assign", lambda: self.fleet.assign(
+                self.step, self.epoch, self.settings.step_seconds, clock=lambda: self.step,
+                budget_s=max(0.0, ends - began[0]), interrupt=lambda: bool(lane)))
+            self._guarded("assign", lambda: self._commit_and_publish(out or []))
+            self._log_fleet_events()
+            self._held("planning", began)
+            interrupted = bool(lane)
+            self._serve_fast_lane()
+            if not (interrupted and self.fleet.more_to_assign and time.perf_counter() < ends):
+                return self.fleet.more_to_assign
 
     def _compute_heuristics_ahead(self) -> None:
         """Start computing, in the worker thread, the cost-to-go tables of the goals of queued tasks
@@ -466,6 +487,7 @@ class Coordinator:
         if self._stopping.is_set():
             self._drop(batch)
             return
+        self._serve_fast_lane()
         for item in batch:
             if item.kind == "progress":
                 robot = self._robot_of(item.key)
@@ -515,6 +537,7 @@ class Coordinator:
             return
         began = _clock_in()
         while self._urgent or self._pending or self._idle_reports:  # at least one chunk a turn
+            self._serve_fast_lane()
             line = self._urgent or self._pending
             if line:
                 batch = line[:WIRE_CHUNK]
@@ -523,7 +546,8 @@ class Coordinator:
                 batch = []
                 for robot in list(itertools.islice(self._idle_reports, WIRE_CHUNK)):
                     batch += self._idle_reports.pop(robot)
-            self._process(batch)
+                line = self._pending  # what the fast lane leaves of them goes first there
+            line[:0] = self._process(batch, give_way=True)
             spent = time.perf_counter() - began[0]
             if spent >= self.settings.wire_slice_s:
                 break
@@ -533,6 +557,44 @@ class Coordinator:
         if (self._urgent or self._pending or self._idle_reports) and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
+
+    def _serve_fast_lane(self) -> None:
+        """Handle the fast lane's reports now (:class:`FastLane`): the progress of robots that
+        others wait for at the release gate, whose releases those robots are standing for.
+
+        Called at every pause in the loop's work: before each chunk of the wire's backlog,
+        before and after each planning slice (which also ends early, between two tries, when the
+        lane has reports: ``Fleet.assign``'s ``interrupt``), before each of the tick's phases and
+        parts.  So a release waits for at most one piece of work, not for the backlog of the
+        whole fleet's reports (at 1,000 robots reporting every second: progress -> releases
+        33 ms at the median, 45 ms p99 before this).  An older report of the same robot still
+        in line behind is then passed over, as superseded (:meth:`_process`)."""
+        if not self.fast_lane.items or self._stopping.is_set():
+            return
+        batch = self.fast_lane.take()
+        self.fast_lane_reports += len(batch)
+        self._process(batch)
+        for item in batch:
+            robot = self._robot_of(item.key)
+            if robot is not None:
+                self._served_ahead[robot] = item.received
+
+    def _refresh_fast_lane(self) -> None:
+        """Point the fast lane at the progress keys of the robots others wait for now."""
+        gate = self.fleet.gate
+        if gate.waited_on_changes == self._fast_lane_version:
+            return
+        self._fast_lane_version = gate.waited_on_changes
+        keys = []
+        for robot in gate.waited_on():
+            key = self._progress_keys.get(robot)
+            if key is None:
+                try:
+                    key = self._progress_keys[robot] = self.keys.robot(robot, "progress")
+                except ProtocolError:  # not an id a key can carry: it never reports anyway
+                    continue
+            keys.append(key)
+        self.fast_lane.keys = frozenset(keys)
 
     def _planning_waits(self) -> bool:
         """Has planning work to do (a round under way, or woken for a new one)?"""
@@ -548,18 +610,28 @@ class Coordinator:
                 except Exception:  # the session may be closed already
                     pass
 
-    def _process(self, batch: list[Incoming]) -> None:
+    def _process(self, batch: list[Incoming], *, give_way: bool = False) -> list[Incoming]:
         """Handle a batch: each message on its own, then the releases its progress unlocks, then
         one commit.  Accepted tasks and finished robots wake the planning task.
+
+        With ``give_way`` the batch ends early, after the message under way, once the fast lane
+        has a report (a chunk of 64 took up to 20 ms); what is left is returned, for the caller
+        to put back at the head of its line.
 
         An exception in one message is counted and logged with its traceback; the others' messages
         are kept, committed and published as usual.
         """
         outbox: list[Message] = []
+        rest: list[Incoming] = []
         now = time.perf_counter()
-        for item in batch:
+        if self._served_ahead:
+            batch = [item for item in batch if not self._overtaken(item)]
+        lane = self.fast_lane.items
+        for i, item in enumerate(batch):
+            if give_way and lane and i:
+                batch, rest = batch[:i], batch[i:]
+                break
             self.wire_wait.add(now - item.received)
-        for item in batch:
             try:
                 outbox += self._handle(item)
             except Exception as exc:  # never die of one message
@@ -575,21 +647,40 @@ class Coordinator:
         if accepted or any(isinstance(m, TaskStatus) and m.state == "done" for m in outbox):
             self._planning_wanted.set()  # a task to plan, or a robot free for one
         reports = [item for item in batch if item.kind == "progress"]
-        released = False
+        unlocking: list[Incoming] = []  # reports of robots that others waited for
         if reports:  # robots that waited for these may go on now
             movers = {robot for robot in (self._robot_of(item.key) for item in reports) if robot is not None}
+            waited_on = set(self.fleet.gate.waited_on()) & movers
+            unlocking = [item for item in reports if self._robot_of(item.key) in waited_on]
             releases = self._guarded("release", lambda: self.fleet.release_waiting_on(movers, self.step)) or []
-            released = bool(releases)
+            if not releases:
+                unlocking = []
             outbox += releases
         self._commit_and_publish(outbox)
-        if released:
-            self.release_latency.add(time.perf_counter() - min(item.received for item in reports))
+        if unlocking:
+            self.release_latency.add(time.perf_counter() - min(item.received for item in unlocking))
         self._log_fleet_events()
         if accepted and self.fleet.state.heuristic_ready is None:
             # a new task gets its slice now, after this chunk's releases are out, instead of
             # after the rest of the backlog and the tick's phases (which cost it 50-150 ms of
             # planning latency on a busy loop); only where its table needs no worker thread
             self._plan_slice()
+        return rest
+
+    def _overtaken(self, item: Incoming) -> bool:
+        """A progress report older than one of the same robot's the fast lane handled already:
+        it says nothing new (handled, it would be refused as stale), so it is passed over."""
+        if item.kind != "progress":
+            return False
+        robot = self._robot_of(item.key)
+        ahead = self._served_ahead.get(robot) if robot is not None else None
+        if ahead is None:
+            return False
+        if item.received >= ahead:
+            del self._served_ahead[robot]  # this one is newer: nothing behind it is older
+            return False
+        self.superseded_reports += 1
+        return True
 
     def _robot_of(self, key: str) -> str | None:
         """:meth:`Keys.robot_of`, remembered: every robot publishes on the same keys every step."""
@@ -773,6 +864,7 @@ class Coordinator:
             "announce_latency": self.announce_latency.percentiles(),
             "announces_superseded": self.superseded_announces,
             "reports_superseded": self.superseded_reports,
+            "fast_lane": {"robots": len(self.fast_lane.keys), "reports": self.fast_lane_reports},
             "wire_wait": self.wire_wait.percentiles(),
             "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
                            for what, log in sorted(self.loop_holds.items()) if log.samples},
@@ -790,6 +882,7 @@ class Coordinator:
             self.store.save(self.fleet)
 
     def _commit_and_publish(self, outbox: list[Message]) -> None:
+        self._refresh_fast_lane()
         if not outbox:
             self._save()
             return

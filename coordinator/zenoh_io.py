@@ -14,6 +14,7 @@ import asyncio
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -31,13 +32,47 @@ class Incoming:
     received: float = field(default_factory=time.perf_counter)  # when Zenoh's thread handed it over
 
 
+class FastLane:
+    """Messages that must not wait in line behind the loop's other work.
+
+    The loop owns the table, so it handles every message; but a message in the bridge's batches
+    waits until the loop is free to take the batch, and then behind every message before it.  A
+    message whose key is in :attr:`keys` (the daemon: the progress keys of the robots that others
+    wait for at the release gate) goes into :attr:`items` instead, which the loop empties at
+    every pause in its work: between chunks of messages, planning slices and the tick's parts.
+
+    Thread safety: the bridge thread only reads :attr:`keys` (the loop replaces the whole
+    frozenset, never changes it) and appends to the deque; the loop only pops from its left.
+    """
+
+    def __init__(self) -> None:
+        self.keys: frozenset[str] = frozenset()
+        self.items: deque[Incoming] = deque()
+
+    def offer(self, item: Incoming) -> bool:
+        """Take ``item`` if its key is one of :attr:`keys`; True if taken."""
+        if item.key in self.keys:
+            self.items.append(item)
+            return True
+        return False
+
+    def take(self) -> list[Incoming]:
+        """Everything in the lane now, in the order it came."""
+        taken: list[Incoming] = []
+        while self.items:
+            taken.append(self.items.popleft())
+        return taken
+
+
 class LoopBridge:
-    """Move samples and queries from Zenoh's threads into an asyncio loop, in batches."""
+    """Move samples and queries from Zenoh's threads into an asyncio loop, in batches (and the
+    messages a :class:`FastLane` wants into it)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, deliver: Callable[[list[Incoming]], None],
-                 max_batch: int = 512):
+                 max_batch: int = 512, fast_lane: FastLane | None = None):
         self._loop = loop
         self._deliver = deliver
+        self._fast_lane = fast_lane
         self._queue: queue.SimpleQueue[Incoming | None] = queue.SimpleQueue()
         self._max_batch = max_batch
         self._thread = threading.Thread(target=self._run, name="zenoh-bridge", daemon=True)
@@ -56,11 +91,12 @@ class LoopBridge:
         return on_query
 
     def _run(self) -> None:
+        lane = self._fast_lane
         while True:
             item = self._queue.get()
             if item is None:
                 return
-            batch = [item]
+            batch = [] if lane is not None and lane.offer(item) else [item]
             while len(batch) < self._max_batch:
                 try:
                     nxt = self._queue.get_nowait()
@@ -69,8 +105,9 @@ class LoopBridge:
                 if nxt is None:
                     self._post(batch)
                     return
-                batch.append(nxt)
-            self._post(batch)
+                if lane is None or not lane.offer(nxt):
+                    batch.append(nxt)
+            self._post(batch)  # even if empty: it wakes an idle loop for the fast lane
 
     def _post(self, batch: list[Incoming]) -> None:
         try:

@@ -309,3 +309,78 @@ def test_idle_robots_reports_get_a_short_turn_while_planning_waits():
         assert not coordinator._idle_reports  # nothing to plan: the rest in one turn
 
     asyncio.run(scenario())
+
+
+# -- the fast lane: progress that releases someone is never in line behind the rest --------
+
+def _report_of_a(coordinator: Coordinator, received: float | None = None) -> Incoming:
+    report = Progress(robot="a", step=3, node="2,0", order_id="ta", plan_index=3,
+                      released_index=coordinator.fleet.robots["a"].released_index)
+    item = Incoming("progress", coordinator.keys.robot("a", "progress"), encode(report))
+    if received is not None:
+        item.received = received
+    return item
+
+
+def test_the_fast_lane_takes_the_progress_of_robots_that_others_wait_for_and_nothing_else():
+    coordinator = _coordinator()
+    coordinator._refresh_fast_lane()
+    lane = coordinator.fast_lane
+    assert lane.keys == {coordinator.keys.robot("a", "progress")}  # b waits for a; nobody for b
+    b_report = Incoming("progress", coordinator.keys.robot("b", "progress"),
+                        encode(Progress(robot="b", step=3, node="0,0", order_id="tb")))
+    assert not lane.offer(b_report)
+    assert lane.offer(_report_of_a(coordinator))
+    assert [item.key for item in lane.take()] == [coordinator.keys.robot("a", "progress")]
+    assert not lane.items
+
+
+def test_a_fast_lane_report_is_served_after_the_try_under_way_and_the_slice_goes_on():
+    """The bridge thread puts a waited-for robot's report in the fast lane while a planning
+    slice runs; after the try under way (not at the slice's end) the release it unlocks is
+    published, and then the slice goes on with the rest of its budget."""
+    coordinator = _coordinator()
+    coordinator.settings.planning_slice_s = 60.0  # only the interrupt can end the slice early
+    coordinator._refresh_fast_lane()
+    published: list[tuple[str, int]] = []  # (key, tries made by then)
+    tries = 0
+
+    def slice_of_many_tries(*args, interrupt=None, **kwargs):
+        nonlocal tries
+        while tries < SLICES:
+            tries += 1
+            time.sleep(0.001)  # a search holds the loop
+            if tries == 5:  # meanwhile, on the bridge thread:
+                assert coordinator.fast_lane.offer(_report_of_a(coordinator))
+            if interrupt is not None and interrupt():
+                break
+        coordinator.fleet.state.more_to_assign = tries < SLICES
+        return []
+
+    coordinator.fleet.assign = slice_of_many_tries  # type: ignore[method-assign]
+    coordinator._put = lambda key, payload: published.append((key, tries))  # type: ignore[method-assign]
+    assert not coordinator._plan_slice()  # the slice went on to the end of the pass
+    assert tries == SLICES
+    releases = [(key, at) for key, at in published if key.endswith("/release")]
+    assert releases == [(coordinator.keys.robot("b", "release"), 5)], published
+    assert not coordinator.fast_lane.items
+    assert coordinator.release_latency.samples
+
+
+def test_an_older_report_still_in_line_behind_a_fast_lane_report_is_passed_over_not_refused():
+    coordinator = _coordinator()
+    coordinator._put = lambda key, payload: None  # type: ignore[method-assign]
+    coordinator._refresh_fast_lane()
+    older = _report_of_a(coordinator, received=time.perf_counter())
+    newer = _report_of_a(coordinator)
+    assert coordinator.fast_lane.offer(newer)
+    coordinator._serve_fast_lane()
+    rejected_before = dict(coordinator.fleet.state.counters.rejected)
+
+    async def scenario() -> None:
+        coordinator._on_batch([older])
+        coordinator._drain()
+
+    asyncio.run(scenario())
+    assert coordinator.superseded_reports == 1
+    assert coordinator.fleet.state.counters.rejected == rejected_before  # not counted as stale

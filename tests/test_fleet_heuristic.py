@@ -243,6 +243,36 @@ def test_a_round_cut_short_by_its_budget_goes_on_without_passing_over_every_robo
     assert fleet.assign(0, 1000.0, 1.0) == [] and robots.passes > 1  # (nobody idle for it)
 
 
+def test_a_task_put_while_a_round_is_under_way_joins_it_ahead_of_the_rounds_other_pairs():
+    # a task put mid-round waited for the next round, at the next step: at 5,000 robots and 1 s
+    # steps that was most of its put -> planned (p99 0.73-0.92 s)
+    fleet = Fleet(grid_from_passable([[True] * 8 for _ in range(6)], name="open"))
+    for i in range(5):
+        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
+    for i in range(3):
+        fleet.submit(TaskRequest(id=f"t{i}", goal=f"{i},5"), 0)
+    first = [m.order_id for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
+    assert first == ["t0"] and fleet.state.more_to_assign  # the round goes on in the next slice
+    fleet.submit(TaskRequest(id="late", goal="4,5"), 0)
+    second = [m.order_id for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
+    assert second == ["late"]  # in this round, before t1 and t2
+    assert fleet.tasks["late"].assigned == "r4"  # the idle robot nearest to its goal
+    rest = [m.order_id for m in fleet.assign(0, 1000.0, 1.0) if isinstance(m, RobotPlan)]
+    assert rest == ["t1", "t2"]
+
+
+def test_a_task_put_mid_round_waits_for_the_next_round_if_the_round_has_higher_priority_work():
+    fleet = Fleet(grid_from_passable([[True] * 8 for _ in range(6)], name="open"))
+    for i in range(4):
+        assert fleet.announce(f"r{i}", f"{i},0", None, 0).ok
+    for i in range(2):
+        fleet.submit(TaskRequest(id=f"urgent{i}", goal=f"{i},5", priority=5), 0)
+    fleet.assign(0, 1000.0, 1.0, budget_s=1e-9)
+    fleet.submit(TaskRequest(id="routine", goal="3,5"), 0)
+    second = [m.order_id for m in fleet.assign(0, 1000.0, 1.0, budget_s=1e-9) if isinstance(m, RobotPlan)]
+    assert second == ["urgent1"]
+
+
 def test_a_robot_lost_between_two_slices_of_a_round_is_not_planned_in_it():
     graph = grid_from_passable([[True] * 8 for _ in range(6)], name="open")
     fleet = Fleet(graph)

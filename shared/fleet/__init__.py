@@ -150,8 +150,12 @@ class Fleet:
         return self.task_queue.check_task(task)
 
     def submit(self, task: TaskRequest, step: int) -> list[Message]:
-        """Accept or reject a decoded task.  Returns its status message."""
-        return self.task_queue.submit(task, step)
+        """Accept or reject a decoded task.  Returns its status message.  An accepted task joins
+        the assignment round under way, if any (:meth:`Assignment.note_new_task`)."""
+        out = self.task_queue.submit(task, step)
+        if out and out[0].state == "accepted":
+            self.assignment.note_new_task(task.id)
+        return out
 
     def reject_undecodable(self, code: str) -> None:
         """Count a message that could not be taken in, under ``code``."""
@@ -214,11 +218,12 @@ class Fleet:
         return self.deadlocks.break_deadlocks(step, epoch, step_seconds)
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
-               budget_s: float | None = None) -> list[Message]:
+               budget_s: float | None = None, interrupt: Callable[[], bool] | None = None) -> list[Message]:
         """Give queued tasks to idle robots and plan them (:meth:`Assignment.assign`), with late
         robots held where they may still be (:class:`LateShadows`).  Making the shadows counts
         against ``budget_s``: with 5,000 robots it takes tens of milliseconds, and a step's
-        planning must still end within its budget (LoRR's 1 s a step)."""
+        planning must still end within its budget (LoRR's 1 s a step).  ``interrupt`` ends the
+        call between two tries as the budget would (the daemon: a message that must not wait)."""
         began = time.perf_counter()
         if self.assignment.shadow_late:
             self.late_shadows.update(self.state, step)
@@ -226,7 +231,7 @@ class Fleet:
             self.late_shadows.clear(self.state)
         if budget_s is not None:
             budget_s = max(0.0, budget_s - (time.perf_counter() - began))
-        return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s)
+        return self.assignment.assign(step, epoch, step_seconds, clock=clock, budget_s=budget_s, interrupt=interrupt)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
         """True if ``record`` may drive on to ``plan[index]`` now (:meth:`ReleaseGate.may_enter`)."""

@@ -126,7 +126,7 @@ class Assignment:
         self._round: _Round | None = None  # the round a call cut short by its budget left for the next
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
-               budget_s: float | None = None) -> list[Message]:
+               budget_s: float | None = None, interrupt: Callable[[], bool] | None = None) -> list[Message]:
         """Give queued tasks to idle robots and plan them.
 
         With ``clock`` each plan starts at the step it gives (planning many tasks takes time, and
@@ -136,7 +136,8 @@ class Assignment:
         once the longest try of this call would no longer fit (one try, a search that fails at
         its expansion budget, idle robots moved aside and a second search, took up to 0.4 s
         on the League of Robot Runners' large warehouse with 5,000 robots, where most take a few
-        milliseconds).  The first try always runs.
+        milliseconds).  The first try always runs.  ``interrupt``, if given and true after a
+        try, ends the call there as the budget would.
 
         A call cut short by its budget leaves its round (:class:`_Round`) for the next call of the
         same step to go on with, so the passes over every robot that make a round (who is idle,
@@ -165,12 +166,13 @@ class Assignment:
         tries = 0
         try:
             while True:
-                pair = round_.next_pair()
+                pair = round_.next_pair(lambda: self._fresh_pair(round_))
                 if pair is None:
                     self._round = None  # done: the next call makes a new round
                     break
                 task, robot = pair
-                if budget_s is not None and tries and time.perf_counter() - began + longest > budget_s:
+                if tries and (budget_s is not None and time.perf_counter() - began + longest > budget_s
+                              or interrupt is not None and interrupt()):
                     round_.put_back(pair)  # the next call of this step goes on from here
                     state.more_to_assign = True
                     break
@@ -210,7 +212,46 @@ class Assignment:
         ready = self._ready(step, idle, out)
         pool = IdlePool(idle, self._search_state, may_take=lambda r: r.idle and r.available
                         and not state.claiming(r.id))
-        return _Round(step, self._pairs(ready, idle, pool, step), pool)
+        top = max((t.priority for t in ready), default=None)
+        return _Round(step, self._pairs(ready, idle, pool, step), pool, top)
+
+    def note_new_task(self, task_id: str) -> None:
+        """A task was just accepted: if a round is under way, it joins it, ahead of the round's
+        remaining pairs (:meth:`_fresh_pair`), unless the round holds tasks of higher priority.
+
+        Why: a round made at the start of a step runs until its pairs are done, in slices, and a
+        task put meanwhile was only looked at by the next round, at the next step.  With 5,000
+        robots at 1 s steps that wait was most of a task's put -> planned (p99 0.73-0.92 s); a
+        new task's first try mostly finds a path, as the round's order already has it.
+        """
+        round_ = self._round
+        task = self.state.tasks.get(task_id)
+        if round_ is not None and task is not None and (round_.top_priority is None
+                                                        or task.priority >= round_.top_priority):
+            round_.fresh.append(task_id)
+
+    def _fresh_pair(self, round_: "_Round") -> tuple[TaskRecord, RobotRecord] | None:
+        """The first task that joined ``round_`` (:meth:`note_new_task`) and may be tried now,
+        with its robot: the one it names, or the nearest of the round's idle robots.  A task whose
+        goal's cost-to-go table is still being made (the daemon's worker) stays in line for it;
+        one that was planned, failed or cannot be paired now is left to the next round."""
+        state = self.state
+        waiting: list[str] = []  # for their tables: they keep their places
+        pair = None
+        for n, task_id in enumerate(round_.fresh):
+            task = state.tasks.get(task_id)
+            if task is None or task_id not in state.queue or task.attempts or task.last_attempt_step == round_.step:
+                continue
+            if state.heuristic_ready is not None and not state.heuristic_ready(state.index(task.goal)):
+                waiting.append(task_id)
+                continue
+            robot = self._pick_robot(task, round_.pool)
+            if robot is not None:
+                pair = task, robot
+                waiting += round_.fresh[n + 1:]
+                break
+        round_.fresh = waiting
+        return pair
 
     def _ready(self, step: int, idle: list[RobotRecord], out: list[Message]) -> list[TaskRecord]:
         """The queued tasks that may be tried now, in queue order (pass 1 of the module's doc);
@@ -597,20 +638,28 @@ class _Round:
     """One round of assignment: its pairs, made as it goes (:meth:`Assignment._pairs`), and its
     pool of idle robots, kept across the calls of one step that a budget cuts short."""
 
-    def __init__(self, step: int, pairs: Iterator[tuple[TaskRecord, RobotRecord]], pool: IdlePool):
+    def __init__(self, step: int, pairs: Iterator[tuple[TaskRecord, RobotRecord]], pool: IdlePool,
+                 top_priority: int | None = None):
         self.step = step
         self.pool = pool
+        self.top_priority = top_priority  # of the tasks the round began with (None: none)
+        self.fresh: list[str] = []  # tasks accepted since the round began, that join it
         self._pairs = pairs
-        self._back: tuple[TaskRecord, RobotRecord] | None = None
+        self._back: list[tuple[TaskRecord, RobotRecord]] = []  # put back, the last first
 
-    def next_pair(self) -> tuple[TaskRecord, RobotRecord] | None:
-        if self._back is not None:
-            pair, self._back = self._back, None
-            return pair
+    def next_pair(self, fresh: Callable[[], tuple[TaskRecord, RobotRecord] | None] | None = None
+                  ) -> tuple[TaskRecord, RobotRecord] | None:
+        """A task that joined (``fresh``), else the pair put back, else the round's next pair."""
+        if self.fresh and fresh is not None:
+            pair = fresh()
+            if pair is not None:
+                return pair
+        if self._back:
+            return self._back.pop()
         return next(self._pairs, None)
 
     def put_back(self, pair: tuple[TaskRecord, RobotRecord]) -> None:
-        self._back = pair
+        self._back.append(pair)
 
     def may_take(self, robot: RobotRecord) -> bool:
         return self.pool.may_take(robot)

@@ -28,6 +28,12 @@ class ReleaseGate:
         # what its progress may unlock (:meth:`release_waiting_on`).  Derived, not saved: the
         # tick's full pass (:meth:`extend_releases`) finds everything anyway.
         self._waiting_on: dict[str, set[str]] = {}
+        self.waited_on_changes = 0  # counts changes of the set of robots others wait for
+
+    def waited_on(self) -> list[str]:
+        """The robots whose progress may release another robot's plan (the daemon hears their
+        reports first: its fast lane)."""
+        return list(self._waiting_on)
 
     def may_enter(self, record: RobotRecord, index: int) -> bool:
         """True if ``record`` may drive on to ``plan[index]`` now.
@@ -92,7 +98,9 @@ class ReleaseGate:
         """
         waiting: set[str] = set()
         for robot in robots:
-            waiting |= self._waiting_on.pop(robot, set())
+            if robot in self._waiting_on:
+                waiting |= self._waiting_on.pop(robot)
+                self.waited_on_changes += 1
         records = self.state.robots
         return self._extend((records[r] for r in sorted(waiting) if r in records), step)
 
@@ -117,7 +125,11 @@ class ReleaseGate:
         while index < limit:
             blocker = next(self._waits_for(record, index + 1), None)
             if blocker is not None:
-                self._waiting_on.setdefault(blocker, set()).add(record.id)
+                waiters = self._waiting_on.get(blocker)
+                if waiters is None:
+                    waiters = self._waiting_on[blocker] = set()
+                    self.waited_on_changes += 1
+                waiters.add(record.id)
                 break
             index += 1
         return index
