@@ -43,6 +43,7 @@ from chronofleet.coordinator.zenoh_io import FastLane, Incoming, LoopBridge, rep
 from chronofleet.files.logs import FORMATS, EventLog, default_format
 from chronofleet.shared import protocol
 from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.fleet.assignment import ROUND_REUSE_S
 from chronofleet.shared.planners.safe_interval_search import warm_up as warm_up_search
 from chronofleet.shared.graph import Graph
 from chronofleet.shared.protocol import (Announce, Clock, Keys, Message, Progress, ProtocolError, Release, RobotPlan,
@@ -181,6 +182,10 @@ class Coordinator:
         self._computing: set[int] = set()
         self._tables_in_worker = self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
         self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go if self._tables_in_worker else None
+        # a round that went through its pairs is kept a moment for tasks put meanwhile to join,
+        # and planning is woken when the next may begin (_wake_for_next_round)
+        self.fleet.assignment.round_reuse_s = ROUND_REUSE_S
+        self._round_wake: asyncio.TimerHandle | None = None
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes
         self._awaiting_token: dict[str, list[tuple[Incoming, protocol.Announce, float]]] = {}
@@ -381,7 +386,19 @@ class Coordinator:
             interrupted = bool(lane)
             self._serve_fast_lane()
             if not (interrupted and self.fleet.more_to_assign and time.perf_counter() < ends):
+                self._wake_for_next_round()
                 return self.fleet.more_to_assign
+
+    def _wake_for_next_round(self) -> None:
+        """Wake planning when the round kept for joining tasks may be replaced (ROUND_REUSE_S):
+        robots freed and retries let through meanwhile are the next round's."""
+        due = self.fleet.assignment.round_due_in()
+        if not due or self._round_wake is not None:
+            return
+        def wake() -> None:
+            self._round_wake = None
+            self._planning_wanted.set()
+        self._round_wake = asyncio.get_running_loop().call_later(due, wake)
 
     def _compute_heuristics_ahead(self) -> None:
         """Start computing, in the worker thread, the cost-to-go tables of the goals of queued tasks

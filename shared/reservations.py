@@ -113,6 +113,7 @@ class ReservationTable:
         self.node_steps: dict[int, dict[int, str]] = {}
         self.lane_steps: dict[int, dict[int, str]] = {}
         self._last_step: int | None = -1  # see last_step; None: to be found again
+        self._last_steps: dict[int, int] = {}  # a path's last step -> how many paths end there
         self._index: ReservationIndex | None = None  # the same node-steps and lane-steps as arrays, once asked for
         # The journal of frees, for the fleet's retry gate (shared/fleet/assignment.py): a search that
         # failed can only succeed once something it ran into is let go, so the table notes, per node,
@@ -196,11 +197,26 @@ class ReservationTable:
         """The last step any moving reservation covers (-1 for an empty table).
 
         Every search asks for it (its default horizon), so it is kept: raised as paths are
-        written, found again only after a path was dropped or cut.
+        written; after the path that ended last was dropped or cut, found again among the
+        distinct last steps (a few hundred), not among the paths (thousands: with 5,000 robots
+        the pass over every path before every search was a fifth of the daemon's time).
         """
         if self._last_step is None:
-            self._last_step = max((p.last_step for p in self._paths.values()), default=-1)
+            self._last_step = max(self._last_steps, default=-1)
         return self._last_step
+
+    def _count_path(self, path: TimedPath, by: int) -> None:
+        """Count ``path``'s last step in (``by`` = 1) or out (-1) of :meth:`last_step`'s counts."""
+        end = path.last_step
+        n = self._last_steps.get(end, 0) + by
+        if n > 0:
+            self._last_steps[end] = n
+        else:
+            self._last_steps.pop(end, None)
+            if end == self._last_step:
+                self._last_step = None  # the path that ended last is gone: found again on demand
+        if by > 0 and self._last_step is not None:
+            self._last_step = max(self._last_step, end)
 
     # -- changes --------------------------------------------------------------------------
     def occupancy(self, path: TimedPath):
@@ -267,8 +283,7 @@ class ReservationTable:
                 self.lane_holder[t * L + idx] = robot
                 self.lane_steps.setdefault(idx, {})[t] = robot
         self._paths[robot] = path
-        if self._last_step is not None:
-            self._last_step = max(self._last_step, path.last_step)
+        self._count_path(path, 1)
         if self._index is not None:
             self._index.add(robot, path.first_step, path.positions)
 
@@ -314,7 +329,7 @@ class ReservationTable:
         """Drop every reservation of ``robot``, its parking spot included."""
         path = self._paths.pop(robot, None)
         if path is not None:
-            self._last_step = None
+            self._count_path(path, -1)
             if not self._quiet and path.last_step >= self.journal_from:
                 self.journal(self._path_nodes_from(path, self.journal_from), moving=True)
             if self._index is not None:
@@ -464,8 +479,7 @@ class ReservationTable:
                     del self.lane_holder[t * L + idx]
                     self.lane_steps.get(idx, {}).pop(t, None)
                     dropped += 1
-            self._paths[robot] = TimedPath(path.first_step + keep_from, path.positions[keep_from:])
-            self._last_step = None
+            self._paths[robot] = TimedPath(path.first_step + keep_from, path.positions[keep_from:])  # (same last step)
         return dropped
 
     def park(self, robot: str, node: int, from_step: int) -> None:

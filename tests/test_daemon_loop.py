@@ -359,7 +359,11 @@ def test_a_fast_lane_report_is_served_after_the_try_under_way_and_the_slice_goes
 
     coordinator.fleet.assign = slice_of_many_tries  # type: ignore[method-assign]
     coordinator._put = lambda key, payload: published.append((key, tries))  # type: ignore[method-assign]
-    assert not coordinator._plan_slice()  # the slice went on to the end of the pass
+
+    async def one_slice() -> bool:
+        return coordinator._plan_slice()
+
+    assert not asyncio.run(one_slice())  # the slice went on to the end of the pass
     assert tries == SLICES
     releases = [(key, at) for key, at in published if key.endswith("/release")]
     assert releases == [(coordinator.keys.robot("b", "release"), 5)], published

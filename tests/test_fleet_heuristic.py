@@ -261,6 +261,28 @@ def test_a_task_put_while_a_round_is_under_way_joins_it_ahead_of_the_rounds_othe
     assert rest == ["t1", "t2"]
 
 
+def test_a_round_that_went_through_its_pairs_is_kept_for_joining_tasks_as_long_as_the_daemon_says():
+    # at 90 tasks a second, a new round on every wake (28 ms of passes at 5,000 robots each) was a
+    # sixth of the daemon's time
+    fleet = four_robots_with_a_task_each()
+    fleet.assignment.round_reuse_s = 60.0
+    fleet.state.robots = robots = _CountingRobots(fleet.state.robots)
+    assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["t0", "t1", "t2", "t3"]
+    assert fleet.announce("r9", "7,0", None, 0).ok  # a robot more, free
+    fleet.submit(TaskRequest(id="joins", goal="7,5"), 0)
+    assert fleet.assignment.round_due_in() > 0
+    passes = robots.passes
+    assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == []  # r9 is not in the kept round's pool
+    assert robots.passes == passes  # and no new round was made
+    fleet.assignment.round_reuse_s = 0.0  # the round is due
+    assert fleet.assignment.round_due_in() == 0.0
+    assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["joins"] and robots.passes > passes
+
+
+def assert_plans(messages) -> list[str]:
+    return sorted(m.order_id for m in messages if isinstance(m, RobotPlan))
+
+
 def test_a_task_put_mid_round_waits_for_the_next_round_if_the_round_has_higher_priority_work():
     fleet = Fleet(grid_from_passable([[True] * 8 for _ in range(6)], name="open"))
     for i in range(4):

@@ -79,6 +79,15 @@ from chronofleet.shared.protocol import Message
 from chronofleet.shared.search_space import INF
 
 UNASSIGNABLE = 1e18
+
+ROUND_REUSE_S = 0.25
+"""The daemon's ``Assignment.round_reuse_s``: a round that has gone through all its pairs is kept
+this long (within its step) for the tasks put meanwhile to join (:meth:`Assignment.note_new_task`),
+before a call makes a new round.  A new
+round's passes over every robot cost 28 ms at 5,000 robots, and with a round made on every wake
+(a task put, a robot done: 19 rounds a second at 90 tasks a second) they were a sixth of the
+daemon's time; robots freed and retries let through meanwhile wait at most this long for the
+next round (the daemon wakes planning when it is due: :meth:`Assignment.round_due_in`)."""
 """The cost of a pair that must not be matched (a robot the task failed with, an unreachable goal)."""
 
 
@@ -124,6 +133,10 @@ class Assignment:
         self.deferred: dict[str, tuple[int, int]] = {}
         self._deferred_try = False  # the last _plan_task put its task off (not a failure)
         self._round: _Round | None = None  # the round a call cut short by its budget left for the next
+        # how long a round that went through its pairs is kept for tasks put meanwhile (the
+        # daemon: ROUND_REUSE_S; 0, the default, makes a new round on every call after it, so a
+        # fleet stepped by a simulation behaves the same whatever the machine's speed)
+        self.round_reuse_s = 0.0
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None, interrupt: Callable[[], bool] | None = None) -> list[Message]:
@@ -159,7 +172,7 @@ class Assignment:
         state.more_to_assign = False
         state.table.journal_from = step + state.lead_steps  # what is let go before that is the past
         round_ = self._round
-        if round_ is None or round_.step != step:
+        if round_ is None or round_.step != step or round_.done and self.round_due_in() == 0.0:
             round_ = self._round = self._new_round(step, out)
         self.planner.queued_goals = self.planner.goals_of_queue()
         longest = 0.0  # the longest try of this call: the next one may take as long
@@ -168,7 +181,7 @@ class Assignment:
             while True:
                 pair = round_.next_pair(lambda: self._fresh_pair(round_))
                 if pair is None:
-                    self._round = None  # done: the next call makes a new round
+                    round_.done = True  # tasks put meanwhile may still join, for ROUND_REUSE_S
                     break
                 task, robot = pair
                 if tries and (budget_s is not None and time.perf_counter() - began + longest > budget_s
@@ -214,6 +227,16 @@ class Assignment:
                         and not state.claiming(r.id))
         top = max((t.priority for t in ready), default=None)
         return _Round(step, self._pairs(ready, idle, pool, step), pool, top)
+
+    def round_due_in(self) -> float | None:
+        """Seconds until the next call makes a new round (0: it will), or None while the round
+        under way still has pairs of its own to plan."""
+        round_ = self._round
+        if round_ is None:
+            return 0.0
+        if not round_.done:
+            return None
+        return max(0.0, round_.began + self.round_reuse_s - time.perf_counter())
 
     def note_new_task(self, task_id: str) -> None:
         """A task was just accepted: if a round is under way, it joins it, ahead of the round's
@@ -641,6 +664,8 @@ class _Round:
     def __init__(self, step: int, pairs: Iterator[tuple[TaskRecord, RobotRecord]], pool: IdlePool,
                  top_priority: int | None = None):
         self.step = step
+        self.began = time.perf_counter()
+        self.done = False  # every pair of its own planned: only tasks that join are left
         self.pool = pool
         self.top_priority = top_priority  # of the tasks the round began with (None: none)
         self.fresh: list[str] = []  # tasks accepted since the round began, that join it
