@@ -73,8 +73,12 @@ WORKER_TABLES_FROM_STATES = 20_000
 """Cost-to-go tables go to the worker thread only on state spaces at least this large.  A smaller
 table is made on the loop when planning first needs it: on warehouse-large (5,640 states) it
 takes 0.3 ms, while the hop to the worker and back (and the planning round it then wakes) took
-tens of milliseconds of a new task's planning latency on a busy loop.  The League of Robot
-Runners' large warehouses (141,000 states, 12-150 ms a table) keep the worker."""
+tens of milliseconds of a new task's planning latency on a busy loop.  Exact tables only: where
+the fleet searches with the grid bound (``FleetState.heuristic``, large grids such as the League
+of Robot Runners' warehouses, 141,000 states), a goal's table is the bound, made in 1-2 ms, and
+kept only 64 at a time (``BOUND_CACHED_TABLES``); waiting for the worker there let a queue of
+500 tasks through 4 tables at a time, each round trip behind a turn of the wire, while evicted
+tables made ready tasks wait again (put -> planned p99 6-7 s at 5,000 robots)."""
 
 
 @dataclass
@@ -180,7 +184,8 @@ class Coordinator:
         # of the interpreter lock), and kept by the loop: 50-150 ms a goal on a large map
         self._heuristics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cost-to-go")
         self._computing: set[int] = set()
-        self._tables_in_worker = self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
+        self._tables_in_worker = (self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
+                                  and self.fleet.state.heuristic == "exact")
         self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go if self._tables_in_worker else None
         # a round that went through its pairs is kept a moment for tasks put meanwhile to join,
         # and planning is woken when the next may begin (_wake_for_next_round)

@@ -252,8 +252,15 @@ def test_on_a_small_map_a_new_goals_table_is_made_in_the_planning_slice_not_in_t
         return any(isinstance(m, protocol.TaskStatus) and m.state == "planned" for m in out)
 
     assert first_slice_plans()
-    monkeypatch.setattr(daemon, "WORKER_TABLES_FROM_STATES", 0)  # every table in the worker
+    monkeypatch.setattr(daemon, "WORKER_TABLES_FROM_STATES", 0)  # every exact table in the worker
     assert not first_slice_plans()
+    # where the fleet searches with the grid bound (large grids), a table is the bound (1-2 ms):
+    # made in the slice, never waited for (waiting let 500 queued tasks through 4 tables at a
+    # time at 5,000 robots, while evicted tables made ready tasks wait again)
+    from chronofleet.shared.fleet import state
+
+    monkeypatch.setattr(state, "GRID_BOUND_STATES", 0)
+    assert first_slice_plans()
 
 
 def test_a_new_task_is_planned_with_the_messages_that_brought_it_not_after_the_backlog():

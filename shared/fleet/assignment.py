@@ -174,7 +174,7 @@ class Assignment:
         round_ = self._round
         if round_ is None or round_.step != step or round_.done and self.round_due_in() == 0.0:
             round_ = self._round = self._new_round(step, out)
-        self.planner.queued_goals = self.planner.goals_of_queue()
+        self.planner.queued_goals = round_.queued_goals
         longest = 0.0  # the longest try of this call: the next one may take as long
         tries = 0
         try:
@@ -226,7 +226,9 @@ class Assignment:
         pool = IdlePool(idle, self._search_state, may_take=lambda r: r.idle and r.available
                         and not state.claiming(r.id))
         top = max((t.priority for t in ready), default=None)
-        return _Round(step, self._pairs(ready, idle, pool, step), pool, top)
+        round_ = _Round(step, self._pairs(ready, idle, pool, step), pool, top)
+        round_.queued_goals = self.planner.goals_of_queue()  # once a round (0.5 ms with 500 queued)
+        return round_
 
     def round_due_in(self) -> float | None:
         """Seconds until the next call makes a new round (0: it will), or None while the round
@@ -252,6 +254,7 @@ class Assignment:
         if round_ is not None and task is not None and (round_.top_priority is None
                                                         or task.priority >= round_.top_priority):
             round_.fresh.append(task_id)
+            round_.queued_goals.add(self.state.index(task.goal))
 
     def _fresh_pair(self, round_: "_Round") -> tuple[TaskRecord, RobotRecord] | None:
         """The first task that joined ``round_`` (:meth:`note_new_task`) and may be tried now,
@@ -669,6 +672,7 @@ class _Round:
         self.pool = pool
         self.top_priority = top_priority  # of the tasks the round began with (None: none)
         self.fresh: list[str] = []  # tasks accepted since the round began, that join it
+        self.queued_goals: set[int] = set()  # the queued tasks' goals (RobotPlanner.queued_goals)
         self._pairs = pairs
         self._back: list[tuple[TaskRecord, RobotRecord]] = []  # put back, the last first
 
