@@ -153,7 +153,7 @@ class Fleet:
         """Accept or reject a decoded task.  Returns its status message.  An accepted task joins
         the assignment round under way, if any (:meth:`Assignment.note_new_task`)."""
         out = self.task_queue.submit(task, step)
-        if out and out[0].state == "accepted":
+        if out and isinstance(out[0], TaskStatus) and out[0].state == "accepted":
             self.assignment.note_new_task(task.id)
         return out
 
