@@ -424,6 +424,13 @@ def _holds(holds: dict[str, dict[str, Any]]) -> str:
     return "; ".join(f"{what} {_f(h.get('p99_ms'), 1)} / {_f(h.get('max_ms'), 1)} ms" for what, h in holds.items())
 
 
+def _collections(collector: dict[str, Any]) -> str:
+    """The daemon's ``collector``: the cyclic garbage collector's pauses, which hold every thread."""
+    gens = [f"{g} {_f(c.get('p99_ms'), 1)} / {_f(c.get('max_ms'), 1)} ms ({_f(c.get('count'))})"
+            for g, c in sorted(collector.items()) if isinstance(c, dict)]
+    return "; ".join(gens) + f"; frozen {_f(collector.get('frozen'))}" if gens else "-"
+
+
 def run_table(r: RunResult) -> str:
     """One run as a two-column markdown table (what, result)."""
     s = r.spec
@@ -496,6 +503,8 @@ def run_table(r: RunResult) -> str:
          _holds(r.status_end.get("loop_holds", {}))),
         ("daemon: the same holds in the loop thread's own CPU time, p99 / max",
          _holds(r.status_end.get("loop_work", {}))),
+        ("daemon: Python's garbage collections, pauses p99 / max per generation (count); objects frozen",
+         _collections(r.status_end.get("collector", {}))),
         ("daemon log lines by level", ", ".join(f"{n} {k}" for k, n in sorted(r.daemon_log_levels.items())) or "-"),
         ("exit codes: swarm / daemon", f"{_f(r.swarm_exit)} / {_f(r.daemon_exit)}"),
         ("wall time of the run (setup, window, stop, audit)", f"{r.wall_seconds:.0f} s"),

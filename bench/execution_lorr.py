@@ -71,6 +71,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                         "`chronofleet router` that the daemon and the swarm connect to, as a site running "
                         "zenohd would (the daemon's CPU then excludes routing; the router's is reported beside it)")
     p.add_argument("--planning-slice", type=float, metavar="MS", help="the daemon's --planning-slice (default: its own)")
+    p.add_argument("--daemon-collector", choices=["settled", "default"],
+                   help="the daemon's --collector (default: its own, settled)")
     p.add_argument("--daemon-log-level", default="warning", choices=["debug", "info", "warning", "error"])
     p.add_argument("--daemon-profile", action="store_true", help="cProfile of the daemon's loop in each run's folder")
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
@@ -92,6 +94,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         for spec in plan_runs(args):
             print(f"run {spec.describe()} ...", flush=True)
             extra = () if args.planning_slice is None else ("--planning-slice", str(args.planning_slice))
+            if args.daemon_collector is not None:
+                extra += ("--collector", args.daemon_collector)
             r = run_one(spec, workdir, args.daemon_log_level, profile=args.daemon_profile, daemon_args=extra)
             print(f"  done {r.done_in_window} tasks in {r.window_steps} steps, executed conflicts "
                   f"{_f(r.executed_conflicts)}, {r.wall_seconds:.0f} s" + (f"; error: {r.error}" if r.error else ""),

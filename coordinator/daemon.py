@@ -37,6 +37,7 @@ import zenoh
 
 from chronofleet.connection import ConnectionSettings, Role, add_connection_options, open_session
 from chronofleet.connection.config import config_value, endpoints_of
+from chronofleet.coordinator.collector import CollectorWatch
 from chronofleet.coordinator.errors import UsageError
 from chronofleet.coordinator.store import Store
 from chronofleet.coordinator.zenoh_io import FastLane, Incoming, LoopBridge, reply, reply_error
@@ -95,6 +96,7 @@ class DaemonSettings:
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
+    settle_collector: bool = False  # after start-up: freeze the long-lived heap, fewer young collections (coordinator/collector.py)
 
 
 def _clock_in() -> tuple[float, float]:
@@ -158,6 +160,9 @@ class Coordinator:
         self.announce_latency = LatencyLog()
         # any message from Zenoh's thread handing it over to the loop starting on it (the wire's queue)
         self.wire_wait = LatencyLog()
+        # every pause of Python's cyclic garbage collector, per generation (coordinator/collector.py)
+        self.collector_pauses: dict[int, LatencyLog] = {0: LatencyLog(), 1: LatencyLog(), 2: LatencyLog()}
+        self.collector = CollectorWatch(lambda generation, seconds: self.collector_pauses[generation].add(seconds))
         self.session: zenoh.Session | None = None
         self._map_doc = encode(protocol.graph_document(graph))
         self._stopping = asyncio.Event()
@@ -266,6 +271,7 @@ class Coordinator:
         session = open_session(self.config)  # SessionError: the port is taken, no router at --connect, ...
         bridge: LoopBridge | None = None
         k = self.keys
+        self.collector.install()
         try:
             with session:
                 self.session = session
@@ -273,6 +279,8 @@ class Coordinator:
                 began = time.perf_counter()
                 warm_up_search()  # compiled (or loaded) now, not mid-plan
                 self.fleet.space.move_arrays()  # this map's states as arrays (a second on a large map): now too
+                if self.settings.settle_collector:
+                    self.collector.settle()  # the map, its arrays and the restored state: out of the collector's walks
                 self.log.info("search-ready", seconds=round(time.perf_counter() - began, 3))
                 bridge = LoopBridge(loop, self._on_batch, fast_lane=self.fast_lane)
                 declared = [
@@ -304,6 +312,7 @@ class Coordinator:
                     d.undeclare()
                 self.session = None
         finally:
+            self.collector.remove()
             if bridge is not None:  # after the session: its callbacks can no longer fire
                 bridge.close()
             self._heuristics.shutdown(wait=True, cancel_futures=True)
@@ -351,6 +360,7 @@ class Coordinator:
                 await asyncio.sleep(0)
             self._log_fleet_events()
             self._guarded("clock", lambda: self._put(self.keys.clock, encode(self.clock())), step=step)
+            self.collector.sweep_if_due()  # the hourly full collection (coordinator/collector.py)
             next_start = self.epoch + (step + 1) * dt
             await asyncio.sleep(max(0.0, next_start - time.time()))
 
@@ -888,6 +898,10 @@ class Coordinator:
             "reports_superseded": self.superseded_reports,
             "fast_lane": {"robots": len(self.fast_lane.keys), "reports": self.fast_lane_reports},
             "wire_wait": self.wire_wait.percentiles(),
+            "collector": {**{f"gen{g}": {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
+                             for g, log in self.collector_pauses.items() if log.samples},
+                          "frozen": self.collector.frozen, "sweeps": self.collector.sweeps,
+                          "collected": list(self.collector.collected)},
             "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
                            for what, log in sorted(self.loop_holds.items()) if log.samples},
             "loop_work": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
@@ -961,6 +975,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--planning-slice", type=float, default=5.0, metavar="MS",
                         help="plan for about this long at a time before handling what arrived meanwhile "
                              "(default 5 ms; a slice ends after the task that passes it)")
+    parser.add_argument("--collector", choices=["default", "settled"], default="default",
+                        help="default: Python's garbage collector as it comes; settled: after start-up the "
+                             "heap is frozen out of collections and full collections run once an hour, not "
+                             "every minute or two (each held the loop 260-390 ms; see coordinator/collector.py "
+                             "for what it measured). Every collection's pause is in the status (collector)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--log-format", choices=FORMATS, default=None,
                         help="text: one readable line an event; json: one JSON object a line, for tools "
@@ -993,7 +1012,8 @@ def run_from_args(args) -> int:
     settings = DaemonSettings(step_seconds=args.step_seconds, data_dir=Path(args.data) if args.data else None,
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
-                              retry_backoff_steps=args.retry_backoff, planning_slice_s=args.planning_slice / 1000.0)
+                              retry_backoff_steps=args.retry_backoff, planning_slice_s=args.planning_slice / 1000.0,
+                              settle_collector=args.collector == "settled")
     log = EventLog(args.log_level, format=args.log_format or default_format(), component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:
