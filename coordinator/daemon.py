@@ -60,8 +60,11 @@ SWITCH_INTERVAL_S = 0.001
 WIRE_CHUNK = 64
 """Messages handled before their releases are published (then the next chunk, within the slice)."""
 
-ROBOTS_PER_PART = 100
-"""Robots the tick's passes over every robot (forget, release) take before they let the wire in."""
+ROBOTS_PER_PART = 25
+"""Robots the tick's passes over every robot (forget, release) take before they let the wire in.
+A part is also a wait for the fast lane: at 1,000 robots a part of 100 held the loop 12 ms at
+p99 (publishing its releases), one of 25 4.5 ms, and the releases waiting on a fast-lane report
+came after it (p99 22-42 -> 27 ms)."""
 
 FORGET_EVERY_STEPS = 8
 """The past is forgotten every this many steps (a pass costs about as much for one step as for

@@ -21,13 +21,14 @@ than 4,300 digits), which a daemon would take for its own bug.
 
 from __future__ import annotations
 
+import copy
 import functools
 import itertools
 import json
 import math
 import re
 import time
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, ClassVar, Iterable, NamedTuple, TypeVar
 
 import msgpack
@@ -240,6 +241,36 @@ def _now() -> float:
     return time.time()
 
 
+_ATOMIC = frozenset({str, int, float, bool, type(None)})
+
+
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls))
+
+
+def plain(value: Any) -> Any:
+    """``value`` with every dataclass in it turned into a dict, lists, tuples and dicts copied:
+    the document ``dataclasses.asdict`` makes of a message, equal to it (tests/test_protocol.py).
+
+    Why not asdict: it deep-copies every value one by one, each string of a plan's path through
+    ``copy.deepcopy``; with 5,000 robots that was 10 s of the daemon's 190 s (profiled).  Here a
+    list of plain values (a path) is copied whole, and only what may hold a dataclass is walked.
+    """
+    kind: type = type(value)
+    if kind in _ATOMIC:
+        return value
+    if kind is list:
+        return list(value) if set(map(type, value)) <= _ATOMIC else [plain(v) for v in value]
+    if kind is dict:
+        return {plain(k): plain(v) for k, v in value.items()}
+    if kind is tuple:
+        return tuple(plain(v) for v in value)
+    if hasattr(kind, "__dataclass_fields__"):
+        return {name: plain(getattr(value, name)) for name in _field_names(kind)}
+    return copy.deepcopy(value)  # anything else a message might carry, copied as asdict does (none does today)
+
+
 @dataclass
 class Message:
     """Fields every message has (VDA 5050's header), and the rules its decoder enforces.
@@ -259,7 +290,9 @@ class Message:
     version: int = field(default=SCHEMA_VERSION, kw_only=True)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The message as a plain document: what ``dataclasses.asdict`` gives, made faster
+        (:func:`plain`)."""
+        return plain(self)
 
 
 @dataclass

@@ -23,7 +23,7 @@ from chronofleet.shared.graph import grid_from_passable
 from chronofleet.shared.protocol import (DOCUMENT_LIMITS, MAX_ID_LENGTH, MAX_PAYLOAD_BYTES, MESSAGE_LIMITS, Announce,
                              AnnounceReply, Clock, Keys, Message, PlanNode, Progress, ProtocolError, Release,
                              RobotPlan, TaskRequest, TaskStatus, check_key_chunk, decode, decode_document,
-                             decode_task, encode, task_id_of)
+                             decode_task, encode, plain, task_id_of)
 
 FUZZ = settings(deadline=None, max_examples=300, suppress_health_check=[HealthCheck.too_slow])
 
@@ -71,6 +71,29 @@ def test_every_valid_message_decodes_and_round_trips(cls):
     assert decode(cls, encode(message)) == message
     if cls is RobotPlan:
         assert message.nodes[1] == PlanNode("1,0", 2, 7, released=False)
+
+
+@pytest.mark.parametrize("cls", MESSAGES, ids=lambda c: c.__name__)
+def test_to_dict_is_the_document_asdict_makes_and_shares_nothing_with_the_message(cls):
+    message = decode(cls, msgpack.packb(VALID[cls]))
+    doc = message.to_dict()
+    assert doc == dataclasses.asdict(message)
+    assert [type(v) for v in doc.values()] == [type(v) for v in dataclasses.asdict(message).values()]
+    for name, value in doc.items():  # lists are copies: changing the document leaves the message be
+        if isinstance(value, list):
+            assert value is not getattr(message, name)
+            if value and isinstance(value[0], dict):
+                assert isinstance(getattr(message, name)[0], PlanNode)
+
+
+@given(st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=5),
+                    lambda inner: st.lists(inner, max_size=4) | st.tuples(inner, inner)
+                    | st.dictionaries(st.text(max_size=3), inner, max_size=3), max_leaves=20))
+@FUZZ
+def test_plain_copies_any_nesting_as_asdict_does(value):
+    holder = Release(robot="r1", order_id="t", order_update_id=1, released_index=0)
+    holder.order_id = value  # any value a field might hold
+    assert plain(holder) == dataclasses.asdict(holder)
 
 
 def test_a_plan_as_robots_receive_it_may_be_long():
