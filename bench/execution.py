@@ -97,6 +97,8 @@ class RunResult:
     coordinator_ready_s: float = 0.0
     warmup_seconds: float = 0.0
     planned_latency_s: dict[str, float | None] = field(default_factory=dict)
+    # the same, of the tasks the coordinator never put off for their goal (the goal-wait deferral)
+    planned_latency_undeferred_s: dict[str, float | None] = field(default_factory=dict)
     never_planned_in_window: int = 0
     window_steps: int = 0
     window_seconds: float = 0.0
@@ -355,10 +357,9 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 put_in_window = [w for w in watches if t0 <= w.put_at <= t1]
                 planned = [w.seen["planned"] - w.put_at for w in put_in_window if "planned" in w.seen]
                 result.never_planned_in_window = len(put_in_window) - len(planned)
-                if planned:
-                    p50, p99 = np.percentile(planned, [50, 99])
-                    result.planned_latency_s = {"p50": round(float(p50), 3), "p99": round(float(p99), 3),
-                                                "max": round(max(planned), 3), "count": len(planned)}
+                result.planned_latency_s = _latencies(planned)
+                result.planned_latency_undeferred_s = _latencies(
+                    [w.seen["planned"] - w.put_at for w in put_in_window if "planned" in w.seen and not w.deferred])
                 lat = [w.seen["done"] - w.put_at for w in watches if "done" in w.seen]
                 if lat:
                     p50, p99 = np.percentile(lat, [50, 99])
@@ -417,6 +418,20 @@ def _f(value: Any, digits: int = 2) -> str:
     return str(value)
 
 
+def _latencies(seconds: list[float]) -> dict[str, float | None]:
+    """p50, p99, max and count of latencies in seconds (empty: nothing measured)."""
+    if not seconds:
+        return {}
+    p50, p99 = np.percentile(seconds, [50, 99])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(max(seconds), 3),
+            "count": len(seconds)}
+
+
+def _latency_row(latencies: dict[str, float | None]) -> str:
+    return " / ".join(f"{1000 * latencies[k]:.0f} ms" if latencies.get(k) is not None else "-"
+                      for k in ("p50", "p99", "max")) + f" / {latencies.get('count', 0)}"
+
+
 def _holds(holds: dict[str, dict[str, Any]]) -> str:
     """The daemon's ``loop_holds``: how long each kind of work held its event loop in one go."""
     if not holds:
@@ -459,6 +474,8 @@ def run_table(r: RunResult) -> str:
          " / ".join(f"{1000 * r.planned_latency_s[k]:.0f} ms" if r.planned_latency_s.get(k) is not None else "-"
                     for k in ("p50", "p99", "max")) + f" / {r.planned_latency_s.get('count', 0)}"
          + (f" ({r.never_planned_in_window} put in the window not planned by its end)" if r.never_planned_in_window else "")),
+        ("task put -> planned, tasks never put off for their goal (the goal-wait deferral), p50 / p99 / max / count",
+         _latency_row(r.planned_latency_undeferred_s)),
         ("task put -> done, p50 / p99 / max", " / ".join(f"{r.done_latency_s.get(k, '-')} s" for k in ("p50", "p99", "max"))),
         ("unfinished at the end of the window (oldest)", f"{r.unfinished_at_end} ({_f(r.oldest_unfinished_s, 1)} s)"),
         ("**executed conflicts** (audit of what the robots did)",

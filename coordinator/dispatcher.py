@@ -48,6 +48,8 @@ class TaskWatch:
     state: str = "sent"
     """The latest state heard of ("sent" before any): a task may go back from planned to accepted."""
     planned_arrival_step: int | None = None
+    deferred: bool = False
+    """The coordinator put the task off for its goal at least once (protocol.DEFERRED_REASON)."""
 
     @property
     def final(self) -> str | None:
@@ -131,6 +133,8 @@ class Dispatcher:
             self.last_change = time.time()
             if status.reason:
                 watch.reason = status.reason
+                if status.state == "accepted" and status.reason.startswith(protocol.DEFERRED_REASON):
+                    watch.deferred = True
             if status.robot:
                 watch.robot = status.robot
             self._changed.notify_all()

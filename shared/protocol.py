@@ -241,6 +241,12 @@ def _now() -> float:
     return time.time()
 
 
+DEFERRED_REASON = "deferred:"
+"""How the reason of an ``accepted`` status begins when the coordinator puts the task off for its
+goal (the goal-wait deferral, docs/planning.md): robots planned earlier drive through the goal
+until long after a robot could be there.  Published once, at the first deferral; the ``planned``
+status that follows has an empty reason again."""
+
 _ATOMIC = frozenset({str, int, float, bool, type(None)})
 
 

@@ -13,7 +13,7 @@ from chronofleet.shared.fleet import Fleet
 from chronofleet.shared.fleet import assignment
 from chronofleet.shared.fleet.records import GOAL_WAIT_DEFER_STEPS
 from chronofleet.shared.graph import grid_from_passable
-from chronofleet.shared.protocol import TaskRequest, TaskStatus
+from chronofleet.shared.protocol import DEFERRED_REASON, TaskRequest, TaskStatus
 
 EPOCH, DT = 1000.0, 1.0
 GOAL = "25,0"
@@ -117,3 +117,27 @@ def test_a_task_put_off_again_by_robots_planned_through_its_goal_is_planned_with
     capped = first_planned(fleet, range(6, 60))
     assert capped is not None and capped < uncapped and fleet.counters.tasks_deferred == 1
     assert fleet.tasks["park"].planned_arrival == transit + 2
+
+
+def test_the_first_deferral_says_why_in_the_tasks_status_and_the_plan_clears_it():
+    fleet = corridor_scene()
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    statuses: list[TaskStatus] = []
+    for step in range(1, 40):
+        statuses += [m for m in fleet.tick(step, EPOCH, DT) if isinstance(m, TaskStatus) and m.task_id == "park"]
+        if fleet.tasks["park"].state == "planned":
+            break
+    deferred = [s for s in statuses if s.state == "accepted"]
+    assert len(deferred) == 1 and fleet.counters.tasks_deferred >= 1  # said once, however often put off
+    note = deferred[0].reason
+    assert note.startswith(DEFERRED_REASON) and GOAL in note
+    assert f"until step {passes_goal_at(fleet)}" in note  # the driver's last step on the goal
+    assert statuses[-1].state == "planned" and statuses[-1].reason == ""
+    assert fleet.tasks["park"].reason == "" and fleet.task_status("park").reason == ""
+
+
+def test_a_task_planned_at_once_says_nothing_of_a_deferral():
+    fleet = corridor_scene(deferral=False)
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    statuses = [m for m in fleet.tick(1, EPOCH, DT) if isinstance(m, TaskStatus) and m.task_id == "park"]
+    assert [s.state for s in statuses] == ["planned"] and statuses[0].reason == ""

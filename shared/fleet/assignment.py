@@ -75,7 +75,7 @@ from chronofleet.shared.fleet.records import (ASSIGNMENT_WINDOW, GOAL_DEFER_MAX_
                                                RETRY_FALLBACK_STEPS, RobotRecord, TaskRecord)
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
-from chronofleet.shared.protocol import Message
+from chronofleet.shared.protocol import DEFERRED_REASON, Message
 from chronofleet.shared.search_space import INF
 
 UNASSIGNABLE = 1e18
@@ -538,8 +538,9 @@ class Assignment:
             if aside is None:
                 return None  # no free spot for the blocker: one may open anywhere
             out += aside
-        if self._defer_for_goal(task, robot, goal, step):
-            return out or None
+        deferral = self._defer_for_goal(task, robot, goal, step)
+        if deferral is not None:
+            return out + deferral or None
         plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
                                             check_walls=task.attempts > 0)
         if plan is None:
@@ -555,14 +556,18 @@ class Assignment:
                         step + self.state.lead_steps, any_robot=task.robot is None)
                 return out or None
         task.state, task.assigned, task.tried = "planned", robot.id, []
+        if task.reason.startswith(DEFERRED_REASON):
+            task.reason = ""  # it was put off for its goal: no longer
         task.planned_arrival = plan.start_step + len(plan.path) - 1
         out.append(plan)
         out.append(self.task_queue.status(task))
         return out
 
-    def _defer_for_goal(self, task: TaskRecord, robot: RobotRecord, goal: int, step: int) -> bool:
-        """Put ``task`` off (and say so) if ``robot`` would have to wait more than
-        :data:`GOAL_WAIT_DEFER_STEPS` for the goal on any route (pass 3 of the module's doc).
+    def _defer_for_goal(self, task: TaskRecord, robot: RobotRecord, goal: int, step: int) -> list[Message] | None:
+        """Put ``task`` off if ``robot`` would have to wait more than :data:`GOAL_WAIT_DEFER_STEPS`
+        for the goal on any route (pass 3 of the module's doc); None if not.  The first time a
+        task is put off, its status says so (``accepted``, reason ``deferred: ...``: whoever waits
+        for the task sees why it is not planned yet); the list holds that status, or nothing.
 
         A robot may park on the goal only after the last step another robot is planned on it,
         and, with no following, not at the step right after.  It can be there at the earliest
@@ -571,26 +576,32 @@ class Assignment:
         difference (a lower bound; the search may find it must wait more, never less).
         """
         if not self.deferral:
-            return False
+            return None
         first = self.deferred.get(task.id, (step, step))[0]
         if step - first >= GOAL_DEFER_MAX_STEPS:
-            return False  # deferred again and again (robots planned through since): plan it with its wait
+            return None  # deferred again and again (robots planned through since): plan it with its wait
         state = self.state
         last_held = state.table.last_step_held_by_others(goal, robot.id)
         if last_held < 0:
-            return False
+            return None
         space = state.space
         cost = float(space.cost_to_go(goal)[self._search_state(robot)])
         if cost == INF:
-            return False  # the search says why
+            return None  # the search says why
         earliest = step + state.lead_steps + cost / space.min_step_cost
         wait = last_held + state.table.gap + 1 - earliest
         if wait <= GOAL_WAIT_DEFER_STEPS:
-            return False
-        self.deferred[task.id] = (first, step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS))
+            return None
+        again = step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS)
+        said = task.id in self.deferred
+        self.deferred[task.id] = (first, again)
         state.counters.tasks_deferred += 1
         self._deferred_try = True
-        return True
+        if said:
+            return []
+        task.reason = (f"{DEFERRED_REASON} robots drive through {task.goal} until step {last_held}; "
+                       f"looked at again from step {again}")
+        return [self.task_queue.status(task)]
 
 
 class IdlePool:
