@@ -22,6 +22,7 @@ from chronofleet.bench.fleet_sim import simulate
 from chronofleet.shared.audit import audit_plan
 from chronofleet.shared.costs import CostModel, TurnPenalty
 from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.fleet import assignment
 from chronofleet.shared.fleet.assignment import IdlePool
 from chronofleet.shared.grid_bound import grid_bound
 from chronofleet.shared.fleet.records import RobotRecord, TaskRecord
@@ -266,6 +267,7 @@ def test_a_round_that_went_through_its_pairs_is_kept_for_joining_tasks_as_long_a
     # sixth of the daemon's time
     fleet = four_robots_with_a_task_each()
     fleet.assignment.round_reuse_s = 60.0
+    fleet.assignment.round_reuse_from_robots = 0  # kept whatever the fleet's size
     fleet.state.robots = robots = _CountingRobots(fleet.state.robots)
     assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["t0", "t1", "t2", "t3"]
     assert fleet.announce("r9", "7,0", None, 0).ok  # a robot more, free
@@ -277,6 +279,17 @@ def test_a_round_that_went_through_its_pairs_is_kept_for_joining_tasks_as_long_a
     fleet.assignment.round_reuse_s = 0.0  # the round is due
     assert fleet.assignment.round_due_in() == 0.0
     assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["joins"] and robots.passes > passes
+
+
+def test_in_a_small_fleet_a_round_is_not_kept_and_a_joining_task_gets_the_robot_freed_since():
+    fleet = four_robots_with_a_task_each()
+    fleet.assignment.round_reuse_s = 60.0  # as the daemon sets it; this fleet is under ROUND_REUSE_FROM_ROBOTS
+    assert len(fleet.state.robots) < assignment.ROUND_REUSE_FROM_ROBOTS
+    assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["t0", "t1", "t2", "t3"]
+    assert fleet.announce("r9", "7,0", None, 0).ok  # a robot more, free
+    fleet.submit(TaskRequest(id="joins", goal="7,5"), 0)
+    assert fleet.assignment.round_due_in() == 0.0
+    assert assert_plans(fleet.assign(0, 1000.0, 1.0)) == ["joins"] and fleet.tasks["joins"].assigned == "r9"
 
 
 def assert_plans(messages) -> list[str]:

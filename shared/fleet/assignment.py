@@ -79,6 +79,7 @@ from chronofleet.shared.protocol import DEFERRED_REASON, Message
 from chronofleet.shared.search_space import INF
 
 UNASSIGNABLE = 1e18
+"""The cost of a pair that must not be matched (a robot the task failed with, an unreachable goal)."""
 
 ROUND_REUSE_S = 0.25
 """The daemon's ``Assignment.round_reuse_s``: a round that has gone through all its pairs is kept
@@ -88,7 +89,14 @@ round's passes over every robot cost 28 ms at 5,000 robots, and with a round mad
 (a task put, a robot done: 19 rounds a second at 90 tasks a second) they were a sixth of the
 daemon's time; robots freed and retries let through meanwhile wait at most this long for the
 next round (the daemon wakes planning when it is due: :meth:`Assignment.round_due_in`)."""
-"""The cost of a pair that must not be matched (a robot the task failed with, an unreachable goal)."""
+
+ROUND_REUSE_FROM_ROBOTS = 500
+"""A round is kept for joining tasks (``ROUND_REUSE_S``) only in a fleet of at least this many
+robots.  The kept round's pool of idle robots is the one it began with, so a task that joins it
+misses the robots freed since.  In a fleet of thousands the pool holds hundreds as near, and a
+new round costs 4-28 ms; in a small fleet a new round costs well under a millisecond, and a
+missed robot is often the nearest one (a task put just after two robots finished went to the
+farther one: the nearer had finished after the round began; tests/test_daemon.py, 1 run in 5)."""
 
 
 @dataclass
@@ -137,6 +145,7 @@ class Assignment:
         # daemon: ROUND_REUSE_S; 0, the default, makes a new round on every call after it, so a
         # fleet stepped by a simulation behaves the same whatever the machine's speed)
         self.round_reuse_s = 0.0
+        self.round_reuse_from_robots = ROUND_REUSE_FROM_ROBOTS  # smaller fleets: a new round every call
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None, interrupt: Callable[[], bool] | None = None) -> list[Message]:
@@ -238,7 +247,8 @@ class Assignment:
             return 0.0
         if not round_.done:
             return None
-        return max(0.0, round_.began + self.round_reuse_s - time.perf_counter())
+        reuse_s = self.round_reuse_s if len(self.state.robots) >= self.round_reuse_from_robots else 0.0
+        return max(0.0, round_.began + reuse_s - time.perf_counter())
 
     def note_new_task(self, task_id: str) -> None:
         """A task was just accepted: if a round is under way, it joins it, ahead of the round's
