@@ -64,7 +64,8 @@ ROBOTS_PER_PART = 25
 """Robots the tick's passes over every robot (forget, release) take before they let the wire in.
 A part is also a wait for the fast lane: at 1,000 robots a part of 100 held the loop 12 ms at
 p99 (publishing its releases), one of 25 4.5 ms, and the releases waiting on a fast-lane report
-came after it (p99 22-42 -> 27 ms)."""
+came after it (progress -> releases p99 22-42 ms, then 15-21 ms in three runs:
+bench/results/execution-lorr-1000-fast-lane.md)."""
 
 FORGET_EVERY_STEPS = 8
 """The past is forgotten every this many steps (a pass costs about as much for one step as for
@@ -99,7 +100,7 @@ class DaemonSettings:
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
-    settle_collector: bool = False  # after start-up: freeze the long-lived heap, fewer young collections (coordinator/collector.py)
+    settle_collector: bool = False  # after start-up: freeze its heap, full collections hourly (coordinator/collector.py)
 
 
 def _clock_in() -> tuple[float, float]:
