@@ -471,8 +471,7 @@ def run_table(r: RunResult) -> str:
         ("**tasks done per 100 steps**", _f(r.per_100_steps, 1)),
         ("tasks put / by final state", f"{r.tasks_put}: " + ", ".join(f"{n} {k}" for k, n in sorted(r.finals.items()))),
         ("**task put -> planned** (tasks put in the window, dispatcher's clock), p50 / p99 / max / count",
-         " / ".join(f"{1000 * r.planned_latency_s[k]:.0f} ms" if r.planned_latency_s.get(k) is not None else "-"
-                    for k in ("p50", "p99", "max")) + f" / {r.planned_latency_s.get('count', 0)}"
+         _latency_row(r.planned_latency_s)
          + (f" ({r.never_planned_in_window} put in the window not planned by its end)" if r.never_planned_in_window else "")),
         ("task put -> planned, tasks never put off for their goal (the goal-wait deferral), p50 / p99 / max / count",
          _latency_row(r.planned_latency_undeferred_s)),

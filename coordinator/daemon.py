@@ -126,6 +126,10 @@ class LatencyLog:
         if len(self.samples) > 10_000:
             del self.samples[:5_000]
 
+    def summary(self) -> dict[str, float | None]:
+        """:meth:`percentiles` and the largest sample (``max_ms``): the status's loop holds."""
+        return {**self.percentiles(), "max_ms": round(1000 * max(self.samples), 3) if self.samples else None}
+
     def percentiles(self) -> dict[str, float | None]:
         if not self.samples:
             return {"p50_ms": None, "p90_ms": None, "p99_ms": None, "count": 0}
@@ -902,14 +906,11 @@ class Coordinator:
             "reports_superseded": self.superseded_reports,
             "fast_lane": {"robots": len(self.fast_lane.keys), "reports": self.fast_lane_reports},
             "wire_wait": self.wire_wait.percentiles(),
-            "collector": {**{f"gen{g}": {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
-                             for g, log in self.collector_pauses.items() if log.samples},
+            "collector": {**{f"gen{g}": log.summary() for g, log in self.collector_pauses.items() if log.samples},
                           "frozen": self.collector.frozen, "sweeps": self.collector.sweeps,
                           "collected": list(self.collector.collected)},
-            "loop_holds": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
-                           for what, log in sorted(self.loop_holds.items()) if log.samples},
-            "loop_work": {what: {**log.percentiles(), "max_ms": round(1000 * max(log.samples), 3)}
-                          for what, log in sorted(self.loop_work.items()) if log.samples},
+            "loop_holds": {what: log.summary() for what, log in sorted(self.loop_holds.items()) if log.samples},
+            "loop_work": {what: log.summary() for what, log in sorted(self.loop_work.items()) if log.samples},
             "rejected": dict(f.counters.rejected),
             "plans_sent": f.counters.plans_sent,
             "aside_moves": f.counters.aside_moves,
