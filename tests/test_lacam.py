@@ -475,3 +475,24 @@ def test_a_suggested_route_is_tried_first_except_on_the_goal():
     assert not guide.options(on_goal)[0].moves  # parks on its goal: no suggestion from there
     plain = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0))
     assert plain.options(at_start)[0].node == idx[grid_node_id(1, 0)]
+
+
+def test_a_suggested_route_loses_its_loops():
+    """A route that comes back to a node goes on from there as it last left it: followed from any
+    of its nodes, a suggestion ends instead of sending the robot round the loop for ever."""
+    from chronofleet.shared.planners.joint_steps import JointSteps
+    from chronofleet.shared.planners.pibt import RobotGuide, TieBreaker
+
+    g = grid(["....", "...."])
+    c = g.compile()
+    idx = {name: c.node_index[grid_node_id(*name)] for name in [(0, 0), (1, 0), (2, 0), (1, 1), (3, 0), (3, 1)]}
+    model = JointSteps(c.search_space(CostModel()))
+    goal = idx[3, 1]
+    guide = RobotGuide(model, goal, model.steps_to_go(goal), TieBreaker(0))
+    a, b, c2, d, e = idx[0, 0], idx[1, 0], idx[2, 0], idx[1, 1], idx[3, 0]
+    guide.suggest([a, b, c2, b, d])          # b -> c -> b is a loop: from b the route goes on to d
+    assert guide.suggested == {a: b, b: d}
+    guide.suggest([a, b, a, b, a, e])        # back and forth, then away: only the last leaving counts
+    assert guide.suggested == {a: e}
+    guide.suggest([a, a, b, b, goal, e])     # waits are no moves; nothing is suggested from the goal
+    assert guide.suggested == {a: b, b: goal}

@@ -119,9 +119,24 @@ class RobotGuide:
             self.suggest(route)
 
     def suggest(self, route: list[int]) -> None:
-        """Try the moves of ``route`` (node indices) first, from each of its nodes but the goal."""
+        """Try the moves of ``route`` (node indices) first, from each of its nodes but the goal.
+
+        The route's loops are cut first (a node it comes back to continues as it last left it):
+        followed from any of its nodes, a suggestion then ends, at the route's last node, instead
+        of sending the robot round a loop for ever, which the search could only undo with a
+        constraint per robot per configuration (measured: 23 s instead of 2 ms on an 8 x 6 grid).
+        """
         self.suggested = {}
-        nodes = [v for k, v in enumerate(route) if k == 0 or v != route[k - 1]]
+        nodes: list[int] = []
+        seen: dict[int, int] = {}  # node -> its place in ``nodes``
+        for v in route:
+            if v in seen:  # back where it was: forget the loop in between
+                for dropped in nodes[seen[v] + 1:]:
+                    del seen[dropped]
+                del nodes[seen[v] + 1:]
+            else:
+                seen[v] = len(nodes)
+                nodes.append(v)
         for here, there in zip(nodes, nodes[1:]):
             if here != self.goal:  # on its goal a robot parks, whatever the route did before
                 self.suggested[here] = there
