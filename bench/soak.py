@@ -38,7 +38,8 @@ What is reported
     the coordinator's warnings and errors per incarnation.  For every conflict the folder of the
     run (``--files``) gets the context needed to find its cause: the faults before it, both
     robots' reports around it, the plans they drove and the coordinator's log lines about them
-    (``conflicts.md``).  The report is ``bench/results/soak.md`` (``soak-quick.md``) and the raw
+    (``conflicts.md``); for every task that never ended, its statuses, its robot's last reports and
+    plans and the coordinator's log lines about either (``lost.md``).  The report is ``bench/results/soak.md`` (``soak-quick.md``) and the raw
     numbers ``soak.json``; the run itself is kept as a ``chronofleet-run`` document
     (``run.json``: ``chronofleet audit run.json`` audits it again) next to the logs.
 
@@ -100,6 +101,8 @@ CONFLICT_ROWS = 80
 """Executed conflicts listed in the markdown report (the JSON and conflicts.md have all)."""
 SWARM_RETRY_S = 3.0
 """A swarm that ended by itself (e.g. a robot's announce was refused) is started again this much later."""
+DRAIN_ASK_S = 3.0
+"""While draining, the open tasks' statuses are asked for this often (see ``Soak._drain``)."""
 COORDINATOR_BACK_S = 60.0
 """How long a restarted coordinator may take to answer again before the run gives up."""
 
@@ -522,14 +525,25 @@ class Soak:
         return self.swarms[name]
 
     def _drain(self, dispatcher: Dispatcher, feeder: SoakFeeder) -> None:
-        """No new tasks; wait (bounded) until every task the coordinator accepted has ended."""
+        """No new tasks; wait (bounded) until every task the coordinator accepted has ended.
+
+        Open tasks' statuses are asked for every :data:`DRAIN_ASK_S`, as a dispatcher that hears
+        nothing does (``Dispatcher.ask_unfinished``): a coordinator killed between committing a
+        task's end and publishing it has it on disk, and only a question brings it out.  Answers
+        count as heard (``asked`` in the recording)."""
         feeder.feeding = False
         self.note("draining", seconds=self.spec.drain_seconds)
+        dispatcher.on_answer = self.recorder.add_answer
         deadline = time.monotonic() + self.spec.drain_seconds
+        asked = time.monotonic()
         while time.monotonic() < deadline:
             open_tasks = [w for w in dispatcher.watches.values() if w.seen and not w.final]
             if not open_tasks:
                 break
+            if time.monotonic() - asked >= DRAIN_ASK_S:
+                answered = dispatcher.ask_unfinished(limit=len(open_tasks))
+                self.note("asked", open=len(open_tasks), answered=answered)
+                asked = time.monotonic()
             self._watch_processes(feeder)
             time.sleep(0.5)
         left = [w.request.id for w in dispatcher.watches.values() if w.seen and not w.final]
@@ -547,9 +561,12 @@ def task_outcomes(heard: list[dict[str, Any]], logs: list[list[dict[str, Any]]],
             if r.get("event") == "task-status":
                 published[r["task"]].append((r["state"], r.get("reason") or ""))
     received: dict[str, list[tuple[str, str]]] = defaultdict(list)
+    answers: dict[str, int] = Counter()  # task -> "done" answers to a question (not a second execution)
     for s in heard:
         status = s["status"]
         received[status["task_id"]].append((status["state"], status.get("reason") or ""))
+        if s.get("asked") and status["state"] == "done":
+            answers[status["task_id"]] += 1
     put = set(put)
     states = {t: {state for state, _ in published.get(t, []) + received.get(t, [])} for t in put}
     accepted = sorted(t for t, s in states.items() if s - {"rejected"})
@@ -559,7 +576,7 @@ def task_outcomes(heard: list[dict[str, Any]], logs: list[list[dict[str, Any]]],
     reasons = Counter(reason for t in failed for state, reason in published.get(t, []) + received.get(t, [])
                       if state == "failed")
     done_twice = sorted(t for t in put if sum(1 for state, _ in published.get(t, []) if state == "done") > 1
-                        or sum(1 for state, _ in received.get(t, []) if state == "done") > 1)
+                        or sum(1 for state, _ in received.get(t, []) if state == "done") - answers[t] > 1)
     after_done = sorted(t for t in done if _states_after(published.get(t, []), "done"))
     missed = sum(max(0, len(published.get(t, [])) - len(received.get(t, []))) for t in put)
     last_state = {t: (published.get(t) or received.get(t) or [("?", "")])[-1][0] for t in lost}
@@ -569,6 +586,7 @@ def task_outcomes(heard: list[dict[str, Any]], logs: list[list[dict[str, Any]]],
             "failed_reasons": dict(reasons.most_common()), "lost_tasks": {t: last_state[t] for t in lost},
             "done_twice": done_twice, "planned_again_after_done": after_done,
             "statuses_published": sum(len(v) for v in published.values()),
+            "ended_by_an_answer": sorted(t for t in answers if not any(state == "done" for state, _ in published.get(t, []))),
             "statuses_missed_live": missed}
 
 
@@ -786,6 +804,36 @@ def conflict_context(conflict: dict[str, Any], result: SoakResult, reports: list
     return "\n".join(lines)
 
 
+def lost_task_context(task: str, result: SoakResult, reports: list[tuple], plans: list[dict[str, Any]],
+                      logs: list[list[dict[str, Any]]]) -> str:
+    """What is needed to explain a task that never ended, as markdown: its statuses, the robot it
+    was last given to, that robot's last reports and plans, and what each coordinator logged about
+    either (a CI run leaves only this behind)."""
+    robot = None
+    lines = [f"### {task}", "", "Statuses each coordinator published:", "", "```"]
+    for number, log in enumerate(logs):
+        for r in log:
+            if r.get("event") == "task-status" and r.get("task") == task:
+                robot = r.get("robot") or robot
+                lines.append(f"[{number}] {r['ts']:.2f} {r['state']} robot={r.get('robot')} {r.get('reason') or ''}")
+    lines += ["```", ""]
+    if robot is None:
+        return "\n".join(lines + ["No robot was ever given it.", ""])
+    lines += [f"The last reports of {robot} (step, position, order, plan_index, released, state, received):", "", "```"]
+    theirs = [r for r in reports if r[0] == robot]
+    lines += [f"  {r[1]} {r[3]:<8} {r[4]} idx={r[5]} rel={r[6]} {r[7]} {r[8]:.2f}" for r in theirs[-25:]] or ["  (none)"]
+    lines += ["```", "", f"The last plans {robot} received:", "", "```"]
+    for p in [p for p in plans if p["plan"]["robot"] == robot][-4:]:
+        plan = p["plan"]
+        lines.append(f"{p['received_at']:.2f} {plan['order_id']}/{plan['order_update_id']} start {plan['start_step']} "
+                     f"released {plan.get('released_index')}: {' '.join(plan['path'][:40])}")
+    lines += ["```", "", f"What each coordinator logged about {robot} or {task} (the last 60 lines):", "", "```"]
+    about = [f"[{number}] {json.dumps(r)[:300]}" for number, log in enumerate(logs) for r in log
+             if r.get("event") in ("restored", "serving") or task in json.dumps(r) or f'"{robot}"' in json.dumps(r)]
+    lines += about[-60:] + ["```", ""]
+    return "\n".join(lines)
+
+
 def load_run(files: Path) -> tuple[SoakSpec, SoakResult, dict[str, Any], SoakRecorder]:
     """A run folder's spec, result so far, raw document and a recorder replayed from its reports."""
     raw = json.loads((files / "raw.json").read_text())
@@ -845,6 +893,9 @@ def analyse(files: Path) -> tuple[SoakSpec, SoakResult]:
                for c in audit["conflicts"]]
     (files / "conflicts.md").write_text("# Executed conflicts of this run, with their context\n\n"
                                         + ("\n".join(context) if context else "None.\n"))
+    lost = [lost_task_context(task, result, recorder.reports, plans, logs) for task in sorted(result.tasks["lost_tasks"])]
+    (files / "lost.md").write_text("# Accepted tasks that never ended, with their context\n\n"
+                                   + ("\n".join(lost) if lost else "None.\n"))
     return spec, result
 
 
@@ -870,6 +921,8 @@ def summary_rows(r: SoakResult) -> list[list[Any]]:
         ["tasks put / unanswered / accepted", f"{t.get('put')} / {t.get('unanswered')} / {t.get('accepted')}"],
         ["accepted: done / failed / never final (lost)",
          f"{t.get('done')} / {t.get('failed')} / **{t.get('lost')}**"],
+        ["ended tasks whose end nobody heard: only the coordinator's answer told (committed, then killed before publishing)",
+         str(len(t.get("ended_by_an_answer", [])))],
         ["tasks done twice / planned again after done",
          f"{len(t.get('done_twice', []))} / {len(t.get('planned_again_after_done', []))}"],
         ["recovery after a restart: first plan sent, p50 / max",

@@ -106,6 +106,8 @@ class Dispatcher:
         self._changed = threading.Condition(self._lock)
         self.last_change = time.time()
         """When a status last came in (unix time): while statuses come, the fleet is working."""
+        self.on_answer: Callable[[TaskStatus], None] | None = None
+        """Called with every status :meth:`ask_unfinished` got back (a recorder that counts them)."""
         self._sub = session.declare_subscriber(keys.all_task_status, self._on_status)
 
     def close(self) -> None:
@@ -241,10 +243,13 @@ class Dispatcher:
                 if reply.ok is None:
                     continue
                 try:
-                    self._take(protocol.decode(TaskStatus, reply.ok.payload.to_bytes()))
-                    answered += 1
+                    status = protocol.decode(TaskStatus, reply.ok.payload.to_bytes())
                 except protocol.ProtocolError:
-                    pass
+                    continue
+                self._take(status)
+                answered += 1
+                if self.on_answer is not None:
+                    self.on_answer(status)
         return answered
 
     def counts(self) -> dict[str, int]:

@@ -141,6 +141,11 @@ class RunRecorder:
             with self._lock:
                 self.statuses.append({"received_at": self.clock(), "status": msg.to_dict()})
 
+    def add_answer(self, status: TaskStatus) -> None:
+        """A status asked for (``Dispatcher.ask_unfinished``) rather than heard on its key."""
+        with self._lock:
+            self.statuses.append({"received_at": self.clock(), "status": status.to_dict(), "asked": True})
+
     def messages(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, int]]:
         """Copies of the plans, task statuses and drop counts (callbacks may still append)."""
         with self._lock:

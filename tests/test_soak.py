@@ -34,7 +34,7 @@ def test_the_quick_soak_has_no_executed_conflict_and_loses_no_task(tmp_path):
     assert not result["error"], run.stdout[-3000:]
     assert result["tasks"]["accepted"] > 0, run.stdout[-3000:]
     assert result["executed"]["count"] == 0, (tmp_path / "soak-quick-run" / "conflicts.md").read_text()[:6000]
-    assert result["tasks"]["lost"] == 0, result["tasks"]["lost_tasks"]
+    assert result["tasks"]["lost"] == 0, (tmp_path / "soak-quick-run" / "lost.md").read_text()[:8000]
     assert result["tasks"]["done_twice"] == []
     assert run.returncode == 0, run.stdout[-3000:]
 
@@ -102,6 +102,22 @@ def test_task_outcomes_count_lost_and_twice_done_tasks_from_logs_and_what_was_he
     assert out["failed_reasons"] == {"no path": 1}
     assert out["done_twice"] == ["t1"] and out["planned_again_after_done"] == ["t1"]
     assert out["statuses_missed_live"] == 6
+
+
+def test_an_end_committed_but_never_published_counts_once_it_is_asked_for():
+    """A coordinator killed between committing a task's end and publishing it: its log and the
+    live statuses stop at "active"; the answer to the drain's question ends the task, once."""
+    log = [{"event": "task-status", "task": "t1", "state": "accepted"},
+           {"event": "task-status", "task": "t1", "state": "active", "robot": "a2"},
+           {"event": "task-status", "task": "t2", "state": "accepted"},
+           {"event": "task-status", "task": "t2", "state": "done"}]
+    heard = [{"status": {"task_id": "t1", "state": "active"}},
+             {"status": {"task_id": "t2", "state": "done"}},
+             {"status": {"task_id": "t1", "state": "done"}, "asked": True}]
+    out = task_outcomes(heard, [log], ["t1", "t2"])
+    assert (out["done"], out["lost"]) == (2, 0)
+    assert out["done_twice"] == [] and out["ended_by_an_answer"] == ["t1"]
+    assert task_outcomes(heard[:2], [log], ["t1", "t2"])["lost_tasks"] == {"t1": "active"}
 
 
 def test_the_recorder_replays_its_own_reports():
