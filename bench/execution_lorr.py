@@ -71,8 +71,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                         "`chronofleet router` that the daemon and the swarm connect to, as a site running "
                         "zenohd would (the daemon's CPU then excludes routing; the router's is reported beside it)")
     p.add_argument("--planning-slice", type=float, metavar="MS", help="the daemon's --planning-slice (default: its own)")
-    p.add_argument("--daemon-collector", choices=["settled", "default"],
-                   help="the daemon's --collector (default: its own, default)")
+    p.add_argument("--daemon-collector", choices=["python", "frozen", "settled"],
+                   help="the daemon's --collector (default: its own, frozen)")
     p.add_argument("--daemon-log-level", default="warning", choices=["debug", "info", "warning", "error"])
     p.add_argument("--daemon-profile", action="store_true", help="cProfile of the daemon's loop in each run's folder")
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")

@@ -100,7 +100,7 @@ class DaemonSettings:
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
-    settle_collector: bool = False  # after start-up: freeze its heap, full collections hourly (coordinator/collector.py)
+    collector: str = "frozen"       # python, frozen or settled: what start-up's heap and full collections get (coordinator/collector.py)
 
 
 def _clock_in() -> tuple[float, float]:
@@ -287,8 +287,10 @@ class Coordinator:
                 began = time.perf_counter()
                 warm_up_search()  # compiled (or loaded) now, not mid-plan
                 self.fleet.space.move_arrays()  # this map's states as arrays (a second on a large map): now too
-                if self.settings.settle_collector:
+                if self.settings.collector == "settled":
                     self.collector.settle()  # the map, its arrays and the restored state: out of the collector's walks
+                elif self.settings.collector == "frozen":
+                    self.collector.freeze_start_up()  # the same; full collections as Python makes them
                 self.log.info("search-ready", seconds=round(time.perf_counter() - began, 3))
                 bridge = LoopBridge(loop, self._on_batch, fast_lane=self.fast_lane)
                 declared = [
@@ -980,11 +982,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--planning-slice", type=float, default=5.0, metavar="MS",
                         help="plan for about this long at a time before handling what arrived meanwhile "
                              "(default 5 ms; a slice ends after the task that passes it)")
-    parser.add_argument("--collector", choices=["default", "settled"], default="default",
-                        help="default: Python's garbage collector as it comes; settled: after start-up the "
-                             "heap is frozen out of collections and full collections run once an hour, not "
-                             "every minute or two (each held the loop 260-390 ms; see coordinator/collector.py "
-                             "for what it measured). Every collection's pause is in the status (collector)")
+    parser.add_argument("--collector", choices=["python", "frozen", "settled"], default="frozen",
+                        help="frozen (default): after start-up its heap (the map's search space above all) is "
+                             "frozen out of Python's garbage collector, whose full collections then walk only "
+                             "what came since (at 5,000 robots 50-140 ms instead of 350 ms); python: the "
+                             "collector as it comes; settled: frozen, and full collections once an hour "
+                             "instead of every minute or two (see coordinator/collector.py for what each "
+                             "measured). Every collection's pause is in the status (collector)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--log-format", choices=FORMATS, default=None,
                         help="text: one readable line an event; json: one JSON object a line, for tools "
@@ -1018,7 +1022,7 @@ def run_from_args(args) -> int:
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
                               retry_backoff_steps=args.retry_backoff, planning_slice_s=args.planning_slice / 1000.0,
-                              settle_collector=args.collector == "settled")
+                              collector=args.collector)
     log = EventLog(args.log_level, format=args.log_format or default_format(), component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:

@@ -408,17 +408,21 @@ def test_task_life_over_json_and_msgpack(served):
     assert status["tasks_done"] == 3 and status["robots"]["r1"]["idle"]
     assert status["counters"]["tasks_done"] == 3 and status["counters"]["searches"] >= 3
     assert {"retries_skipped", "searches_failed", "resent", "deadlocks_broken"} <= set(status["counters"])
-    # every pause of Python's collector is timed (default --collector: nothing frozen)
-    assert status["collector"]["gen0"]["count"] >= 1 and status["collector"]["frozen"] == 0
+    # every pause of Python's collector is timed (default --collector frozen: start-up's heap frozen)
+    assert status["collector"]["gen0"]["count"] >= 1 and status["collector"]["frozen"] > 10_000
 
 
-def test_a_settled_collector_freezes_start_up_and_still_plans(islands_map, tmp_path):
-    with serving(islands_map, tmp_path, "--collector", "settled") as (daemon, client):
+@pytest.mark.parametrize("mode", ["python", "frozen", "settled"])
+def test_every_collector_mode_still_plans_and_says_what_it_froze(islands_map, tmp_path, mode):
+    with serving(islands_map, tmp_path, "--collector", mode) as (daemon, client):
         assert client.robot("r1", "0,0").announce().ok
         client.put_task({"id": "t1", "goal": "5,0", "robot": "r1"})
         assert client.wait_state("t1", "done").robot == "r1"
         collector = client.status()["collector"]
-        assert collector["frozen"] > 10_000 and collector["sweeps"] == 1  # start-up's sweep, then none
+        if mode == "python":
+            assert collector["frozen"] == 0 and collector["sweeps"] == 0
+        else:
+            assert collector["frozen"] > 10_000 and collector["sweeps"] == 1  # start-up's sweep, then none
 
 
 def test_a_goal_held_by_a_lost_robot_fails_the_task_with_a_reason(served):
