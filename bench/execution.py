@@ -100,6 +100,10 @@ class RunResult:
     # the same, of the tasks the coordinator never put off for their goal (the goal-wait deferral)
     planned_latency_undeferred_s: dict[str, float | None] = field(default_factory=dict)
     never_planned_in_window: int = 0
+    slowest_planned_by_second: list[list[float]] = field(default_factory=list)
+    """Where the slowest 1 % of put -> planned (tasks never deferred) were put: [second of the
+    window, how many of them, their longest in seconds], the busiest seconds first; a few
+    seconds holding them all point at a stall, many at a steady queue."""
     window_steps: int = 0
     window_seconds: float = 0.0
     done_in_window: int = 0
@@ -360,6 +364,9 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                 result.planned_latency_s = _latencies(planned)
                 result.planned_latency_undeferred_s = _latencies(
                     [w.seen["planned"] - w.put_at for w in put_in_window if "planned" in w.seen and not w.deferred])
+                result.slowest_planned_by_second = _slowest_by_second(
+                    [(w.put_at - t0, w.seen["planned"] - w.put_at) for w in put_in_window
+                     if "planned" in w.seen and not w.deferred])
                 lat = [w.seen["done"] - w.put_at for w in watches if "done" in w.seen]
                 if lat:
                     p50, p99 = np.percentile(lat, [50, 99])
@@ -427,6 +434,21 @@ def _latencies(seconds: list[float]) -> dict[str, float | None]:
             "count": len(seconds)}
 
 
+def _slowest_by_second(put_and_latency: list[tuple[float, float]], share: float = 0.01,
+                       rows: int = 8) -> list[list[float]]:
+    """The slowest ``share`` of the latencies, counted by the whole second of the window in which
+    their tasks were put: ``[second, count, longest]``, the busiest seconds first."""
+    if not put_and_latency:
+        return []
+    ranked = sorted(put_and_latency, key=lambda pl: -pl[1])[:max(1, int(len(put_and_latency) * share))]
+    seconds: dict[int, list[float]] = {}
+    for put, latency in ranked:
+        seconds.setdefault(int(put), []).append(latency)
+    busiest = sorted(seconds.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+    return [[second, len(lat), round(max(lat), 3)] for second, lat in busiest[:rows]] + \
+        ([[-1, sum(len(lat) for _, lat in busiest[rows:]), 0.0]] if len(busiest) > rows else [])
+
+
 def _latency_row(latencies: dict[str, float | None]) -> str:
     return " / ".join(f"{1000 * latencies[k]:.0f} ms" if latencies.get(k) is not None else "-"
                       for k in ("p50", "p99", "max")) + f" / {latencies.get('count', 0)}"
@@ -475,6 +497,9 @@ def run_table(r: RunResult) -> str:
          + (f" ({r.never_planned_in_window} put in the window not planned by its end)" if r.never_planned_in_window else "")),
         ("task put -> planned, tasks never put off for their goal (the goal-wait deferral), p50 / p99 / max / count",
          _latency_row(r.planned_latency_undeferred_s)),
+        ("the slowest 1 % of those by the second of the window they were put in: second (count, longest)",
+         ", ".join(f"{int(s)} s ({int(n)}, {lat:.2f} s)" if s >= 0 else f"{int(n)} in other seconds"
+                   for s, n, lat in r.slowest_planned_by_second) or "-"),
         ("task put -> done, p50 / p99 / max", " / ".join(f"{r.done_latency_s.get(k, '-')} s" for k in ("p50", "p99", "max"))),
         ("unfinished at the end of the window (oldest)", f"{r.unfinished_at_end} ({_f(r.oldest_unfinished_s, 1)} s)"),
         ("**executed conflicts** (audit of what the robots did)",

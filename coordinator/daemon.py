@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 import signal
 import sys
@@ -30,7 +31,7 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 import zenoh
@@ -74,6 +75,13 @@ eight), so the table holds up to ``history_steps`` + 7 steps of the past."""
 HEURISTIC_AHEAD = 4
 """Goals' cost-to-go tables being computed (or waiting for the worker) at a time, in queue order."""
 
+MADE_AHEAD = 48
+"""Grid-bound tables the worker makes ahead for new tasks, at most (``Coordinator._make_ahead``)."""
+MADE_AHEAD_KEPT_S = 2.0
+"""A table made ahead that planning has not taken in this long gives its place to another."""
+MADE_AHEAD_SCAN = 200
+"""Queued tasks looked at, at each planning slice, for tables to make ahead."""
+
 WORKER_TABLES_FROM_STATES = 20_000
 """Cost-to-go tables go to the worker thread only on state spaces at least this large.  A smaller
 table is made on the loop when planning first needs it: on warehouse-large (5,640 states) it
@@ -83,7 +91,9 @@ the fleet searches with the grid bound (``FleetState.heuristic``, large grids su
 of Robot Runners' warehouses, 141,000 states), a goal's table is the bound, made in 1-2 ms, and
 kept only 64 at a time (``BOUND_CACHED_TABLES``); waiting for the worker there let a queue of
 500 tasks through 4 tables at a time, each round trip behind a turn of the wire, while evicted
-tables made ready tasks wait again (put -> planned p99 6-7 s at 5,000 robots)."""
+tables made ready tasks wait again (put -> planned p99 6-7 s at 5,000 robots).  There the
+worker makes a new task's bound ahead instead, and planning takes it without the hop
+(``Coordinator._make_ahead``)."""
 
 
 @dataclass
@@ -96,7 +106,7 @@ class DaemonSettings:
     progress_timeout_steps: int = 50
     planning_slice_s: float = 0.005  # plan for at most this long before publishing and reading input
     wire_slice_s: float = 0.05       # a backlog of messages is handled this long (in published chunks) before others' turns
-    idle_slice_s: float = 0.01       # idle robots' reports alone, while planning waits: this long a turn
+    idle_slice_s: float = 0.002      # idle robots' reports alone, while planning waits: this long a turn
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
@@ -200,6 +210,13 @@ class Coordinator:
         self._tables_in_worker = (self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES
                                   and self.fleet.state.heuristic == "exact")
         self.fleet.state.heuristic_ready = self.fleet.space.has_cost_to_go if self._tables_in_worker else None
+        # where the fleet searches with the grid bound (large grids), a new task's table is made
+        # ahead in the same worker and taken when planning asks for it (_take_made_ahead)
+        self._made_ahead: OrderedDict[int, tuple[Future, float]] = OrderedDict()  # goal -> (table, asked at)
+        self.tables_ahead = {"asked": 0, "taken": 0, "not_begun": 0}  # for the status
+        if not self._tables_in_worker and self.fleet.space.lower_bound is not None \
+                and self.fleet.space.state_count >= WORKER_TABLES_FROM_STATES:
+            self.fleet.space.made_elsewhere = self._take_made_ahead
         # a round that went through its pairs is kept a moment for tasks put meanwhile to join,
         # and planning is woken when the next may begin (_wake_for_next_round)
         self.fleet.assignment.round_reuse_s = ROUND_REUSE_S
@@ -433,6 +450,11 @@ class Coordinator:
         Assignment passes over a task whose table is not ready (``FleetState.heuristic_ready``),
         so a new goal never holds the loop for the 50-150 ms its table takes on a large map.
         """
+        if self.fleet.space.made_elsewhere is not None:  # grid bounds: new tasks' tables, in queue order
+            tasks = self.fleet.tasks
+            self._make_ahead(self.fleet.state.index(tasks[t].goal)
+                             for t in itertools.islice(self.fleet.queue, MADE_AHEAD_SCAN) if not tasks[t].attempts)
+            return
         if self.fleet.state.heuristic_ready is None:
             return  # tables are made on the loop, as planning needs them (small maps; or the worker failed)
         space, loop = self.fleet.space, asyncio.get_running_loop()
@@ -448,6 +470,51 @@ class Coordinator:
             self._computing.add(goal)
             future = self._heuristics.submit(space.compute_cost_to_go, goal)
             future.add_done_callback(lambda done, goal=goal: loop.call_soon_threadsafe(self._keep_heuristic, goal, done))
+
+    def _make_ahead(self, goals: Iterable[int]) -> None:
+        """Have the worker make the grid bound of these goals (new tasks') while the loop plans.
+
+        Why: on the League of Robot Runners' warehouses a bound table is 0.85 ms of compiled work
+        (141,000 states) for each task, a third of what planning a task costs the loop, and the
+        worker runs it on the other core (it lets go of the interpreter lock).  The table is taken
+        when planning asks for it (:meth:`_take_made_ahead`), not handed over through the loop:
+        that hop waited behind turns of the wire, 4 tables at a time, and let a queue of 500
+        tasks wait seconds (WORKER_TABLES_FROM_STATES).  At most :data:`MADE_AHEAD` are kept
+        (1.1 MB each); when that many wait, more are asked for as planning takes them
+        (:meth:`_compute_heuristics_ahead`), and one nobody took for :data:`MADE_AHEAD_KEPT_S`
+        makes room."""
+        space = self.fleet.space
+        now = time.monotonic()
+        for goal in goals:
+            if goal in self._made_ahead or space.has_cost_to_go(goal):
+                continue
+            if len(self._made_ahead) >= MADE_AHEAD:
+                oldest, (future, asked_at) = next(iter(self._made_ahead.items()))
+                if now - asked_at < MADE_AHEAD_KEPT_S:
+                    return  # full of tables about to be taken
+                del self._made_ahead[oldest]
+                future.cancel()
+            self._made_ahead[goal] = (self._heuristics.submit(space.compute_cost_to_go, goal), now)
+            self.tables_ahead["asked"] += 1
+
+    def _take_made_ahead(self, goal: int) -> np.ndarray | None:
+        """The worker's table for ``goal`` if it was asked for one (``SearchSpace.made_elsewhere``):
+        waited for if the worker is making it now (under a millisecond), None if it has not begun
+        (it is taken off the worker's list, and planning makes it on the loop as before)."""
+        found = self._made_ahead.pop(goal, None)
+        if found is None:
+            return None
+        future = found[0]
+        if future.cancel():
+            self.tables_ahead["not_begun"] += 1
+            return None
+        try:
+            table = future.result()
+            self.tables_ahead["taken"] += 1
+            return table
+        except Exception as exc:  # a bug: logged; planning makes the table itself
+            self.log.error("cost-to-go-failed", goal=goal, error=repr(exc))
+            return None
 
     def _keep_heuristic(self, goal: int, done: Future) -> None:
         self._computing.discard(goal)
@@ -702,6 +769,9 @@ class Coordinator:
         if unlocking:
             self.release_latency.add(time.perf_counter() - min(item.received for item in unlocking))
         self._log_fleet_events()
+        if accepted and self.fleet.space.made_elsewhere is not None:
+            self._make_ahead([self.fleet.state.index(self.fleet.tasks[m.task_id].goal) for m in outbox
+                              if isinstance(m, TaskStatus) and m.state == "accepted" and m.task_id in self.fleet.tasks])
         if accepted and self.fleet.state.heuristic_ready is None:
             # a new task gets its slice now, after this chunk's releases are out, instead of
             # after the rest of the backlog and the tick's phases (which cost it 50-150 ms of
@@ -907,6 +977,7 @@ class Coordinator:
             "announces_superseded": self.superseded_announces,
             "reports_superseded": self.superseded_reports,
             "fast_lane": {"robots": len(self.fast_lane.keys), "reports": self.fast_lane_reports},
+            "tables_made_ahead": dict(self.tables_ahead),
             "wire_wait": self.wire_wait.percentiles(),
             "collector": {**{f"gen{g}": log.summary() for g, log in self.collector_pauses.items() if log.samples},
                           "frozen": self.collector.frozen, "sweeps": self.collector.sweeps,

@@ -24,7 +24,7 @@ import heapq
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -114,6 +114,9 @@ class SearchSpace:
         self.lower_bound: LowerBound | None = None
         """Where :meth:`cost_to_go` and :meth:`excess_to_go` come from if not the exact Dijkstra
         (:meth:`with_lower_bound`)."""
+        self.made_elsewhere: Callable[[int], np.ndarray | None] | None = None
+        """Asked by :meth:`cost_to_go` for a goal's table before it makes one: a shell that makes
+        tables ahead in another thread (the daemon) hands over the one it made (or None)."""
 
     def with_lower_bound(self, bound: "LowerBound") -> "SearchSpace":
         """This space with ``bound``'s tables in place of the exact cost-to-go and excess tables.
@@ -222,6 +225,11 @@ class SearchSpace:
 
     def cost_to_go(self, goal: int) -> np.ndarray:
         """Least cost from every state to node ``goal`` on the empty map (inf if unreachable)."""
+        if self.made_elsewhere is not None and goal not in self._cost_to_go:
+            made = self.made_elsewhere(goal)
+            if made is not None:
+                self._keep(goal, made, self._cost_to_go)
+                return made
         return self._backward(goal, self._reverse, self._cost_to_go)
 
     def excess_to_go(self, goal: int) -> np.ndarray:

@@ -263,6 +263,38 @@ def test_on_a_small_map_a_new_goals_table_is_made_in_the_planning_slice_not_in_t
     assert first_slice_plans()
 
 
+def test_on_a_grid_bound_map_the_worker_makes_a_new_tasks_table_ahead_and_planning_takes_it(monkeypatch):
+    """Where the fleet searches with the grid bound, a new task's table is made in the worker
+    (on the other core) and taken, the same table, when planning asks for it; a goal nobody asked
+    the worker about is made on the loop as before."""
+    from chronofleet.coordinator import daemon
+    from chronofleet.shared.fleet import state
+
+    monkeypatch.setattr(state, "GRID_BOUND_STATES", 0)
+    monkeypatch.setattr(daemon, "WORKER_TABLES_FROM_STATES", 0)
+    settings = DaemonSettings(step_seconds=3600.0)
+    coordinator = Coordinator(grid_from_passable([[True] * 10, [True] * 10], name="two-rows"), Keys("ahead"),
+                              zenoh.Config(), settings, EventLog("error", component="test"))
+    fleet, space = coordinator.fleet, coordinator.fleet.space
+    assert space.lower_bound is not None and space.made_elsewhere is not None
+    assert fleet.state.heuristic_ready is None  # nobody waits for the worker: it only works ahead
+    fleet.set_alive("a", True, 0)
+    assert fleet.announce("a", "0,0", None, 0).ok
+    fleet.progress("a", 0, "0,0", None, None, now=0)
+    goal = fleet.state.index("6,1")
+    coordinator._make_ahead([goal])
+    coordinator._made_ahead[goal][0].result(timeout=10)  # the worker has made it
+    fleet.submit(TaskRequest(id="t", goal="6,1"), 0)
+    out = fleet.assign(0, time.time(), settings.step_seconds)
+    assert any(isinstance(m, protocol.TaskStatus) and m.state == "planned" for m in out)
+    assert coordinator.tables_ahead == {"asked": 1, "taken": 1, "not_begun": 0} and not coordinator._made_ahead
+    assert (space.cost_to_go(goal) == space.lower_bound.cost_to_go(goal)).all()
+    other = fleet.state.index("9,0")
+    assert (space.cost_to_go(other) == space.lower_bound.cost_to_go(other)).all()  # made on the loop
+    assert coordinator.tables_ahead["taken"] == 1
+    coordinator._heuristics.shutdown(wait=True)
+
+
 def test_a_new_task_is_planned_with_the_messages_that_brought_it_not_after_the_backlog():
     """The chunk of messages that accepted a task runs one planning slice itself, once its own
     releases are out: the task's plan is published before the rest of a backlog of progress is
