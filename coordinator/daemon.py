@@ -632,11 +632,12 @@ class Coordinator:
         (at 1,000 robots and 0.3 s steps on a starved daemon: releases 2 s late at the median).
         Planning still gets a slice after every turn.
 
-        Idle robots' reports alone get a turn of ``idle_slice_s`` (10 ms) while planning has work
+        Idle robots' reports alone get a turn of ``idle_slice_s`` (2 ms) while planning has work
         waiting: they only say that a robot is still where it was, and with 5,000 robots
         reporting every second, 50 ms turns of them between 5 ms planning slices held planning
         to a tenth of the loop (put -> planned p99 2.4 s, the loop's messages waiting 0.75 s at
-        the median).  The line of idle reports holds one report a robot once it is half a step
+        the median), 10 ms turns to a third of it during the burst (p99 0.76-1.42 s; with 2 ms
+        and the tables made ahead, 0.42-0.68 s: bench/results/execution-lorr-5000-made-ahead.md).  The line of idle reports holds one report a robot once it is half a step
         behind (``_on_batch``), so what waits longer is superseded, not handled late."""
         self._drain_scheduled = False
         if self._stopping.is_set():
