@@ -762,6 +762,17 @@ def lateness(reports: list[tuple], plans: list[dict[str, Any]]) -> Any:
     return late
 
 
+def _report_line(report: tuple) -> str:
+    """One recorded progress report: step, position, order, plan index, released index, state."""
+    return f"  {report[1]} {report[3]:<8} {report[4]} idx={report[5]} rel={report[6]} {report[7]}"
+
+
+def _plan_line(plan: dict[str, Any]) -> str:
+    """One received plan: order/update, start step, released index and its first 40 positions."""
+    return (f"{plan['order_id']}/{plan['order_update_id']} start {plan['start_step']} "
+            f"released {plan.get('released_index')}: {' '.join(plan['path'][:40])}")
+
+
 def conflict_context(conflict: dict[str, Any], result: SoakResult, reports: list[tuple], plans: list[dict[str, Any]],
                      logs: list[list[dict[str, Any]]], step_seconds: float) -> str:
     """What is needed to explain one conflict, as markdown (see the module doc)."""
@@ -782,14 +793,11 @@ def conflict_context(conflict: dict[str, Any], result: SoakResult, reports: list
     for robot in robots:
         rows = [r for r in reports if r[0] == robot and step - 12 <= r[1] <= step + 3]
         lines.append(f"{robot}:")
-        lines += [f"  {r[1]} {r[3]:<8} {r[4]} idx={r[5]} rel={r[6]} {r[7]}" for r in rows] or ["  (no reports)"]
+        lines += [_report_line(r) for r in rows] or ["  (no reports)"]
     lines += ["```", "", "Plans received before it (newest last):", "", "```"]
     for robot in robots:
         theirs = [p for p in plans if p["plan"]["robot"] == robot and p["received_at"] <= when + step_seconds][-3:]
-        for p in theirs:
-            plan = p["plan"]
-            lines.append(f"{robot} {plan['order_id']}/{plan['order_update_id']} start {plan['start_step']} "
-                         f"released {plan.get('released_index')}: {' '.join(plan['path'][:40])}")
+        lines += [f"{robot} {_plan_line(p['plan'])}" for p in theirs]
     lines += ["```", "", "Coordinator log about them (90 s before to 2 s after):", "", "```"]
     for number, log in enumerate(logs):
         for r in log:
@@ -821,15 +829,16 @@ def lost_task_context(task: str, result: SoakResult, reports: list[tuple], plans
         return "\n".join(lines + ["No robot was ever given it.", ""])
     lines += [f"The last reports of {robot} (step, position, order, plan_index, released, state, received):", "", "```"]
     theirs = [r for r in reports if r[0] == robot]
-    lines += [f"  {r[1]} {r[3]:<8} {r[4]} idx={r[5]} rel={r[6]} {r[7]} {r[8]:.2f}" for r in theirs[-25:]] or ["  (none)"]
+    lines += [f"{_report_line(r)} {r[8]:.2f}" for r in theirs[-25:]] or ["  (none)"]
     lines += ["```", "", f"The last plans {robot} received:", "", "```"]
-    for p in [p for p in plans if p["plan"]["robot"] == robot][-4:]:
-        plan = p["plan"]
-        lines.append(f"{p['received_at']:.2f} {plan['order_id']}/{plan['order_update_id']} start {plan['start_step']} "
-                     f"released {plan.get('released_index')}: {' '.join(plan['path'][:40])}")
+    lines += [f"{p['received_at']:.2f} {_plan_line(p['plan'])}" for p in plans if p["plan"]["robot"] == robot][-4:]
     lines += ["```", "", f"What each coordinator logged about {robot} or {task} (the last 60 lines):", "", "```"]
-    about = [f"[{number}] {json.dumps(r)[:300]}" for number, log in enumerate(logs) for r in log
-             if r.get("event") in ("restored", "serving") or task in json.dumps(r) or f'"{robot}"' in json.dumps(r)]
+    about = []
+    for number, log in enumerate(logs):
+        for r in log:
+            text = json.dumps(r)
+            if r.get("event") in ("restored", "serving") or task in text or f'"{robot}"' in text:
+                about.append(f"[{number}] {text[:300]}")
     lines += about[-60:] + ["```", ""]
     return "\n".join(lines)
 

@@ -449,6 +449,10 @@ class Coordinator:
 
         Assignment passes over a task whose table is not ready (``FleetState.heuristic_ready``),
         so a new goal never holds the loop for the 50-150 ms its table takes on a large map.
+
+        Where the fleet searches with the grid bound instead, nobody waits for the worker: it
+        makes the bounds of queued tasks never tried yet ahead (:meth:`_make_ahead`), and
+        planning takes them when it asks.
         """
         if self.fleet.space.made_elsewhere is not None:  # grid bounds: new tasks' tables, in queue order
             tasks = self.fleet.tasks
@@ -637,8 +641,10 @@ class Coordinator:
         reporting every second, 50 ms turns of them between 5 ms planning slices held planning
         to a tenth of the loop (put -> planned p99 2.4 s, the loop's messages waiting 0.75 s at
         the median), 10 ms turns to a third of it during the burst (p99 0.76-1.42 s; with 2 ms
-        and the tables made ahead, 0.42-0.68 s: bench/results/execution-lorr-5000-made-ahead.md).  The line of idle reports holds one report a robot once it is half a step
-        behind (``_on_batch``), so what waits longer is superseded, not handled late."""
+        and the tables made ahead, 0.42-1.15 s, median 0.48 s:
+        bench/results/execution-lorr-5000-made-ahead.md).  The line of idle reports holds one
+        report a robot once it is half a step behind (``_on_batch``), so what waits longer is
+        superseded, not handled late."""
         self._drain_scheduled = False
         if self._stopping.is_set():
             batch = self._urgent + self._pending + [i for items in self._idle_reports.values() for i in items]

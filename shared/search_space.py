@@ -228,7 +228,7 @@ class SearchSpace:
         if self.made_elsewhere is not None and goal not in self._cost_to_go:
             made = self.made_elsewhere(goal)
             if made is not None:
-                self._keep(goal, made, self._cost_to_go)
+                self.keep_cost_to_go(goal, made)
                 return made
         return self._backward(goal, self._reverse, self._cost_to_go)
 
