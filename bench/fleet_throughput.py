@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import itertools
 import random
 import statistics
 import time
@@ -114,7 +115,7 @@ class Run:
     searches_failed: int
     searches_skipped: int
     retries_skipped: int
-    deferred: int
+    deferred: str  # tries deferred for the goal / visits planned
     held_steps: int
     failed_tasks: int
     conflicts: int
@@ -162,7 +163,7 @@ def mean_trip_steps(graph_path: Path) -> float:
 
 def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: int, delay_prob: float,
              seed: int, method: str = "min-cost", gating: bool = True, deferral: bool = True,
-             shadow_late: bool = True) -> Run:
+             shadow_late: bool = True, visits: bool = True, detours: bool = True) -> Run:
     graph = load_map(graph_path)
     # the daemon's settings: re-timing 8 steps late, a lost robot routed around after 100 steps
     fleet = Fleet(graph, strand_after_steps=100, replan_delay_steps=8)
@@ -170,6 +171,8 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
     fleet.assignment.gating = gating
     fleet.assignment.deferral = deferral
     fleet.assignment.shadow_late = shadow_late
+    fleet.assignment.visits = visits
+    fleet.assignment.detour_limit = detours
     feed = OpenTasksFeed(list(graph.nodes), open_tasks, seed)
     where: dict[str, tuple[str, int]] = {}  # robot -> (node, step) when its last task was planned
     goal_held: dict[str, int] = {}  # task -> the last step another robot held its goal when it was planned
@@ -208,11 +211,13 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
     ticks = result.tick_seconds
     c = fleet.counters
     label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral") \
-        + ("" if shadow_late else ", late robots not shadowed")
+        + ("" if shadow_late else ", late robots not shadowed") + ("" if visits else ", no visits") \
+        + ("" if detours else ", no detour limit")
     return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
                _mean(queued), _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
-               round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped, c.tasks_deferred,
+               round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped,
+               f"{c.tasks_deferred} / {c.visits_planned}",
                sum(result.blocked.values()), len(feed.failed), conflicts, round(wall, 1), feed.failed[:5])
 
 
@@ -222,7 +227,7 @@ def _mean(values: list[int]) -> float:
 
 HEADERS = ["Run", "Robots", "Open tasks", "Steps", "Stalls", "Tasks done", "Tasks / 100 steps",
            "Per task: queued / free route / planned extra (for the goal) / late (steps)", "Tick p50 / p99 / max ms",
-           "Searches (failed, skipped walled-off, retries not run)", "Tries deferred for the goal", "Held robot-steps", "Failed tasks",
+           "Searches (failed, skipped walled-off, retries not run)", "Tries deferred for the goal / visits planned", "Held robot-steps", "Failed tasks",
            "Executed conflicts", "Wall s"]
 
 
@@ -247,6 +252,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--deferral", default="on", help="the goal-wait deferral: on, off, or on,off (one run each)")
     parser.add_argument("--shadow", default="on",
                         help="late robots' shadows while planning: on, off, or on,off (one run each)")
+    parser.add_argument("--visits", default="on",
+                        help="passing through goals that robots drive through: on, off, or on,off (one run each)")
+    parser.add_argument("--detours", default="on",
+                        help="the detour limit on plans: on, off, or on,off (one run each)")
     parser.add_argument("--runs", default="A,B", help="A (10 %% stalls), B (none), or both")
     parser.add_argument("--methods", default="min-cost",
                         help="assignment methods to compare: min-cost, in-order (comma-separated)")
@@ -259,14 +268,16 @@ def main(argv: list[str] | None = None) -> int:
                 for gate in args.gate.split(","):
                     for deferral in args.deferral.split(","):
                         for shadow in args.shadow.split(","):
-                            for seed in args.seed:
-                                delay = {"A": 0.1, "B": 0.0}[name]
-                                r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed, method,
-                                             gate == "on", deferral == "on", shadow == "on")
-                                print(" | ".join(str(c) for c in row(r)), flush=True)
-                                for note in r.notes:
-                                    print("  failed:", note)
-                                runs.append(r)
+                            for visits, detours in itertools.product(args.visits.split(","), args.detours.split(",")):
+                                for seed in args.seed:
+                                    delay = {"A": 0.1, "B": 0.0}[name]
+                                    r = run_once(name, args.map, args.robots, open_tasks, args.steps, delay, seed,
+                                                 method, gate == "on", deferral == "on", shadow == "on", visits == "on",
+                                                 detours == "on")
+                                    print(" | ".join(str(c) for c in row(r)), flush=True)
+                                    for note in r.notes:
+                                        print("  failed:", note)
+                                    runs.append(r)
     if runs:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n\n".join([

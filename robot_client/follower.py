@@ -11,8 +11,11 @@ Rules
 -----
 * **An entry counts as done only when the driver says so**: the follower commands
   ``path[cursor + 1]`` and advances ``cursor`` at the next step only if ``driver.position()``
-  is there.  A robot that stalls stays behind, and everything after shifts (it never skips
-  entries to catch up: that would break the timing the other way).
+  is there.  A robot that stalls stays behind, and everything after shifts, **except that a late
+  robot catches up through its plan's waits**: a wait is there to let others pass first, and the
+  release gate lets the robot on only after them whatever the step, so a late robot drives on
+  to the entry after a wait as soon as that entry is released and due (still one move a step at
+  most, and never ahead of its plan's steps).
 * **A plan starts where the robot stands.**  It becomes active once its ``start_step`` has come
   and the robot is on its first node.  If the plan reaches the robot late, the leading waits
   on the first node are skipped (standing there is what the robot did anyway); if it is later
@@ -241,7 +244,7 @@ class PlanFollower:
     def _command_next(self, step: int, count_held: bool = False) -> None:
         if self.plan is None or self.error or self.cursor >= len(self.plan.path) - 1:
             return
-        target = self.cursor + 1
+        target = self._catch_up(self.cursor + 1, step)
         if target > self.released:
             if count_held:
                 self.counters.held_steps += 1  # a whole step waiting for robots that must pass first
@@ -256,6 +259,24 @@ class PlanFollower:
             self.driver.stop()
             return
         self._commanded = target
+
+    def _catch_up(self, target: int, step: int) -> int:
+        """The entry to command next: ``target``, or, for a robot that is late and whose plan
+        waits there, the first entry after the wait that is released and due by the next step.
+
+        A planned wait is there to let other robots pass first; a late robot is let in only
+        after them anyway (the release gate orders robots, not steps), so it may drive on as
+        soon as it is released, and the wait takes up its delay instead of passing it on.
+        It never gets ahead of its plan's steps.
+        """
+        path, start = self.plan.path, self.plan.start_step  # type: ignore[union-attr]
+        here = path[self.cursor]
+        if is_edge_position(here):
+            return target  # on a lane every entry is a step of driving it, not a wait
+        while target + 1 < len(path) and path[target] == here and target + 1 <= self.released \
+                and start + target + 1 <= step + 1:
+            target += 1
+        return target
 
     @staticmethod
     def _last_node(position: str) -> str:

@@ -287,12 +287,13 @@ def test_the_fleet_is_routed_around_a_robot_that_dies_mid_plan():
     assert done_with_death > 0.6 * done_without  # the fleet did not grind to a halt
 
 
-@pytest.mark.parametrize("seed", [0, 4, 6])
+@pytest.mark.parametrize("seed", [0, 2, 6])
 def test_very_late_robots_are_re_timed_without_any_collision(seed):
     """Two robots stall 70-80 % of the time (and one dies): past the delay bound a late robot's
     plan is re-timed from where it is and those waiting for it are re-routed; nothing collides.
     (Seeds on which the slow robots do fall behind their bound: on seed 5, since the goal-wait
-    deferral, they never do.)
+    deferral, they never do, and on seed 4 since the detour limit and late robots catching up
+    through their plans' waits.)
     (Whether the fleet gets more done is another matter: see docs/planning.md.)"""
     slow = {"r1": 0.8, "r2": 0.7}
     doc, done, fleet = run_delayed_fleet(0.1, seed, robots=24, steps=200, tasks_per_step=1, every=1,

@@ -141,3 +141,27 @@ def test_a_task_planned_at_once_says_nothing_of_a_deferral():
     fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
     statuses = [m for m in fleet.tick(1, EPOCH, DT) if isinstance(m, TaskStatus) and m.task_id == "park"]
     assert [s.state for s in statuses] == ["planned"] and statuses[0].reason == ""
+
+
+def test_a_task_put_off_for_long_passes_through_its_goal_and_its_robot_parks_beyond(monkeypatch):
+    """A visit (VISIT_AFTER_STEPS): the side robot drives on to its goal before the driver comes,
+    the task is done there, and the robot drives on to park off the corridor."""
+    monkeypatch.setattr(assignment, "VISIT_AFTER_STEPS", 0)
+    fleet = corridor_scene()
+    fleet.submit(TaskRequest(id="park", goal=GOAL), 1)
+    assert planned_at(fleet.tick(1, EPOCH, DT), "park") and fleet.counters.visits_planned == 1
+    side = fleet.robots["side"]
+    assert side.visiting == GOAL and GOAL in side.plan and side.plan[-1] != GOAL
+    assert fleet.tasks["park"].planned_arrival < passes_goal_at(fleet)  # before the driver, not after it
+    done_at = None
+    for step in range(2, 30):
+        out = fleet.tick(step, EPOCH, DT)
+        if side.task == "park":
+            i = min(side.released_index, step - side.plan_start, len(side.plan) - 1)
+            out += fleet.progress("side", step, side.plan[i].split("->")[0], None, "park", plan_index=i, now=step)
+        if done_at is None and any(isinstance(m, TaskStatus) and m.state == "done" for m in out):
+            done_at = step
+            assert side.node == GOAL and not side.idle  # done on the goal, still driving on to park
+    assert done_at == fleet.tasks["park"].planned_arrival
+    assert side.idle and side.node != GOAL and fleet.counters.tasks_done == 1
+    assert fleet.table.parked_node_of("side") == fleet.compiled.node_index[side.node]

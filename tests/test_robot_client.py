@@ -533,3 +533,16 @@ def test_a_release_that_comes_after_half_a_step_still_lets_the_robot_drive_on_th
                     client.close()
         finally:
             answering.undeclare()
+
+
+def test_a_late_robot_catches_up_through_its_plans_waits_but_never_gets_ahead():
+    path = ["0,0", "1,0", "1,0", "1,0", "2,0", "3,0"]
+    late = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    late.offer(plan(path, start=10))
+    run(late, range(11, 17))  # one step late from the start: the wait at 1,0 takes it up
+    assert late.track.path(11, 16) == ["0,0", "1,0", "1,0", "2,0", "3,0", "3,0"]
+    assert late.counters.arrival_delay_steps == 0
+    on_time = PlanFollower("r", SimulatedDriver(corridor(), "0,0"))
+    on_time.offer(plan(path, start=10))
+    run(on_time, range(10, 17))  # on time: it waits as planned, never ahead of its steps
+    assert on_time.track.path(10, 16) == path + ["3,0"]

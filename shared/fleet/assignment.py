@@ -71,8 +71,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped]
 
 from chronofleet.shared.fleet.planning import FailureRegion, RobotPlanner
-from chronofleet.shared.fleet.records import (ASSIGNMENT_WINDOW, GOAL_DEFER_MAX_STEPS, GOAL_WAIT_DEFER_STEPS, MATCH_BATCH,
-                                               RETRY_FALLBACK_STEPS, RobotRecord, TaskRecord)
+from chronofleet.shared.fleet.records import (ASSIGNMENT_WINDOW, DETOUR_FACTOR, DETOUR_SLACK_STEPS, DETOUR_TRIES,
+                                               GOAL_DEFER_MAX_STEPS, GOAL_WAIT_DEFER_STEPS, MATCH_BATCH,
+                                               RETRY_FALLBACK_STEPS, VISIT_AFTER_STEPS, VISIT_SLACK_STEPS, RobotRecord,
+                                               TaskRecord)
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
 from chronofleet.shared.protocol import DEFERRED_REASON, Message
@@ -136,6 +138,8 @@ class Assignment:
         # shared/fleet/lateness.py; Fleet.assign applies them)
         self.shadow_late = True
         self.deferral = True  # False: plan a goal's wait into the path at once (to measure the deferral against)
+        self.visits = True  # False: never pass through a goal that robots drive through (to measure visits against)
+        self.detour_limit = True  # False: take whatever path the search finds (to measure the limit against)
         # task -> (the step of its first deferral, the step before which it is not looked at again):
         # derived, not saved (after a restart a task is simply looked at again)
         self.deferred: dict[str, tuple[int, int]] = {}
@@ -544,20 +548,32 @@ class Assignment:
                 self.state.last_failure = f"goal {task.goal} is held by robot {parked[1]}, which is lost or silent"
                 self.failure_region = FailureRegion(np.array([goal], dtype=np.int64), None, False)  # until it leaves
                 return None  # a lost robot cannot be sent anywhere
-            aside = self.planner.move_aside(blocker, step, epoch, step_seconds, avoid={goal}, keep={robot.id})
+            # off the goal, and off the robot's way to it (parked there, it would make that way a detour)
+            aside = self.planner.move_aside(blocker, step, epoch, step_seconds,
+                                            avoid={goal} | self.planner.free_route(robot, goal), keep={robot.id})
             if aside is None:
                 return None  # no free spot for the blocker: one may open anywhere
             out += aside
-        deferral = self._defer_for_goal(task, robot, goal, step)
-        if deferral is not None:
-            return out + deferral or None
-        plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
-                                            check_walls=task.attempts > 0)
+        plan = None
+        goal_wait = self._goal_wait(robot, goal, step)
+        if goal_wait is not None:  # robots drive through the goal until long after this one could be there
+            if self.visits and step - self.deferred.get(task.id, (step, step))[0] >= VISIT_AFTER_STEPS:
+                # put off for long already: pass through it between them, and park beyond it
+                plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds, visit=True,
+                                                    max_steps=self._step_limit(robot, goal, step, VISIT_SLACK_STEPS))
+            deferral = None if plan is not None else self._defer_for_goal(task, step, *goal_wait)
+            if deferral is not None:
+                return out + deferral or None
+        limit = self._step_limit(robot, goal, step, DETOUR_SLACK_STEPS) if task.attempts < DETOUR_TRIES else None
+        if plan is None:
+            plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
+                                                check_walls=task.attempts > 0, max_steps=limit)
         if plan is None:
             moved = self.planner.clear_route(robot, goal, step, epoch, step_seconds, keep={robot.id})
             out += moved
             # the same search on the same table fails the same way: search again only if robots moved
-            plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds) if moved else None
+            plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
+                                                max_steps=limit) if moved else None
             if plan is None:
                 if robot.idle and not self.state.claiming(robot.id):  # a search ran (or was walled off)
                     here = self.state.table.parked_node_of(robot.id)
@@ -568,28 +584,41 @@ class Assignment:
         task.state, task.assigned, task.tried = "planned", robot.id, []
         if task.reason.startswith(DEFERRED_REASON):
             task.reason = ""  # it was put off for its goal: no longer
-        task.planned_arrival = plan.start_step + len(plan.path) - 1
+        # a visit reaches the goal on the way (its first time there), a plan that parks on it at its end
+        task.planned_arrival = plan.start_step + (plan.path.index(task.goal) if robot.visiting else len(plan.path) - 1)
         out.append(plan)
         out.append(self.task_queue.status(task))
         return out
 
-    def _defer_for_goal(self, task: TaskRecord, robot: RobotRecord, goal: int, step: int) -> list[Message] | None:
-        """Put ``task`` off if ``robot`` would have to wait more than :data:`GOAL_WAIT_DEFER_STEPS`
-        for the goal on any route (pass 3 of the module's doc); None if not.  The first time a
-        task is put off, its status says so (``accepted``, reason ``deferred: ...``: whoever waits
-        for the task sees why it is not planned yet); the list holds that status, or nothing.
-
-        A robot may park on the goal only after the last step another robot is planned on it,
-        and, with no following, not at the step right after.  It can be there at the earliest
-        ``lead_steps`` from now plus the steps of its cheapest route on the free map, which are at
-        most that route's cost over the cheapest cost of a step: so any plan waits at least the
-        difference (a lower bound; the search may find it must wait more, never less).
-        """
-        if not self.deferral:
+    def _step_limit(self, robot: RobotRecord, goal: int, step: int, slack: int) -> int | None:
+        """The most steps a plan of ``robot`` to ``goal`` may take (:data:`DETOUR_FACTOR`): its
+        cheapest route's cost on the free map, counted in the cheapest steps, times the factor,
+        plus ``slack``, plus the wait for the goal that no plan can avoid (robots planned through
+        it earlier: at most :data:`GOAL_WAIT_DEFER_STEPS`, or the task would be put off); None
+        without the limit (``detour_limit`` off, or no route at all)."""
+        if not self.detour_limit:
             return None
-        first = self.deferred.get(task.id, (step, step))[0]
-        if step - first >= GOAL_DEFER_MAX_STEPS:
-            return None  # deferred again and again (robots planned through since): plan it with its wait
+        space, state = self.state.space, self.state
+        cost = float(space.cost_to_go(goal)[self._search_state(robot)])
+        if cost == INF:
+            return None  # the search says why
+        steps = cost / space.min_step_cost
+        last_held = state.table.last_step_held_by_others(goal, robot.id)
+        goal_wait = max(0.0, last_held + state.table.gap + 1 - (step + state.lead_steps + steps)) if last_held >= 0 else 0.0
+        return int(DETOUR_FACTOR * steps + goal_wait) + slack
+
+    def _goal_wait(self, robot: RobotRecord, goal: int, step: int) -> tuple[float, int] | None:
+        """``(wait, last_held)`` if ``robot`` would have to wait more than
+        :data:`GOAL_WAIT_DEFER_STEPS` for the goal on any route, to park on it; else None.
+
+        A robot may park on the goal only after the last step another robot is planned on it
+        (``last_held``), and, with no following, not at the step right after.  It can be there at
+        the earliest ``lead_steps`` from now plus the steps of its cheapest route on the free map,
+        which are at most that route's cost over the cheapest cost of a step: so any plan waits
+        at least the difference (a lower bound; the search may find it must wait more, never less).
+        """
+        if not (self.deferral or self.visits):
+            return None
         state = self.state
         last_held = state.table.last_step_held_by_others(goal, robot.id)
         if last_held < 0:
@@ -600,9 +629,27 @@ class Assignment:
             return None  # the search says why
         earliest = step + state.lead_steps + cost / space.min_step_cost
         wait = last_held + state.table.gap + 1 - earliest
-        if wait <= GOAL_WAIT_DEFER_STEPS:
+        return (wait, last_held) if wait > GOAL_WAIT_DEFER_STEPS else None
+
+    def _defer_for_goal(self, task: TaskRecord, step: int, wait: float, last_held: int) -> list[Message] | None:
+        """Put ``task`` off: its robot would have to wait ``wait`` steps, more than
+        :data:`GOAL_WAIT_DEFER_STEPS`, for the goal (:meth:`_goal_wait`, pass 3 of the module's
+        doc); None if it is not put off after all (no deferral, or put off for long enough).  The
+        first time a task is put off, its status says so (``accepted``, reason ``deferred: ...``:
+        whoever waits for the task sees why it is not planned yet); the list holds that status,
+        or nothing.
+        """
+        if not self.deferral:
             return None
-        again = step + max(1, int(wait) - GOAL_WAIT_DEFER_STEPS)
+        first = self.deferred.get(task.id, (step, step))[0]
+        if step - first >= GOAL_DEFER_MAX_STEPS:
+            return None  # deferred again and again (robots planned through since): plan it with its wait
+        state = self.state
+        # looked at again once the wait would be short, and at the latest when a visit may be
+        # tried, or when the task is put off no longer (robots planned through the goal for a long
+        # time ahead must not put it off for all of it)
+        latest = first + (VISIT_AFTER_STEPS if self.visits else GOAL_DEFER_MAX_STEPS)
+        again = max(step + 1, min(step + int(wait) - GOAL_WAIT_DEFER_STEPS, latest))
         said = task.id in self.deferred
         self.deferred[task.id] = (first, again)
         state.counters.tasks_deferred += 1

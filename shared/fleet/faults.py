@@ -226,7 +226,7 @@ class FaultPolicy:
             return []  # still on a lane: it drives on to the lane's end
         self.history.remember(x, step)
         self.state.table.release(x.id)
-        x.task = None
+        x.end_order()
         self.presence.place(x, here, step)
         x.stranded = False
         self.state.events.append(("robot-settled", {"robot": x.id, "node": x.node, "step": step}))

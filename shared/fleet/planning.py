@@ -21,6 +21,7 @@ takes which task is :mod:`chronofleet.shared.fleet.assignment`'s question, not t
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from collections.abc import Set as AbstractSet
 
@@ -29,7 +30,7 @@ from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
 from scipy.sparse.csgraph import breadth_first_order  # type: ignore[import-untyped]
 
 from chronofleet.shared.fleet.history import History
-from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, RobotRecord
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, VISIT_SPOTS, RobotRecord
 from chronofleet.shared.fleet.release_gate import ReleaseGate
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.walk import NodeWalk
@@ -85,13 +86,24 @@ class RobotPlanner:
         return min(MAX_DWELL, round(1.0 / max(record.pace, 1e-3)) - 1)
 
     def plan_idle_robot(self, robot: RobotRecord, order_id: str, goal: int, step: int, epoch: float,
-                        step_seconds: float, *, check_walls: bool = False) -> RobotPlan | None:
+                        step_seconds: float, *, check_walls: bool = False, visit: bool = False,
+                        max_steps: int | None = None) -> RobotPlan | None:
         """Plan idle ``robot`` from its parked node to ``goal``; reserve and return the plan message.
 
         Only an idle robot is ever planned: replacing an order the robot may already be driving
         (or may not have received yet) would free reservations it still needs.  With
         ``check_walls`` (a task that failed before) a search that must fail is not run:
         :meth:`walled_off` first.
+
+        With ``max_steps`` the plan takes at most that many steps from its departure, or none is
+        made (the detour limit, :data:`chronofleet.shared.fleet.records.DETOUR_FACTOR`).
+
+        With ``visit`` the robot does not park on ``goal``: it passes through it between the
+        robots planned through it, and drives on to park on one of the free spots nearest to it
+        (:meth:`_visit_then_park`); ``robot.visiting`` names the goal, and the robot's task is
+        done when it reports being there (:mod:`chronofleet.shared.fleet.progress`).  For a goal that
+        robots drive through until long after this robot could be there: parking on it would
+        wait for the last of them.
         """
         if not robot.idle:
             self.state.last_failure = f"robot {robot.id} already has order {robot.task}"
@@ -113,17 +125,22 @@ class RobotPlanner:
         saved = table.snapshot(robot.id)
         with table.quietly():  # nothing is let go unless the search finds a way (see below)
             table.release(robot.id)
-        result = self.search(self.state.space, self.state.table, robot.id, here, goal, start_step=depart,
-                            start_heading=robot.heading, expansion_budget=self.state.expansion_budget,
-                            dwell=self.dwell_of(robot))
-        self.state.counters.searches += 1
-        if result.path is None:  # the search failed (not result.ok)
-            self.state.counters.searches_failed += 1
-            self.state.last_failure = result.reason
+        if visit:
+            found = self._visit_then_park(robot, here, goal, depart, step)
+        else:  # within the step limit, if any: the best path that keeps to it, not the best path refused
+            found = self._search(robot, here, goal, depart, robot.heading,
+                                 horizon=None if max_steps is None else depart + max_steps)
+        if max_steps is not None and (found is None or len(found.positions) - 1 > max_steps):
+            self.state.counters.detours_refused += 1
+            if found is not None:
+                self.state.last_failure = (f"its way to {self.state.compiled.node_ids[goal]} takes "
+                                           f"{len(found.positions) - 1} steps, more than {max_steps}")
+            found = None
+        if found is None:
             with table.quietly():
                 table.put_back(robot.id, *saved)
             return None
-        path = TimedPath(step, [here] * self.state.lead_steps + result.path.positions)
+        path = TimedPath(step, [here] * self.state.lead_steps + found.positions)
         try:
             self.state.table.reserve(robot.id, path)
         except ReservationConflict as exc:
@@ -142,12 +159,53 @@ class RobotPlanner:
         robot.task, robot.plan, robot.plan_start = order_id, names, step
         robot.order_update += 1
         robot.progress_index, robot.released_index = 0, -1
+        robot.visiting = self.state.compiled.node_ids[goal] if visit else None
+        robot.goal_reached = False
         robot.released_index = self.gate.release_limit(robot, step)
         robot.heading = self._final_heading(names, robot.heading)
         self.state.counters.plans_sent += 1
         self.state.dirty_robots.add(robot.id)
         return RobotPlan.from_path(robot.id, order_id, robot.order_update, step, names, epoch, step_seconds,
                                    released_index=robot.released_index)
+
+    def _search(self, robot: RobotRecord, start: int, goal: int, depart: int, heading: float | None, *,
+                park: bool = True, horizon: int | None = None) -> TimedPath | None:
+        """The search for ``robot`` from ``start`` at step ``depart`` to ``goal`` (parking on it, or,
+        without ``park``, reaching it at all; by step ``horizon`` if given), counted; None if it
+        failed (its reason in ``state.last_failure``)."""
+        result = self.search(self.state.space, self.state.table, robot.id, start, goal, start_step=depart,
+                             start_heading=heading, expansion_budget=self.state.expansion_budget,
+                             dwell=self.dwell_of(robot), park_at_goal=park, horizon=horizon)
+        self.state.counters.searches += 1
+        if result.path is None:  # the search failed (not result.ok)
+            self.state.counters.searches_failed += 1
+            self.state.last_failure = result.reason
+            return None
+        return result.path
+
+    def _visit_then_park(self, robot: RobotRecord, start: int, goal: int, depart: int, step: int) -> TimedPath | None:
+        """A path that reaches ``goal`` as early as it can (between the robots planned through it)
+        and drives on to park on a free spot near it; None if there is no such path.
+
+        Two searches, one after the other: to the goal without parking, then from there (at the
+        step and heading it arrives with) to each of the :data:`VISIT_SPOTS` free spots nearest
+        to the goal (:meth:`free_spots`) until one can be reached.  The first search takes the
+        earliest arrival, which is not always one the robot can leave in time; the task is
+        then put off as before (the caller's affair).
+        """
+        to_goal = self._search(robot, start, goal, depart, robot.heading, park=False)
+        if to_goal is None:
+            return None
+        arrive = to_goal.first_step + len(to_goal.positions) - 1
+        names = [self.state.table.position_name(p) for p in to_goal.positions]
+        heading = self._final_heading(names, robot.heading)
+        for spot in self.free_spots(goal, step, avoid={goal}, count=VISIT_SPOTS):
+            on = self._search(robot, goal, spot, arrive, heading)
+            if on is not None:
+                self.state.counters.visits_planned += 1
+                return TimedPath(to_goal.first_step, to_goal.positions + on.positions[1:])
+        self.state.last_failure = f"no free spot near {self.state.compiled.node_ids[goal]} to park on after passing it"
+        return None
 
     def walled_off(self, robot: str, start: int, goal: int, depart: int) -> bool:
         """True if every way from ``start`` to ``goal`` runs through a node parked (or held) by
@@ -267,7 +325,8 @@ class RobotPlanner:
         waited = TimedPath(kept.first_step, kept.positions + [here] * (depart - since))
         self.state.table.release(r.id)
         self.state.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
-        goal = self.state.index(r.plan[-1]) if goal is None else goal
+        if goal is None:
+            goal = self.state.index(r.visiting if self.visit_ahead(r, index) and r.visiting else r.plan[-1])
         result = self.search(self.state.space, self.state.table, r.id, here, goal, start_step=depart,
                             expansion_budget=self.state.expansion_budget, dwell=self.dwell_of(r))
         if result.path is None:  # the search failed (not result.ok)
@@ -277,6 +336,15 @@ class RobotPlanner:
         self.state.table.reserve(r.id, TimedPath(kept.first_step, waited.positions + result.path.positions[1:]))
         tail = [self.state.table.position_name(p) for p in [here] * (depart - since) + result.path.positions[1:]]
         return r.plan[: index + 1] + tail
+
+    @staticmethod
+    def visit_ahead(r: RobotRecord, index: int) -> bool:
+        """Is ``r``'s visit (its task's goal, passed through) still ahead of its plan's ``index``?
+        Then a plan continued from there must go back to the goal, and parks on it (to the
+        spot beyond it would skip the goal: the task would be done where it never was)."""
+        if r.visiting is None or r.goal_reached:
+            return False
+        return not any(p.split("->")[0] == r.visiting for p in r.plan[r.progress_index: index + 1])
 
     def undo(self, saved: dict[str, TableSnapshot]) -> None:
         """Put every touched robot's reservations back exactly as they were (``table.snapshot``)."""
@@ -304,14 +372,21 @@ class RobotPlanner:
                   blocked: AbstractSet[int] = frozenset()) -> int | None:
         """Nearest node (in hops) where a robot could park from now on without bothering anyone;
         not one of ``avoid``, and not reached through ``blocked`` (where a robot stands)."""
+        return next(self.free_spots(start, step, avoid, blocked), None)
+
+    def free_spots(self, start: int, step: int, avoid: AbstractSet[int], blocked: AbstractSet[int] = frozenset(),
+                   count: int | None = None) -> Iterator[int]:
+        """The nodes :meth:`free_spot` would pick, nearest first (at most ``count`` of them)."""
         goals = self.queued_goals if self.queued_goals is not None else self.goals_of_queue()
         seen = {start} | set(blocked)
         frontier = deque([start])
-        while frontier:
+        found = 0
+        while frontier and (count is None or found < count):
             n = frontier.popleft()
             if n != start and n not in avoid and n not in goals and self.state.table.parked.get(n) is None \
                     and self.state.table.last_step_held_by_others(n, "") < step + self.state.lead_steps:
-                return n
+                found += 1
+                yield n
             for e in self.state.compiled.out_edges[n]:
                 v = int(self.state.compiled.edge_target[e])
                 if v not in seen:
@@ -349,7 +424,7 @@ class RobotPlanner:
                     avoid: AbstractSet[int] = frozenset(), keep: AbstractSet[str] = frozenset(),
                     depth: int = 0) -> list[Message]:
         """Move aside the idle robots parked on ``robot``'s free-map route to ``goal``."""
-        route = self._free_route(robot, goal)
+        route = self.free_route(robot, goal)
         keep_clear = set(avoid) | route | {self.state.index(robot.node)}
         keep = set(keep) | {robot.id}
         out: list[Message] = []
@@ -370,7 +445,7 @@ class RobotPlanner:
         rank = self.state.robot_rank()
         return sorted((robots[rid] for rid in found), key=lambda r: rank[r.id])
 
-    def _free_route(self, robot: RobotRecord, goal: int) -> set[int]:
+    def free_route(self, robot: RobotRecord, goal: int) -> set[int]:
         """The nodes of ``robot``'s cheapest route to ``goal`` on the empty map (followed down the
         cost-to-go; with a lower bound in place of the exact table, until it would come back to a
         state it has been in)."""

@@ -66,7 +66,7 @@ class Presence:
             # it comes back mid-order (its own restart): its plan is gone, plan its task again from here
             self.state.outbox += self.task_queue.hand_back(record, failed=f"robot {robot} restarted while executing it",
                                                            requeued=f"robot {robot} restarted; planned again")
-            record.task = None
+            record.end_order()
         self.history.remember(record, step)
         self.state.table.release(robot)
         self.place(record, n, step)

@@ -6,7 +6,8 @@ cannot be true (from the future, off the plan, beyond the release, faster than o
 step) is counted and, repeated, makes the robot count as silent.  A believed report advances the
 robot along its plan (which is what releases the robots that wait for it), measures its pace
 (the share of its chances to move that it took, which planning uses for slow robots), and at
-the plan's end finishes the task; a stranded robot that is back is settled by the fault policy.
+the plan's end finishes the task (or, on a plan that passes through the task's goal to park
+beyond it, the goal does: a *visit*); a stranded robot that is back is settled by the fault policy.
 A report also says which order the robot drives and how much of it it knows is released: a robot
 that missed a message is sent its order and release again (:meth:`ProgressReports.send_again_if_missed`).
 """
@@ -95,8 +96,12 @@ class ProgressReports:
             if record.stranded:
                 if record.progress_index >= record.released_index:
                     out += self.faults.settle(record, step)  # back, and done with what it was released for
-            elif record.progress_index == len(record.plan) - 1 and node == record.plan[-1]:
-                out += self._finish(record)
+            else:
+                if node == record.visiting and not record.goal_reached:
+                    record.goal_reached = True  # passed through its goal (a visit): its task is done here
+                    out += self._task_reached(record)
+                if record.progress_index == len(record.plan) - 1 and node == record.plan[-1]:
+                    out += self._finish(record)
         return out
 
     def send_again_if_missed(self, record: RobotRecord, step: int, order_id: str | None,
@@ -152,9 +157,9 @@ class ProgressReports:
 
         * Its step is at most :data:`FUTURE_STEPS` ahead of the coordinator's clock.
         * Counting its current order: the index is on the plan, never beyond what it was released
-          for, advanced by at most one entry per step since its last report (the leading waits
-          of a plan, which a robot that starts late skips, aside), and the reported node is the
-          plan's at that index (a lane's first node while on the lane).
+          for, not due after ``step``, advanced by at most one move per step since its last
+          report (a late robot passes its plan's waits at once), and the reported node is the plan's at that index (a lane's
+          first node while on the lane).
         * Otherwise (no order, another order, no index) it stands where the coordinator has it.
         """
         if now is not None and step > now + FUTURE_STEPS:
@@ -169,18 +174,26 @@ class ProgressReports:
             return f"plan index {plan_index} is not on its plan of {last + 1} entries"
         if record.released_index >= 0 and plan_index > record.released_index:
             return f"plan index {plan_index} is beyond its release ({record.released_index})"
-        start = record.progress_index
-        if start == 0:
-            while start < last and record.plan[start + 1] == record.plan[0]:
-                start += 1  # the leading waits: a plan that reaches a robot late starts after them
+        if record.plan_start + plan_index > step + 1:
+            return f"plan index {plan_index} is due at step {record.plan_start + plan_index}, after step {step}"
         elapsed = step - record.last_progress_step if record.last_progress_step >= 0 else last
-        if plan_index - start > max(elapsed, 0):
-            return (f"plan index {plan_index} is {plan_index - record.progress_index} entries on from "
+        moves = self._moves_between(record, record.progress_index, plan_index)
+        if moves > max(elapsed, 0):
+            return (f"plan index {plan_index} is {moves} moves on from "
                     f"{record.progress_index} in {max(elapsed, 0)} steps")
         expected = self._node_at(record, plan_index)
         if node != expected:
             return f"it reports {node} but plan index {plan_index} is at {expected}"
         return None
+
+    @staticmethod
+    def _moves_between(record: RobotRecord, start: int, end: int) -> int:
+        """How many entries of ``record``'s plan after ``start`` up to ``end`` are a step of driving
+        (they change its position, or are on a lane, where every step is one):
+        a robot makes one move a step at most, and passes its plan's waits at once when it is
+        late (a wait only lets others pass first, and the release gate orders it behind them)."""
+        plan = record.plan
+        return sum(1 for i in range(start + 1, end + 1) if plan[i] != plan[i - 1] or "->" in plan[i])
 
     def _observe_pace(self, record: RobotRecord, before: int, step: int, released: int) -> None:
         """Count whether the robot took its chance to move at ``step``: it knew it was released
@@ -201,8 +214,15 @@ class ProgressReports:
             record.pace += PACE_SMOOTHING * ((record.progress_index > before) - record.pace)
 
     def _finish(self, record: RobotRecord) -> list[Message]:
-        """``record`` has reached its plan's end: it is idle again, and its task is done, or, if
-        errands are left, queued for the next one with ``record`` (it belongs to it from now on)."""
+        """``record`` has reached its plan's end: it is idle again, and its task is reached (unless
+        it was on the way, a visit)."""
+        out = [] if record.goal_reached else self._task_reached(record)
+        record.end_order()
+        return out
+
+    def _task_reached(self, record: RobotRecord) -> list[Message]:
+        """``record`` has reached its task's goal: the task is done, or, if errands are left, queued
+        for the next one with ``record`` (it belongs to it from now on)."""
         out: list[Message] = []
         task = self.state.tasks.get(record.task or "")
         if task is not None and task.assigned == record.id and task.state in ("planned", "active"):
@@ -219,5 +239,4 @@ class ProgressReports:
                 self.state.counters.tasks_done += 1
                 self.state.counters.errands_done += 1
             out.append(self.task_queue.status(task))
-        record.task = None
         return out

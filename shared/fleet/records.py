@@ -58,6 +58,47 @@ would be this short (the goal-wait deferral, :mod:`chronofleet.shared.fleet.assi
 Measured on the pure fleet model (200 robots on warehouse-large, one open random task per
 robot): planning such waits into the paths made 40 % of every task's time a wait, and the waiting
 robots held aisles that later plans had to wait for in turn (bench/results/fleet_throughput.md)."""
+DETOUR_FACTOR = 1.1
+"""A task's plan may take at most this many times the steps of its robot's cheapest route on the
+free map (its cost over the cheapest cost of a step), plus :data:`DETOUR_SLACK_STEPS`, waits
+included: a path found that is longer is not taken, and the task is tried again as after a
+failed search (the next try picks another robot first, or finds the way clear).  In a busy
+fleet the search finds *some* path almost always, and the worst are ruinous: on warehouse-large
+with 200 robots, a trip of 11 steps planned as 167 moves around the shelves, because two robots
+parked in its aisle (the table knows no end to a park: the robot that finished there may leave
+in the next step).  Such a plan keeps its robot for all that time and holds nodes far ahead
+that later plans wait and detour for in turn: reservations ran 150-250 steps ahead of the clock
+and the throughput fell step after step.  Measured on the pure fleet model (``python -m
+chronofleet.bench.fleet_throughput --methods in-order --runs A``, 200 robots, 10 % stalls, 500
+steps, seeds 1-6; bench/results/fleet_throughput.md): tasks per 100 steps mean 526 with no limit,
+599 with twice the route plus 10 steps (for the first 3 tries), 761 for the first 10 tries
+(and visits limited too), 908 with 1.25 times plus 4 for the first 30, 976 with 1.1 times plus 2
+(no task failed); 978 with exactly the route plus 2, with one run much lower."""
+DETOUR_SLACK_STEPS = 2
+"""Steps a plan may take beyond :data:`DETOUR_FACTOR` times its free route (a wait or two)."""
+DETOUR_TRIES = 30
+"""The detour limit holds for a task's first this many tries; after them, any path found is taken
+(a task whose every way is long must still be done, and fails only after ``max_plan_attempts``)."""
+VISIT_AFTER_STEPS = 25
+"""A task put off for its goal (:data:`GOAL_WAIT_DEFER_STEPS`) this many steps ago, whose goal robots
+still drive through for long, is planned as a *visit* if it can be: its robot passes through the
+goal between them (the task is done there) and drives on to park on a free spot near it, instead
+of waiting for the goal to be free for good.  Not at once: a task put off keeps its robot free
+for other tasks, and most goals are free again within a few steps, while a visit keeps the robot
+busy on its way to park and threads it through traffic that its stalls then hold up.  Measured
+on the pure fleet model (``python -m chronofleet.bench.fleet_throughput --methods in-order --runs
+A --seed 1 2 3 4 5``, 200 robots, 10 % stalls): tasks per 100 steps median 492 without visits,
+488 for seed 1 with visits at once, 576 (mean 566) after 25 steps, 551 after 35, 560 after 50
+(instead of planning the wait, bench/results/fleet_throughput.md)."""
+VISIT_SLACK_STEPS = 10
+"""A visit's plan (to the goal and on to a spot to park) may take :data:`DETOUR_FACTOR` times the
+free route to the goal plus this many steps (the way on to park), or it is not taken (the task is
+put off as before).  Without it, visits were the longest plans of all (a median of 29 steps, 266
+at most, five times their free routes in all) and cost throughput."""
+VISIT_SPOTS = 3
+"""A visit (a goal that robots drive through, passed through instead of parked on) tries this
+many of the free spots nearest the goal to park on afterwards before it gives up
+(:meth:`chronofleet.shared.fleet.planning.RobotPlanner.plan_idle_robot`)."""
 GOAL_DEFER_MAX_STEPS = 50
 """A deferred task is looked at again once its wait would be short; if robots planned through the
 goal meanwhile make it long again, it is put off again only within this many steps of its first
@@ -91,6 +132,9 @@ class RobotRecord:
     implausible_step: int = -1       # the last step an implausible report counted for
     located: bool = True             # False: another robot stands where it was last known; it must announce
     reporting: bool = True           # it has reported progress since it announced
+    visiting: str | None = None      # its task's goal, when the plan passes through it and drives on to
+    #                                  park elsewhere (a visit: the task is done there); None: the plan's end
+    goal_reached: bool = False       # the visit is made: the rest of the plan only parks it
 
     @property
     def available(self) -> bool:
@@ -101,6 +145,10 @@ class RobotRecord:
     @property
     def idle(self) -> bool:
         return self.task is None
+
+    def end_order(self) -> None:
+        """It has no order any more (done, or let go): idle."""
+        self.task, self.visiting, self.goal_reached = None, None, False
 
     @property
     def arrival_step(self) -> int:
@@ -152,6 +200,8 @@ class FleetCounters:
     searches_skipped: int = 0         # searches not run: the goal was walled off by parked robots
     retries_skipped: int = 0          # a failed task passed over: nothing that could change its answer changed
     tasks_deferred: int = 0           # tries put off: the goal is driven through until long after the robot could be there
+    visits_planned: int = 0           # tasks planned to pass through such a goal and park beyond it instead
+    detours_refused: int = 0          # tries with no path within the task's step limit (the detour limit)
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1

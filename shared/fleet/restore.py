@@ -80,7 +80,7 @@ class Restore:
                 self.task_queue.hand_back(
                     record, failed=f"robot {record.id}'s saved plan could not be restored",
                     requeued=f"robot {record.id}'s saved plan could not be restored; planned again")
-                record.task = None
+                record.end_order()
             n = self.state.index(record.node)
             park = self.state.table.parked_by_other(n, record.id)
             if park is not None:
@@ -95,7 +95,7 @@ class Restore:
         def waiting(t: TaskRecord) -> bool:  # queued: not given to a robot yet, or between two errands
             holder = self.state.robots.get(t.assigned or "")
             return t.state == "accepted" or (t.errand > 0 and t.state in ("planned", "active")
-                                             and (holder is None or holder.task != t.id))
+                                             and (holder is None or holder.task != t.id or holder.goal_reached))
         self.state.queue = [t.id for t in sorted(self.state.tasks.values(), key=lambda t: t.sequence) if waiting(t)]
         self.state.sequence = itertools.count(max((t.sequence for t in self.state.tasks.values()), default=0) + 1)
         aside = [int(r.task[len(ASIDE_PREFIX):]) for r in self.state.robots.values()

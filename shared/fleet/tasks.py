@@ -98,8 +98,8 @@ class TaskQueue:
         reason; nothing if ``r`` no longer holds it.  ``r``'s order itself is the caller's affair
         (a robot cut short keeps driving it to where it now ends)."""
         task = self.state.tasks.get(r.task or "")
-        if task is None or task.state not in ("planned", "active") or task.assigned != r.id:
-            return []
+        if task is None or task.state not in ("planned", "active") or task.assigned != r.id or r.goal_reached:
+            return []  # (a robot that has made its visit only drives on to park: the task is done with it)
         if task.robot == r.id:
             task.state, task.reason = "failed", failed
         else:
