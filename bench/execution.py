@@ -614,6 +614,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--daemon-log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--replan-delay", type=int, help="the daemon's --replan-delay (default: the daemon's)")
     p.add_argument("--retry-backoff", type=int, help="the daemon's --retry-backoff (default: the daemon's)")
+    p.add_argument("--detour-limit", type=float, help="the daemon's --detour-limit (default: the daemon's; 0: none)")
     p.add_argument("--daemon-profile", action="store_true",
                    help="profile the daemon's event loop: coordinator.prof in each run's folder (use --workdir)")
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
@@ -649,7 +650,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         for spec in plan_runs(args):
             print(f"run {spec.describe()} ...", flush=True)
             extra = tuple(part for flag, value in (("--replan-delay", args.replan_delay),
-                                                   ("--retry-backoff", args.retry_backoff)) if value is not None
+                                                   ("--retry-backoff", args.retry_backoff),
+                                                   ("--detour-limit", args.detour_limit)) if value is not None
                           for part in (flag, str(value)))
             r = run_one(spec, workdir, args.daemon_log_level, profile=args.daemon_profile, daemon_args=extra)
             print(f"  done {r.done_in_window} tasks in {r.window_steps} steps, executed conflicts "

@@ -172,7 +172,8 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
     fleet.assignment.deferral = deferral
     fleet.assignment.shadow_late = shadow_late
     fleet.assignment.visits = visits
-    fleet.assignment.detour_limit = detours
+    if not detours:
+        fleet.assignment.detour_factor = 0.0
     feed = OpenTasksFeed(list(graph.nodes), open_tasks, seed)
     where: dict[str, tuple[str, int]] = {}  # robot -> (node, step) when its last task was planned
     goal_held: dict[str, int] = {}  # task -> the last step another robot held its goal when it was planned

@@ -44,7 +44,7 @@ from chronofleet.coordinator.store import Store
 from chronofleet.coordinator.zenoh_io import FastLane, Incoming, LoopBridge, reply, reply_error
 from chronofleet.files.logs import FORMATS, EventLog, default_format
 from chronofleet.shared import protocol
-from chronofleet.shared.fleet import Fleet
+from chronofleet.shared.fleet import DETOUR_FACTOR, DETOUR_TRIES, Fleet
 from chronofleet.shared.fleet.assignment import ROUND_REUSE_S
 from chronofleet.shared.planners.safe_interval_search import warm_up as warm_up_search
 from chronofleet.shared.graph import Graph
@@ -110,6 +110,7 @@ class DaemonSettings:
     strand_after_s: float = 10.0    # a robot lost mid-plan this long is routed around
     replan_delay_steps: int = 8     # re-time a slow robot this many steps late (0: never)
     retry_backoff_steps: int = 1    # longest wait before a task that failed to plan is tried again
+    detour_factor: float = DETOUR_FACTOR  # a plan takes at most this times its free route's steps (0: no limit)
     collector: str = "frozen"       # python, frozen or settled: what start-up's heap and full collections get (coordinator/collector.py)
 
 
@@ -164,7 +165,8 @@ class Coordinator:
         strand_after = max(settings.progress_timeout_steps, math.ceil(settings.strand_after_s / settings.step_seconds))
         self.fleet = Fleet(graph, lead_steps=settings.lead_steps, history_steps=settings.history_steps,
                            strand_after_steps=strand_after, replan_delay_steps=settings.replan_delay_steps,
-                           retry_backoff_steps=settings.retry_backoff_steps, require_presence=True)
+                           retry_backoff_steps=settings.retry_backoff_steps, require_presence=True,
+                           detour_factor=settings.detour_factor)
         # the data folder is opened in _serve, once the session is up: a start that fails on its
         # endpoint writes nothing; reset_state (--reset-state) moves the old state aside first
         self.store: Store | None = None
@@ -1057,6 +1059,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--retry-backoff", type=int, default=1, metavar="STEPS",
                         help="a task that failed to plan is tried again after 1, 2, 4, ... steps, at most "
                              "STEPS (default 1: every step)")
+    parser.add_argument("--detour-limit", type=float, default=DETOUR_FACTOR, metavar="FACTOR",
+                        help=f"a task's plan may take at most FACTOR times the steps of its robot's free route "
+                             f"(plus 2, and the wait for its goal); with no such path the task is tried again "
+                             f"later, for its first {DETOUR_TRIES} tries (default {DETOUR_FACTOR}; 0: take any path "
+                             f"found: planned sooner, fewer tasks done; see docs/planning.md)")
     parser.add_argument("--planning-slice", type=float, default=5.0, metavar="MS",
                         help="plan for about this long at a time before handling what arrived meanwhile "
                              "(default 5 ms; a slice ends after the task that passes it)")
@@ -1085,9 +1092,12 @@ def run_from_args(args) -> int:
         raise UsageError(f"--step-seconds must be a positive number of seconds, got {args.step_seconds}")
     for option, value, least in (("--lead-steps", args.lead_steps, 0), ("--progress-timeout", args.progress_timeout, 1),
                                  ("--strand-after", args.strand_after, 0), ("--replan-delay", args.replan_delay, 0),
-                                 ("--retry-backoff", args.retry_backoff, 1), ("--planning-slice", args.planning_slice, 0)):
+                                 ("--retry-backoff", args.retry_backoff, 1), ("--planning-slice", args.planning_slice, 0),
+                                 ("--detour-limit", args.detour_limit, 0)):
         if not (value >= least and math.isfinite(value)):
             raise UsageError(f"{option} must be at least {least}, got {value}")
+    if 0 < args.detour_limit < 1:
+        raise UsageError(f"--detour-limit must be 0 (no limit) or at least 1 (the free route itself), got {args.detour_limit}")
     if args.reset_state and not args.data:
         raise UsageError("--reset-state needs --data DIR: the folder whose state to move aside")
     graph = load_map(args.map, eight_connected=args.eight_connected, level=args.level)
@@ -1100,7 +1110,7 @@ def run_from_args(args) -> int:
                               lead_steps=args.lead_steps, progress_timeout_steps=args.progress_timeout,
                               strand_after_s=args.strand_after, replan_delay_steps=args.replan_delay,
                               retry_backoff_steps=args.retry_backoff, planning_slice_s=args.planning_slice / 1000.0,
-                              collector=args.collector)
+                              collector=args.collector, detour_factor=args.detour_limit)
     log = EventLog(args.log_level, format=args.log_format or default_format(), component="coordinator")
     coordinator = Coordinator(graph, keys, config, settings, log, reset_state=args.reset_state)
     if not args.profile:

@@ -188,6 +188,8 @@ def test_coordinator_option_mistakes(tmp_path):
     one_line_error(coordinator("--map", figure1, "--reset-state"), "--reset-state needs --data")
     one_line_error(coordinator("--map", figure1, "--step-seconds", "0"), "--step-seconds must be a positive")
     one_line_error(coordinator("--map", figure1, "--retry-backoff", "0"), "--retry-backoff must be at least 1, got 0")
+    one_line_error(coordinator("--map", figure1, "--detour-limit", "0.5"), "--detour-limit must be 0 (no limit) or at least 1")
+    one_line_error(coordinator("--map", figure1, "--detour-limit", "-1"), "--detour-limit must be at least 0, got -1")
     one_line_error(coordinator("--map", figure1, "--listen", "nowhere"), "--listen nowhere: Endpoints must be of the form")
     one_line_error(coordinator("--map", figure1, "--config", str(tmp_path / "none.json5")),
                    f"--config {tmp_path / 'none.json5'}", "No such file")

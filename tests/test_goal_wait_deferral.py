@@ -12,6 +12,7 @@ from __future__ import annotations
 from chronofleet.shared.fleet import Fleet
 from chronofleet.shared.fleet import assignment
 from chronofleet.shared.fleet.records import GOAL_WAIT_DEFER_STEPS
+from chronofleet.shared.audit import audit_plan
 from chronofleet.shared.graph import grid_from_passable
 from chronofleet.shared.protocol import DEFERRED_REASON, TaskRequest, TaskStatus
 
@@ -165,3 +166,28 @@ def test_a_task_put_off_for_long_passes_through_its_goal_and_its_robot_parks_bey
     assert done_at == fleet.tasks["park"].planned_arrival
     assert side.idle and side.node != GOAL and fleet.counters.tasks_done == 1
     assert fleet.table.parked_node_of("side") == fleet.compiled.node_index[side.node]
+
+
+def test_within_the_detour_limit_robots_in_the_way_make_way_and_without_it_the_robot_goes_round():
+    """Two idle robots stand in a corridor between a robot and its goal: the only free way is round
+    the block (12 moves for a trip of 8).  With the limit (shared/fleet/records.py DETOUR_FACTOR)
+    that path is not taken: the two are moved aside, off the corridor, and the robot drives
+    straight; without it the robot goes round."""
+    passable = [[True] * 9, [True, False, False, False, False, False, False, False, True], [True] * 9]
+    for factor in (1.1, 0.0):
+        fleet = Fleet(grid_from_passable(passable, name="block"), detour_factor=factor)
+        fleet.assignment.shadow_late = False
+        for robot, node in (("a", "3,0"), ("b", "5,0"), ("worker", "0,0")):
+            fleet.announce(robot, node, None, 0)
+        fleet.submit(TaskRequest(id="go", goal="8,0", robot="worker"), 1)
+        out = fleet.tick(1, EPOCH, DT)
+        assert planned_at(out, "go")
+        worker = fleet.robots["worker"].plan
+        if factor:
+            assert fleet.counters.detours_refused == 1 and fleet.counters.aside_moves == 2
+            assert all(p.endswith(",0") for p in worker)  # straight along the corridor
+            assert all(fleet.robots[r].plan[-1].endswith(",2") or fleet.robots[r].plan[-1] == "8,1" for r in "ab")
+        else:
+            assert fleet.counters.detours_refused == 0 and fleet.counters.aside_moves == 0
+            assert "4,2" in worker  # round the block
+        assert audit_plan(fleet.graph, fleet.timeline_document("block", 0)).ok

@@ -76,9 +76,9 @@ from chronofleet.shared.fleet.lateness import LateShadows
 from chronofleet.shared.fleet.planning import RobotPlanner
 from chronofleet.shared.fleet.presence import Presence
 from chronofleet.shared.fleet.progress import ProgressReports
-from chronofleet.shared.fleet.records import (ASIDE_PREFIX, DEADLOCK_STEPS, FUTURE_STEPS, IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH,
-                                  MAX_DWELL, PACE_SMOOTHING, RESEND_STEPS, SLOW_PACE, STALE_STEPS, FleetCounters,
-                                  RobotRecord, TaskRecord)
+from chronofleet.shared.fleet.records import (ASIDE_PREFIX, DEADLOCK_STEPS, DETOUR_FACTOR, DETOUR_TRIES, FUTURE_STEPS,
+                                  IMPLAUSIBLE_LIMIT, MAX_ASIDE_DEPTH, MAX_DWELL, PACE_SMOOTHING, RESEND_STEPS, SLOW_PACE,
+                                  STALE_STEPS, FleetCounters, RobotRecord, TaskRecord)
 from chronofleet.shared.fleet.release_gate import ReleaseGate
 from chronofleet.shared.fleet.restore import Restore
 from chronofleet.shared.fleet.state import FleetState
@@ -89,7 +89,7 @@ from chronofleet.shared.reservations import ReservationTable
 from chronofleet.shared.search_space import SearchSpace
 
 __all__ = [
-    "ASIDE_PREFIX", "DEADLOCK_STEPS", "FUTURE_STEPS", "IMPLAUSIBLE_LIMIT", "MAX_ASIDE_DEPTH", "MAX_DWELL",
+    "ASIDE_PREFIX", "DEADLOCK_STEPS", "DETOUR_FACTOR", "DETOUR_TRIES", "FUTURE_STEPS", "IMPLAUSIBLE_LIMIT", "MAX_ASIDE_DEPTH", "MAX_DWELL",
     "PACE_SMOOTHING", "RESEND_STEPS", "SLOW_PACE", "STALE_STEPS", "Fleet", "FleetCounters", "FleetState", "RobotRecord", "TaskRecord",
 ]
 
@@ -101,7 +101,7 @@ class Fleet:
                  history_steps: int = 32, max_plan_attempts: int = 100, gap: int = 1,
                  expansion_budget: int = 30_000, strand_after_steps: int = 100, replan_delay_steps: int = 0,
                  retry_backoff_steps: int = 1, require_presence: bool = False, heuristic: str = "auto",
-                 heuristic_weight: float = 1.0):
+                 heuristic_weight: float = 1.0, detour_factor: float = DETOUR_FACTOR):
         self.state = state = FleetState(
             graph, cost_model, lead_steps=lead_steps, history_steps=history_steps,
             max_plan_attempts=max_plan_attempts, gap=gap, expansion_budget=expansion_budget,
@@ -116,6 +116,7 @@ class Fleet:
         self.faults = FaultPolicy(state, self.task_queue, self.history, self.planner, self.presence)
         self.progress_reports = ProgressReports(state, self.task_queue, self.faults)
         self.assignment = Assignment(state, self.task_queue, self.planner)
+        self.assignment.detour_factor = detour_factor  # a plan's most steps over its free route's (0: no limit)
         self.deadlocks = DeadlockBreaker(state, self.task_queue, self.planner, self.gate)
         self.restorer = Restore(state, self.task_queue, self.history, self.presence)
         self.late_shadows = LateShadows()  # late robots where they may still be, for the searches

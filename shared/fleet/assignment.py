@@ -139,7 +139,7 @@ class Assignment:
         self.shadow_late = True
         self.deferral = True  # False: plan a goal's wait into the path at once (to measure the deferral against)
         self.visits = True  # False: never pass through a goal that robots drive through (to measure visits against)
-        self.detour_limit = True  # False: take whatever path the search finds (to measure the limit against)
+        self.detour_factor = DETOUR_FACTOR  # 0: take whatever path the search finds (the daemon's --detour-limit)
         # task -> (the step of its first deferral, the step before which it is not looked at again):
         # derived, not saved (after a restart a task is simply looked at again)
         self.deferred: dict[str, tuple[int, int]] = {}
@@ -595,8 +595,8 @@ class Assignment:
         cheapest route's cost on the free map, counted in the cheapest steps, times the factor,
         plus ``slack``, plus the wait for the goal that no plan can avoid (robots planned through
         it earlier: at most :data:`GOAL_WAIT_DEFER_STEPS`, or the task would be put off); None
-        without the limit (``detour_limit`` off, or no route at all)."""
-        if not self.detour_limit:
+        without the limit (``detour_factor`` 0, or no route at all)."""
+        if not self.detour_factor:
             return None
         space, state = self.state.space, self.state
         cost = float(space.cost_to_go(goal)[self._search_state(robot)])
@@ -605,7 +605,7 @@ class Assignment:
         steps = cost / space.min_step_cost
         last_held = state.table.last_step_held_by_others(goal, robot.id)
         goal_wait = max(0.0, last_held + state.table.gap + 1 - (step + state.lead_steps + steps)) if last_held >= 0 else 0.0
-        return int(DETOUR_FACTOR * steps + goal_wait) + slack
+        return int(self.detour_factor * steps + goal_wait) + slack
 
     def _goal_wait(self, robot: RobotRecord, goal: int, step: int) -> tuple[float, int] | None:
         """``(wait, last_held)`` if ``robot`` would have to wait more than

@@ -30,7 +30,7 @@ from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
 from scipy.sparse.csgraph import breadth_first_order  # type: ignore[import-untyped]
 
 from chronofleet.shared.fleet.history import History
-from chronofleet.shared.fleet.records import ASIDE_PREFIX, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, VISIT_SPOTS, RobotRecord
+from chronofleet.shared.fleet.records import ASIDE_PREFIX, ASIDE_SPOTS, MAX_ASIDE_DEPTH, MAX_DWELL, SLOW_PACE, VISIT_SPOTS, RobotRecord
 from chronofleet.shared.fleet.release_gate import ReleaseGate
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.walk import NodeWalk
@@ -396,7 +396,7 @@ class RobotPlanner:
 
     def move_aside(self, robot: RobotRecord, step: int, epoch: float, step_seconds: float,
                    avoid: AbstractSet[int], keep: AbstractSet[str], depth: int = 0) -> list[Message] | None:
-        """Send idle ``robot`` to the nearest free spot outside ``avoid``.
+        """Send idle ``robot`` to the nearest free spot outside ``avoid`` it can reach (of :data:`ASIDE_SPOTS`).
 
         ``keep`` are robots that must not be moved on the way (the one being planned): a robot
         gets at most one new order per planning round, so no order ever replaces another one
@@ -404,11 +404,18 @@ class RobotPlanner:
         """
         if not robot.available:
             return None
-        spot = self.free_spot(self.state.index(robot.node), step, avoid)
-        if spot is None:
+        # not through where the robots it makes way for stand: they do not move for it
+        kept = {n for n in (self.state.table.parked_node_of(k) for k in keep) if n is not None}
+        spots = list(self.free_spots(self.state.index(robot.node), step, avoid, kept, count=ASIDE_SPOTS))
+        if not spots:
             return None
         order = f"{ASIDE_PREFIX}{next(self.state.aside_ids)}"
-        plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds)
+        plan = None
+        for spot in spots:  # the nearest may be out of reach (behind robots planned through)
+            plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds)
+            if plan is not None:
+                break
+        spot = spots[0]
         out: list[Message] = []
         if plan is None and depth + 1 < MAX_ASIDE_DEPTH:
             # boxed in by other idle robots (a row of parked robots in an aisle): they go first

@@ -104,6 +104,10 @@ GOAL_DEFER_MAX_STEPS = 50
 goal meanwhile make it long again, it is put off again only within this many steps of its first
 deferral, then planned with the wait: a goal that robots keep driving through must not starve
 its task."""
+ASIDE_SPOTS = 3
+"""A robot moved aside tries the free spots nearest to it, up to this many, until one can be
+reached: the nearest may lie behind the robot it makes way for (which must not be moved), and
+with the detour limit a robot that could not make way walled a task's only short way off."""
 MAX_ASIDE_DEPTH = 3
 """How deep moving aside may chain: a robot boxed in by idle robots has them move first."""
 
