@@ -56,9 +56,16 @@ every robot are not made again before every slice:
    warehouse-large, 500 steps): tasks per 100 steps from 376-435 to 677-718 without stalls, and
    from 270-281 to 449-458 with 10 % stalls; the waits no longer pile up (plans that waited for
    goals held aisles that later plans waited for in turn), and the robots left free make a pool
-   from which the nearest to a new goal is much nearer (a free route of 5-6 steps instead of 13-15).  A task that cannot be planned is gated, and tried again at the soonest after 1, 2,
-   4, ... steps (at most ``retry_backoff_steps``); it fails after ``max_plan_attempts`` tries,
-   with the reason of the last search.
+   from which the nearest to a new goal is much nearer (a free route of 5-6 steps instead of 13-15).
+   A task put off for :data:`VISIT_AFTER_STEPS` is looked at again by then and, if it can be,
+   planned as a **visit**: its robot passes through the goal between the robots planned through
+   it and parks beyond (:meth:`RobotPlanner.plan_idle_robot`).  Every plan of a task keeps to the
+   **detour limit** (:meth:`Assignment._step_limit`, :data:`DETOUR_FACTOR`) for the task's first
+   :data:`DETOUR_TRIES` tries: a path far longer than the robot's free route is not taken, the
+   try fails, and the next round tries again (idle robots in the way are moved aside first, as
+   after any failed search).  A task that cannot be planned is gated, and tried again at the
+   soonest after 1, 2, 4, ... steps (at most ``retry_backoff_steps``); it fails after
+   ``max_plan_attempts`` tries, with the reason of the last search.
 """
 
 from __future__ import annotations
