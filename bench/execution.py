@@ -323,6 +323,9 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
                         except (TimeoutError, RuntimeError):
                             pass
                     result.warmup_seconds = time.monotonic() - t_warm
+                    # the bound is the window's: a long warm-up must not use it up (it once did, in
+                    # 240 s, and the window then measured a fleet running out of tasks)
+                    feeder.max_tasks = feeder.put + open_tasks * 2 + spec.steps * spec.robots // 10
                 status = _status(dispatcher, keys, result.status_rtt_ms)
                 start_step, t0 = status["step"], time.perf_counter()
                 cpu0 = proc_cpu_seconds(daemon.pid)
