@@ -562,16 +562,17 @@ class Assignment:
                 return None  # no free spot for the blocker: one may open anywhere
             out += aside
         plan = None
-        goal_wait = self._goal_wait(robot, goal, step)
-        if goal_wait is not None:  # robots drive through the goal until long after this one could be there
+        route = self._route(robot, goal, step)
+        if route is not None and route.goal_wait > GOAL_WAIT_DEFER_STEPS and (self.deferral or self.visits):
+            # robots drive through the goal until long after this one could be there
             if self.visits and step - self.deferred.get(task.id, (step, step))[0] >= VISIT_AFTER_STEPS:
                 # put off for long already: pass through it between them, and park beyond it
                 plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds, visit=True,
-                                                    max_steps=self._step_limit(robot, goal, step, VISIT_SLACK_STEPS))
-            deferral = None if plan is not None else self._defer_for_goal(task, step, *goal_wait)
+                                                    max_steps=self._step_limit(route, VISIT_SLACK_STEPS))
+            deferral = None if plan is not None else self._defer_for_goal(task, step, route)
             if deferral is not None:
                 return out + deferral or None
-        limit = self._step_limit(robot, goal, step, DETOUR_SLACK_STEPS) if task.attempts < DETOUR_TRIES else None
+        limit = self._step_limit(route, DETOUR_SLACK_STEPS) if task.attempts < DETOUR_TRIES else None
         if plan is None:
             plan = self.planner.plan_idle_robot(robot, task.id, goal, step, epoch, step_seconds,
                                                 check_walls=task.attempts > 0, max_steps=limit)
@@ -597,26 +598,9 @@ class Assignment:
         out.append(self.task_queue.status(task))
         return out
 
-    def _step_limit(self, robot: RobotRecord, goal: int, step: int, slack: int) -> int | None:
-        """The most steps a plan of ``robot`` to ``goal`` may take (:data:`DETOUR_FACTOR`): its
-        cheapest route's cost on the free map, counted in the cheapest steps, times the factor,
-        plus ``slack``, plus the wait for the goal that no plan can avoid (robots planned through
-        it earlier: at most :data:`GOAL_WAIT_DEFER_STEPS`, or the task would be put off); None
-        without the limit (``detour_factor`` 0, or no route at all)."""
-        if not self.detour_factor:
-            return None
-        space, state = self.state.space, self.state
-        cost = float(space.cost_to_go(goal)[self._search_state(robot)])
-        if cost == INF:
-            return None  # the search says why
-        steps = cost / space.min_step_cost
-        last_held = state.table.last_step_held_by_others(goal, robot.id)
-        goal_wait = max(0.0, last_held + state.table.gap + 1 - (step + state.lead_steps + steps)) if last_held >= 0 else 0.0
-        return int(self.detour_factor * steps + goal_wait) + slack
-
-    def _goal_wait(self, robot: RobotRecord, goal: int, step: int) -> tuple[float, int] | None:
-        """``(wait, last_held)`` if ``robot`` would have to wait more than
-        :data:`GOAL_WAIT_DEFER_STEPS` for the goal on any route, to park on it; else None.
+    def _route(self, robot: RobotRecord, goal: int, step: int) -> "_Route | None":
+        """``robot``'s cheapest route to ``goal`` on the free map, and the wait for the goal that no
+        plan of it can avoid; None if there is no route (the search says why).
 
         A robot may park on the goal only after the last step another robot is planned on it
         (``last_held``), and, with no following, not at the step right after.  It can be there at
@@ -624,28 +608,33 @@ class Assignment:
         which are at most that route's cost over the cheapest cost of a step: so any plan waits
         at least the difference (a lower bound; the search may find it must wait more, never less).
         """
-        if not (self.deferral or self.visits):
-            return None
-        state = self.state
-        last_held = state.table.last_step_held_by_others(goal, robot.id)
-        if last_held < 0:
-            return None
-        space = state.space
+        space, state = self.state.space, self.state
         cost = float(space.cost_to_go(goal)[self._search_state(robot)])
         if cost == INF:
-            return None  # the search says why
-        earliest = step + state.lead_steps + cost / space.min_step_cost
-        wait = last_held + state.table.gap + 1 - earliest
-        return (wait, last_held) if wait > GOAL_WAIT_DEFER_STEPS else None
+            return None
+        steps = cost / space.min_step_cost
+        last_held = state.table.last_step_held_by_others(goal, robot.id)
+        wait = last_held + state.table.gap + 1 - (step + state.lead_steps + steps) if last_held >= 0 else 0.0
+        return _Route(steps, max(0.0, wait), last_held)
 
-    def _defer_for_goal(self, task: TaskRecord, step: int, wait: float, last_held: int) -> list[Message] | None:
-        """Put ``task`` off: its robot would have to wait ``wait`` steps, more than
-        :data:`GOAL_WAIT_DEFER_STEPS`, for the goal (:meth:`_goal_wait`, pass 3 of the module's
-        doc); None if it is not put off after all (no deferral, or put off for long enough).  The
+    def _step_limit(self, route: "_Route | None", slack: int) -> int | None:
+        """The most steps a plan along ``route`` may take (:data:`DETOUR_FACTOR`): the route's
+        steps times the factor, plus ``slack``, plus the goal's wait that no plan can avoid (at
+        most :data:`GOAL_WAIT_DEFER_STEPS`, or the task would be put off); None without the limit
+        (``detour_factor`` 0, or no route at all)."""
+        if not self.detour_factor or route is None:
+            return None
+        return int(self.detour_factor * route.steps + route.goal_wait) + slack
+
+    def _defer_for_goal(self, task: TaskRecord, step: int, route: "_Route") -> list[Message] | None:
+        """Put ``task`` off: its robot would have to wait ``route.goal_wait`` steps, more than
+        :data:`GOAL_WAIT_DEFER_STEPS`, for the goal (:meth:`_route`, pass 3 of the module's doc);
+        None if it is not put off after all (no deferral, or put off for long enough).  The
         first time a task is put off, its status says so (``accepted``, reason ``deferred: ...``:
         whoever waits for the task sees why it is not planned yet); the list holds that status,
         or nothing.
         """
+        wait, last_held = route.goal_wait, route.last_held
         if not self.deferral:
             return None
         first = self.deferred.get(task.id, (step, step))[0]
@@ -733,6 +722,16 @@ class _IdleNodes:
         if self._nodes is None:
             self._nodes = [self._index(r.node) for r in self._idle]
         return zip(self.ids, self._nodes)
+
+
+@dataclass
+class _Route:
+    """A robot's cheapest route to a goal on the free map, as planning's rules see it
+    (:meth:`Assignment._route`)."""
+
+    steps: float       # its steps at most: its cost over the cheapest cost of a step
+    goal_wait: float   # steps any plan must wait for the goal (robots planned through it earlier), >= 0
+    last_held: int     # the last step another robot is planned on the goal (-1: none)
 
 
 class _Round:

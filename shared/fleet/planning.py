@@ -326,7 +326,7 @@ class RobotPlanner:
         self.state.table.release(r.id)
         self.state.table.reserve(r.id, waited, park=False)  # raises if it cannot wait there
         if goal is None:
-            goal = self.state.index(r.visiting if self.visit_ahead(r, index) and r.visiting else r.plan[-1])
+            goal = self.state.index(self.visit_ahead(r, index) or r.plan[-1])
         result = self.search(self.state.space, self.state.table, r.id, here, goal, start_step=depart,
                             expansion_budget=self.state.expansion_budget, dwell=self.dwell_of(r))
         if result.path is None:  # the search failed (not result.ok)
@@ -338,13 +338,14 @@ class RobotPlanner:
         return r.plan[: index + 1] + tail
 
     @staticmethod
-    def visit_ahead(r: RobotRecord, index: int) -> bool:
-        """Is ``r``'s visit (its task's goal, passed through) still ahead of its plan's ``index``?
-        Then a plan continued from there must go back to the goal, and parks on it (to the
-        spot beyond it would skip the goal: the task would be done where it never was)."""
+    def visit_ahead(r: RobotRecord, index: int) -> str | None:
+        """``r``'s visit (its task's goal, passed through) if it is still ahead of its plan's
+        ``index``, else None.  A plan continued from there must go back to that goal, and parks
+        on it (to the spot beyond it would skip the goal: the task would be done where it never was)."""
         if r.visiting is None or r.goal_reached:
-            return False
-        return not any(p.split("->")[0] == r.visiting for p in r.plan[r.progress_index: index + 1])
+            return None
+        driven = r.plan[r.progress_index: index + 1]
+        return None if any(p.split("->")[0] == r.visiting for p in driven) else r.visiting
 
     def undo(self, saved: dict[str, TableSnapshot]) -> None:
         """Put every touched robot's reservations back exactly as they were (``table.snapshot``)."""
@@ -415,13 +416,13 @@ class RobotPlanner:
             plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds)
             if plan is not None:
                 break
-        spot = spots[0]
         out: list[Message] = []
         if plan is None and depth + 1 < MAX_ASIDE_DEPTH:
             # boxed in by other idle robots (a row of parked robots in an aisle): they go first
-            out = self.clear_route(robot, spot, step, epoch, step_seconds, avoid=avoid, keep=keep,
+            nearest = spots[0]
+            out = self.clear_route(robot, nearest, step, epoch, step_seconds, avoid=avoid, keep=keep,
                                    depth=depth + 1)
-            plan = self.plan_idle_robot(robot, order, spot, step, epoch, step_seconds) if out else None
+            plan = self.plan_idle_robot(robot, order, nearest, step, epoch, step_seconds) if out else None
         if plan is None:
             return out or None
         self.state.counters.aside_moves += 1

@@ -19,6 +19,7 @@ from chronofleet.shared.fleet.records import (FUTURE_STEPS, IMPLAUSIBLE_LIMIT, P
                                   RobotRecord)
 from chronofleet.shared.fleet.state import FleetState
 from chronofleet.shared.fleet.tasks import TaskQueue
+from chronofleet.shared.plan import is_edge_position
 from chronofleet.shared.protocol import Message, Release, RobotPlan
 
 
@@ -193,7 +194,7 @@ class ProgressReports:
         a robot makes one move a step at most, and passes its plan's waits at once when it is
         late (a wait only lets others pass first, and the release gate orders it behind them)."""
         plan = record.plan
-        return sum(1 for i in range(start + 1, end + 1) if plan[i] != plan[i - 1] or "->" in plan[i])
+        return sum(1 for i in range(start + 1, end + 1) if plan[i] != plan[i - 1] or is_edge_position(plan[i]))
 
     def _observe_pace(self, record: RobotRecord, before: int, step: int, released: int) -> None:
         """Count whether the robot took its chance to move at ``step``: it knew it was released
