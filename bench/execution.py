@@ -76,13 +76,15 @@ class RunSpec:
     warmup_s: float = 0.0               # before the window: wait up to this long for the first tasks to be planned
     topology: str = "embedded"          # "embedded": the daemon is the Zenoh router; "site-router": a
     #                                     separate `chronofleet router` that daemon and swarm connect to
+    swarm_nice: int = 0                 # the swarm's `--nice` (0: it shares the CPU with the daemon as an equal)
 
     def describe(self) -> str:
         delays = self.delays or f"delay p={self.delay_prob:g}"
         tasks = "" if self.open_tasks is None else f", {self.open_tasks} tasks kept open"
         where = "" if self.topology == "embedded" else ", robots and daemon connected to a separate site router"
+        nice = f", the swarm at nice {self.swarm_nice}" if self.swarm_nice else ""
         return (f"{self.name}: {self.robots} robots ({self.processes} swarm process(es)), {delays}{tasks}, "
-                f"{self.steps} steps of {self.step_seconds:g} s on {self.map.stem}, seed {self.seed}{where}")
+                f"{self.steps} steps of {self.step_seconds:g} s on {self.map.stem}, seed {self.seed}{where}{nice}")
 
 
 @dataclass
@@ -272,7 +274,7 @@ def run_one(spec: RunSpec, workdir: Path, daemon_log_level: str, profile: bool =
     swarm_args = ("--processes", str(spec.processes), "--delay-prob", str(spec.delay_prob),
                   "--seed", str(spec.seed), "--duration", str(round(window_s + settle_s + spec.warmup_s + 60)),
                   "--announce-timeout", str(round(settle_s)), "--record", str(record), "--report", str(report),
-                  *spec.swarm_args)
+                  *spec.swarm_args, *(("--nice", str(spec.swarm_nice)) if spec.swarm_nice else ()))
     result.commands = [" ".join(fleet.coordinator_command(*daemon_args)[3:]),
                        " ".join(fleet.swarm_command(spec.robots, *swarm_args)[3:])]
     router = None
@@ -452,6 +454,14 @@ def _slowest_by_second(put_and_latency: list[tuple[float, float]], share: float 
         ([[-1, sum(len(lat) for _, lat in busiest[rows:]), 0.0]] if len(busiest) > rows else [])
 
 
+def _first_tries(counters: dict[str, Any]) -> str:
+    """``first_tries_planned`` of ``first_tries`` (the fleet's counters in the status), as a share."""
+    tries, planned = counters.get("first_tries"), counters.get("first_tries_planned")
+    if not tries or planned is None:
+        return "-"
+    return f"{planned} of {tries} ({100 * planned / tries:.1f} %)"
+
+
 def _latency_row(latencies: dict[str, float | None]) -> str:
     return " / ".join(f"{1000 * latencies[k]:.0f} ms" if latencies.get(k) is not None else "-"
                       for k in ("p50", "p99", "max")) + f" / {latencies.get('count', 0)}"
@@ -537,6 +547,8 @@ def run_table(r: RunResult) -> str:
          f"{_f(r.status_end.get('plans_sent'))} / {_f(r.status_end.get('aside_moves'))} / "
          f"{_f(r.status_end.get('planning_latency', {}).get('p50_ms'))} / "
          f"{_f(r.status_end.get('planning_latency', {}).get('p99_ms'))} ms"),
+        ("daemon: tasks planned at their first try (the others wait for a later round: planning latency)",
+         _first_tries(r.status_end.get("counters", {}))),
         ("daemon: progress -> the releases it unlocks, p50 / p99 / count",
          f"{_f(r.status_end.get('release_latency', {}).get('p50_ms'))} / "
          f"{_f(r.status_end.get('release_latency', {}).get('p99_ms'))} ms / "
@@ -606,6 +618,11 @@ def render(results: list[RunResult], args: argparse.Namespace, total_s: float,
     return "\n".join(lines)
 
 
+SWARM_NICE_HELP = ("the swarm's --nice (0..19, default 0): robots simulated on this host then take the CPU "
+                   "the coordinator leaves, as robots on their own computers would, rather than share the "
+                   "cores with it at its busiest (the steps when they all report)")
+
+
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smoke test: 50 robots, 150 steps, A and B only (< 2 min)")
@@ -620,6 +637,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--detour-limit", type=float, help="the daemon's --detour-limit (default: the daemon's; 0: none)")
     p.add_argument("--daemon-profile", action="store_true",
                    help="profile the daemon's event loop: coordinator.prof in each run's folder (use --workdir)")
+    p.add_argument("--swarm-nice", type=int, default=0, metavar="N", help=SWARM_NICE_HELP)
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
     p.add_argument("--out", type=Path, help="markdown report (default bench/results/execution.md; "
                                             "--quick: bench/results/execution-quick.md)")
@@ -634,6 +652,8 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
         robots, steps, big = 200, 500, RunSpec("C", 1000, 4, 300, args.big_step, 0.1, args.seed, args.map)
     specs = [RunSpec("A", robots, 1, steps, args.step_seconds, 0.1, args.seed, args.map),
              RunSpec("B", robots, 1, steps, args.step_seconds, 0.0, args.seed, args.map)]
+    for spec in specs + ([big] if big is not None else []):
+        spec.swarm_nice = args.swarm_nice
     if big is not None:
         specs.append(big)
     wanted = [n.strip() for n in (args.runs or ",".join(s.name for s in specs)).split(",") if n.strip()]

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 from chronofleet.bench import MAPS_DIR, RESULTS_DIR
-from chronofleet.bench.execution import RunSpec, _f, render, run_one
+from chronofleet.bench.execution import SWARM_NICE_HELP, RunSpec, _f, render, run_one
 
 LORR_MAP = MAPS_DIR / "lorr" / "maps" / "warehouse_large.map"
 LORR_PROBLEM = MAPS_DIR / "lorr" / "warehouse_large_5000.json"
@@ -53,7 +53,7 @@ def plan_runs(args: argparse.Namespace) -> list[RunSpec]:
                              open_tasks=args.open_tasks or open_tasks,
                              swarm_args=("--lorr-delays", str(LORR_PROBLEM)),
                              delays=f"LoRR delays ({LORR_PROBLEM.name}: pDelay 0.001, 1..10 moves)",
-                             warmup_s=args.warmup, topology=args.topology))
+                             warmup_s=args.warmup, topology=args.topology, swarm_nice=args.swarm_nice))
     return specs
 
 
@@ -75,6 +75,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="the daemon's --collector (default: its own, frozen)")
     p.add_argument("--daemon-log-level", default="warning", choices=["debug", "info", "warning", "error"])
     p.add_argument("--daemon-profile", action="store_true", help="cProfile of the daemon's loop in each run's folder")
+    p.add_argument("--swarm-nice", type=int, default=0, metavar="N", help=SWARM_NICE_HELP)
     p.add_argument("--workdir", type=Path, help="keep logs, recordings and reports here (default: a temporary folder)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "execution-lorr.md")
     p.add_argument("--json", type=Path, metavar="FILE", help="also dump every measured number as JSON")

@@ -104,6 +104,7 @@ class Run:
     tasks_done: int
     per_100_steps: float
     queued_steps: float      # per task done, mean
+    planned_at_once: float   # share of the tasks done that were planned in the step they were put
     free_route_steps: float
     planned_extra_steps: float
     goal_wait_steps: float
@@ -215,7 +216,7 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
         + ("" if shadow_late else ", late robots not shadowed") + ("" if visits else ", no visits") \
         + ("" if detours else ", no detour limit")
     return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
-               _mean(queued), _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
+               _mean(queued), round(sum(q == 0 for q in queued) / len(queued), 3) if queued else 0.0, _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
                round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped,
                f"{c.tasks_deferred} / {c.visits_planned}",
@@ -227,7 +228,8 @@ def _mean(values: list[int]) -> float:
 
 
 HEADERS = ["Run", "Robots", "Open tasks", "Steps", "Stalls", "Tasks done", "Tasks / 100 steps",
-           "Per task: queued / free route / planned extra (for the goal) / late (steps)", "Tick p50 / p99 / max ms",
+           "Per task: queued / free route / planned extra (for the goal) / late (steps)",
+           "Planned in the step put", "Tick p50 / p99 / max ms",
            "Searches (failed, skipped walled-off, retries not run)", "Tries deferred for the goal / visits planned", "Held robot-steps", "Failed tasks",
            "Executed conflicts", "Wall s"]
 
@@ -235,7 +237,7 @@ HEADERS = ["Run", "Robots", "Open tasks", "Steps", "Stalls", "Tasks done", "Task
 def row(r: Run) -> list[object]:
     return [r.name, r.robots, r.open_tasks, r.steps, r.delay_prob, r.tasks_done, r.per_100_steps,
             f"{r.queued_steps} / {r.free_route_steps} / {r.planned_extra_steps} ({r.goal_wait_steps}) / {r.late_steps}",
-            f"{r.tick_p50_ms} / {r.tick_p99_ms} / {r.tick_max_ms}",
+            f"{100 * r.planned_at_once:.1f} %", f"{r.tick_p50_ms} / {r.tick_p99_ms} / {r.tick_max_ms}",
             f"{r.searches} ({r.searches_failed}, {r.searches_skipped}, {r.retries_skipped})", r.deferred,
             r.held_steps, r.failed_tasks, r.conflicts, r.wall_s]
 

@@ -91,6 +91,7 @@ class SwarmPlan:
     report: Path | None
     state_lock: StateLock | None = None
     notes: list[str] = field(default_factory=list)
+    nice: int = 0  # added to the swarm's niceness (its workers' too) before they start
 
 
 def robot_ids(count: int, prefix: str) -> list[str]:
@@ -194,6 +195,8 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     processes = args.processes or default_processes(args.count)
     if processes < 1:
         raise SwarmOptionError("--processes must be at least 1")
+    if not 0 <= args.nice <= 19:
+        raise SwarmOptionError(f"--nice must be 0..19 (a lower CPU priority), got {args.nice}")
     notes: list[str] = []  # the command line is fine: only now touch the state folder
     lock, stored = (open_state(Path(args.state), graph, args.reset_state, notes) if args.state
                     else (None, StoredState(Path("."))))
@@ -213,7 +216,8 @@ def plan_swarm(args: argparse.Namespace) -> SwarmPlan:
     return SwarmPlan(map_name=graph.name, robots=robots, workers=workers,
                      endpoint=endpoint, duration=args.duration,
                      record=Path(args.record) if args.record else None,
-                     report=Path(args.report) if args.report else None, state_lock=lock, notes=notes)
+                     report=Path(args.report) if args.report else None, state_lock=lock, notes=notes,
+                     nice=args.nice)
 
 
 def open_state(folder: Path, graph, reset: bool, notes: list[str]) -> tuple[StateLock, StoredState]:
@@ -278,6 +282,7 @@ class WorkerResult:
     last_step: int | None = None
     threads: int = 0
     state: dict[str, Any] | None = None
+    niceness: int = 0  # the worker's own (``--nice`` on top of what the swarm was started with)
 
 
 def _sum_counters(clients) -> dict[str, int]:
@@ -306,7 +311,8 @@ def _result(spec: WorkerSpec, clients, ticker, cpu_at_ready: float, baseline: in
                         peak_rss_kib=peak_rss_kib(),
                         baseline_rss_kib=baseline, died=died, first_step=min(firsts, default=None),
                         last_step=max(lasts, default=None),
-                        threads=_os_threads(), state=recorder.stats() if recorder is not None else None)
+                        threads=_os_threads(), state=recorder.stats() if recorder is not None else None,
+                        niceness=os.nice(0))
 
 
 def _os_threads() -> int:
@@ -507,6 +513,8 @@ class Swarm:
                  f"coordinator at {plan.endpoint}")
         for note in plan.notes:
             self.say(note)
+        if plan.nice:  # before the workers start: they inherit it
+            os.nice(plan.nice)
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         procs = [self.ctx.Process(target=worker_main, args=(w, self.events, self.stop), name=f"swarm-worker-{w.index}")
                  for w in plan.workers]
@@ -671,6 +679,7 @@ def summarize(plan: SwarmPlan, outcome: SwarmOutcome, results: list[WorkerResult
         "baseline_rss_per_process_mib": round(baseline / 1024 / max(1, len(results)), 2),
         "rss_per_robot_beyond_baseline_kib": round((peak - baseline) / robots, 1),
         "threads_per_process": max((r.threads for r in results), default=0),
+        "worker_niceness": max((r.niceness for r in results), default=0),
     }
     states = [r.state for r in results if r.state is not None]
     state = None if not states else {
@@ -769,6 +778,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "same DIR puts the robots it finds there where they stood, the others on free nodes")
     parser.add_argument("--reset-state", action="store_true",
                         help="move the --state folder aside (renamed DIR.reset-<time>, nothing deleted) and start afresh")
+    parser.add_argument("--nice", type=int, default=0, metavar="N",
+                        help="run the swarm N steps nicer (0..19, default 0): robots simulated on the "
+                             "coordinator's own host then take the CPU it leaves, as robots on their own "
+                             "computers would, instead of sharing it with the coordinator at its busiest")
     parser.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
 
 

@@ -7,6 +7,7 @@ positions step by step, must still pass the independent audit with zero conflict
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
     with LocalFleet(MAP, tmp_path, step_seconds=0.1) as fleet:
         fleet.start_coordinator("--log-level", "warning")
         fleet.session().close()  # it answers
-        swarm = fleet.start_swarm(16, "--duration", "18", "--delay-prob", "0.25", "--seed", "5",
+        swarm = fleet.start_swarm(16, "--duration", "18", "--delay-prob", "0.25", "--seed", "5", "--nice", "3",
                                   "--record", str(record), "--report", str(report))
         time.sleep(3.0)
         endpoint = fleet.endpoint
@@ -43,6 +44,7 @@ def test_delayed_robots_execute_without_conflicts(tmp_path):
     numbers = json.loads(report.read_text())
     assert numbers["counters"]["arrivals"] >= 10, numbers   # the fleet kept working
     assert numbers["counters"]["stalls"] > 20, numbers      # and the faults really happened
+    assert numbers["resources"]["worker_niceness"] == min(19, os.nice(0) + 3)  # the robots gave way (--nice)
     executed = json.loads(record.read_text())
     result = audit_plan(load_map(MAP), executed)
     assert result.ok, [f.message for f in result.findings[:10]]

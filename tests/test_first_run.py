@@ -141,6 +141,11 @@ def test_scen_with_no_agents_and_goals_on_walls_or_off_the_map(tmp_path):
                    "(x from 0 to 29, y from 0 to 29)")
 
 
+def test_swarm_niceness_out_of_range_is_one_line():
+    one_line_error(chronofleet("swarm", "--count", "1", "--map", SMALL, "--nice", "25"), "swarm",
+                   "--nice must be 0..19 (a lower CPU priority), got 25")
+
+
 def test_audit_against_the_wrong_map_is_one_line(tmp_path):
     plan = tmp_path / "plan.json"
     assert chronofleet("plan", "--map", SMALL, "--random", "5", "--out", str(plan)).returncode == 0

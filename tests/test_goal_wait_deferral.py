@@ -62,10 +62,13 @@ def test_a_task_whose_goal_is_driven_through_later_waits_queued_and_its_robot_st
     assert fleet.tasks["park"].state == "accepted" and fleet.robots["side"].idle
     assert fleet.counters.tasks_deferred == 1
     assert fleet.counters.searches == 1  # only the driver's: the deferral needs no search
+    # the driver's task was planned at its first try, this one not (it waits for a later round)
+    assert (fleet.counters.first_tries, fleet.counters.first_tries_planned) == (2, 1)
     # meanwhile the free robot takes another task: a goal nobody drives through
     fleet.submit(TaskRequest(id="other", goal="26,1"), 2)
     out = fleet.tick(2, EPOCH, DT)
     assert planned_at(out, "other") and fleet.tasks["other"].assigned == "side"
+    assert (fleet.counters.first_tries, fleet.counters.first_tries_planned) == (3, 2)
 
 
 def test_a_deferred_task_is_planned_once_its_wait_is_short_and_arrives_as_early():
@@ -83,6 +86,8 @@ def test_a_deferred_task_is_planned_once_its_wait_is_short_and_arrives_as_early(
     # planned only when at most GOAL_WAIT_DEFER_STEPS of waiting were left (lead 2, one move)
     assert arrival - (planned_step + fleet.lead_steps + 1) <= GOAL_WAIT_DEFER_STEPS
     assert planned_step > 1 and fleet.counters.tasks_deferred >= 1
+    # tried again and again, then planned: one first try, not planned at it
+    assert (fleet.counters.first_tries, fleet.counters.first_tries_planned) == (2, 1)
     assert fleet.tasks["park"].attempts == 0  # deferrals are not failed tries
 
 

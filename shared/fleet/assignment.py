@@ -151,6 +151,8 @@ class Assignment:
         # derived, not saved (after a restart a task is simply looked at again)
         self.deferred: dict[str, tuple[int, int]] = {}
         self._deferred_try = False  # the last _plan_task put its task off (not a failure)
+        # queued tasks tried at least once (the ``first_tries`` counters); derived, not saved
+        self.tried_once: set[str] = set()
         self._round: _Round | None = None  # the round a call cut short by its budget left for the next
         # how long a round that went through its pairs is kept for tasks put meanwhile (the
         # daemon: ROUND_REUSE_S; 0, the default, makes a new round on every call after it, so a
@@ -235,9 +237,10 @@ class Assignment:
         passes 1 and 2 up to the pairs, which are made as the round goes)."""
         state = self.state
         state.queue.sort(key=lambda t: (-state.tasks[t].priority, state.tasks[t].sequence))
-        if self.deferred:
+        if self.deferred or self.tried_once:
             queued = set(state.queue)
             self.deferred = {t: d for t, d in self.deferred.items() if t in queued}
+            self.tried_once &= queued
         named = {state.tasks[t].robot for t in state.queue}  # kept for the tasks that name them
         claimers = {claimer for claimer, _ in state.claims.values()}
         idle = [r for r in state.robots.values()
@@ -475,12 +478,19 @@ class Assignment:
         task.waiting_for = None
         since = state.table.free_events  # frees from now on may change this try's answer
         self._deferred_try = False
+        first_try = task.id not in self.tried_once
+        if first_try:
+            self.tried_once.add(task.id)
         messages = self._plan_task(task, robot, step, epoch, step_seconds)
         out = list(messages or [])  # move-aside plans are reserved, so sent, even if the task is not planned
+        if first_try:
+            state.counters.first_tries += 1
+            state.counters.first_tries_planned += task.state == "planned"
         if task.state == "planned":
             state.queue.remove(task.id)
             self.gates.pop(task.id, None)
             self.deferred.pop(task.id, None)
+            self.tried_once.discard(task.id)
             state.last_failure_of.pop(task.id, None)
             return out
         if self._deferred_try:

@@ -206,6 +206,11 @@ class FleetCounters:
     tasks_deferred: int = 0           # tries put off: the goal is driven through until long after the robot could be there
     visits_planned: int = 0           # tasks planned to pass through such a goal and park beyond it instead
     detours_refused: int = 0          # tries with no path within the task's step limit (the detour limit)
+    # tasks tried (their first try since they were queued: again after one is handed back, or
+    # after a restart), and those planned at that try: a task's planning latency mostly hangs on
+    # this share (one not planned at once waits for a later round; in the daemon, a later step)
+    first_tries: int = 0
+    first_tries_planned: int = 0
 
     def reject(self, reason_code: str) -> None:
         self.rejected[reason_code] = self.rejected.get(reason_code, 0) + 1
