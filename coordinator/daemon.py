@@ -222,6 +222,7 @@ class Coordinator:
         # a round that went through its pairs is kept a moment for tasks put meanwhile to join,
         # and planning is woken when the next may begin (_wake_for_next_round)
         self.fleet.assignment.round_reuse_s = ROUND_REUSE_S
+        self.fleet.assignment.retry_within_step = True  # rounds come many times a step here
         self._round_wake: asyncio.TimerHandle | None = None
         self._drain_scheduled = False
         # announces that came before the robot's liveliness token did: answered when it comes

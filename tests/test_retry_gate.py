@@ -63,6 +63,46 @@ def test_a_walled_off_task_is_not_searched_again_until_the_wall_is_let_go():
     assert fleet.counters.retries_skipped == 9
 
 
+def test_a_task_that_failed_is_tried_again_in_the_same_step_once_its_wall_is_let_go():
+    """The daemon plans in many rounds a step (``retry_within_step``): a task whose first try
+    failed is tried again in a later round of the same step if its wall was let go meanwhile,
+    instead of waiting for the next step (a whole second at 1 s steps); once, not again and again.
+    The pure model (one round a step) waits for the next step."""
+    for within in (True, False):
+        fleet = corridor_fleet()
+        fleet.assignment.retry_within_step = within
+        wall_in_the_corridor(fleet)
+        fleet.announce("worker", "0,2", None, 0)
+        fleet.submit(TaskRequest(id="t", goal="7,0", robot="worker"), 0)
+        assert not planned(fleet.assign(0, EPOCH, DT), "t") and fleet.tasks["t"].attempts == 1
+        assert not planned(fleet.assign(0, EPOCH, DT), "t")  # nothing changed: not searched again
+        assert failed_tries(fleet) == 1
+        fleet.set_alive("lost", True, 0)
+        assert fleet.announce("lost", "6,2", None, 0).ok  # the wall goes, still in step 0
+        assert planned(fleet.assign(0, EPOCH, DT), "t") is within
+        if not within:
+            assert planned(fleet.tick(1, EPOCH, DT), "t")
+
+
+def test_a_task_tried_again_in_its_step_waits_for_the_next_after_a_second_failure():
+    fleet = corridor_fleet()
+    fleet.assignment.retry_within_step = True
+    wall_in_the_corridor(fleet)
+    fleet.announce("worker", "0,2", None, 0)
+    fleet.announce("parked", "2,0", None, 0)  # a second wall, nearer, that stays
+    fleet.set_alive("parked", False, 0)
+    fleet.submit(TaskRequest(id="t", goal="7,0", robot="worker"), 0)
+    fleet.assign(0, EPOCH, DT)
+    fleet.set_alive("parked", True, 0)
+    assert fleet.announce("parked", "5,2", None, 0).ok  # the nearer wall goes: worth a second try
+    assert not planned(fleet.assign(0, EPOCH, DT), "t") and fleet.tasks["t"].attempts == 2  # the far one
+    fleet.set_alive("lost", True, 0)
+    assert fleet.announce("lost", "6,2", None, 0).ok  # that goes too, in the same step
+    assert not planned(fleet.assign(0, EPOCH, DT), "t")  # two failures this step: the next step
+    assert fleet.tasks["t"].attempts == 2 and failed_tries(fleet) == 2
+    assert planned(fleet.tick(1, EPOCH, DT), "t")
+
+
 def test_a_goal_held_by_a_lost_robot_is_tried_again_when_it_is_freed():
     fleet = corridor_fleet()
     fleet.announce("lost", "5,2", None, 0)

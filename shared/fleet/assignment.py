@@ -64,8 +64,10 @@ every robot are not made again before every slice:
    :data:`DETOUR_TRIES` tries: a path far longer than the robot's free route is not taken, the
    try fails, and the next round tries again (idle robots in the way are moved aside first, as
    after any failed search).  A task that cannot be planned is gated, and tried again at the
-   soonest after 1, 2, 4, ... steps (at most ``retry_backoff_steps``); it fails after
-   ``max_plan_attempts`` tries, with the reason of the last search.
+   soonest after 1, 2, 4, ... steps (at most ``retry_backoff_steps``; in the daemon, whose rounds
+   come many times a step, a first failure may be tried once more in the same step when its
+   region frees: :meth:`Assignment._again_this_step`); it fails after ``max_plan_attempts``
+   tries, with the reason of the last search.
 """
 
 from __future__ import annotations
@@ -159,6 +161,10 @@ class Assignment:
         # fleet stepped by a simulation behaves the same whatever the machine's speed)
         self.round_reuse_s = 0.0
         self.round_reuse_from_robots = ROUND_REUSE_FROM_ROBOTS  # smaller fleets: a new round every call
+        # a task whose first try failed may be tried once more in the same step, in a later round,
+        # if a reservation on its region was let go meanwhile (:meth:`_again_this_step`); off in
+        # the pure model (one round a step: nothing would change), on in the daemon
+        self.retry_within_step = False
 
     def assign(self, step: int, epoch: float, step_seconds: float, *, clock: Callable[[], int] | None = None,
                budget_s: float | None = None, interrupt: Callable[[], bool] | None = None) -> list[Message]:
@@ -311,7 +317,8 @@ class Assignment:
         idle_at = _IdleNodes(idle, self.state.index)  # made on first use: only a gated task asks
         for task_id in self.state.queue:
             task = self.state.tasks[task_id]
-            if task.last_attempt_step == step or step < task.next_attempt_step:
+            if (task.last_attempt_step == step or step < task.next_attempt_step) \
+                    and not self._again_this_step(task, step):
                 continue  # it failed this step already, or is backing off after failing again and again
             if task.robot is None and not idle:
                 continue  # nobody free for it this round
@@ -345,6 +352,22 @@ class Assignment:
         # behind every retry the round's gates let through
         ready.sort(key=lambda t: (-t.priority, t.attempts > 0))  # stable: queue order within
         return ready
+
+    def _again_this_step(self, task: TaskRecord, step: int) -> bool:
+        """May ``task``, whose first try failed earlier in this step, be tried once more in it?
+        Only with ``retry_within_step`` (the daemon, whose rounds come many times a step), and
+        only if a reservation was let go on its failure region since (its gate's own test).
+
+        Why: the retry gate and the back-off count in steps, and with 1 s steps a task whose
+        first try failed waited a whole second whatever changed meanwhile: at 5,000 robots on
+        the League of Robot Runners' warehouse such tasks (1 % of them) were most of the
+        slowest 1 % of put -> planned.  Once, not again and again: a second failure waits for the
+        next step as before.
+        """
+        if not self.retry_within_step or task.attempts != 1 or task.last_attempt_step != step:
+            return False
+        gate = self.gates.get(task.id)
+        return gate is not None and self._freed(gate)
 
     def _failed_try(self, task: TaskRecord, robot: str, reason: str, step: int) -> list[Message]:
         """Count a failed try of ``task`` (with ``robot``, for ``reason``): back off, and fail it at
