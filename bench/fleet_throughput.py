@@ -210,13 +210,14 @@ def run_once(name: str, graph_path: Path, robots: int, open_tasks: int, steps: i
         extra.append(max(0, arrival - planned - fleet.lead_steps - f))
         goal_wait.append(max(0, goal_held[task] + fleet.table.gap + 1 - (planned + fleet.lead_steps + f)))
         late.append(max(0, done_step - arrival))
+    at_once = round(sum(q == 0 for q in queued) / len(queued), 3) if queued else 0.0  # planned in the step put
     ticks = result.tick_seconds
     c = fleet.counters
     label = method + ("" if gating else ", no retry gate") + ("" if deferral else ", no goal-wait deferral") \
         + ("" if shadow_late else ", late robots not shadowed") + ("" if visits else ", no visits") \
         + ("" if detours else ", no detour limit")
     return Run(f"{name} ({label}, seed {seed})", robots, open_tasks, steps, delay_prob, len(feed.done), round(100 * len(feed.done) / steps, 1),
-               _mean(queued), round(sum(q == 0 for q in queued) / len(queued), 3) if queued else 0.0, _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
+               _mean(queued), at_once, _mean(free), _mean(extra), _mean(goal_wait), _mean(late),
                round(1000 * float(np.percentile(ticks, 50)), 1), round(1000 * float(np.percentile(ticks, 99)), 1),
                round(1000 * max(ticks), 1), c.searches, c.searches_failed, c.searches_skipped, c.retries_skipped,
                f"{c.tasks_deferred} / {c.visits_planned}",

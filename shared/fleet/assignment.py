@@ -502,8 +502,7 @@ class Assignment:
         since = state.table.free_events  # frees from now on may change this try's answer
         self._deferred_try = False
         first_try = task.id not in self.tried_once
-        if first_try:
-            self.tried_once.add(task.id)
+        self.tried_once.add(task.id)
         messages = self._plan_task(task, robot, step, epoch, step_seconds)
         out = list(messages or [])  # move-aside plans are reserved, so sent, even if the task is not planned
         if first_try:
